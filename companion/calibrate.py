@@ -1,0 +1,169 @@
+"""Build a free-field table from free-field recordings (pure: arrays in, table out).
+
+The detection threshold is learned from the same free-field data (CFAR): each
+recording is cut into windows of the estimator's averaging lengths, and each window
+is run through the estimator's ripple analysis against
+
+* its own row with that window left out (what flying on a row looks like), and
+* for inner rows, the two neighbouring rows interpolated to its throttle, the row
+  itself left out (what flying *between* rows looks like, at twice the real row gap).
+
+No wall is present, so the largest ``z`` of each window is a sample of the null
+distribution. A Gumbel fit to those maxima (method of moments) gives the threshold
+for the configured false-alarm rate per update; it is never set below the empirical
+99th percentile. Windows the recordings are too short for fall back to the
+theoretical ``ln(cells / (zero_pad * p_fa))`` with a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from datetime import datetime, timezone
+
+import numpy as np
+
+from companion import __version__
+from companion.errors import CalibrationError
+from companion.estimator import EstimatorConfig, RippleAnalyser
+from companion.spectra import (SegmentPSD, default_nfft, detonalise, power_db, tonal_mask,
+                               tonal_scale)
+from companion.table import PAPER_NFFT, FreeFieldTable, between_rows_mask
+
+log = logging.getLogger(__name__)
+
+CFAR_WINDOWS_S = (0.1, 0.25, 0.5, 1.0, 2.0)
+MIN_WINDOWS_FOR_FIT = 8
+ROW_TONAL_PROMINENCE_DB = 2.0
+EULER_GAMMA = 0.5772156649015329
+
+
+def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
+                nfft: int | None = None, false_alarm: float = 0.01,
+                config: EstimatorConfig = EstimatorConfig(), sources: list[str] | None = None
+                ) -> FreeFieldTable:
+    """Free-field table from one recording per throttle.
+
+    Parameters
+    ----------
+    recordings : dict {duty: ndarray, shape (n,)}
+        Free-field audio (no wall) for each throttle in [0, 1].
+    sample_rate_hz : float
+    nfft : int, optional
+        FFT size; default :func:`companion.spectra.default_nfft`.
+    false_alarm : float
+        Wanted fraction of no-wall updates whose peak crosses the threshold, before
+        the tracker's M-of-N confirmation (which lowers it much further).
+    config : EstimatorConfig
+        The estimator settings the threshold is learned for.
+
+    Returns
+    -------
+    FreeFieldTable
+    """
+    if not recordings:
+        raise CalibrationError("no free-field recordings given")
+    if not 0.0 < false_alarm < 0.5:
+        raise CalibrationError(f"false-alarm rate {false_alarm} must be in (0, 0.5)")
+    nfft = nfft or default_nfft(sample_rate_hz)
+    if nfft < 64 or nfft & (nfft - 1):
+        raise CalibrationError(f"nfft {nfft} must be a power of two >= 64")
+    duties = np.array(sorted(recordings), dtype=float)
+    if np.any((duties < 0) | (duties > 1)):
+        raise CalibrationError(f"throttle values must be in [0, 1], got {duties.tolist()}")
+    psd = SegmentPSD(nfft, sample_rate_hz)
+    paper_psd = SegmentPSD(PAPER_NFFT, sample_rate_hz)
+    frames, spectra, paper = [], [], []
+    for duty in duties:
+        x = np.asarray(recordings[duty], dtype=np.float64)
+        if x.size < max(nfft, PAPER_NFFT) * 4:
+            raise CalibrationError(f"the recording for throttle {duty:g} is too short "
+                                   f"({x.size} samples; need at least {4 * max(nfft, PAPER_NFFT)})")
+        if not np.all(np.isfinite(x)):
+            raise CalibrationError(f"the recording for throttle {duty:g} has NaN/inf samples")
+        if np.ptp(x) == 0:
+            raise CalibrationError(f"the recording for throttle {duty:g} is silent")
+        if x.size / sample_rate_hz < 5.0:
+            log.warning("the recording for throttle %g is only %.1f s; 10-30 s give a steadier "
+                        "table", duty, x.size / sample_rate_hz)
+        f = psd.frames(x)
+        frames.append(f)
+        spectra.append(power_db(f.mean(axis=0)))
+        paper.append(power_db(paper_psd.welch(x)))
+    spectra = np.array(spectra)
+    # Rows average many segments (little noise), so much weaker lines than in a
+    # short window can be found; they are the ones that would leave a comb residue.
+    mask = tonal_mask(spectra, ROW_TONAL_PROMINENCE_DB)
+    reference = detonalise(spectra, mask)
+    scale = np.array([tonal_scale(spectra[i], spectra[i + 1], psd.freqs_hz)
+                      for i in range(len(duties) - 1)])
+    analyser = RippleAnalyser(psd.freqs_hz, config)
+    windows, thresholds, cfar_info = _learn_thresholds(frames, duties, reference, mask, scale,
+                                                       analyser, sample_rate_hz, nfft,
+                                                       false_alarm, config)
+    cfar = {"false_alarm": false_alarm, "n_cells": analyser.n_cells,
+            "min_distance_m": config.min_distance_m, "max_distance_m": config.max_distance_m,
+            "min_frequency_hz": config.min_frequency_hz, "max_frequency_hz": config.max_frequency_hz,
+            "detrend_degree": config.detrend_degree, "zero_pad": config.zero_pad,
+            "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info}
+    meta = {"created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "software": f"companion {__version__}", "sources": list(sources or [])}
+    return FreeFieldTable(
+        sample_rate_hz=float(sample_rate_hz), nfft=nfft, duties=duties, spectra_db=spectra,
+        reference_db=reference, tonal_mask=mask, tonal_scale=scale, paper_spectra_db=np.array(paper),
+        n_segments=np.array([f.shape[0] for f in frames], dtype=np.int64),
+        cfar_window_s=np.array(windows), cfar_z_threshold=np.array(thresholds), cfar=cfar,
+        meta=meta)
+
+
+def _learn_thresholds(frames, duties, reference, row_masks, scale, analyser, fs, nfft,
+                      false_alarm, config):
+    band = analyser.band
+    ref_lin = 10.0 ** (reference[:, band] / 10.0)
+    theory = math.log(analyser.n_cells / (analyser.config.zero_pad * false_alarm))
+    windows, thresholds, info = [], [], []
+    hop = nfft // 2
+    # The masks the estimator will use: on a row, that row's lines; between rows
+    # (row i left out), the lines of rows i-1 and i+1 moved to row i's throttle.
+    masks_on = [row_masks[i][band] for i in range(len(frames))]
+    masks_between = {i: between_rows_mask(row_masks[i - 1], row_masks[i + 1],
+                                          float(scale[i - 1] * scale[i]),
+                                          (duties[i] - duties[i - 1]) / (duties[i + 1] - duties[i - 1]))[band]
+                     for i in range(1, len(frames) - 1)}
+    for window_s in CFAR_WINDOWS_S:
+        k = max(1, 1 + (int(round(window_s * fs)) - nfft) // hop)
+        maxima = []
+        for i, f in enumerate(frames):
+            total = f.sum(axis=0)
+            rest = f.shape[0] - k
+            for start in range(0, f.shape[0] - k + 1, k):
+                chunk = f[start:start + k].sum(axis=0)
+                meas_db = power_db(chunk / k)
+                measured_lines = tonal_mask(meas_db, config.tonal_prominence_db)[band]
+                cases = []
+                if rest >= k:   # on the row, this window left out
+                    held_out = detonalise(power_db((total - chunk) / rest), row_masks[i])
+                    cases.append((held_out[band], masks_on[i]))
+                if i in masks_between:   # between rows, this row left out
+                    w = (duties[i] - duties[i - 1]) / (duties[i + 1] - duties[i - 1])
+                    ref_db = 10.0 * np.log10((1 - w) * ref_lin[i - 1] + w * ref_lin[i + 1])
+                    cases.append((ref_db, masks_between[i]))
+                for ref_db, lines in cases:
+                    z = analyser.analyse(meas_db[band] - ref_db, ~(measured_lines | lines))
+                    maxima.append(float(z.max()))
+        if len(maxima) >= MIN_WINDOWS_FOR_FIT:
+            m = np.array(maxima)
+            beta = max(float(np.std(m)) * math.sqrt(6.0) / math.pi, 1e-3)
+            mu = float(np.mean(m)) - EULER_GAMMA * beta
+            thr = mu - beta * math.log(-math.log(1.0 - false_alarm))
+            thr = max(thr, float(np.quantile(m, 0.99)), theory * 0.5)
+            info.append({"window_s": window_s, "n": len(maxima), "fit": "gumbel",
+                         "mean_max_z": round(float(np.mean(m)), 3)})
+        else:
+            thr = theory
+            info.append({"window_s": window_s, "n": len(maxima), "fit": "theory"})
+            log.warning("free-field recordings too short to learn the threshold for a %.2f s "
+                        "window; using the theoretical value", window_s)
+        windows.append(window_s)
+        thresholds.append(thr)
+    return windows, thresholds, info

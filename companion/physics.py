@@ -1,0 +1,85 @@
+"""Speed of sound and the reflection geometry shared by estimator and simulator.
+
+Geometry model
+--------------
+The microphone sits between the vehicle's rotors and the wall, on (or near) the wall
+normal through the microphone. The rotors are one effective point source, ``s`` metres
+behind the microphone along that normal and ``h`` metres to the side. The wall is a
+plane at distance ``d0`` in front of the microphone; its image source is the mirror of
+the source. The reflection reaches the microphone later than the direct sound by the
+path difference
+
+    delta(d0) = sqrt((s + 2 d0)^2 + h^2) - sqrt(s^2 + h^2)
+
+and with amplitude ratio ``R * r_direct / r_image`` (1/r spreading, reflection
+coefficient R). For ``h = 0`` (the default) ``delta = 2 d0`` exactly, whatever ``s`` is,
+which is the paper's ``d0 = c tau / 2``. With a lateral offset the inversion below is
+exact; it matters by up to a few per cent for walls closer than ``h``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Speed of sound in dry air at 0 °C, m/s.
+C0_M_S = 331.3
+
+
+def speed_of_sound_m_s(temperature_c: float) -> float:
+    """Speed of sound in air, ``c = 331.3 * sqrt(1 + T / 273.15)`` m/s.
+
+    Parameters
+    ----------
+    temperature_c : float
+        Air temperature in °C (must be above -273.15).
+    """
+    if not temperature_c > -273.15:
+        raise ValueError(f"temperature {temperature_c} °C is below absolute zero")
+    return C0_M_S * math.sqrt(1.0 + temperature_c / 273.15)
+
+
+def path_difference_m(distance_m, source_axial_m: float = 0.15, source_lateral_m: float = 0.0):
+    """Extra path length of the wall reflection over the direct sound.
+
+    Parameters
+    ----------
+    distance_m : float or ndarray
+        Microphone-to-wall distance ``d0`` in metres.
+    source_axial_m, source_lateral_m : float
+        Effective source position behind / beside the microphone, metres.
+
+    Returns
+    -------
+    float or ndarray
+        Path difference in metres (``2 * distance_m`` when ``source_lateral_m == 0``).
+    """
+    s, h = source_axial_m, source_lateral_m
+    return np.hypot(s + 2.0 * np.asarray(distance_m, dtype=float), h) - math.hypot(s, h)
+
+
+def distance_from_path_difference_m(delta_m, source_axial_m: float = 0.15,
+                                    source_lateral_m: float = 0.0):
+    """Invert :func:`path_difference_m`: wall distance from the reflection's extra path.
+
+    Parameters
+    ----------
+    delta_m : float or ndarray
+        Path difference ``c * tau`` in metres.
+
+    Returns
+    -------
+    float or ndarray
+        Microphone-to-wall distance in metres.
+    """
+    s, h = source_axial_m, source_lateral_m
+    a = np.asarray(delta_m, dtype=float) + math.hypot(s, h)
+    return (np.sqrt(np.maximum(a * a - h * h, 0.0)) - s) / 2.0
+
+
+def distance_per_path_m(distance_m, source_axial_m: float = 0.15, source_lateral_m: float = 0.0):
+    """Derivative ``d d0 / d delta`` (dimensionless), to turn a delay error into metres."""
+    s, h = source_axial_m, source_lateral_m
+    u = s + 2.0 * np.asarray(distance_m, dtype=float)
+    return np.hypot(u, h) / (2.0 * u)

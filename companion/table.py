@@ -1,0 +1,214 @@
+"""Free-field calibration tables: per-throttle dB spectra of the vehicle with no wall.
+
+File format (``.npz``, format version 1)
+----------------------------------------
+A numpy ``.npz`` archive (a zip of ``.npy`` arrays, loaded with ``allow_pickle=False``):
+
+========================  ===============  ==============================================
+array                     shape / dtype    meaning
+========================  ===============  ==============================================
+``meta``                  0-d str          JSON: ``format``, ``format_version``,
+                                           ``sample_rate_hz``, ``nfft``, ``hop``,
+                                           ``averaging``, ``paper_nfft``, ``cfar`` settings,
+                                           ``created_utc``, ``sources``, ``software``
+``duties``                (R,) float64     throttle of each row, strictly increasing, [0, 1]
+``spectra_db``            (R, B) float64   Welch PSD, dB re 1 FS²/Hz, B = nfft/2 + 1
+``reference_db``          (R, B) float64   the same with tonal bins replaced by the running
+                                           median (what is interpolated between rows)
+``tonal_mask``            (R, B) bool      bins of tonal lines in each row
+``tonal_scale``           (R-1,) float64   frequency ratio by which the rotor lines move
+                                           from each row to the next (rpm ratio)
+``paper_spectra_db``      (R, 513) float64 1024-point Welch spectra for ``--method paper``
+``n_segments``            (R,) int64       segments averaged into each row
+``cfar_window_s``         (W,) float64     averaging windows the threshold was learned for
+``cfar_z_threshold``      (W,) float64     detection threshold on the normalised ripple
+                                           power ``z`` for each window
+========================  ===============  ==============================================
+
+A table only fits audio of its own sample rate; :meth:`FreeFieldTable.check_audio`
+raises :class:`~companion.errors.TableMismatchError` otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.errors import TableError, TableMismatchError
+
+FORMAT = "acoustic-wall-free-field-table"
+FORMAT_VERSION = 1
+PAPER_NFFT = 1024
+
+_ARRAYS = ("duties", "spectra_db", "reference_db", "tonal_mask", "tonal_scale", "paper_spectra_db",
+           "n_segments", "cfar_window_s", "cfar_z_threshold")
+
+
+@dataclass(frozen=True, eq=False)
+class FreeFieldTable:
+    """An immutable free-field table (see the module docstring for the fields)."""
+
+    sample_rate_hz: float
+    nfft: int
+    duties: np.ndarray
+    spectra_db: np.ndarray
+    reference_db: np.ndarray
+    tonal_mask: np.ndarray
+    tonal_scale: np.ndarray
+    paper_spectra_db: np.ndarray
+    n_segments: np.ndarray
+    cfar_window_s: np.ndarray
+    cfar_z_threshold: np.ndarray
+    cfar: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        r, b = self.spectra_db.shape
+        problems = []
+        if self.nfft // 2 + 1 != b:
+            problems.append(f"spectra have {b} bins, nfft {self.nfft} needs {self.nfft // 2 + 1}")
+        if self.duties.shape != (r,):
+            problems.append("duties do not match the number of rows")
+        if r < 1:
+            problems.append("no rows")
+        if np.any(np.diff(self.duties) <= 0):
+            problems.append("duties are not strictly increasing")
+        if np.any((self.duties < 0) | (self.duties > 1)):
+            problems.append("duties outside [0, 1]")
+        for name in ("reference_db", "tonal_mask"):
+            if getattr(self, name).shape != (r, b):
+                problems.append(f"{name} has shape {getattr(self, name).shape}, expected {(r, b)}")
+        if self.tonal_scale.shape != (max(r - 1, 0),) or np.any(self.tonal_scale <= 0):
+            problems.append("tonal_scale does not match the rows")
+        if self.paper_spectra_db.shape != (r, PAPER_NFFT // 2 + 1):
+            problems.append("paper_spectra_db has the wrong shape")
+        if self.cfar_window_s.shape != self.cfar_z_threshold.shape or self.cfar_window_s.ndim != 1:
+            problems.append("cfar arrays do not match")
+        for name in ("spectra_db", "reference_db", "paper_spectra_db", "cfar_z_threshold"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                problems.append(f"{name} is not finite")
+        if problems:
+            raise TableError("invalid free-field table: " + "; ".join(problems))
+        for name in _ARRAYS:
+            getattr(self, name).setflags(write=False)
+
+    # ------------------------------------------------------------------ lookup
+    @property
+    def n_rows(self) -> int:
+        return int(self.duties.shape[0])
+
+    @property
+    def freqs_hz(self) -> np.ndarray:
+        return np.fft.rfftfreq(self.nfft, 1.0 / self.sample_rate_hz)
+
+    def covers(self, duty: float, tolerance: float) -> bool:
+        """Whether ``duty`` lies within the rows' range widened by ``tolerance``."""
+        return self.duties[0] - tolerance <= duty <= self.duties[-1] + tolerance
+
+    def interpolate_reference_db(self, duty: float) -> np.ndarray:
+        """Tonal-free reference spectrum at ``duty``, linear in dB between the two rows
+        around it (clamped to the end rows), shape (B,)."""
+        return _interp_rows(self.duties, self.reference_db, duty)
+
+    def tonal_mask_at(self, duty: float) -> np.ndarray:
+        """Bins where rotor or PWM lines are expected at ``duty``, shape (B,) bool.
+
+        The two rows around ``duty`` each contribute their lines moved by the rpm ratio
+        to ``duty`` (geometric interpolation of the row-to-row ratio), and the lines the
+        two rows share unmoved (fixed-frequency PWM whine). On a row this is that row's
+        mask.
+        """
+        d = self.duties
+        if d.shape[0] == 1:
+            return self.tonal_mask[0]
+        i = int(np.clip(np.searchsorted(d, duty) - 1, 0, d.shape[0] - 2))
+        w = (duty - d[i]) / (d[i + 1] - d[i])
+        if w <= 0.0 and duty <= d[0] or abs(w) < 1e-9:
+            return self.tonal_mask[i]
+        if abs(w - 1.0) < 1e-9:
+            return self.tonal_mask[i + 1]
+        return between_rows_mask(self.tonal_mask[i], self.tonal_mask[i + 1],
+                                 float(self.tonal_scale[i]), w)
+
+    def nearest_paper_row_db(self, duty: float) -> np.ndarray:
+        """The paper's lookup: the 1024-point row whose duty is nearest, shape (513,)."""
+        return self.paper_spectra_db[int(np.argmin(np.abs(self.duties - duty)))]
+
+    def z_threshold(self, window_s: float) -> float:
+        """CFAR threshold on ``z`` for an averaging window, interpolated in log(window)."""
+        w = np.log(self.cfar_window_s)
+        return float(np.interp(np.log(window_s), w, self.cfar_z_threshold))
+
+    def check_audio(self, sample_rate_hz: float) -> None:
+        """Raise :class:`TableMismatchError` unless audio at ``sample_rate_hz`` fits."""
+        if abs(sample_rate_hz - self.sample_rate_hz) > 1e-6:
+            raise TableMismatchError(
+                f"the table was calibrated at {self.sample_rate_hz:g} Hz but the audio is at "
+                f"{sample_rate_hz:g} Hz: calibrate again at {sample_rate_hz:g} Hz")
+
+    # ------------------------------------------------------------------ files
+    def save(self, path) -> None:
+        """Write the table to ``path`` (``.npz``), atomically: a failed write leaves
+        any existing file untouched."""
+        path = Path(path)
+        meta = dict(self.meta)
+        meta.update(format=FORMAT, format_version=FORMAT_VERSION,
+                    sample_rate_hz=self.sample_rate_hz, nfft=self.nfft, hop=self.nfft // 2,
+                    averaging="welch, periodic hann, 50 % overlap, one-sided PSD",
+                    paper_nfft=PAPER_NFFT, cfar=self.cfar)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, meta=np.array(json.dumps(meta, sort_keys=True)),
+                                **{name: getattr(self, name) for name in _ARRAYS})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path) -> "FreeFieldTable":
+        """Read a table; any problem is a one-line :class:`TableError`."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [n for n in ("meta",) + _ARRAYS if n not in z.files]
+                if missing:
+                    raise TableError(f"{path}: not a free-field table (missing {', '.join(missing)})")
+                meta = json.loads(str(z["meta"][()]))
+                arrays = {name: np.array(z[name]) for name in _ARRAYS}
+        except FileNotFoundError:
+            raise TableError(f"{path}: no such calibration table") from None
+        except IsADirectoryError:
+            raise TableError(f"{path}: is a directory, not a calibration table") from None
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+            raise TableError(f"{path}: not a readable calibration table ({exc})") from exc
+        if meta.get("format") != FORMAT:
+            raise TableError(f"{path}: not a free-field table (format {meta.get('format')!r})")
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise TableError(f"{path}: table format version {meta.get('format_version')} is not "
+                             f"supported (this version reads {FORMAT_VERSION}); calibrate again")
+        try:
+            return cls(sample_rate_hz=float(meta["sample_rate_hz"]), nfft=int(meta["nfft"]),
+                       cfar=dict(meta.get("cfar", {})), meta=meta,
+                       tonal_mask=arrays.pop("tonal_mask").astype(bool), **arrays)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise TableError(f"{path}: corrupt calibration table ({exc})") from exc
+
+
+def between_rows_mask(lo: np.ndarray, hi: np.ndarray, ratio: float, w: float) -> np.ndarray:
+    """Tonal bins at fraction ``w`` of the way from a row to the next, whose lines sit
+    ``ratio`` times higher: both rows' lines moved there, plus the lines they share."""
+    from companion.spectra import warp_mask
+
+    return warp_mask(lo, ratio ** w) | warp_mask(hi, ratio ** (w - 1.0)) | (lo & hi)
+
+
+def _interp_rows(duties: np.ndarray, rows: np.ndarray, duty: float) -> np.ndarray:
+    if duties.shape[0] == 1 or duty <= duties[0]:
+        return rows[0]
+    if duty >= duties[-1]:
+        return rows[-1]
+    i = int(np.searchsorted(duties, duty)) - 1
+    w = (duty - duties[i]) / (duties[i + 1] - duties[i])
+    return (1.0 - w) * rows[i] + w * rows[i + 1]

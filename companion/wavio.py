@@ -1,0 +1,125 @@
+"""Reading WAV files and throttle logs into arrays, with one-line errors.
+
+16-, 24- and 32-bit integer and 32/64-bit float WAV files at any sample rate, mono or
+one chosen channel, are read through ``scipy.io.wavfile`` and returned as float32 at
+full scale 1.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from companion.errors import AudioFormatError, InputFileError
+
+log = logging.getLogger(__name__)
+
+
+def read_wav(path, channel: int | None = None) -> tuple[np.ndarray, int]:
+    """Read a WAV file.
+
+    Parameters
+    ----------
+    path : str or Path
+    channel : int, optional
+        Channel to use, counted from 0. By default channel 0, with a warning when the
+        file has more than one.
+
+    Returns
+    -------
+    samples : ndarray, shape (n,), float32
+        Full scale 1.
+    sample_rate_hz : int
+    """
+    import warnings
+
+    from scipy.io import wavfile  # scipy.io is slow to import: only when a WAV is read
+
+    path = Path(path)
+    if not path.exists():
+        raise InputFileError(f"{path}: no such file")
+    if path.is_dir():
+        raise InputFileError(f"{path}: is a directory, not a WAV file")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", wavfile.WavFileWarning)
+            rate, data = wavfile.read(path)
+    except (ValueError, EOFError, OSError, IndexError, TypeError) as exc:
+        raise InputFileError(f"{path}: not a readable WAV file ({exc})") from exc
+    if data.ndim == 2:
+        if channel is None:
+            if data.shape[1] > 1:
+                log.warning("%s has %d channels; using channel 0 (choose with --channel)",
+                            path, data.shape[1])
+            channel = 0
+        if not 0 <= channel < data.shape[1]:
+            raise AudioFormatError(f"{path}: has {data.shape[1]} channel(s); channel {channel} "
+                                   "does not exist (channels count from 0)")
+        data = data[:, channel]
+    elif channel not in (None, 0):
+        raise AudioFormatError(f"{path}: is mono; channel {channel} does not exist")
+    if data.dtype == np.uint8:
+        x = (data.astype(np.float32) - 128.0) / 128.0
+    elif data.dtype.kind == "i":
+        x = data.astype(np.float32) / float(-np.iinfo(data.dtype).min)
+    elif data.dtype.kind == "f":
+        x = data.astype(np.float32)
+    else:
+        raise AudioFormatError(f"{path}: unsupported sample type {data.dtype}")
+    if x.size == 0:
+        raise AudioFormatError(f"{path}: holds no samples")
+    return x, int(rate)
+
+
+def read_duty_log(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a throttle log: CSV rows ``t_s,duty`` (a header line is allowed).
+
+    Returns
+    -------
+    t_s : ndarray, shape (n,)
+        Strictly increasing times, s.
+    duty : ndarray, shape (n,)
+        Throttle in [0, 1].
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputFileError(f"{path}: no such duty log") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"{path}: unreadable duty log ({exc})") from exc
+    times, duties = [], []
+    for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
+        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+            continue
+        if len(row) < 2:
+            raise InputFileError(f"{path}:{lineno}: expected 't_s,duty', got {','.join(row)!r}")
+        try:
+            t, d = float(row[0]), float(row[1])
+        except ValueError:
+            if not times and lineno == 1:
+                continue  # header
+            raise InputFileError(f"{path}:{lineno}: not numbers: {','.join(row)!r}") from None
+        if not (np.isfinite(t) and np.isfinite(d)):
+            raise InputFileError(f"{path}:{lineno}: not finite: {','.join(row)!r}")
+        if not 0.0 <= d <= 1.0:
+            raise InputFileError(f"{path}:{lineno}: duty {d} outside [0, 1]")
+        if times and t <= times[-1]:
+            raise InputFileError(f"{path}:{lineno}: times must increase ({t} after {times[-1]})")
+        times.append(t)
+        duties.append(d)
+    if not times:
+        raise InputFileError(f"{path}: no 't_s,duty' rows")
+    return np.array(times), np.array(duties)
+
+
+def duty_at(times_s: np.ndarray, log_t_s: np.ndarray, log_duty: np.ndarray) -> np.ndarray:
+    """Throttle at sample times from a log: the latest logged value (zero-order hold,
+    as an autopilot's messages arrive); NaN before the first entry."""
+    idx = np.searchsorted(log_t_s, times_s, side="right") - 1
+    out = log_duty[np.clip(idx, 0, None)].astype(float)
+    out[idx < 0] = np.nan
+    return out

@@ -1,0 +1,1 @@
+"""Everything that touches pymavlink lives in this package (imported lazily)."""

@@ -1,0 +1,62 @@
+"""The wall tracker on its own: confirmation, gating, lag removal, loss."""
+
+import pytest
+
+from companion.tracker import Detection, TrackerConfig, WallTracker
+
+DT = 1024 / 44100
+
+
+def det(d, std=0.001):
+    return Detection(d, std, 100.0, 20.0)
+
+
+def test_isolated_detections_are_never_reported():
+    tr = WallTracker()
+    outs = []
+    for i in range(200):
+        d = 0.2 + 0.37 * ((i * 7919) % 13)      # jumps around: never consistent
+        outs.append(tr.update(i * DT, None, det(d) if i % 2 == 0 else None, 0.25))
+    assert all(o is None for o in outs)
+    assert not tr.confirmed
+
+
+def test_confirmation_needs_m_of_n_consistent_hits():
+    tr = WallTracker(TrackerConfig(confirm_hits=3, confirm_window=4))
+    assert tr.update(0 * DT, None, det(0.40), 0.0) is None
+    assert tr.update(1 * DT, None, det(0.401), 0.0) is None
+    assert not tr.confirmed
+    tr.update(2 * DT, None, det(0.399), 0.0)
+    assert tr.confirmed
+    out = tr.update(3 * DT, det(0.400), None, 0.0)
+    assert out is not None and out[0] == pytest.approx(0.40, abs=0.002)
+
+
+@pytest.mark.parametrize("speed_m_s", [-0.26, 0.26])
+def test_averaging_lag_is_removed_for_a_moving_wall(speed_m_s):
+    lag_s = 0.25
+    tr = WallTracker()
+    errors = []
+    for i in range(300):
+        t = i * DT
+        truth_now = 0.5 + speed_m_s * t
+        measured = truth_now - speed_m_s * lag_s      # what a window-averaged peak reports
+        g = det(measured)
+        out = tr.update(t, g if tr.confirmed else None, None if tr.confirmed else g, lag_s)
+        if out is not None and i > 100:
+            errors.append(out[0] - truth_now)
+    assert errors and max(abs(e) for e in errors) < 0.002
+
+
+def test_track_dropped_after_coasting():
+    tr = WallTracker(TrackerConfig(coast_s=0.3))
+    for i in range(5):
+        tr.update(i * DT, det(0.3) if tr.confirmed else None, None if tr.confirmed else det(0.3), 0.0)
+    assert tr.confirmed
+    t = 5 * DT                      # last hit at 4 * DT
+    while t < 4 * DT + 0.29:
+        assert tr.update(t, None, None, 0.0) is None
+        t += DT
+    assert tr.confirmed
+    tr.update(t + 0.05, None, None, 0.0)
+    assert not tr.confirmed
