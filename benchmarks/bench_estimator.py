@@ -217,14 +217,18 @@ def main(argv=None):
         log("real motor noise at 22.05 kHz")
         x, fs = load_real_recording(REAL_WAV)
         cal, test = x[: int(14 * fs)], x[int(16 * fs):]
-        real_table = build_table({0.70: cal}, fs)
+        # The recording's second half holds a real reflection of its own at ~1.27 m
+        # (it comes and goes; the recording is from reflector-detection experiments),
+        # so the search stops at 1.0 m here to score the modelled walls only.
+        real_cfg = replace(base, max_distance_m=1.0)
+        real_table = build_table({0.70: cal}, fs, config=real_cfg)
         for w in (0.5, 1.0):
             for method in ("default", "paper"):
                 p, pn = Pool(), Pool()
                 for d in (0.15, 0.25, 0.35, 0.45):
                     y = add_reflection(test, fs, d, geometry=GEOMETRY)
-                    p.add(run(method, real_table, y, 0.70, replace(base, window_s=w)), d)
-                pn.add(run(method, real_table, test, 0.70, replace(base, window_s=w)), None)
+                    p.add(run(method, real_table, y, 0.70, replace(real_cfg, window_s=w)), d)
+                pn.add(run(method, real_table, test, 0.70, replace(real_cfg, window_s=w)), None)
                 rows.append([f"{w:g}", method, "0.15-0.45"] + p.row())
                 rows.append([f"{w:g}", method, "no wall"] + pn.row())
         emit(table_md("Real motor noise (22.05 kHz, single-row table from 0-14 s, modelled "

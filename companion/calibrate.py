@@ -26,15 +26,17 @@ import numpy as np
 from companion import __version__
 from companion.errors import CalibrationError
 from companion.estimator import EstimatorConfig, RippleAnalyser
-from companion.spectra import (SegmentPSD, default_nfft, detonalise, power_db, tonal_mask,
+from companion.spectra import (SegmentPSD, default_nfft, power_db, running_median, tonal_mask,
                                tonal_scale)
-from companion.table import PAPER_NFFT, FreeFieldTable, between_rows_mask
+from companion.table import (PAPER_NFFT, FreeFieldTable, between_rows_mask,
+                             reference_between_rows)
 
 log = logging.getLogger(__name__)
 
 CFAR_WINDOWS_S = (0.1, 0.25, 0.5, 1.0, 2.0)
 MIN_WINDOWS_FOR_FIT = 8
 ROW_TONAL_PROMINENCE_DB = 2.0
+MEDIAN_BINS = 21
 EULER_GAMMA = 0.5772156649015329
 
 
@@ -94,11 +96,13 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     # Rows average many segments (little noise), so much weaker lines than in a
     # short window can be found; they are the ones that would leave a comb residue.
     mask = tonal_mask(spectra, ROW_TONAL_PROMINENCE_DB)
-    reference = detonalise(spectra, mask)
+    # Everything above the running median is tonal excess (weak lines included, which
+    # the mask misses but which would still leave a comb between rows).
+    broadband = np.minimum(spectra, running_median(spectra, MEDIAN_BINS))
     scale = np.array([tonal_scale(spectra[i], spectra[i + 1], psd.freqs_hz)
                       for i in range(len(duties) - 1)])
     analyser = RippleAnalyser(psd.freqs_hz, config)
-    windows, thresholds, cfar_info = _learn_thresholds(frames, duties, reference, mask, scale,
+    windows, thresholds, cfar_info = _learn_thresholds(frames, duties, spectra, broadband, mask, scale,
                                                        analyser, sample_rate_hz, nfft,
                                                        false_alarm, config)
     cfar = {"false_alarm": false_alarm, "n_cells": analyser.n_cells,
@@ -110,26 +114,29 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
             "software": f"companion {__version__}", "sources": list(sources or [])}
     return FreeFieldTable(
         sample_rate_hz=float(sample_rate_hz), nfft=nfft, duties=duties, spectra_db=spectra,
-        reference_db=reference, tonal_mask=mask, tonal_scale=scale, paper_spectra_db=np.array(paper),
+        broadband_db=broadband, tonal_mask=mask, tonal_scale=scale, paper_spectra_db=np.array(paper),
         n_segments=np.array([f.shape[0] for f in frames], dtype=np.int64),
         cfar_window_s=np.array(windows), cfar_z_threshold=np.array(thresholds), cfar=cfar,
         meta=meta)
 
 
-def _learn_thresholds(frames, duties, reference, row_masks, scale, analyser, fs, nfft,
+def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, analyser, fs, nfft,
                       false_alarm, config):
     band = analyser.band
-    ref_lin = 10.0 ** (reference[:, band] / 10.0)
     theory = math.log(analyser.n_cells / (analyser.config.zero_pad * false_alarm))
     windows, thresholds, info = [], [], []
     hop = nfft // 2
     # The masks the estimator will use: on a row, that row's lines; between rows
     # (row i left out), the lines of rows i-1 and i+1 moved to row i's throttle.
     masks_on = [row_masks[i][band] for i in range(len(frames))]
-    masks_between = {i: between_rows_mask(row_masks[i - 1], row_masks[i + 1],
-                                          float(scale[i - 1] * scale[i]),
-                                          (duties[i] - duties[i - 1]) / (duties[i + 1] - duties[i - 1]))[band]
-                     for i in range(1, len(frames) - 1)}
+    between = {}
+    for i in range(1, len(frames) - 1):
+        w = (duties[i] - duties[i - 1]) / (duties[i + 1] - duties[i - 1])
+        ratio = float(scale[i - 1] * scale[i])
+        ref = reference_between_rows(spectra[i - 1], broadband[i - 1], row_masks[i - 1],
+                                     spectra[i + 1], broadband[i + 1], row_masks[i + 1], ratio, w)
+        lines = between_rows_mask(row_masks[i - 1], row_masks[i + 1], ratio, w)
+        between[i] = (ref[band], lines[band])
     for window_s in CFAR_WINDOWS_S:
         k = max(1, 1 + (int(round(window_s * fs)) - nfft) // hop)
         maxima = []
@@ -142,14 +149,13 @@ def _learn_thresholds(frames, duties, reference, row_masks, scale, analyser, fs,
                 measured_lines = tonal_mask(meas_db, config.tonal_prominence_db)[band]
                 cases = []
                 if rest >= k:   # on the row, this window left out
-                    held_out = detonalise(power_db((total - chunk) / rest), row_masks[i])
-                    cases.append((held_out[band], masks_on[i]))
-                if i in masks_between:   # between rows, this row left out
-                    w = (duties[i] - duties[i - 1]) / (duties[i + 1] - duties[i - 1])
-                    ref_db = 10.0 * np.log10((1 - w) * ref_lin[i - 1] + w * ref_lin[i + 1])
-                    cases.append((ref_db, masks_between[i]))
+                    cases.append((power_db((total - chunk) / rest)[band], masks_on[i]))
+                if i in between:   # between rows, this row left out
+                    cases.append(between[i])
                 for ref_db, lines in cases:
-                    z = analyser.analyse(meas_db[band] - ref_db, ~(measured_lines | lines))
+                    valid = ~(measured_lines | lines) if config.mask_tonal_lines else \
+                        np.ones(band.size, dtype=bool)
+                    z = analyser.analyse(meas_db[band] - ref_db, valid)
                     maxima.append(float(z.max()))
         if len(maxima) >= MIN_WINDOWS_FOR_FIT:
             m = np.array(maxima)

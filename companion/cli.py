@@ -2,6 +2,12 @@
 
 User errors (bad files, options, tables) print one line ``companion: error: ...`` on
 stderr and exit with status 2; nothing is overwritten. ``--debug`` shows tracebacks.
+
+``estimate`` never turns unusable audio into a distance: updates over NaN/inf samples,
+digital silence, clipping, an unknown throttle or one outside the table have
+``"distance_m": null`` and the reason is logged on stderr -- a warning when such a
+problem starts (once, until analysis resumes), an info line (``-v``) for a plain
+"no wall detected".
 """
 
 from __future__ import annotations
@@ -9,6 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import re
 import sys
 from pathlib import Path
 
@@ -17,12 +25,41 @@ from companion.errors import CompanionError, UserError
 log = logging.getLogger("companion")
 
 BLOCK_SAMPLES = 8192
+#: This many identical consecutive samples (below full scale) are digital silence: a
+#: muted or disconnected microphone, a dropout. Real sound, even 16-bit microphone
+#: self-noise, never holds one value for 1.5 ms.
+SILENCE_RUN_SAMPLES = 64
+#: Reasons for a null estimate that are normal operation, not a problem of the input.
+_NORMAL_REASONS = {"no wall detected"}
+_QUIET_REASONS = {"filling window"}
+
+
+class _Formatter(logging.Formatter):
+    """``companion: warning: message`` -- one line, like the error messages."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"companion: {record.levelname.lower()}: {' '.join(record.getMessage().split())}"
 
 
 def _setup_logging(verbosity: int) -> None:
-    level = logging.WARNING - 10 * verbosity
-    logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    level = max(logging.WARNING - 10 * verbosity, logging.DEBUG)
+    root = logging.getLogger()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter())
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse with errors in the same one-line form as ours (exit status 2)."""
+
+    def error(self, message):
+        self.exit(2, f"companion: error: {' '.join(message.split())} "
+                     f"(see '{self.prog} --help')\n")
 
 
 def _parse_recording(text: str) -> tuple[float, str]:
@@ -60,7 +97,7 @@ def _config_from_args(args):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _ArgumentParser(
         prog="companion",
         description="Acoustic wall-distance sensor from a drone's own propeller noise.")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
@@ -113,17 +150,27 @@ def main(argv=None) -> int:
     except UserError as exc:
         if args.debug:
             raise
-        print(f"companion: error: {exc}", file=sys.stderr)
+        print(f"companion: error: {_one_line(exc)}", file=sys.stderr)
         return exc.exit_code
     except CompanionError as exc:
         if args.debug:
             raise
-        print(f"companion: error: {exc}", file=sys.stderr)
+        print(f"companion: error: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
+        # The reader went away (``| head``): stop quietly, and keep the interpreter's
+        # final flush of stdout from failing again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except Exception as exc:  # a bug: still one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"companion: error: internal error, {type(exc).__name__}: {_one_line(exc)} "
+              "(run with --debug for the traceback)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -135,7 +182,7 @@ def cmd_calibrate(args) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise UserError(f"{out}: is a directory; give a file name for the table")
-    if not out.parent.exists():
+    if not out.parent.is_dir():
         raise UserError(f"{out.parent}: no such directory for the table")
     recordings, rate = {}, None
     for duty, path in args.recording:
@@ -146,6 +193,7 @@ def cmd_calibrate(args) -> int:
             raise CalibrationError(f"{path} is at {fs} Hz but the other recordings are at {rate} Hz")
         rate = fs
         recordings[duty] = x
+        _warn_calibration_audio(path, x, fs)
         log.info("read %s: %.1f s at %d Hz for throttle %g", path, x.size / fs, fs, duty)
     table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
                         sources=[p for _, p in args.recording])
@@ -155,6 +203,87 @@ def cmd_calibrate(args) -> int:
           f"{table.sample_rate_hz:g} Hz, nfft {table.nfft}; detection thresholds z ({thr})",
           file=sys.stderr)
     return 0
+
+
+def _warn_calibration_audio(path, x, fs) -> None:
+    """Clipping or dropouts in a free-field recording end up in the table."""
+    import numpy as np
+
+    from companion.estimator import CLIP_LEVEL
+
+    finite = np.isfinite(x)
+    clipped = np.count_nonzero(np.abs(x[finite]) >= CLIP_LEVEL)
+    if clipped > 1e-3 * x.size:
+        log.warning("%s: %.1f %% of the samples are at full scale (clipped); record the "
+                    "free-field table at a lower gain", path, 100.0 * clipped / x.size)
+    silent = np.count_nonzero(digital_silence_mask(x))
+    if silent:
+        log.warning("%s: %.2f s of digital silence (constant samples); the table averages "
+                    "it in", path, silent / fs)
+
+
+def digital_silence_mask(x, min_run: int = SILENCE_RUN_SAMPLES):
+    """Samples in runs of at least ``min_run`` identical values below full scale.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n,)
+        Audio, full scale 1.
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+    """
+    import numpy as np
+
+    from companion.estimator import CLIP_LEVEL
+
+    x = np.asarray(x)
+    mask = np.zeros(x.size, dtype=bool)
+    if x.size < min_run:
+        return mask
+    # NaN != NaN, and a constant run at full scale is clipping, not silence.
+    same = (x[1:] == x[:-1]) & (np.abs(x[1:]) < CLIP_LEVEL)
+    edges = np.diff(np.concatenate(([0], same.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    # same[k] compares samples k and k+1: a run same[s:e] covers samples s..e.
+    long_runs = ends - starts + 1 >= min_run
+    for s, e in zip(starts[long_runs], ends[long_runs]):
+        mask[s:e + 1] = True
+    return mask
+
+
+def _reason_key(reason: str | None) -> str | None:
+    """A reason without its numbers, so that "throttle 0.61 outside ..." and
+    "throttle 0.62 outside ..." are one problem, logged once."""
+    return None if reason is None else re.sub(r"[-+]?\d+(\.\d*)?", "#", reason)
+
+
+class _ReasonLog:
+    """Logs why estimates are null: a warning when a problem of the input starts (once
+    until analysis resumes, however often the window refills in between), info for a
+    plain "no wall detected" and when distances start."""
+
+    def __init__(self):
+        self._problem = None       # the problem warned about, until analysis resumes
+        self._analysis = None      # "distance" or a normal reason, while analysing
+
+    def __call__(self, t_s: float, distance_m, reason: str | None) -> None:
+        if reason in _QUIET_REASONS:
+            return
+        if reason is None or reason in _NORMAL_REASONS:
+            what = reason or "distance"
+            if what != self._analysis:
+                if reason is None:
+                    log.info("from t = %.3f s: wall at %.3f m", t_s, distance_m)
+                else:
+                    log.info("from t = %.3f s: no distance (%s)", t_s, reason)
+            self._analysis, self._problem = what, None
+            return
+        key = _reason_key(reason)
+        if key != self._problem:
+            log.warning("from t = %.3f s: no distance (%s)", t_s, reason)
+        self._analysis, self._problem = None, key
 
 
 def cmd_estimate(args) -> int:
@@ -182,23 +311,40 @@ def cmd_estimate(args) -> int:
     if x.size < need:
         raise UserError(f"{args.wav}: {x.size / fs:.3f} s of audio is shorter than one "
                         f"{config.window_s:g} s window")
+    # Digital silence goes to the estimator as NaN, so that it is not averaged into
+    # the spectra and no distance comes from a window that overlaps it; its updates
+    # are then logged as silence, not as NaN samples.
+    silent = digital_silence_mask(x)
+    silent_cum = nonfinite_cum = None
+    if silent.any():
+        nonfinite_cum = np.concatenate(([0], np.cumsum(~np.isfinite(x))))
+        silent_cum = np.concatenate(([0], np.cumsum(silent)))
+        x = np.where(silent, np.float32(np.nan), x)
     out = sys.stdout
-    last_reason = None
+    reasons = _ReasonLog()
+    n_updates = n_distances = 0
     for start in range(0, x.size, BLOCK_SAMPLES):
         block = x[start:start + BLOCK_SAMPLES]
         if log_t is None:
             duty = args.duty
         else:
             duty = duty_at((start + np.arange(block.size)) / fs, log_t, log_d)
+        lines = []
         for e in est.process(block, duty):
-            if e.reason != last_reason:
-                if e.reason and e.reason != "filling window":
-                    log.warning("from t = %.3f s: no distance (%s)", e.t_s, e.reason)
-                elif last_reason and last_reason != "filling window":
-                    log.info("from t = %.3f s: %s", e.t_s, "distance again" if e.distance_m else "")
-                last_reason = e.reason
-            out.write(json.dumps(e.as_json_dict()) + "\n")
+            reason = e.reason
+            if e.distance_m is None and silent_cum is not None:
+                stop = min(int(round(e.t_s * fs)), x.size)
+                first = max(stop - est.nfft, 0)
+                if (silent_cum[stop] > silent_cum[first]
+                        and nonfinite_cum[stop] == nonfinite_cum[first]):
+                    reason = "digital silence (constant samples)"
+            reasons(e.t_s, e.distance_m, reason)
+            n_updates += 1
+            n_distances += e.distance_m is not None
+            lines.append(json.dumps(e.as_json_dict()) + "\n")
+        out.write("".join(lines))
     out.flush()
+    log.info("%d updates, %d with a distance", n_updates, n_distances)
     return 0
 
 

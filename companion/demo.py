@@ -42,6 +42,16 @@ def run_demo(args) -> int:
     if not TABLE_DUTIES[0] <= args.duty <= TABLE_DUTIES[-1]:
         raise UserError(f"--duty {args.duty} is outside the demo table's "
                         f"{TABLE_DUTIES[0]}-{TABLE_DUTIES[-1]}")
+    if not 1.0 <= args.seconds <= 600.0:
+        raise UserError(f"--seconds {args.seconds} is outside the demo's 1-600 s")
+    out_dir = None
+    if args.out_dir:
+        out_dir = Path(args.out_dir)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"{out_dir}: cannot create the output directory "
+                            f"({exc.strerror or exc})") from exc
     out = sys.stdout
     t0 = time.perf_counter()
     out.write(f"1. simulating free-field noise at throttle {', '.join(map(str, TABLE_DUTIES))} "
@@ -66,17 +76,19 @@ def run_demo(args) -> int:
             med_s = "-" if med is None else f"{med:.4f} m"
             err_s = "-" if err is None else f"{err * 1000:.2f} mm"
             out.write(f"   {method:8s} {name:10s} {frac * 100:23.0f}% {med_s:>16s} {err_s:>15s}\n")
-    if args.out_dir:
-        d = Path(args.out_dir)
-        d.mkdir(parents=True, exist_ok=True)
+    if out_dir is not None:
+        d = out_dir
         paths = []
-        for duty, x in recordings.items():
-            p = d / f"free_{duty:.2f}.wav"
-            write_wav(p, x, SAMPLE_RATE_HZ)
-            paths.append(f"--recording {duty:.2f}={p}")
-        table.save(d / "table.npz")
-        write_wav(d / "wall.wav", wall, SAMPLE_RATE_HZ)
-        write_wav(d / "free.wav", free, SAMPLE_RATE_HZ)
+        try:
+            for duty, x in recordings.items():
+                p = d / f"free_{duty:.2f}.wav"
+                write_wav(p, x, SAMPLE_RATE_HZ)
+                paths.append(f"--recording {duty:.2f}={p}")
+            table.save(d / "table.npz")
+            write_wav(d / "wall.wav", wall, SAMPLE_RATE_HZ)
+            write_wav(d / "free.wav", free, SAMPLE_RATE_HZ)
+        except OSError as exc:
+            raise UserError(f"{d}: cannot write the demo files ({exc.strerror or exc})") from exc
         out.write(f"5. wrote the recordings and the table to {d}/; try:\n"
                   f"   companion calibrate --out {d}/table.npz {' '.join(paths)}\n"
                   f"   companion estimate --calibration {d}/table.npz --duty {args.duty} {d}/wall.wav\n")

@@ -9,27 +9,35 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
 ----------------------------------------------------------------------
 1. Welch PSD over the last ``window_s`` (Hann segments of ``nfft``, 50 % overlap,
    updated incrementally: one new segment per update).
-2. Reference: the table's tonal-free rows interpolated in dB at each segment's
-   throttle, averaged in power over the same segments.
+2. Reference: the table's free-field spectrum at each segment's throttle
+   (:meth:`~companion.table.FreeFieldTable.reference_db_at`: between rows, the rotor
+   lines of both neighbouring rows are first moved to the current rpm, so they cancel
+   instead of leaving a comb), averaged in power over the same segments.
 3. ``L = 10 log10(measured) - 10 log10(reference)`` on the band
-   ``[min_frequency_hz, max_frequency_hz]``. Bins of tonal lines in the *measured*
-   spectrum (blade-pass and motor lines at their current rpm, PWM whine) are masked:
-   lines move with rpm, so between table rows they cannot be subtracted.
+   ``[min_frequency_hz, max_frequency_hz]``. Optionally (``mask_tonal_lines``) the bins
+   of tonal lines are left out; off by default, because a mask that repeats with the
+   blade-pass spacing itself puts a comb into the cepstrum.
 4. The slow trend of ``L`` (level and tilt differences) is removed by a weighted
-   Legendre fit of degree ``detrend_degree``; a Hann taper over the band, the mask
-   as zero weight, zero-padding by ``zero_pad``; FFT over frequency (the cepstrum of
-   the ratio). ``z(q) = |C(q)|^2 / (sigma^2 sum w^2)`` is the ripple power at quefrency
-   ``q`` normalised by the noise of ``L`` itself (``z ~ Exp(1)`` for pure noise).
+   Legendre fit of degree ``detrend_degree``; a Hann taper over the band,
+   zero-padding by ``zero_pad``; FFT over frequency (the cepstrum of the ratio).
+   ``z(q) = |C(q)|^2 / (sigma^2 sum w^2)`` is the ripple power at quefrency ``q``
+   normalised by the noise of ``L`` itself (``z ~ Exp(1)`` for pure noise).
 5. Only quefrencies of walls in ``[min_distance_m, max_distance_m]`` are searched
    (liftering); the peak is refined by Gaussian interpolation.
 6. Detection when ``z`` exceeds the CFAR threshold that calibration learned from the
-   free-field recordings themselves (see :mod:`companion.calibrate`); inside a
-   confirmed track's gate the threshold is lowered by ``ln(cells searched)`` -- the
-   same false-alarm rate over fewer cells.
-7. :class:`~companion.tracker.WallTracker`: M-of-N confirmation, gating, Kalman
-   filtering with the averaging lag removed.
+   free-field recordings themselves (see :mod:`companion.calibrate`).
+7. :class:`~companion.tracker.WallTracker`: M-of-N confirmation, gating, a Kalman
+   filter over distance and speed. Inside a confirmed track's gate the spectra are
+   motion-compensated (:meth:`RippleAnalyser.analyse_moving`) for a few wall speeds
+   around the tracked one: a moving wall's ripple stays coherent over the window, the
+   peak measures the wall at the update time, and the best speed is a measurement of
+   the wall's speed. The gate's threshold is lowered by ``ln(cells searched)`` and
+   raised by ``ln(speeds tried)`` -- the same false-alarm rate per update. Fast walls
+   (above ``fast_wall_m_s``) are followed over the last ``fast_wall_window_s`` only,
+   because over a long window their path is no longer straight.
 8. ``distance = f(c * q)`` with the geometry of :mod:`companion.physics` and
-   ``c`` from the air temperature.
+   ``c`` from the air temperature; the reported distance is the update's own peak
+   moved to the update time with the tracked speed.
 
 Quality
 -------
@@ -54,6 +62,14 @@ from companion.table import PAPER_NFFT, FreeFieldTable
 from companion.tracker import Detection, TrackerConfig, WallTracker
 
 METHODS = ("default", "paper")
+#: Wall-speed hypotheses searched around the tracked speed in each update
+#: (more for a fast wall, whose speed changes faster).
+N_SPEEDS = 3
+N_SPEEDS_FAST = 5
+N_SPEEDS_WIDE = 9
+#: While a wall is tracked, the whole distance range is searched for other walls
+#: every this many updates only (the gate is searched in every update).
+FULL_SEARCH_EVERY = 4
 
 
 @dataclass(frozen=True)
@@ -69,9 +85,12 @@ class EstimatorConfig:
     source_axial_m: float = 0.15
     source_lateral_m: float = 0.0
     tonal_prominence_db: float = 6.0
+    mask_tonal_lines: bool = False
     detrend_degree: int = 4
-    zero_pad: int = 8
+    zero_pad: int = 4
     duty_tolerance: float = 0.025
+    fast_wall_m_s: float = 0.05
+    fast_wall_window_s: float = 0.25
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
     def __post_init__(self):
@@ -202,12 +221,14 @@ class RippleAnalyser:
         w2 = self.taper ** 2
         fbar = np.sum(w2 * self.freqs_hz) / np.sum(w2)
         self.rms_bandwidth_hz = float(np.sqrt(np.sum(w2 * (self.freqs_hz - fbar) ** 2) / np.sum(w2)))
+        self._dft = None
 
     @property
     def n_cells(self) -> int:
         return self.j_max - self.j_min + 1
 
-    def analyse(self, diff_db: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    def analyse(self, diff_db: np.ndarray, valid: np.ndarray, return_trend: bool = False,
+                spectrum: bool = True):
         """Normalised ripple power ``z`` over the searched quefrency cells.
 
         Parameters
@@ -216,21 +237,108 @@ class RippleAnalyser:
             dB difference on the band bins.
         valid : ndarray of bool, shape (M,)
             False for masked (tonal) bins.
+        return_trend : bool
+            Also return the fitted slow trend of ``diff_db`` (dB, shape (M,)).
+        spectrum : bool
+            False: skip the cepstrum (``z`` is None), only fit the trend.
 
         Returns
         -------
-        ndarray, shape (j_max - j_min + 1,)
+        ndarray, shape (j_max - j_min + 1,), or None
         """
         w = valid.astype(float)
         vw = self.vander * w[:, None]
-        coef = np.linalg.lstsq(vw.T @ self.vander, vw.T @ diff_db, rcond=None)[0]
-        resid = (diff_db - self.vander @ coef) * w
+        # Normal equations of the weighted fit (a few unknowns, well conditioned:
+        # Legendre polynomials on [-1, 1]); cheaper than a general least squares.
+        coef = np.linalg.solve(vw.T @ self.vander, vw.T @ diff_db)
+        trend = self.vander @ coef
+        if not spectrum:
+            return (None, trend) if return_trend else None
+        resid = (diff_db - trend) * w
         n_valid = max(float(w.sum()), 1.0)
         var = float(resid @ resid) / n_valid
         u = self.taper * w
         spec = np.fft.rfft(u * resid, n=self.n_fft_q)[self.j_min:self.j_max + 1]
         power = spec.real ** 2 + spec.imag ** 2
-        return power / max(var * float(u @ u), 1e-300)
+        z = power / max(var * float(u @ u), 1e-300)
+        return (z, trend) if return_trend else z
+
+    def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
+                       valid: np.ndarray, path_rates_m_s: np.ndarray, lo: int = 0,
+                       hi: int | None = None) -> np.ndarray:
+        """Ripple power of a moving wall, each segment's ripple moved to the newest time.
+
+        A wall moving at ``v`` changes the reflection's extra path at
+        ``path_rate = v * d(delta)/d(d0)``; segment ``j``, ``ages_s[j]`` old, saw the
+        delay ``tau_now - path_rate * age / c``. Multiplying its normalised power ratio
+        by ``exp(+2 pi i f path_rate age / c)`` lines all segments up at ``tau_now``
+        before they are summed, so the ripple of a moving wall stays coherent over the
+        whole window instead of smearing (0.26 m/s over 0.5 s smears 0.26 m of path,
+        which decorrelates everything above ~1.3 kHz). With ``path_rate = 0`` this is
+        the plain average of the ratios, as efficient as the dB difference of averages.
+
+        Parameters
+        ----------
+        ratios : ndarray, shape (K, M)
+            Per-segment ``measured / reference`` power on the band bins, oldest first,
+            segments evenly spaced in time.
+        ages_s : ndarray, shape (K,)
+            Age of each segment's centre at the update time, s (decreasing).
+        trend_db : ndarray, shape (M,)
+            Slow trend of the window's dB difference (from :meth:`analyse`).
+        valid : ndarray of bool, shape (M,)
+        path_rates_m_s : ndarray, shape (V,)
+            Hypotheses for the rate of change of the extra path, m/s.
+        lo, hi : int
+            Range of cells (indices into the searched cells) to evaluate.
+
+        Returns
+        -------
+        ndarray, shape (V, hi - lo)
+        """
+        hi = self.n_cells if hi is None else hi
+        k = ratios.shape[0]
+        rates = np.atleast_1d(np.asarray(path_rates_m_s, dtype=float))[:, None]
+        step_s = float(ages_s[0] - ages_s[1]) if k > 1 else 0.0
+        theta = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :] * rates      # (V, M)
+        w = np.exp(1j * step_s * theta)
+        rows = ratios * 10.0 ** (-trend_db / 10.0) - 1.0
+        acc = rows[0] * np.ones_like(w)
+        for row in rows[1:]:       # Horner: sum_j row_j * w**(age index of j)
+            acc *= w
+            acc += row
+        lam = acc * np.exp(1j * ages_s[-1] * theta) / k
+        wv = valid.astype(float)
+        n_valid = max(float(wv.sum()), 1.0)
+        var = np.sum(wv * (lam.real ** 2 + lam.imag ** 2), axis=1) / n_valid
+        u = self.taper * wv
+        # Only the gate's cells are needed: a DFT over them (a chirp-free matrix
+        # product with precomputed twiddles) is much cheaper than an FFT over all.
+        j0 = self.j_min + lo
+        n = hi - lo
+        x = ((u * lam) * self._twiddle(j0)).astype(np.complex64)
+        spec = (self._dft_matrix(n) @ x.T).T.astype(complex)
+        return (spec.real ** 2 + spec.imag ** 2) / np.maximum(var * float(u @ u), 1e-300)[:, None]
+
+    def _twiddle(self, j0: int) -> np.ndarray:
+        k = np.arange(self.freqs_hz.size)
+        return np.exp(-2j * np.pi * k * j0 / self.n_fft_q)
+
+    def _dft_matrix(self, n: int) -> np.ndarray:
+        """Twiddles ``exp(-2 pi i j k / n_fft_q)``, shape (n, M), rows contiguous."""
+        if self._dft is None or self._dft.shape[0] < n:
+            size = max(n, 2 * (self._dft.shape[0] if self._dft is not None else 64))
+            k = np.arange(self.freqs_hz.size)[None, :]
+            # complex64: the products only rank peaks, single precision is plenty and
+            # halves the cost of the one matrix product of an update.
+            self._dft = np.exp(-2j * np.pi * np.arange(size)[:, None] * k / self.n_fft_q
+                               ).astype(np.complex64)
+        return self._dft[:n]
+
+    def velocity_resolution_m_s(self, window_s: float) -> float:
+        """Velocity error that halves the coherence of a window (m/s of wall speed)."""
+        f_rms = float(np.sqrt(np.mean(self.freqs_hz ** 2)))
+        return self.c_m_s / (4.0 * f_rms * window_s)
 
     def peak(self, z: np.ndarray, lo: int = 0, hi: int | None = None):
         """Strongest cell in ``z[lo:hi]``, refined; returns ``(delay_s, z_peak)``."""
@@ -248,6 +356,11 @@ class RippleAnalyser:
                 delta = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
                 zk = float(np.exp(b - 0.25 * (a - c) * delta))
         return (self.j_min + k + delta) * self.dq_s, zk
+
+    def peak_in(self, z_part: np.ndarray, lo: int):
+        """:meth:`peak` of cells ``lo:lo + len(z_part)`` given only those cells."""
+        delay_s, zk = self.peak(z_part)
+        return delay_s + lo * self.dq_s, zk
 
     def cell_of_distance(self, distance_m: float) -> float:
         """Index into ``z`` (fractional) of a wall distance."""
@@ -401,6 +514,12 @@ class DefaultEstimator(StreamingEstimator):
         self._mask_cache = (None, None)
         self._duty_ring = np.full(self.n_segments, np.nan)
         self._duty_i = 0
+        self._ratio = _Window(self.n_segments, band.size)
+        self._band_in = slice(band[0] - self._lo, band[0] - self._lo + band.size)
+        hop_s = self.hop / self.sample_rate_hz
+        # Ages of the segment centres at the update time, oldest first.
+        self._ages_s = (self.nfft / (2.0 * self.sample_rate_hz)
+                        + hop_s * np.arange(self.n_segments - 1, -1, -1))
         self.lag_s = (self.nfft + (self.n_segments - 1) * self.hop) / (2.0 * self.sample_rate_hz)
         thr = table.z_threshold(config.window_s)
         # The table's threshold was learned over its own search range; a different
@@ -410,11 +529,20 @@ class DefaultEstimator(StreamingEstimator):
             thr += math.log(self.analyser.n_cells / float(cells_cal))
         self.threshold_z = thr
         self.tracker = WallTracker(config.tracker)
+        self._n_gated = 0
+        self._missed = False
+        self.velocity_step_m_s = self.analyser.velocity_resolution_m_s(
+            self.n_segments * self.hop / self.sample_rate_hz)
+        fast_s = min(config.fast_wall_window_s, config.window_s)
+        self._n_fast = segments_in_window(fast_s, self.sample_rate_hz, self.nfft)
+        self._vstep_fast = self.analyser.velocity_resolution_m_s(
+            self._n_fast * self.hop / self.sample_rate_hz)
+        self._thr_fast = table.z_threshold(fast_s) + (thr - table.z_threshold(config.window_s))
 
     def _reference(self, duty: float) -> np.ndarray:
         key, val = self._ref_cache
         if key != duty:
-            val = 10.0 ** (self.table.interpolate_reference_db(duty)[self._lo:self._hi] / 10.0)
+            val = 10.0 ** (self.table.reference_db_at(duty)[self._lo:self._hi] / 10.0)
             self._ref_cache = (duty, val)
         return val
 
@@ -435,19 +563,25 @@ class DefaultEstimator(StreamingEstimator):
         ref_db = power_db(self._ref.sum())
         off = self._band[0] - self._lo
         sl = slice(off, off + self._band.size)
+        if not self.config.mask_tonal_lines:
+            return meas_db[sl], ref_db[sl], np.ones(self._band.size, dtype=bool)
         lines = tonal_mask(meas_db, self.config.tonal_prominence_db)[sl] | self._table_lines()
         return meas_db[sl], ref_db[sl], ~lines
 
     def _update(self, t_s, psd, duty) -> Estimate:
         reason = _nan_reason(psd, duty, self.table, self.config.duty_tolerance)
         if reason is None:
-            self._meas.push(psd[self._lo:self._hi])
-            self._ref.push(self._reference(duty))
+            meas = psd[self._lo:self._hi]
+            ref = self._reference(duty)
+            self._meas.push(meas)
+            self._ref.push(ref)
+            self._ratio.push(meas[self._band_in] / ref[self._band_in])
             self._duty_ring[self._duty_i] = duty
             self._duty_i = (self._duty_i + 1) % self.n_segments
         else:
             self._meas.push(None)
             self._ref.push(None)
+            self._ratio.push(None)
         if reason is None and not self._meas.full:
             reason = "filling window"
         if reason is not None:
@@ -457,40 +591,90 @@ class DefaultEstimator(StreamingEstimator):
         if np.ptp(meas_db) < 1e-9 or not np.any(valid):
             self.tracker.update(t_s, None, None, self.lag_s)
             return Estimate(t_s, None, 0, reason="silent audio")
-        z = self.analyser.analyse(meas_db - ref_db, valid)
-        return self._decide(t_s, z)
+        full = not self.tracker.confirmed or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1
+        z, trend = self.analyser.analyse(meas_db - ref_db, valid, return_trend=True, spectrum=full)
+        return self._decide(t_s, z, trend, valid)
 
     def _detection(self, pk, threshold):
         delay_s, zp = pk
         d = self.analyser.distance_of_delay(delay_s)
         return Detection(d, self.analyser.std_of(d, zp), zp, threshold)
 
-    def _decide(self, t_s: float, z: np.ndarray) -> Estimate:
+    def _moving_z(self, trend, valid, speeds_m_s, d_m: float, n_segments: int, lo: int,
+                  hi: int) -> np.ndarray:
+        """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
+        lined up for walls moving at ``speeds_m_s``."""
+        order = (np.arange(self.n_segments - n_segments, self.n_segments) + self._ratio.i) \
+            % self.n_segments
+        per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
+        return self.analyser.analyse_moving(self._ratio.rows[order], self._ages_s[-n_segments:],
+                                            trend, valid, np.asarray(speeds_m_s) * per_m, lo, hi)
+
+    def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray) -> Estimate:
         an = self.analyser
         thr = self.threshold_z
         gated = other = None
-        best = an.peak(z)
+        velocity = None
+        best = an.peak(z) if z is not None else (0.0, 0.0)
+        n_cells = an.n_cells
         gate = self.tracker.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         lo = hi = None
         if gate is not None:
             centre, half = gate
-            lo = max(0, int(math.floor(an.cell_of_distance(centre - half))))
-            hi = min(z.size, int(math.ceil(an.cell_of_distance(centre + half))) + 1)
+            v = self.tracker.velocity_m_s
+            # Inside a track, search the gate in motion-compensated spectra for a few
+            # wall speeds around the tracked one: this keeps a moving wall's ripple
+            # coherent, measures the wall at the update time, and measures its speed.
+            # A fast wall also accelerates: over a long window its path is no longer
+            # straight, so fast walls are followed over the shorter moving window.
+            fast = abs(v) > self.config.fast_wall_m_s and self._n_fast < self.n_segments
+            self._n_gated += 1
+            n_seg = self._n_fast if fast else self.n_segments
+            step = 0.7 * (self._vstep_fast if fast else self.velocity_step_m_s)
+            # After a miss the wall may have changed speed: search wider.
+            n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
+            speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
+            now = centre + v * self.lag_s
+            lo = max(0, int(math.floor(an.cell_of_distance(now - half))))
+            hi = min(n_cells, int(math.ceil(an.cell_of_distance(now + half))) + 1)
             if hi > lo:
-                # Same false-alarm rate over fewer cells: lower the threshold by ln(ratio).
-                thr_gate = max(thr - math.log(z.size / (hi - lo)), 0.5 * thr)
-                pk = an.peak(z, lo, hi)
-                if pk[1] >= thr_gate:
-                    gated = self._detection(pk, thr_gate)
+                zv = self._moving_z(trend, valid, speeds, now, n_seg, lo, hi)
+                # Same false-alarm rate over fewer cells: lower the threshold by
+                # ln(cells ratio); the speed hypotheses are more cells, raise it by ln(V).
+                base = self._thr_fast if fast else thr
+                thr_gate = max(base - math.log(n_cells / (hi - lo)) + math.log(len(speeds)),
+                               0.5 * base)
+                peaks = [an.peak_in(row, lo) for row in zv]
+                heights = np.array([p[1] for p in peaks])
+                i = int(np.argmax(heights))
+                if heights[i] >= thr_gate:
+                    dv = 0.0
+                    if 0 < i < len(speeds) - 1:
+                        a, b, c = np.log(heights[i - 1:i + 2])
+                        den = a - 2 * b + c
+                        if den < 0:
+                            dv = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+                    velocity = float(speeds[i] + dv * step)
+                    det = self._detection(peaks[i], thr_gate)
+                    # Back to the measurement model z = d - v_true * lag: the
+                    # compensated peak is the wall now, given the speed used.
+                    gated = Detection(det.distance_m - speeds[i] * self.lag_s, det.std_m,
+                                      det.z, det.threshold_z)
         if best[1] >= thr:
             det = self._detection(best, thr)
             if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
                 if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
                     other = det
-        tracked = self.tracker.update(t_s, gated, other, self.lag_s)
+        self._missed = gate is not None and gated is None
+        tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
+                                      velocity_std_m_s=self.velocity_step_m_s / 4.0)
         if tracked is None:
             return Estimate(t_s, None, 0, reason="no wall detected", z=best[1])
-        d, std = tracked
+        # The track's job is gating, confirmation and the wall's speed; the distance
+        # itself is this update's own peak moved to the update time with that speed
+        # (the filtered position lags a moving wall and is no better for a still one).
+        d = gated.distance_m + self.lag_s * self.tracker.velocity_m_s
+        std = tracked[1]
         return Estimate(t_s, d, quality_from_margin(gated.z, gated.threshold_z), std_m=std,
                         z=gated.z, measured_m=gated.distance_m,
                         velocity_m_s=self.tracker.velocity_m_s)

@@ -124,12 +124,13 @@ def tonal_mask(spectrum_db: np.ndarray, prominence_db: float = 6.0, median_bins:
     -------
     ndarray of bool, same shape
     """
+    from scipy.ndimage import maximum_filter1d
+
     spectrum_db = np.asarray(spectrum_db, dtype=float)
     base = running_median(spectrum_db, median_bins)
     peak = spectrum_db - base > prominence_db
     if halfwidth_bins > 0:
-        padded = np.pad(peak, [(0, 0)] * (peak.ndim - 1) + [(halfwidth_bins, halfwidth_bins)])
-        peak = sliding_window_view(padded, 2 * halfwidth_bins + 1, axis=-1).any(axis=-1)
+        peak = maximum_filter1d(peak, 2 * halfwidth_bins + 1, axis=-1, mode="constant")
     return peak
 
 
@@ -139,19 +140,6 @@ def running_median(values: np.ndarray, width: int) -> np.ndarray:
 
     size = [1] * (values.ndim - 1) + [2 * (width // 2) + 1]
     return median_filter(values, size=size, mode="mirror")
-
-
-def detonalise(spectrum_db: np.ndarray, mask: np.ndarray, median_bins: int = 21) -> np.ndarray:
-    """Replace tonal bins by the running median, keeping every other bin as measured.
-
-    Used on free-field table rows: the tonal lines move with rpm, so between two rows
-    they cannot be interpolated, while the broadband level and any static fine structure
-    (body reflections, microphone response) can.
-    """
-    out = np.array(spectrum_db, dtype=float, copy=True)
-    base = running_median(out, median_bins)
-    out[mask] = base[mask]
-    return out
 
 
 def tonal_scale(row_a_db: np.ndarray, row_b_db: np.ndarray, freqs_hz: np.ndarray,

@@ -13,8 +13,8 @@ array                     shape / dtype    meaning
                                            ``created_utc``, ``sources``, ``software``
 ``duties``                (R,) float64     throttle of each row, strictly increasing, [0, 1]
 ``spectra_db``            (R, B) float64   Welch PSD, dB re 1 FS²/Hz, B = nfft/2 + 1
-``reference_db``          (R, B) float64   the same with tonal bins replaced by the running
-                                           median (what is interpolated between rows)
+``broadband_db``          (R, B) float64   the broadband part: ``min(spectrum, running median)``;
+                                           ``spectra_db - broadband_db`` is the tonal excess
 ``tonal_mask``            (R, B) bool      bins of tonal lines in each row
 ``tonal_scale``           (R-1,) float64   frequency ratio by which the rotor lines move
                                            from each row to the next (rpm ratio)
@@ -31,8 +31,12 @@ raises :class:`~companion.errors.TableMismatchError` otherwise.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import secrets
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +48,7 @@ FORMAT = "acoustic-wall-free-field-table"
 FORMAT_VERSION = 1
 PAPER_NFFT = 1024
 
-_ARRAYS = ("duties", "spectra_db", "reference_db", "tonal_mask", "tonal_scale", "paper_spectra_db",
+_ARRAYS = ("duties", "spectra_db", "broadband_db", "tonal_mask", "tonal_scale", "paper_spectra_db",
            "n_segments", "cfar_window_s", "cfar_z_threshold")
 
 
@@ -56,7 +60,7 @@ class FreeFieldTable:
     nfft: int
     duties: np.ndarray
     spectra_db: np.ndarray
-    reference_db: np.ndarray
+    broadband_db: np.ndarray
     tonal_mask: np.ndarray
     tonal_scale: np.ndarray
     paper_spectra_db: np.ndarray
@@ -79,7 +83,7 @@ class FreeFieldTable:
             problems.append("duties are not strictly increasing")
         if np.any((self.duties < 0) | (self.duties > 1)):
             problems.append("duties outside [0, 1]")
-        for name in ("reference_db", "tonal_mask"):
+        for name in ("broadband_db", "tonal_mask"):
             if getattr(self, name).shape != (r, b):
                 problems.append(f"{name} has shape {getattr(self, name).shape}, expected {(r, b)}")
         if self.tonal_scale.shape != (max(r - 1, 0),) or np.any(self.tonal_scale <= 0):
@@ -88,7 +92,7 @@ class FreeFieldTable:
             problems.append("paper_spectra_db has the wrong shape")
         if self.cfar_window_s.shape != self.cfar_z_threshold.shape or self.cfar_window_s.ndim != 1:
             problems.append("cfar arrays do not match")
-        for name in ("spectra_db", "reference_db", "paper_spectra_db", "cfar_z_threshold"):
+        for name in ("spectra_db", "broadband_db", "paper_spectra_db", "cfar_z_threshold"):
             if not np.all(np.isfinite(getattr(self, name))):
                 problems.append(f"{name} is not finite")
         if problems:
@@ -109,10 +113,37 @@ class FreeFieldTable:
         """Whether ``duty`` lies within the rows' range widened by ``tolerance``."""
         return self.duties[0] - tolerance <= duty <= self.duties[-1] + tolerance
 
-    def interpolate_reference_db(self, duty: float) -> np.ndarray:
-        """Tonal-free reference spectrum at ``duty``, linear in dB between the two rows
-        around it (clamped to the end rows), shape (B,)."""
-        return _interp_rows(self.duties, self.reference_db, duty)
+    def _bracket(self, duty: float):
+        """``(i, w)``: ``duty`` lies at fraction ``w`` from row ``i`` to row ``i + 1``;
+        ``w`` is None on (or beyond) a row, when ``i`` is that row."""
+        d = self.duties
+        if d.shape[0] == 1 or duty <= d[0]:
+            return 0, None
+        if duty >= d[-1]:
+            return d.shape[0] - 1, None
+        i = int(np.searchsorted(d, duty)) - 1
+        w = (duty - d[i]) / (d[i + 1] - d[i])
+        if w < 1e-9:
+            return i, None
+        if w > 1 - 1e-9:
+            return i + 1, None
+        return i, float(w)
+
+    def reference_db_at(self, duty: float) -> np.ndarray:
+        """Free-field spectrum expected at ``duty``, dB, shape (B,).
+
+        On a row (or beyond the end rows) it is that row. Between rows the broadband
+        parts are interpolated in dB and the rotor lines of both rows are first moved
+        to the rpm at ``duty`` (see :func:`reference_between_rows`), so that a line
+        at its current frequency meets a line in the reference, not two half-height
+        lines at the neighbouring rows' frequencies.
+        """
+        i, w = self._bracket(duty)
+        if w is None:
+            return self.spectra_db[i]
+        return reference_between_rows(self.spectra_db[i], self.broadband_db[i], self.tonal_mask[i],
+                                      self.spectra_db[i + 1], self.broadband_db[i + 1],
+                                      self.tonal_mask[i + 1], float(self.tonal_scale[i]), w)
 
     def tonal_mask_at(self, duty: float) -> np.ndarray:
         """Bins where rotor or PWM lines are expected at ``duty``, shape (B,) bool.
@@ -122,15 +153,9 @@ class FreeFieldTable:
         two rows share unmoved (fixed-frequency PWM whine). On a row this is that row's
         mask.
         """
-        d = self.duties
-        if d.shape[0] == 1:
-            return self.tonal_mask[0]
-        i = int(np.clip(np.searchsorted(d, duty) - 1, 0, d.shape[0] - 2))
-        w = (duty - d[i]) / (d[i + 1] - d[i])
-        if w <= 0.0 and duty <= d[0] or abs(w) < 1e-9:
+        i, w = self._bracket(duty)
+        if w is None:
             return self.tonal_mask[i]
-        if abs(w - 1.0) < 1e-9:
-            return self.tonal_mask[i + 1]
         return between_rows_mask(self.tonal_mask[i], self.tonal_mask[i + 1],
                                  float(self.tonal_scale[i]), w)
 
@@ -152,48 +177,88 @@ class FreeFieldTable:
 
     # ------------------------------------------------------------------ files
     def save(self, path) -> None:
-        """Write the table to ``path`` (``.npz``), atomically: a failed write leaves
-        any existing file untouched."""
+        """Write the table to ``path`` (``.npz``), atomically: the archive is written to
+        a temporary file in the same directory and renamed over ``path`` only once it
+        is complete, so a failed write leaves any existing file untouched.
+
+        Raises
+        ------
+        TableError
+            The file cannot be written (missing directory, permissions, disk full ...).
+        """
         path = Path(path)
         meta = dict(self.meta)
         meta.update(format=FORMAT, format_version=FORMAT_VERSION,
                     sample_rate_hz=self.sample_rate_hz, nfft=self.nfft, hop=self.nfft // 2,
                     averaging="welch, periodic hann, 50 % overlap, one-sided PSD",
                     paper_nfft=PAPER_NFFT, cfar=self.cfar)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, meta=np.array(json.dumps(meta, sort_keys=True)),
-                                **{name: getattr(self, name) for name in _ARRAYS})
-        tmp.replace(path)
+        if path.is_dir():
+            raise TableError(f"{path}: is a directory; give a file name for the table")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+        try:
+            # 0o666 less the umask, as for any new file; an existing table keeps its mode.
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except OSError as exc:
+            raise TableError(f"{path}: cannot write the table ({_one_line(exc)})") from exc
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, meta=np.array(json.dumps(meta, sort_keys=True)),
+                                    **{name: getattr(self, name) for name in _ARRAYS})
+                f.flush()
+                os.fsync(f.fileno())
+            if path.exists():
+                os.chmod(tmp, path.stat().st_mode & 0o7777)
+            os.replace(tmp, path)
+        except BaseException as exc:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if isinstance(exc, OSError):
+                raise TableError(f"{path}: cannot write the table ({_one_line(exc)})") from exc
+            raise
 
     @classmethod
     def load(cls, path) -> "FreeFieldTable":
-        """Read a table; any problem is a one-line :class:`TableError`."""
+        """Read a table; any problem is a one-line :class:`TableError` naming the file."""
         path = Path(path)
+        if not path.exists():
+            raise TableError(f"{path}: no such calibration table")
+        if path.is_dir():
+            raise TableError(f"{path}: is a directory, not a calibration table")
         try:
+            if not zipfile.is_zipfile(path):
+                raise TableError(f"{path}: not a calibration table (not an .npz archive, "
+                                 "or a truncated one)")
             with np.load(path, allow_pickle=False) as z:
                 missing = [n for n in ("meta",) + _ARRAYS if n not in z.files]
                 if missing:
                     raise TableError(f"{path}: not a free-field table (missing {', '.join(missing)})")
                 meta = json.loads(str(z["meta"][()]))
+                if not isinstance(meta, dict):
+                    raise TableError(f"{path}: corrupt calibration table (meta is not a JSON object)")
                 arrays = {name: np.array(z[name]) for name in _ARRAYS}
-        except FileNotFoundError:
-            raise TableError(f"{path}: no such calibration table") from None
-        except IsADirectoryError:
-            raise TableError(f"{path}: is a directory, not a calibration table") from None
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-            raise TableError(f"{path}: not a readable calibration table ({exc})") from exc
+        except TableError:
+            raise
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, zlib.error) as exc:
+            raise TableError(f"{path}: corrupt calibration table ({_one_line(exc)})") from exc
         if meta.get("format") != FORMAT:
             raise TableError(f"{path}: not a free-field table (format {meta.get('format')!r})")
         if meta.get("format_version") != FORMAT_VERSION:
-            raise TableError(f"{path}: table format version {meta.get('format_version')} is not "
+            raise TableError(f"{path}: table format version {meta.get('format_version')!r} is not "
                              f"supported (this version reads {FORMAT_VERSION}); calibrate again")
         try:
             return cls(sample_rate_hz=float(meta["sample_rate_hz"]), nfft=int(meta["nfft"]),
                        cfar=dict(meta.get("cfar", {})), meta=meta,
                        tonal_mask=arrays.pop("tonal_mask").astype(bool), **arrays)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise TableError(f"{path}: corrupt calibration table ({exc})") from exc
+        except TableError as exc:
+            raise TableError(f"{path}: {exc}") from exc
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise TableError(f"{path}: corrupt calibration table ({_one_line(exc)})") from exc
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (foreign messages may span several)."""
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
 
 
 def between_rows_mask(lo: np.ndarray, hi: np.ndarray, ratio: float, w: float) -> np.ndarray:
@@ -204,11 +269,26 @@ def between_rows_mask(lo: np.ndarray, hi: np.ndarray, ratio: float, w: float) ->
     return warp_mask(lo, ratio ** w) | warp_mask(hi, ratio ** (w - 1.0)) | (lo & hi)
 
 
-def _interp_rows(duties: np.ndarray, rows: np.ndarray, duty: float) -> np.ndarray:
-    if duties.shape[0] == 1 or duty <= duties[0]:
-        return rows[0]
-    if duty >= duties[-1]:
-        return rows[-1]
-    i = int(np.searchsorted(duties, duty)) - 1
-    w = (duty - duties[i]) / (duties[i + 1] - duties[i])
-    return (1.0 - w) * rows[i] + w * rows[i + 1]
+def _warp(values: np.ndarray, ratio: float) -> np.ndarray:
+    """``values`` moved to frequencies ``ratio`` times higher (zero past the end)."""
+    k = np.arange(values.shape[-1], dtype=float)
+    return np.interp(k / ratio, k, values, right=0.0)
+
+
+def reference_between_rows(spec_lo, broad_lo, mask_lo, spec_hi, broad_hi, mask_hi,
+                           ratio: float, w: float) -> np.ndarray:
+    """Free-field spectrum at fraction ``w`` between two rows, dB, shape (B,).
+
+    ``spec - broad`` is each row's tonal excess. The broadband parts and the lines
+    both rows share at the same bins (PWM whine, fixed) are interpolated in dB; the
+    other lines, which scale with rpm, are moved by ``ratio**w`` (from the lower row)
+    and ``ratio**(w - 1)`` (from the upper row) before they are interpolated.
+    """
+    static = mask_lo & mask_hi
+    t_lo = spec_lo - broad_lo
+    t_hi = spec_hi - broad_hi
+    out = (1.0 - w) * broad_lo + w * broad_hi
+    out += np.where(static, (1.0 - w) * t_lo + w * t_hi, 0.0)
+    out += (1.0 - w) * _warp(np.where(static, 0.0, t_lo), ratio ** w)
+    out += w * _warp(np.where(static, 0.0, t_hi), ratio ** (w - 1.0))
+    return out

@@ -33,12 +33,13 @@ class Detection:
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    accel_std_m_s2: float = 0.5
+    accel_std_m_s2: float = 2.0
     confirm_hits: int = 3
     confirm_window: int = 4
     coast_s: float = 0.4
     gate_sigmas: float = 4.0
     gate_min_m: float = 0.02
+    gate_max_m: float = 0.06
     max_speed_m_s: float = 2.0
     measurement_inflation: float = 4.0
 
@@ -81,12 +82,15 @@ class WallTracker:
         x, p = self._predicted(t_s)
         h = np.array([1.0, -lag_s])
         s = float(h @ p @ h) + measurement_std_m ** 2
-        half = max(self.config.gate_min_m, self.config.gate_sigmas * np.sqrt(s))
+        # Capped: a track that needs a wider gate than gate_max_m has lost its wall.
+        half = min(max(self.config.gate_min_m, self.config.gate_sigmas * np.sqrt(s)),
+                   self.config.gate_max_m)
         return float(h @ x), half
 
     # -------------------------------------------------------------- update
     def update(self, t_s: float, gated: Detection | None, other: Detection | None,
-               lag_s: float):
+               lag_s: float, velocity_m_s: float | None = None,
+               velocity_std_m_s: float | None = None):
         """Advance to ``t_s`` with this update's detections.
 
         Parameters
@@ -99,6 +103,8 @@ class WallTracker:
             The strongest detection outside the gate (or any detection, without a track).
         lag_s : float
             Averaging lag of the measurements, s.
+        velocity_m_s, velocity_std_m_s : float, optional
+            A measurement of the wall's speed that came with ``gated``, and its spread.
 
         Returns
         -------
@@ -110,12 +116,17 @@ class WallTracker:
             x, p = self._predicted(t_s)
             self._x, self._p, self._t = x, p, t_s
             if gated is not None:
-                h = np.array([1.0, -lag_s])
-                r = (self.config.measurement_inflation * max(gated.std_m, 2e-4)) ** 2
-                s = float(h @ p @ h) + r
-                k = p @ h / s
-                self._x = x + k * (gated.distance_m - float(h @ x))
-                self._p = (np.eye(2) - np.outer(k, h)) @ p
+                h = np.array([[1.0, -lag_s]])
+                zm = np.array([gated.distance_m])
+                r = [(self.config.measurement_inflation * max(gated.std_m, 2e-4)) ** 2]
+                if velocity_m_s is not None:
+                    h = np.vstack([h, [0.0, 1.0]])
+                    zm = np.append(zm, velocity_m_s)
+                    r.append(velocity_std_m_s ** 2)
+                s = h @ p @ h.T + np.diag(r)
+                k = p @ h.T @ np.linalg.inv(s)
+                self._x = x + k @ (zm - h @ x)
+                self._p = (np.eye(2) - k @ h) @ p
                 self._last_hit_t = t_s
                 out = (float(self._x[0]), float(max(np.sqrt(self._p[0, 0]), gated.std_m)))
             elif t_s - self._last_hit_t > self.config.coast_s:

@@ -44,11 +44,26 @@ def read_wav(path, channel: int | None = None) -> tuple[np.ndarray, int]:
     if path.is_dir():
         raise InputFileError(f"{path}: is a directory, not a WAV file")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", wavfile.WavFileWarning)
+        with open(path, "rb") as f:
+            head = f.read(12)
+    except OSError as exc:
+        raise InputFileError(f"{path}: cannot read ({_one_line(exc)})") from exc
+    if len(head) < 12 or head[:4] not in (b"RIFF", b"RIFX", b"RF64") or head[8:12] != b"WAVE":
+        raise InputFileError(f"{path}: not a WAV file (no RIFF/WAVE header)")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", wavfile.WavFileWarning)
             rate, data = wavfile.read(path)
-    except (ValueError, EOFError, OSError, IndexError, TypeError) as exc:
-        raise InputFileError(f"{path}: not a readable WAV file ({exc})") from exc
+    except (ValueError, EOFError, OSError, IndexError, TypeError, MemoryError) as exc:
+        raise InputFileError(f"{path}: not a readable WAV file ({_one_line(exc)})") from exc
+    for w in caught:
+        # A truncated file (a recording cut short) is read up to where it ends; say so.
+        # Unknown metadata chunks are harmless.
+        text = _one_line(w.message)
+        if "not understood" in text:
+            log.debug("%s: %s", path, text)
+        else:
+            log.warning("%s: %s", path, text)
     if data.ndim == 2:
         if channel is None:
             if data.shape[1] > 1:
@@ -92,6 +107,7 @@ def read_duty_log(path) -> tuple[np.ndarray, np.ndarray]:
     except (OSError, UnicodeDecodeError) as exc:
         raise InputFileError(f"{path}: unreadable duty log ({exc})") from exc
     times, duties = [], []
+    seen_header = False
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
         if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
             continue
@@ -100,8 +116,9 @@ def read_duty_log(path) -> tuple[np.ndarray, np.ndarray]:
         try:
             t, d = float(row[0]), float(row[1])
         except ValueError:
-            if not times and lineno == 1:
-                continue  # header
+            if not times and not seen_header and not _is_number(row[0]):
+                seen_header = True
+                continue  # a header such as "t_s,duty" before the first numbers
             raise InputFileError(f"{path}:{lineno}: not numbers: {','.join(row)!r}") from None
         if not (np.isfinite(t) and np.isfinite(d)):
             raise InputFileError(f"{path}:{lineno}: not finite: {','.join(row)!r}")
@@ -114,6 +131,19 @@ def read_duty_log(path) -> tuple[np.ndarray, np.ndarray]:
     if not times:
         raise InputFileError(f"{path}: no 't_s,duty' rows")
     return np.array(times), np.array(duties)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _one_line(exc) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
 
 
 def duty_at(times_s: np.ndarray, log_t_s: np.ndarray, log_duty: np.ndarray) -> np.ndarray:

@@ -1,0 +1,173 @@
+"""Estimators against analytic cases and simulated recordings (settings of their own)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.calibrate import build_table
+from companion.estimator import (EstimatorConfig, PaperEstimator, RippleAnalyser, make_estimator,
+                                 quality_from_margin)
+from companion.physics import speed_of_sound_m_s
+from companion.spectra import SegmentPSD
+from sim.acoustics import Geometry, SourceParams, render_recording
+
+FS = 44100
+SRC = SourceParams(rpm_max=24000.0, n_blades=2, pwm_frequency_hz=15000.0, rotor_rpm_spread=0.01)
+GEO = Geometry(source_axial_m=0.16, reflection_coefficient=0.92)
+DUTIES = (0.40, 0.45, 0.50, 0.55, 0.60)
+BETWEEN = 0.475
+
+
+def rec(seconds, duty, distance, seed, **kw):
+    kw.setdefault("source", SRC)
+    kw.setdefault("geometry", GEO)
+    return render_recording(FS, seconds, duty, distance, seed=seed, **kw)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return build_table({d: rec(6.0, d, None, 70 + i) for i, d in enumerate(DUTIES)}, FS)
+
+
+def distances(estimates):
+    return np.array([e.distance_m for e in estimates if e.distance_m is not None])
+
+
+def live(estimates):
+    return [e for e in estimates if e.reason != "filling window"]
+
+
+# --------------------------------------------------------------------------- analytic
+@pytest.mark.parametrize("d0_m", [0.08, 0.3, 0.9])
+def test_white_noise_model_ripple_gives_the_delay(d0_m):
+    """Eq. (3) of the paper: |p|^2 of source + image ripples with period 1/tau in f."""
+    c = 343.0
+    cfg = EstimatorConfig(temperature_c=(c / 331.3) ** 2 * 273.15 - 273.15, source_axial_m=0.1)
+    freqs = SegmentPSD(2048, FS).freqs_hz
+    an = RippleAnalyser(freqs, cfg)
+    d1 = d0_m + 0.1
+    k = 2 * np.pi * an.freqs_hz / c
+    power = 1 / (d1 - d0_m) ** 2 + 1 / (d1 + d0_m) ** 2 + 2 * np.cos(2 * k * d0_m) / (d1 ** 2 - d0_m ** 2)
+    free = 1 / (d1 - d0_m) ** 2
+    noise = np.random.default_rng(3).normal(scale=0.3, size=power.size)
+    diff_db = 10 * np.log10(power / free) + noise
+    z = an.analyse(diff_db, np.ones(power.size, bool))
+    delay_s, z_peak = an.peak(z)
+    assert delay_s == pytest.approx(2 * d0_m / c, rel=2e-3)
+    assert an.distance_of_delay(delay_s) == pytest.approx(d0_m, abs=1e-3)
+    assert z_peak > 100
+
+
+def test_paper_method_steps_are_7_8_mm_at_44_1_khz(table):
+    est = PaperEstimator(table, EstimatorConfig(temperature_c=(343 / 331.3) ** 2 * 273.15 - 273.15))
+    assert est.step_m == pytest.approx(0.0078, abs=5e-5)
+    ds = distances(est.process(rec(3.0, 0.50, 0.3, 5), 0.50))
+    assert ds.size > 0
+    np.testing.assert_allclose(ds / est.step_m, np.round(ds / est.step_m), atol=1e-9)
+    assert ds.max() <= 128 * est.step_m + 1e-12    # the ~1 m range
+
+
+def test_quality_is_monotone_in_margin():
+    q = [quality_from_margin(z, 20.0) for z in (20, 25, 40, 80, 200, 2000)]
+    assert q == sorted(q) and q[0] == 1 and q[-1] <= 100 and q[-1] > 95
+
+
+# --------------------------------------------------------------------------- simulated
+@pytest.mark.parametrize("d_m", [0.15, 0.4, 0.8])
+def test_default_method_between_rows(table, d_m):
+    est = make_estimator("default", table, EstimatorConfig(source_axial_m=GEO.source_axial_m))
+    out = live(est.process(rec(4.0, BETWEEN, d_m, 11), BETWEEN))
+    ds = distances(out)
+    assert ds.size >= 0.8 * len(out)
+    tol_m = 0.003
+    assert abs(np.median(ds) - d_m) < tol_m
+    assert np.mean(np.abs(ds - d_m) > 0.05) < 0.02
+    assert all((e.distance_m is None) == (e.quality == 0) for e in out)
+
+
+def test_default_beats_paper_on_the_same_recording(table):
+    x = rec(4.0, BETWEEN, 0.27, 12)
+    errs = {}
+    for method in ("default", "paper"):
+        ds = distances(make_estimator(method, table).process(x, BETWEEN))
+        errs[method] = np.median(np.abs(ds - 0.27))
+    assert errs["default"] < errs["paper"] / 4
+
+
+def test_no_wall_gives_no_distance(table):
+    out = live(make_estimator("default", table).process(rec(6.0, BETWEEN, None, 13), BETWEEN))
+    assert len(distances(out)) <= 0.05 * len(out)
+    assert any(e.reason == "no wall detected" for e in out)
+
+
+def test_throttle_outside_table_gives_null_with_reason(table):
+    out = live(make_estimator("default", table).process(rec(2.0, 0.8, 0.3, 14), 0.8))
+    assert out and all(e.distance_m is None for e in out)
+    assert "outside the table" in out[-1].reason
+
+
+def test_nan_and_clipped_audio_give_null(table):
+    x = rec(4.0, BETWEEN, 0.3, 15)
+    x[FS:2 * FS] = np.nan
+    x[3 * FS:] = np.clip(x[3 * FS:] * 50, -1, 1)
+    est = make_estimator("default", table)
+    out = est.process(x, BETWEEN)
+    bad = [e for e in out if FS / FS <= e.t_s - 2048 / FS and e.t_s <= 2.0]
+    assert all(e.distance_m is None for e in bad)
+    assert any("NaN" in (e.reason or "") for e in out)
+    assert all(e.distance_m is None for e in out if e.t_s > 3.0 + 2048 / FS)
+    assert any(e.reason == "audio clipped" for e in out)
+
+
+def test_moving_wall_is_tracked(table):
+    speed, accel = 0.2, 1.0      # a vehicle starting to move away from a wall
+
+    def traj(t):
+        t = np.asarray(t, dtype=float) - 1.0
+        t_acc = speed / accel
+        moving = np.where(t < t_acc, 0.5 * accel * t ** 2,
+                          0.5 * accel * t_acc ** 2 + speed * (t - t_acc))
+        return 0.3 + np.where(t > 0, moving, 0.0)
+
+    x = rec(3.5, BETWEEN, traj, 16)
+    est = make_estimator("default", table, EstimatorConfig(window_s=0.25))
+    out = [e for e in est.process(x, BETWEEN) if 1.3 < e.t_s < 2.5]   # while moving
+    got = [(e.t_s, e.distance_m) for e in out if e.distance_m is not None]
+    assert len(got) >= 0.3 * len(out)
+    t, d = np.array(got).T
+    rmse_m = math.sqrt(np.mean((d - traj(t)) ** 2))
+    assert rmse_m < 0.015
+    v = [e.velocity_m_s for e in out if e.velocity_m_s is not None]
+    assert np.median(v) == pytest.approx(speed, abs=0.05)
+
+
+def test_motion_compensation_at_zero_speed_matches_the_plain_spectrum(table):
+    est = make_estimator("default", table)
+    est.process(rec(1.0, BETWEEN, 0.35, 17), BETWEEN)
+    meas_db, ref_db, valid = est.spectra()
+    z, trend = est.analyser.analyse(meas_db - ref_db, valid, return_trend=True)
+    zm = est._moving_z(trend, valid, [0.0], 0.35, est.n_segments, 0, z.size)[0]
+    assert abs(int(np.argmax(zm)) - int(np.argmax(z))) <= 1
+
+
+@pytest.mark.parametrize("temperature_c", [0.0, 35.0])
+def test_temperature_sets_the_speed_of_sound(table, temperature_c):
+    x = rec(3.0, BETWEEN, 0.3, 18, temperature_c=temperature_c)
+    right = distances(make_estimator("default", table, EstimatorConfig(temperature_c=temperature_c))
+                      .process(x, BETWEEN))
+    wrong = distances(make_estimator("default", table).process(x, BETWEEN))
+    assert abs(np.median(right) - 0.3) < 0.002
+    ratio = speed_of_sound_m_s(20.0) / speed_of_sound_m_s(temperature_c)
+    assert np.median(wrong) == pytest.approx(0.3 * ratio, rel=0.005)
+
+
+def test_single_row_table_and_22_khz(table):
+    fs = 22050
+    src = SourceParams(rpm_max=21000.0, pwm_frequency_hz=9000.0)
+    x = render_recording(fs, 5.0, 0.6, None, source=src, seed=19)
+    one = build_table({0.6: x}, fs)
+    assert one.n_rows == 1 and one.nfft == 1024
+    y = render_recording(fs, 3.0, 0.6, 0.35, source=src, seed=20)
+    ds = distances(make_estimator("default", one).process(y, 0.6))
+    assert ds.size and abs(np.median(ds) - 0.35) < 0.003
