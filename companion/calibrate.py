@@ -11,8 +11,9 @@ is run through the estimator's ripple analysis against
 No wall is present, so the largest ``z`` of each window is a sample of the null
 distribution. A Gumbel fit to those maxima (method of moments) gives the threshold
 for the configured false-alarm rate per update; it is never set below the empirical
-99th percentile. Windows the recordings are too short for fall back to the
-theoretical ``ln(cells / (zero_pad * p_fa))`` with a warning.
+99th percentile. Windows the recordings are too short for fall back, with a
+warning, to a conservative value: twice the noise-only ``ln(cells / (zero_pad * p_fa))``
+and never below the threshold of a shorter window.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ log = logging.getLogger(__name__)
 
 CFAR_WINDOWS_S = (0.1, 0.25, 0.5, 1.0, 2.0)
 MIN_WINDOWS_FOR_FIT = 8
+#: Shortest free-field recording accepted per throttle, s: a shorter one leaves its
+#: own noise in the table as a fixed pattern that no threshold can tell from a wall.
+MIN_SECONDS = 3.0
 ROW_TONAL_PROMINENCE_DB = 2.0
 MEDIAN_BINS = 21
 EULER_GAMMA = 0.5772156649015329
@@ -78,9 +82,10 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     frames, spectra, paper = [], [], []
     for duty in duties:
         x = np.asarray(recordings[duty], dtype=np.float64)
-        if x.size < max(nfft, PAPER_NFFT) * 4:
+        if x.size < MIN_SECONDS * sample_rate_hz:
             raise CalibrationError(f"the recording for throttle {duty:g} is too short "
-                                   f"({x.size} samples; need at least {4 * max(nfft, PAPER_NFFT)})")
+                                   f"({x.size / sample_rate_hz:.2f} s; need at least "
+                                   f"{MIN_SECONDS:g} s, better 10-30 s)")
         if not np.all(np.isfinite(x)):
             raise CalibrationError(f"the recording for throttle {duty:g} has NaN/inf samples")
         if np.ptp(x) == 0:
@@ -166,10 +171,13 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
             info.append({"window_s": window_s, "n": len(maxima), "fit": "gumbel",
                          "mean_max_z": round(float(np.mean(m)), 3)})
         else:
-            thr = theory
-            info.append({"window_s": window_s, "n": len(maxima), "fit": "theory"})
+            # Too few windows to fit: the noise-only value is far too low for real
+            # residue (fitted thresholds run 1.5-2.5 times it), so be conservative:
+            # twice the theory, and never below a threshold fitted for a shorter window.
+            thr = max([2.0 * theory] + thresholds)
+            info.append({"window_s": window_s, "n": len(maxima), "fit": "fallback"})
             log.warning("free-field recordings too short to learn the threshold for a %.2f s "
-                        "window; using the theoretical value", window_s)
+                        "window; using a conservative %.1f", window_s, thr)
         windows.append(window_s)
         thresholds.append(thr)
     return windows, thresholds, info

@@ -22,13 +22,14 @@ from pathlib import Path
 
 from companion.errors import CompanionError, UserError
 
+# The estimator's matrices are small: a multi-threaded BLAS only burns a second core
+# of the companion board. Set before numpy is first imported (the user's value wins).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 log = logging.getLogger("companion")
 
 BLOCK_SAMPLES = 8192
-#: This many identical consecutive samples (below full scale) are digital silence: a
-#: muted or disconnected microphone, a dropout. Real sound, even 16-bit microphone
-#: self-noise, never holds one value for 1.5 ms.
-SILENCE_RUN_SAMPLES = 64
 #: Reasons for a null estimate that are normal operation, not a problem of the input.
 _NORMAL_REASONS = {"no wall detected"}
 _QUIET_REASONS = {"filling window"}
@@ -120,11 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--duty", type=float, help="constant throttle in [0, 1]")
     g.add_argument("--duty-log", metavar="CSV", help="throttle over time: rows t_s,duty")
     p.add_argument("--method", choices=("default", "paper"), default="default")
+    p.add_argument("--plot", metavar="PNG", default=None,
+                   help="also write a plot of the run (needs matplotlib)")
     p.add_argument("--channel", type=int, default=None, help="channel of multichannel WAVs (from 0)")
     _estimator_args(p)
 
     p = sub.add_parser("demo", help="offline demo: simulate, calibrate, estimate, print")
-    p.add_argument("--distance-m", type=float, default=0.35, help="simulated wall distance")
+    p.add_argument("--distance-m", type=float, default=0.37, help="simulated wall distance")
     p.add_argument("--duty", type=float, default=0.475, help="throttle (between table rows)")
     p.add_argument("--seconds", type=float, default=4.0, help="length of the test recording")
     p.add_argument("--out-dir", default=None, help="keep the WAVs and the table here")
@@ -209,7 +212,7 @@ def _warn_calibration_audio(path, x, fs) -> None:
     """Clipping or dropouts in a free-field recording end up in the table."""
     import numpy as np
 
-    from companion.estimator import CLIP_LEVEL
+    from companion.estimator import CLIP_LEVEL, digital_silence_mask
 
     finite = np.isfinite(x)
     clipped = np.count_nonzero(np.abs(x[finite]) >= CLIP_LEVEL)
@@ -220,37 +223,6 @@ def _warn_calibration_audio(path, x, fs) -> None:
     if silent:
         log.warning("%s: %.2f s of digital silence (constant samples); the table averages "
                     "it in", path, silent / fs)
-
-
-def digital_silence_mask(x, min_run: int = SILENCE_RUN_SAMPLES):
-    """Samples in runs of at least ``min_run`` identical values below full scale.
-
-    Parameters
-    ----------
-    x : ndarray, shape (n,)
-        Audio, full scale 1.
-
-    Returns
-    -------
-    ndarray of bool, shape (n,)
-    """
-    import numpy as np
-
-    from companion.estimator import CLIP_LEVEL
-
-    x = np.asarray(x)
-    mask = np.zeros(x.size, dtype=bool)
-    if x.size < min_run:
-        return mask
-    # NaN != NaN, and a constant run at full scale is clipping, not silence.
-    same = (x[1:] == x[:-1]) & (np.abs(x[1:]) < CLIP_LEVEL)
-    edges = np.diff(np.concatenate(([0], same.astype(np.int8), [0])))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    # same[k] compares samples k and k+1: a run same[s:e] covers samples s..e.
-    long_runs = ends - starts + 1 >= min_run
-    for s, e in zip(starts[long_runs], ends[long_runs]):
-        mask[s:e + 1] = True
-    return mask
 
 
 def _reason_key(reason: str | None) -> str | None:
@@ -306,23 +278,18 @@ def cmd_estimate(args) -> int:
         log_t = log_d = None
     else:
         log_t, log_d = read_duty_log(args.duty_log)
+    if args.plot:
+        from companion.plots import require_matplotlib
+        require_matplotlib()   # before the work, not after it
     est = make_estimator(args.method, table, config)
     need = max(est.nfft, int(round(config.window_s * fs)))
     if x.size < need:
         raise UserError(f"{args.wav}: {x.size / fs:.3f} s of audio is shorter than one "
                         f"{config.window_s:g} s window")
-    # Digital silence goes to the estimator as NaN, so that it is not averaged into
-    # the spectra and no distance comes from a window that overlaps it; its updates
-    # are then logged as silence, not as NaN samples.
-    silent = digital_silence_mask(x)
-    silent_cum = nonfinite_cum = None
-    if silent.any():
-        nonfinite_cum = np.concatenate(([0], np.cumsum(~np.isfinite(x))))
-        silent_cum = np.concatenate(([0], np.cumsum(silent)))
-        x = np.where(silent, np.float32(np.nan), x)
     out = sys.stdout
     reasons = _ReasonLog()
     n_updates = n_distances = 0
+    estimates = []
     for start in range(0, x.size, BLOCK_SAMPLES):
         block = x[start:start + BLOCK_SAMPLES]
         if log_t is None:
@@ -330,20 +297,21 @@ def cmd_estimate(args) -> int:
         else:
             duty = duty_at((start + np.arange(block.size)) / fs, log_t, log_d)
         lines = []
-        for e in est.process(block, duty):
-            reason = e.reason
-            if e.distance_m is None and silent_cum is not None:
-                stop = min(int(round(e.t_s * fs)), x.size)
-                first = max(stop - est.nfft, 0)
-                if (silent_cum[stop] > silent_cum[first]
-                        and nonfinite_cum[stop] == nonfinite_cum[first]):
-                    reason = "digital silence (constant samples)"
-            reasons(e.t_s, e.distance_m, reason)
+        batch = est.process(block, duty)
+        for e in batch:
+            reasons(e.t_s, e.distance_m, e.reason)
             n_updates += 1
             n_distances += e.distance_m is not None
             lines.append(json.dumps(e.as_json_dict()) + "\n")
         out.write("".join(lines))
+        if args.plot:
+            estimates.extend(batch)
     out.flush()
+    if args.plot:
+        from companion.plots import last_analysis, plot_estimates
+        plot_estimates(args.plot, estimates, spectra=last_analysis(est),
+                       title=f"{Path(args.wav).name}: {args.method} method")
+        log.info("wrote %s", args.plot)
     log.info("%d updates, %d with a distance", n_updates, n_distances)
     return 0
 

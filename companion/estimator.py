@@ -367,8 +367,10 @@ class RippleAnalyser:
         q = float(path_difference_m(distance_m, *self.geometry)) / self.c_m_s
         return q / self.dq_s - self.j_min
 
-    def distance_of_delay(self, delay_s: float) -> float:
-        return float(distance_from_path_difference_m(self.c_m_s * delay_s, *self.geometry))
+    def distance_of_delay(self, delay_s):
+        """Wall distance (m) of a delay (s); scalars or arrays."""
+        out = distance_from_path_difference_m(self.c_m_s * np.asarray(delay_s), *self.geometry)
+        return float(out) if np.ndim(out) == 0 else out
 
     def std_of(self, distance_m: float, z: float) -> float:
         """Cramer-Rao-style 1-sigma spread of the distance for a peak of height ``z``."""
@@ -416,7 +418,9 @@ class StreamingEstimator:
         out = []
         while self._buf.size >= self.nfft:
             seg = self._buf[:self.nfft]
-            seg_duty = float(np.mean(self._duty[:self.nfft]))
+            d = self._duty[:self.nfft]
+            # The mean of a constant is not always that constant in floating point.
+            seg_duty = float(d[0]) if np.all(d == d[0]) else float(np.mean(d))
             t_s = self.t0_s + (self._n_consumed + self.nfft) / self.sample_rate_hz
             problem = segment_problem(seg)
             out.append(self._update(t_s, problem if problem else self.psd(seg), seg_duty))
@@ -459,17 +463,55 @@ def segments_in_window(window_s: float, sample_rate_hz: float, nfft: int) -> int
     return max(1, 1 + (n - nfft) // (nfft // 2)) if n >= nfft else 1
 
 
-#: Samples at or above this magnitude count as clipped.
-CLIP_LEVEL = 0.999
+#: Samples at or above this magnitude count as clipped (0.99, so that the positive
+#: rail of 8-bit audio, 127/128, counts too).
+CLIP_LEVEL = 0.99
+#: This many identical consecutive samples (below full scale) are digital silence: a
+#: muted or disconnected microphone, a dropout. Real sound, even 16-bit microphone
+#: self-noise, never holds one value for 1.5 ms.
+SILENCE_RUN_SAMPLES = 64
+
+
+def digital_silence_mask(x: np.ndarray, min_run: int = SILENCE_RUN_SAMPLES) -> np.ndarray:
+    """Samples in runs of at least ``min_run`` identical values below full scale.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n,)
+        Audio, full scale 1.
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+    """
+    x = np.asarray(x)
+    mask = np.zeros(x.size, dtype=bool)
+    if x.size < min_run:
+        return mask
+    # NaN != NaN, and a constant run at full scale is clipping, not silence.
+    same = (x[1:] == x[:-1]) & (np.abs(x[1:]) < CLIP_LEVEL)
+    edges = np.diff(np.concatenate(([0], same.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    # same[k] compares samples k and k+1: a run same[s:e] covers samples s..e.
+    long_runs = ends - starts + 1 >= min_run
+    for s0, e0 in zip(starts[long_runs], ends[long_runs]):
+        mask[s0:e0 + 1] = True
+    return mask
 
 
 def segment_problem(seg: np.ndarray) -> str | None:
-    """Why a segment of audio cannot be used, or None. Clipping folds harmonics over
-    the whole spectrum, which would look like anything but the free-field spectrum."""
+    """Why a segment of audio cannot be used, or None.
+
+    Clipping folds harmonics over the whole spectrum and digital silence has none, so
+    either would look like anything but the free-field spectrum: such segments never
+    enter an average, and no window that overlaps them gives a distance.
+    """
     if not np.all(np.isfinite(seg)):
         return "audio not finite (NaN/inf)"
     if np.count_nonzero(np.abs(seg) >= CLIP_LEVEL) > 0.01 * seg.size:
         return "audio clipped"
+    if digital_silence_mask(seg).any():
+        return "digital silence (constant samples)"
     return None
 
 
