@@ -13,6 +13,12 @@ show up here. Prints Markdown tables; ``--out FILE`` also writes them to a file.
 from __future__ import annotations
 
 import argparse
+import os
+
+# As the CLI does: the estimator's matrices are small, a threaded BLAS only adds CPU.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import resource
 import subprocess
 import sys
@@ -106,6 +112,7 @@ def main(argv=None):
         out.append(text)
 
     seconds = 5.0 if quick else 8.0
+    extra = {}
     log = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
     # ---------------------------------------------------------------- tables
@@ -179,7 +186,10 @@ def main(argv=None):
     for w in ([0.25, 0.5] if not quick else [0.25]):
         for method in ("default", "paper"):
             est = run(method, tables["coarse"], moving, BETWEEN, replace(base, window_s=w))
-            rows.append([f"{w:g}", method] + Pool().add(est, traj).row())
+            pool = Pool().add(est, traj)
+            rows.append([f"{w:g}", method] + pool.row())
+            if method == "default":
+                extra[f"moving {w:g}"] = pool
     emit(table_md("Moving wall 0.25-0.75 m, 0.26 m/s peak (coarse table, throttle 0.525)",
                   ["window s", "method"] + HEAD, rows))
 
@@ -192,6 +202,8 @@ def main(argv=None):
             p = Pool()
             for d, x in hot.items():
                 p.add(run(method, tables["coarse"], x, BETWEEN, replace(base, temperature_c=told)), d)
+            if method == "default":
+                extra[f"hot {told:g}"] = p
             rows.append(["30 °C", f"{told:g} °C", method] + p.row())
     emit(table_md("Air at 30 °C, walls 0.10-0.50 m (coarse table, between rows, 0.5 s)",
                   ["air", "--temperature-c", "method"] + HEAD, rows))
@@ -230,6 +242,8 @@ def main(argv=None):
                     p.add(run(method, real_table, y, 0.70, replace(real_cfg, window_s=w)), d)
                 pn.add(run(method, real_table, test, 0.70, replace(real_cfg, window_s=w)), None)
                 rows.append([f"{w:g}", method, "0.15-0.45"] + p.row())
+                if method == "default":
+                    extra[f"real {w:g}"] = p
                 rows.append([f"{w:g}", method, "no wall"] + pn.row())
         emit(table_md("Real motor noise (22.05 kHz, single-row table from 0-14 s, modelled "
                       "reflection added to 16-32.7 s)", ["window s", "method", "walls m"] + HEAD, rows))
@@ -251,23 +265,28 @@ def main(argv=None):
             per.append(time.perf_counter() - t0)
         cpu = time.process_time() - c0
         per = np.array(per[est.nfft // hop + 2:])
+        extra[f"update {method}"] = (float(np.median(per)), float(np.percentile(per, 99)))
         rows.append([method, f"{100 * cpu / (x.size / FS):.2f} %", f"{1e3 * np.median(per):.3f}",
                      f"{1e3 * np.percentile(per, 99):.3f}"])
     with tempfile.TemporaryDirectory() as tmp:
-        wav = Path(tmp) / "wall.wav"
-        long = np.tile(x, int(np.ceil(60 * FS / x.size)))[: 60 * FS]
-        write_wav(wav, long, FS)
         tab = Path(tmp) / "table.npz"
         tables["coarse"].save(tab)
-        for method in ("default", "paper"):
-            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            subprocess.run([sys.executable, "-m", "companion", "estimate", "--calibration", str(tab),
-                            "--duty", str(BETWEEN), "--method", method, str(wav)], check=True,
-                           stdout=subprocess.DEVNULL)
-            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-            rows.append([f"`companion estimate --method {method}` on 60 s (whole process)",
-                         f"{100 * cpu / 60:.2f} %", "-", "-"])
+        for seconds_long in (60, 10):
+            wav = Path(tmp) / f"wall{seconds_long}.wav"
+            write_wav(wav, np.tile(x, int(np.ceil(seconds_long * FS / x.size)))[: seconds_long * FS], FS)
+            for method in ("default", "paper"):
+                cpus = []
+                for _ in range(3):      # this machine's timing is noisy: median of 3
+                    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    subprocess.run([sys.executable, "-m", "companion", "estimate", "--calibration",
+                                    str(tab), "--duty", str(BETWEEN), "--method", method, str(wav)],
+                                   check=True, stdout=subprocess.DEVNULL)
+                    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    cpus.append((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
+                extra[f"process {method} {seconds_long}"] = float(np.median(cpus)) / seconds_long
+                rows.append([f"`companion estimate --method {method}`, {seconds_long} s WAV, whole "
+                             f"process (median of 3)", f"{100 * np.median(cpus) / seconds_long:.2f} %",
+                             "-", "-"])
     emit(table_md("CPU (one core of this machine)", ["what", "CPU / audio time", "update median ms",
                                                       "update p99 ms"], rows))
 
@@ -289,6 +308,26 @@ def main(argv=None):
         ("Reach 0.7-1.0 m: >= 80 % found, median <= 10 mm",
          f"{100 * rch.n_dist / rch.n:.1f} %, {rch.median_mm:.2f} mm",
          rch.n_dist / rch.n >= 0.8 and rch.median_mm <= 10),
+    ]
+    mv = extra["moving 0.25"]
+    mv_rmse = 1000 * float(np.sqrt(np.mean(np.array(mv.err) ** 2))) if mv.err else float("nan")
+    hot = extra["hot 30"]
+    hot_err = np.abs(np.array(hot.err))
+    real = extra.get("real 0.5")
+    upd = extra["update default"]
+    checks += [
+        ("Moving wall 0.25-0.75 m, 0.26 m/s: RMSE <= 15 mm (0.25 s window)",
+         f"{mv_rmse:.1f} mm ({100 * mv.n_dist / mv.n:.0f} % of updates)", mv_rmse <= 15),
+        ("Real motor noise + modelled wall 0.15-0.45 m: median <= 5 mm (0.5 s)",
+         "-" if real is None else f"{real.median_mm:.2f} mm", real is not None and real.median_mm <= 5),
+        ("Air at 30 °C with --temperature-c 30: the 0.10-0.50 m target holds",
+         f"{hot.median_mm:.2f} mm, {100 * hot.n_dist / hot.n:.1f} %, {100 * np.mean(hot_err > 0.05):.2f} % > 5 cm",
+         hot.median_mm <= 3 and hot.n_dist / hot.n >= 0.9 and np.mean(hot_err > 0.05) <= 0.02),
+        ("Whole `companion estimate` process <= 5 % of the audio's duration (60 s / 10 s WAV)",
+         f"{100 * extra['process default 60']:.2f} % / {100 * extra['process default 10']:.2f} %",
+         max(extra["process default 60"], extra["process default 10"]) <= 0.05),
+        ("One update <= 1 ms (median / p99)", f"{1e3 * upd[0]:.2f} / {1e3 * upd[1]:.2f} ms",
+         upd[1] <= 1e-3),
     ]
     emit(table_md("Targets (issue #2)", ["target", "measured", "met"],
                   [[c, m, "yes" if ok else "**MISSED**"] for c, m, ok in checks]))

@@ -222,6 +222,7 @@ class RippleAnalyser:
         fbar = np.sum(w2 * self.freqs_hz) / np.sum(w2)
         self.rms_bandwidth_hz = float(np.sqrt(np.sum(w2 * (self.freqs_hz - fbar) ** 2) / np.sum(w2)))
         self._dft = None
+        self._bin_index = np.arange(m, dtype=float)
 
     @property
     def n_cells(self) -> int:
@@ -301,28 +302,29 @@ class RippleAnalyser:
         rates = np.atleast_1d(np.asarray(path_rates_m_s, dtype=float))[:, None]
         step_s = float(ages_s[0] - ages_s[1]) if k > 1 else 0.0
         theta = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :] * rates      # (V, M)
-        w = np.exp(1j * step_s * theta)
-        rows = ratios * 10.0 ** (-trend_db / 10.0) - 1.0
-        acc = rows[0] * np.ones_like(w)
+        # Single precision throughout: the sums only rank peaks, and complex64 halves
+        # the cost of the Horner loop, the largest part of an update.
+        w = np.exp(1j * step_s * theta).astype(np.complex64)
+        rows = (ratios * 10.0 ** (-trend_db / 10.0) - 1.0).astype(np.float32)
+        acc = np.empty(w.shape, dtype=np.complex64)
+        acc[:] = rows[0]
         for row in rows[1:]:       # Horner: sum_j row_j * w**(age index of j)
             acc *= w
             acc += row
-        lam = acc * np.exp(1j * ages_s[-1] * theta) / k
-        wv = valid.astype(float)
+        wv = valid.astype(np.float32)
         n_valid = max(float(wv.sum()), 1.0)
-        var = np.sum(wv * (lam.real ** 2 + lam.imag ** 2), axis=1) / n_valid
+        var = ((acc.real ** 2 + acc.imag ** 2) @ wv).astype(float) / (n_valid * k * k)
         u = self.taper * wv
-        # Only the gate's cells are needed: a DFT over them (a chirp-free matrix
-        # product with precomputed twiddles) is much cheaper than an FFT over all.
+        # Only the gate's cells are needed: a DFT over them (a matrix product with
+        # precomputed twiddles) is much cheaper than an FFT over all. The phase that
+        # moves the newest segment to the update time and the twiddle of the first
+        # cell are one exponential.
         j0 = self.j_min + lo
         n = hi - lo
-        x = ((u * lam) * self._twiddle(j0)).astype(np.complex64)
+        phase = ages_s[-1] * theta - (2.0 * np.pi * j0 / self.n_fft_q) * self._bin_index
+        x = acc * (np.exp(1j * phase) * (u / k)).astype(np.complex64)
         spec = (self._dft_matrix(n) @ x.T).T.astype(complex)
         return (spec.real ** 2 + spec.imag ** 2) / np.maximum(var * float(u @ u), 1e-300)[:, None]
-
-    def _twiddle(self, j0: int) -> np.ndarray:
-        k = np.arange(self.freqs_hz.size)
-        return np.exp(-2j * np.pi * k * j0 / self.n_fft_q)
 
     def _dft_matrix(self, n: int) -> np.ndarray:
         """Twiddles ``exp(-2 pi i j k / n_fft_q)``, shape (n, M), rows contiguous."""

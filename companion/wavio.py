@@ -34,10 +34,6 @@ def read_wav(path, channel: int | None = None) -> tuple[np.ndarray, int]:
         Full scale 1.
     sample_rate_hz : int
     """
-    import warnings
-
-    from scipy.io import wavfile  # scipy.io is slow to import: only when a WAV is read
-
     path = Path(path)
     if not path.exists():
         raise InputFileError(f"{path}: no such file")
@@ -50,6 +46,37 @@ def read_wav(path, channel: int | None = None) -> tuple[np.ndarray, int]:
         raise InputFileError(f"{path}: cannot read ({_one_line(exc)})") from exc
     if len(head) < 12 or head[:4] not in (b"RIFF", b"RIFX", b"RF64") or head[8:12] != b"WAVE":
         raise InputFileError(f"{path}: not a WAV file (no RIFF/WAVE header)")
+    rate_data = _read_plain_pcm16(path)
+    rate, data = rate_data if rate_data is not None else _read_with_scipy(path)
+    return _to_float(path, rate, data, channel)
+
+
+def _read_plain_pcm16(path: Path):
+    """Complete 16-bit PCM files, the common case, through the standard library's
+    ``wave``: it imports in a millisecond where ``scipy.io`` takes a quarter of a
+    second, which is most of the start-up of ``companion estimate``. Anything else
+    (float, 24/32-bit, extensible headers, truncated files) returns None."""
+    import wave
+
+    try:
+        with wave.open(str(path), "rb") as w:
+            if w.getsampwidth() != 2 or w.getcomptype() != "NONE":
+                return None
+            n, channels, rate = w.getnframes(), w.getnchannels(), w.getframerate()
+            raw = w.readframes(n)
+    except (wave.Error, EOFError, OSError, ValueError):
+        return None
+    if len(raw) != n * channels * 2:
+        return None   # truncated: scipy reads what is there and says so
+    data = np.frombuffer(raw, dtype="<i2")
+    return rate, data.reshape(-1, channels) if channels > 1 else data
+
+
+def _read_with_scipy(path: Path):
+    import warnings
+
+    from scipy.io import wavfile  # scipy.io is slow to import: only when needed
+
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", wavfile.WavFileWarning)
@@ -64,6 +91,10 @@ def read_wav(path, channel: int | None = None) -> tuple[np.ndarray, int]:
             log.debug("%s: %s", path, text)
         else:
             log.warning("%s: %s", path, text)
+    return rate, data
+
+
+def _to_float(path: Path, rate: int, data: np.ndarray, channel: int | None):
     if data.ndim == 2:
         if channel is None:
             if data.shape[1] > 1:
