@@ -204,19 +204,7 @@ class RippleAnalyser:
         self.vander = np.polynomial.legendre.legvander(x, config.detrend_degree)
         self.n_fft_q = 1 << int(math.ceil(math.log2(m * config.zero_pad)))
         self.dq_s = 1.0 / (self.n_fft_q * df)
-        c = config.speed_of_sound_m_s
-        geo = (config.source_axial_m, config.source_lateral_m)
-        q_lo = float(path_difference_m(config.min_distance_m, *geo)) / c
-        q_hi = float(path_difference_m(config.max_distance_m, *geo)) / c
-        q_nyq = 1.0 / (2.0 * df)
-        if q_hi > 0.9 * q_nyq:
-            max_m = float(distance_from_path_difference_m(0.9 * q_nyq * c, *geo))
-            raise ConfigError(f"estimator.max_distance_m = {config.max_distance_m} is beyond the "
-                              f"reach of this FFT size ({max_m:.2f} m)")
-        self.j_min = max(2, int(math.floor(q_lo / self.dq_s)))
-        self.j_max = int(math.ceil(q_hi / self.dq_s))
-        self.c_m_s = c
-        self.geometry = geo
+        self._set_range(config.speed_of_sound_m_s)
         # Weighted rms bandwidth of the taper, for the delay's Cramer-Rao spread.
         w2 = self.taper ** 2
         fbar = np.sum(w2 * self.freqs_hz) / np.sum(w2)
@@ -227,6 +215,25 @@ class RippleAnalyser:
     @property
     def n_cells(self) -> int:
         return self.j_max - self.j_min + 1
+
+    def _set_range(self, c_m_s: float) -> None:
+        cfg = self.config
+        geo = (cfg.source_axial_m, cfg.source_lateral_m)
+        q_lo = float(path_difference_m(cfg.min_distance_m, *geo)) / c_m_s
+        q_hi = float(path_difference_m(cfg.max_distance_m, *geo)) / c_m_s
+        q_nyq = 1.0 / (2.0 * self.df_hz)
+        if q_hi > 0.9 * q_nyq:
+            max_m = float(distance_from_path_difference_m(0.9 * q_nyq * c_m_s, *geo))
+            raise ConfigError(f"estimator.max_distance_m = {cfg.max_distance_m} is beyond the "
+                              f"reach of this FFT size ({max_m:.2f} m)")
+        self.j_min = max(2, int(math.floor(q_lo / self.dq_s)))
+        self.j_max = int(math.ceil(q_hi / self.dq_s))
+        self.c_m_s = c_m_s
+        self.geometry = geo
+
+    def set_speed_of_sound(self, c_m_s: float) -> None:
+        """Use another speed of sound from now on (the air temperature changed)."""
+        self._set_range(float(c_m_s))
 
     def analyse(self, diff_db: np.ndarray, valid: np.ndarray, return_trend: bool = False,
                 spectrum: bool = True):
@@ -434,6 +441,10 @@ class StreamingEstimator:
     def _update(self, t_s, psd, duty) -> Estimate:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def set_temperature_c(self, temperature_c: float) -> None:
+        """Air temperature from now on (for the speed of sound), °C."""
+        raise NotImplementedError  # pragma: no cover - abstract
+
 
 class _Window:
     """Ring of the last ``n`` per-segment arrays with a running validity count."""
@@ -582,6 +593,11 @@ class DefaultEstimator(StreamingEstimator):
         self._vstep_fast = self.analyser.velocity_resolution_m_s(
             self._n_fast * self.hop / self.sample_rate_hz)
         self._thr_fast = table.z_threshold(fast_s) + (thr - table.z_threshold(config.window_s))
+
+    def set_temperature_c(self, temperature_c: float) -> None:
+        """Air temperature from now on (for the speed of sound), °C; keeps the window
+        and the track (a wall's delay is the same, only its distance changes)."""
+        self.analyser.set_speed_of_sound(speed_of_sound_m_s(temperature_c))
 
     def _reference(self, duty: float) -> np.ndarray:
         key, val = self._ref_cache
@@ -744,7 +760,12 @@ class PaperEstimator(StreamingEstimator):
         self.n_segments = segments_in_window(config.window_s, self.sample_rate_hz, PAPER_NFFT)
         self._meas = _Window(self.n_segments, PAPER_NFFT // 2 + 1)
         self.step_s = 1.0 / (256 * 2 * self.sample_rate_hz / PAPER_NFFT)
-        self.step_m = config.speed_of_sound_m_s * self.step_s / 2.0
+        self.set_temperature_c(config.temperature_c)
+
+    def set_temperature_c(self, temperature_c: float) -> None:
+        """Air temperature from now on (for the speed of sound), °C."""
+        self.c_m_s = speed_of_sound_m_s(temperature_c)
+        self.step_m = self.c_m_s * self.step_s / 2.0
 
     def _update(self, t_s, psd, duty) -> Estimate:
         reason = _nan_reason(psd, duty, self.table, self.config.duty_tolerance)
@@ -757,7 +778,7 @@ class PaperEstimator(StreamingEstimator):
         diff = (level_db - self.table.nearest_paper_row_db(duty))[0:512:2]
         mag = np.abs(np.fft.fft(diff, 256))[1:129]
         k = int(np.argmax(mag)) + 1
-        d = self.config.speed_of_sound_m_s * k * self.step_s / 2.0
+        d = self.c_m_s * k * self.step_s / 2.0
         quality = int(min(100, round(10 * mag.max() / max(mag.mean(), 1e-12))))
         return Estimate(t_s, d, max(quality, 1))
 

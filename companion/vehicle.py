@@ -1,0 +1,207 @@
+"""What the companion knows about the autopilot, from the messages it receives (pure).
+
+Fed with :class:`mavlink_bridge.messages.Received` messages and the current time; no
+I/O and no clock of its own, so it is tested message by message.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from companion.config import CompanionConfig
+from mavlink_bridge.messages import (MAV_AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED,
+                                     MSG_ID_ESC_STATUS as MSG_ESC_STATUS,
+                                     MSG_ID_SCALED_PRESSURE as MSG_SCALED_PRESSURE,
+                                     MSG_ID_SERVO_OUTPUT_RAW as MSG_SERVO_OUTPUT_RAW,
+                                     MSG_ID_SYSTEM_TIME as MSG_SYSTEM_TIME,
+                                     MSG_ID_VFR_HUD as MSG_VFR_HUD)
+
+log = logging.getLogger(__name__)
+
+#: Vehicle types that are not an autopilot: GCS (6), onboard controller (18), gimbal
+#: (26), ADS-B (27), camera (30), charging station (31).
+NOT_AUTOPILOT_TYPES = {6, 18, 26, 27, 30, 31}
+
+#: A stream that does not arrive is requested again after this long, s.
+REQUEST_RETRY_S = 2.0
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that changed: ``kind`` in {"autopilot found", "autopilot lost",
+    "autopilot back", "autopilot rebooted", "armed", "disarmed"}."""
+
+    kind: str
+    detail: str = ""
+
+
+class VehicleState:
+    """The autopilot's identity, arming, mode, throttle and air temperature."""
+
+    def __init__(self, config: CompanionConfig):
+        self.config = config
+        self.system_id: int | None = config.identity.system_id or None
+        self.component_id: int | None = None
+        self.armed = False
+        self.custom_mode: int | None = None
+        self.armed_at_s: float | None = None
+        self._last_heartbeat_s: float | None = None
+        self._lost = False
+        self._duty: float | None = None
+        self._duty_s: float | None = None
+        self._temperature_c: float | None = None
+        self._temperature_s: float | None = None
+        self._boot_ms: int | None = None
+        self._requested_s: dict[int, float] = {}
+        self._seen_s: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ queries
+    def autopilot_known(self, now_s: float) -> bool:
+        return (self._last_heartbeat_s is not None
+                and now_s - self._last_heartbeat_s <= self.config.link.autopilot_timeout_s)
+
+    def since_armed_s(self, now_s: float) -> float | None:
+        return None if self.armed_at_s is None else now_s - self.armed_at_s
+
+    def duty(self, now_s: float) -> float | None:
+        """The throttle in [0, 1], or None when it is unknown or stale."""
+        if self._duty_s is None or now_s - self._duty_s > self.config.throttle.stale_s:
+            return None
+        return self._duty
+
+    def temperature_c(self, now_s: float) -> float:
+        t = self.config.temperature
+        if (t.source == "scaled_pressure" and self._temperature_s is not None
+                and now_s - self._temperature_s <= t.stale_s):
+            return self._temperature_c
+        return t.temperature_c
+
+    def wanted_streams(self) -> dict[int, int]:
+        """``{message id: interval µs}`` the companion needs from the autopilot."""
+        interval = int(round(1e6 / self.config.link.stream_rate_hz))
+        ids = {"vfr_hud": MSG_VFR_HUD, "servo_output_raw": MSG_SERVO_OUTPUT_RAW,
+               "esc_rpm": MSG_ESC_STATUS}
+        out = {ids[self.config.throttle.source]: interval, MSG_SYSTEM_TIME: 1_000_000}
+        if self.config.temperature.source == "scaled_pressure":
+            out[MSG_SCALED_PRESSURE] = 1_000_000
+        return out
+
+    def streams_to_request(self, now_s: float) -> dict[int, int]:
+        """Streams to (re-)request now: not requested yet, or requested more than
+        ``REQUEST_RETRY_S`` ago and still not arriving. Marks them requested."""
+        if not self.autopilot_known(now_s):
+            return {}
+        out = {}
+        for msg_id, interval in self.wanted_streams().items():
+            seen = self._seen_s.get(msg_id)
+            if seen is not None and now_s - seen <= max(3 * interval / 1e6, 1.0):
+                continue
+            asked = self._requested_s.get(msg_id)
+            if asked is None or now_s - asked >= REQUEST_RETRY_S:
+                self._requested_s[msg_id] = now_s
+                out[msg_id] = interval
+        return out
+
+    # ------------------------------------------------------------------ updates
+    def tick(self, now_s: float) -> list[Event]:
+        """Time-driven changes (the autopilot's heartbeat timing out)."""
+        if self._last_heartbeat_s is not None and not self._lost \
+                and not self.autopilot_known(now_s):
+            self._lost = True
+            return [Event("autopilot lost", f"no heartbeat for "
+                                            f"{self.config.link.autopilot_timeout_s:g} s")]
+        return []
+
+    def on_message(self, rx, now_s: float) -> list[Event]:
+        """Take one received message; returns what changed."""
+        msg = rx.message
+        name = type(msg).__name__
+        if name == "Heartbeat":
+            return self._heartbeat(rx, now_s)
+        if self.system_id is None or rx.system_id != self.system_id:
+            return []          # not our vehicle
+        if self.component_id is not None and rx.component_id != self.component_id:
+            return []          # another component of the vehicle (a gimbal, us ...)
+        events = []
+        if name == "VfrHud":
+            self._seen(MSG_VFR_HUD, now_s)
+            if self.config.throttle.source == "vfr_hud":
+                self._set_duty(msg.throttle_pct / 100.0, now_s)
+        elif name == "ServoOutputRaw":
+            self._seen(MSG_SERVO_OUTPUT_RAW, now_s)
+            if self.config.throttle.source == "servo_output_raw":
+                self._servo(msg, now_s)
+        elif name in ("EscStatus", "EscTelemetry"):
+            # PX4 streams ESC_STATUS; ArduPilot sends ESC_TELEMETRY_1_TO_4 by itself.
+            self._seen(MSG_ESC_STATUS, now_s)
+            if self.config.throttle.source == "esc_rpm":
+                self._esc(msg, now_s)
+        elif name == "ScaledPressure":
+            self._seen(MSG_SCALED_PRESSURE, now_s)
+            self._temperature_c, self._temperature_s = float(msg.temperature_c), now_s
+            events += self._boot_time(msg.time_boot_ms)
+        elif name == "SystemTime":
+            self._seen(MSG_SYSTEM_TIME, now_s)
+            events += self._boot_time(msg.time_boot_ms)
+        return events
+
+    def _seen(self, msg_id: int, now_s: float) -> None:
+        self._seen_s[msg_id] = now_s
+
+    def _set_duty(self, duty: float, now_s: float) -> None:
+        self._duty = min(max(float(duty), 0.0), 1.0)
+        self._duty_s = now_s
+
+    def _servo(self, msg, now_s: float) -> None:
+        t = self.config.throttle
+        pwm = [msg.servo_raw_us[ch - 1] for ch in t.servo_channels
+               if ch - 1 < len(msg.servo_raw_us) and msg.servo_raw_us[ch - 1] > 0]
+        if pwm:
+            span = t.pwm_max_us - t.pwm_min_us
+            self._set_duty(sum((p - t.pwm_min_us) / span for p in pwm) / len(pwm), now_s)
+
+    def _esc(self, msg, now_s: float) -> None:
+        t = self.config.throttle
+        rpm = [r for r in msg.rpm if r > 0]
+        if rpm:
+            mean = sum(rpm) / len(rpm)
+            self._set_duty((mean / t.rpm_max) ** (1.0 / t.rpm_exponent), now_s)
+        elif self.armed is False:
+            self._set_duty(0.0, now_s)
+
+    def _heartbeat(self, rx, now_s: float) -> list[Event]:
+        hb = rx.message
+        is_autopilot = hb.autopilot != MAV_AUTOPILOT_INVALID and hb.type not in NOT_AUTOPILOT_TYPES
+        if not is_autopilot:
+            return []
+        if self.system_id is not None and rx.system_id != self.system_id:
+            return []          # another vehicle on the link
+        if self.component_id is not None and rx.component_id != self.component_id:
+            return []
+        events = []
+        if self.component_id is None:
+            self.system_id, self.component_id = rx.system_id, rx.component_id
+            events.append(Event("autopilot found", f"system {rx.system_id} component "
+                                                   f"{rx.component_id}"))
+        elif self._lost:
+            self._lost = False
+            self._requested_s.clear()    # its stream rates may be gone: ask again
+            events.append(Event("autopilot back"))
+        self._last_heartbeat_s = now_s
+        self.custom_mode = hb.custom_mode
+        armed = bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        if armed != self.armed:
+            self.armed = armed
+            self.armed_at_s = now_s if armed else None
+            events.append(Event("armed" if armed else "disarmed"))
+        return events
+
+    def _boot_time(self, time_boot_ms: int) -> list[Event]:
+        previous, self._boot_ms = self._boot_ms, int(time_boot_ms)
+        if previous is not None and time_boot_ms + 1000 < previous:
+            # A reboot resets the requested message rates of every link: ask again.
+            self._requested_s.clear()
+            self._seen_s.clear()
+            return [Event("autopilot rebooted", f"time_boot_ms {previous} -> {time_boot_ms}")]
+        return []
