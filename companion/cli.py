@@ -107,8 +107,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("calibrate", help="build a free-field table from free-field recordings")
     p.add_argument("--out", required=True, metavar="TABLE", help="table to write (.npz)")
-    p.add_argument("--recording", action="append", required=True, type=_parse_recording,
+    p.add_argument("--recording", action="append", type=_parse_recording,
                    metavar="DUTY=WAV", help="free-field recording at a throttle in [0, 1]; repeat")
+    p.add_argument("--live", action="store_true",
+                   help="record the table now: motors driven with MAV_CMD_DO_MOTOR_TEST")
+    p.add_argument("--link", metavar="URL", help="--live: the autopilot's link")
+    p.add_argument("--duties", default="0.30:0.80:0.05", help="--live: START:STOP:STEP or a list")
+    p.add_argument("--seconds", type=float, default=30.0, help="--live: seconds per throttle")
+    p.add_argument("--audio", default="mic", help="--live: audio source (mic, mic:DEVICE, stdin)")
+    p.add_argument("--sample-rate", type=int, default=44100, help="--live: sample rate, Hz")
     p.add_argument("--channel", type=int, default=None, help="channel of multichannel WAVs (from 0)")
     p.add_argument("--nfft", type=int, default=None, help="FFT size (default ~46 ms)")
     p.add_argument("--false-alarm", type=float, default=0.01,
@@ -126,6 +133,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", type=int, default=None, help="channel of multichannel WAVs (from 0)")
     _estimator_args(p)
 
+    p = sub.add_parser("run", help="the companion process: audio -> DISTANCE_SENSOR over MAVLink")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML configuration (default params/companion.toml if present)")
+    p.add_argument("--link", metavar="URL", help="pymavlink connection string, e.g. udpin:0.0.0.0:14550")
+    p.add_argument("--baud", type=int, help="serial links: baud rate")
+    p.add_argument("--calibration", metavar="TABLE", help="free-field table (.npz)")
+    p.add_argument("--audio", metavar="SOURCE", help="mic, mic:DEVICE, wav:PATH or stdin")
+    p.add_argument("--sample-rate", type=int, metavar="HZ", help="audio sample rate (default 44100)")
+    p.add_argument("--system-id", type=int, help="vehicle system id (default: learn it)")
+    p.add_argument("--orientation", type=int, help="DISTANCE_SENSOR orientation (0 forward, 25 down)")
+    p.add_argument("--method", choices=("default", "paper"))
+    p.add_argument("--log-file", metavar="FILE", help="also log to this rotating file")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this long")
+
+    sub.add_parser("sim-autopilot", help="the simulated autopilot (python -m sim --help)",
+                   add_help=False)
+
     p = sub.add_parser("demo", help="offline demo: simulate, calibrate, estimate, print")
     p.add_argument("--distance-m", type=float, default=0.37, help="simulated wall distance")
     p.add_argument("--duty", type=float, default=0.475, help="throttle (between table rows)")
@@ -136,6 +160,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["sim-autopilot"]:
+        from sim.autopilot import main as sim_main   # its own options, its own parser
+        return sim_main(argv[1:], prog="companion sim-autopilot")
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)
@@ -150,6 +178,9 @@ def main(argv=None) -> int:
         if args.command == "demo":
             from companion.demo import run_demo
             return run_demo(args)
+        if args.command == "run":
+            from companion.run import cmd_run
+            return cmd_run(args)
     except UserError as exc:
         if args.debug:
             raise
@@ -183,10 +214,14 @@ def cmd_calibrate(args) -> int:
     from companion.wavio import read_wav
 
     out = Path(args.out)
+    if args.live == bool(args.recording):
+        raise UserError("give either --recording DUTY=WAV (repeat) or --live")
     if out.is_dir():
         raise UserError(f"{out}: is a directory; give a file name for the table")
     if not out.parent.is_dir():
         raise UserError(f"{out.parent}: no such directory for the table")
+    if args.live:
+        return _calibrate_live(args, out)
     recordings, rate = {}, None
     for duty, path in args.recording:
         if duty in recordings:
@@ -204,6 +239,28 @@ def cmd_calibrate(args) -> int:
     thr = ", ".join(f"{w:g} s: {t:.1f}" for w, t in zip(table.cfar_window_s, table.cfar_z_threshold))
     print(f"wrote {out}: {table.n_rows} row(s), throttle {table.duties[0]:g}-{table.duties[-1]:g}, "
           f"{table.sample_rate_hz:g} Hz, nfft {table.nfft}; detection thresholds z ({thr})",
+          file=sys.stderr)
+    return 0
+
+
+def _calibrate_live(args, out) -> int:
+    from companion.audio import open_audio
+    from companion.calibrate import build_table
+    from companion.live import parse_duties, record_free_field
+    from mavlink_bridge.link import open_link
+
+    if not args.link:
+        raise UserError("--live needs --link URL")
+    duties = parse_duties(args.duties)
+    if not 1.0 <= args.seconds <= 600.0:
+        raise UserError(f"--seconds {args.seconds}: expected 1-600")
+    with open_link(args.link, source_system=1, source_component=191) as link, \
+            open_audio(args.audio, sample_rate_hz=args.sample_rate, channel=args.channel) as audio:
+        recordings = record_free_field(link, audio, duties, args.seconds)
+        table = build_table(recordings, audio.sample_rate_hz, nfft=args.nfft,
+                            false_alarm=args.false_alarm, sources=[f"live {args.link}"])
+    table.save(out)
+    print(f"wrote {out}: {table.n_rows} row(s), throttle {table.duties[0]:g}-{table.duties[-1]:g}",
           file=sys.stderr)
     return 0
 

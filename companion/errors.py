@@ -41,3 +41,36 @@ class ConfigError(UserError):
 
 class CalibrationError(UserError):
     """Free-field recordings cannot be turned into a table."""
+
+
+class LinkError(CompanionError):
+    """A MAVLink link failed: it cannot be opened, or it is used after ``close()``."""
+
+
+class LinkOpenError(LinkError, UserError):
+    """A link URL is malformed or its transport cannot be opened (one line, exit code 2)."""
+
+
+class LinkClosedError(LinkError):
+    """``send``/``recv`` on a link that has been closed."""
+
+
+class AudioError(CompanionError):
+    """Audio capture failed (base of the audio errors below)."""
+
+
+class AudioUnavailableError(AudioError, UserError):
+    """Audio cannot be had at start: PortAudio or sounddevice missing, no such input
+    device, or a device that will not open at the asked rate or channel. One line,
+    exit code 2 at start; a running loop may retry it (the device may come back)."""
+
+
+class AudioLostError(AudioError):
+    """A running audio source is gone: the device stopped or vanished, no audio came
+    for too long, or the pipe failed. ``reopen()`` (or opening it again) recovers
+    when the device returns."""
+
+
+class EndOfAudio(AudioError):
+    """A finite source (WAV file, pipe) has delivered all its samples: stop cleanly.
+    Deliberately not an :class:`AudioLostError`."""

@@ -1,0 +1,516 @@
+"""MAVLink 2 bytes to and from :mod:`mavlink_bridge.messages`: the one place that uses pymavlink.
+
+pymavlink is imported lazily (first use of :func:`dialect`), and only its generated
+dialect module ``pymavlink.dialects.v20.ardupilotmega`` (``common.xml`` plus
+ArduPilot's messages): never ``mavutil``, which switches the wire protocol for the
+whole process through ``os.environ["MAVLINK20"]``, reads environment variables at
+import and prints diagnostics on stdout. Using the v2.0 module directly makes every
+link of this project MAVLink 2 with no global state; MAVLink 1 frames are still
+decoded.
+
+* :class:`Encoder` packs our dataclasses into frames (one sequence counter per link;
+  thread-safe through a lock).
+* :class:`Framer` finds frames in a byte stream or in datagrams and decodes them with
+  pymavlink's ``MAVLink.decode`` (CRC with CRC-extra, MAVLink 1 and 2, zero-trimmed
+  payloads). It resynchronises like the MAVLink C library does (after a bad frame it
+  searches for the next start byte one byte further on, so a corrupted frame never
+  swallows the valid frame behind it) and counts, instead of raising, every run of
+  bytes that is not a frame: junk between frames, bad CRC, impossible header, unknown
+  message id (its CRC cannot be checked), a frame cut short at the end of a datagram.
+* ``ESC_STATUS`` (291) is ``<wip/>`` in ``common.xml`` and therefore absent from
+  pymavlink's generated dialects; :func:`dialect` adds it to the dialect's message
+  map (only when it is missing) so that it encodes and decodes like the others.
+
+Signing: frames with the signed flag are decoded without checking the signature (no
+key is configured); this bridge does not sign outgoing frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import struct
+import threading
+
+from companion.errors import LinkError
+from mavlink_bridge import messages as mm
+
+log = logging.getLogger(__name__)
+
+_dialect = None
+_dialect_lock = threading.Lock()
+_name_to_class: dict = {}
+
+_MAGIC_RE = re.compile(b"[\xfd\xfe]")
+_MAGIC_V1 = 0xFE
+_MAGIC_V2 = 0xFD
+_HEADER_V1 = 6
+_HEADER_V2 = 10
+_SIGNATURE_LEN = 13
+_IFLAG_SIGNED = 0x01
+
+
+def dialect():
+    """pymavlink's MAVLink 2 ``ardupilotmega`` dialect module, imported on first use.
+
+    Returns
+    -------
+    module
+        ``pymavlink.dialects.v20.ardupilotmega`` with ``ESC_STATUS`` registered.
+
+    Raises
+    ------
+    LinkError
+        pymavlink is not installed.
+    """
+    global _dialect
+    if _dialect is not None:
+        return _dialect
+    with _dialect_lock:
+        if _dialect is None:
+            try:
+                from pymavlink.dialects.v20 import ardupilotmega as d
+            except ImportError as exc:
+                raise LinkError("pymavlink is not installed (pip install pymavlink)") from exc
+            if mm.MSG_ID_ESC_STATUS not in d.mavlink_map:
+                d.mavlink_map[mm.MSG_ID_ESC_STATUS] = _esc_status_class(d)
+            _name_to_class.update({cls.msgname: cls for cls in d.mavlink_map.values()})
+            _dialect = d
+    return _dialect
+
+
+def _esc_status_class(d):
+    """``ESC_STATUS`` as pymavlink would generate it from ``common.xml`` (wire order
+    time_usec, rpm[4], voltage[4], current[4], index; CRC extra 10)."""
+
+    class MAVLink_esc_status_message(d.MAVLink_message):
+        id = mm.MSG_ID_ESC_STATUS
+        msgname = "ESC_STATUS"
+        fieldnames = ["index", "time_usec", "rpm", "voltage", "current"]
+        ordered_fieldnames = ["time_usec", "rpm", "voltage", "current", "index"]
+        fieldtypes = ["uint8_t", "uint64_t", "int32_t", "float", "float"]
+        fielddisplays_by_name: dict = {}
+        fieldenums_by_name: dict = {}
+        fieldunits_by_name = {"time_usec": "us", "rpm": "rpm", "voltage": "V", "current": "A"}
+        native_format = bytearray(b"<QiffB")
+        orders = [4, 0, 1, 2, 3]
+        lengths = [1, 4, 4, 4, 1]
+        array_lengths = [0, 4, 4, 4, 0]
+        crc_extra = 10
+        unpacker = struct.Struct("<Q4i4f4fB")
+        instance_field = None
+        instance_offset = -1
+
+        def __init__(self, index, time_usec, rpm, voltage, current):
+            d.MAVLink_message.__init__(self, mm.MSG_ID_ESC_STATUS, "ESC_STATUS")
+            self._fieldnames = self.fieldnames
+            self._instance_field = None
+            self._instance_offset = -1
+            self.index = index
+            self.time_usec = time_usec
+            self.rpm = rpm
+            self.voltage = voltage
+            self.current = current
+
+        def pack(self, mav, force_mavlink1=False):
+            payload = self.unpacker.pack(self.time_usec, *self.rpm, *self.voltage, *self.current,
+                                         self.index)
+            return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+    return MAVLink_esc_status_message
+
+
+# ------------------------------------------------------------------ conversion: out
+
+
+def _text(value: str, max_bytes: int, what: str) -> bytes:
+    raw = str(value).encode("utf-8")
+    if len(raw) > max_bytes:
+        log.debug("%s truncated to %d bytes: %r", what, max_bytes, value)
+        raw = raw[:max_bytes]
+        # Do not leave half a UTF-8 character at the end.
+        raw = raw.decode("utf-8", errors="ignore").encode("utf-8")
+    return raw
+
+
+def to_pymavlink(message):
+    """Build the pymavlink message object for one of our dataclasses.
+
+    Parameters
+    ----------
+    message : mavlink_bridge.messages.Message
+
+    Returns
+    -------
+    pymavlink.dialects.v20.ardupilotmega.MAVLink_message
+
+    Raises
+    ------
+    LinkError
+        Not a message this bridge can send, or a field that does not fit.
+    """
+    d = dialect()
+    m = message
+    try:
+        if isinstance(m, mm.Heartbeat):
+            return d.MAVLink_heartbeat_message(m.type, m.autopilot, m.base_mode, m.custom_mode,
+                                               m.system_status, m.mavlink_version)
+        if isinstance(m, mm.DistanceSensor):
+            return d.MAVLink_distance_sensor_message(
+                m.time_boot_ms, m.min_distance_cm, m.max_distance_cm, m.current_distance_cm, m.type,
+                m.id, m.orientation, m.covariance_cm2, m.horizontal_fov_rad, m.vertical_fov_rad,
+                list(m.quaternion), m.signal_quality)
+        if isinstance(m, mm.VfrHud):
+            return d.MAVLink_vfr_hud_message(m.airspeed_m_s, m.groundspeed_m_s, m.heading_deg,
+                                             m.throttle_pct, m.alt_m, m.climb_m_s)
+        if isinstance(m, mm.ServoOutputRaw):
+            return d.MAVLink_servo_output_raw_message(m.time_usec, m.port, *m.servo_raw_us)
+        if isinstance(m, mm.EscStatus):
+            return d.mavlink_map[mm.MSG_ID_ESC_STATUS](m.index, m.time_usec, list(m.rpm),
+                                                       list(m.voltage_v), list(m.current_a))
+        if isinstance(m, mm.EscTelemetry):
+            cls = d.mavlink_map[mm.ESC_TELEMETRY_MSG_IDS[m.index]]
+            return cls(list(m.temperature_c), [round(v * 100.0) for v in m.voltage_v],
+                       [round(a * 100.0) for a in m.current_a], list(m.total_current_mah),
+                       list(m.rpm), list(m.count))
+        if isinstance(m, mm.ScaledPressure):
+            return d.MAVLink_scaled_pressure_message(m.time_boot_ms, m.press_abs_hpa, m.press_diff_hpa,
+                                                     round(m.temperature_c * 100.0),
+                                                     round(m.temperature_press_diff_c * 100.0))
+        if isinstance(m, mm.CommandLong):
+            return d.MAVLink_command_long_message(m.target_system, m.target_component, m.command,
+                                                  m.confirmation, *m.params)
+        if isinstance(m, mm.CommandAck):
+            return d.MAVLink_command_ack_message(m.command, m.result, m.progress, m.result_param2,
+                                                 m.target_system, m.target_component)
+        if isinstance(m, mm.StatusText):
+            return d.MAVLink_statustext_message(m.severity, _text(m.text, mm.STATUSTEXT_MAX_BYTES,
+                                                                  "STATUSTEXT"), 0, 0)
+        if isinstance(m, mm.SystemTime):
+            return d.MAVLink_system_time_message(m.time_unix_usec, m.time_boot_ms)
+        if isinstance(m, mm.LocalPositionNed):
+            return d.MAVLink_local_position_ned_message(m.time_boot_ms, m.x_m, m.y_m, m.z_m,
+                                                        m.vx_m_s, m.vy_m_s, m.vz_m_s)
+        if isinstance(m, mm.Attitude):
+            return d.MAVLink_attitude_message(m.time_boot_ms, m.roll_rad, m.pitch_rad, m.yaw_rad,
+                                              m.rollspeed_rad_s, m.pitchspeed_rad_s, m.yawspeed_rad_s)
+        if isinstance(m, mm.SetPositionTargetLocalNed):
+            return d.MAVLink_set_position_target_local_ned_message(
+                m.time_boot_ms, m.target_system, m.target_component, m.coordinate_frame, m.type_mask,
+                m.x_m, m.y_m, m.z_m, m.vx_m_s, m.vy_m_s, m.vz_m_s, m.afx, m.afy, m.afz, m.yaw_rad,
+                m.yaw_rate_rad_s)
+        if isinstance(m, mm.SetMode):
+            return d.MAVLink_set_mode_message(m.target_system, m.base_mode, m.custom_mode)
+        if isinstance(m, mm.ParamValue):
+            return d.MAVLink_param_value_message(_text(m.param_id, 16, "param_id"), m.param_value,
+                                                 m.param_type, m.param_count, m.param_index)
+        if isinstance(m, mm.ParamSet):
+            return d.MAVLink_param_set_message(m.target_system, m.target_component,
+                                               _text(m.param_id, 16, "param_id"), m.param_value,
+                                               m.param_type)
+        if isinstance(m, mm.ParamRequestRead):
+            return d.MAVLink_param_request_read_message(m.target_system, m.target_component,
+                                                        _text(m.param_id, 16, "param_id"),
+                                                        m.param_index)
+        if isinstance(m, mm.ParamRequestList):
+            return d.MAVLink_param_request_list_message(m.target_system, m.target_component)
+        if isinstance(m, mm.Other):
+            return _other_to_pymavlink(d, m)
+    except LinkError:
+        raise
+    except (TypeError, ValueError, KeyError, OverflowError) as exc:
+        raise LinkError(f"cannot encode {type(m).__name__}: {exc}") from exc
+    raise LinkError(f"cannot send {type(m).__name__}: not a mavlink_bridge message")
+
+
+def _other_to_pymavlink(d, m: mm.Other):
+    cls = _name_to_class.get(m.name)
+    if cls is None:
+        raise LinkError(f"cannot send Other({m.name!r}): no such message in the ardupilotmega dialect")
+    unknown = set(m.fields) - set(cls.fieldnames)
+    if unknown:
+        raise LinkError(f"cannot send Other({m.name!r}): unknown fields {sorted(unknown)}")
+    values = []
+    for name, ftype, length in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths):
+        value = m.fields.get(name, 0 if length == 0 or ftype == "char" else [0] * length)
+        if ftype == "char":
+            value = _text(value if value != 0 else "", max(length, 1), name)
+        elif length:
+            value = list(value) + [0] * (length - len(value))
+        values.append(value)
+    return cls(*values)
+
+
+# ------------------------------------------------------------------- conversion: in
+
+
+def _plain(value):
+    if isinstance(value, (list, tuple)):
+        return tuple(value)
+    if isinstance(value, (bytes, bytearray)):
+        return bytes(value).decode("utf-8", errors="replace")
+    return value
+
+
+def _chars(msg, name: str) -> str:
+    """A char[] field as UTF-8 text (pymavlink decodes it as ASCII, replacing the rest;
+    its raw bytes are kept in ``_<name>_raw``)."""
+    raw = getattr(msg, f"_{name}_raw", None)
+    if isinstance(raw, (bytes, bytearray)):
+        return bytes(raw).split(b"\x00", 1)[0].decode("utf-8", errors="replace")
+    return _plain(getattr(msg, name))
+
+
+def from_pymavlink(msg):
+    """Our dataclass for a decoded pymavlink message (:class:`~mavlink_bridge.messages.Other`
+    for those we do not model)."""
+    i = msg.get_msgId()
+    if i == mm.MSG_ID_HEARTBEAT:
+        return mm.Heartbeat(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status,
+                            msg.mavlink_version)
+    if i == mm.MSG_ID_DISTANCE_SENSOR:
+        return mm.DistanceSensor(msg.time_boot_ms, msg.min_distance, msg.max_distance,
+                                 msg.current_distance, msg.type, msg.id, msg.orientation,
+                                 msg.covariance, msg.horizontal_fov, msg.vertical_fov,
+                                 msg.signal_quality, tuple(msg.quaternion))
+    if i == mm.MSG_ID_VFR_HUD:
+        return mm.VfrHud(msg.airspeed, msg.groundspeed, msg.heading, msg.throttle, msg.alt, msg.climb)
+    if i == mm.MSG_ID_SERVO_OUTPUT_RAW:
+        return mm.ServoOutputRaw(msg.time_usec, msg.port,
+                                 tuple(getattr(msg, f"servo{k}_raw") for k in range(1, 17)))
+    if i == mm.MSG_ID_ESC_STATUS:
+        return mm.EscStatus(msg.index, msg.time_usec, tuple(msg.rpm), tuple(msg.voltage),
+                            tuple(msg.current))
+    if i in _ESC_TELEMETRY_INDEX:
+        return mm.EscTelemetry(_ESC_TELEMETRY_INDEX[i], tuple(msg.temperature),
+                               tuple(v / 100.0 for v in msg.voltage), tuple(a / 100.0 for a in msg.current),
+                               tuple(msg.totalcurrent), tuple(msg.rpm), tuple(msg.count))
+    if i == mm.MSG_ID_SCALED_PRESSURE:
+        return mm.ScaledPressure(msg.time_boot_ms, msg.press_abs, msg.press_diff, msg.temperature / 100.0,
+                                 msg.temperature_press_diff / 100.0)
+    if i == mm.MSG_ID_COMMAND_LONG:
+        return mm.CommandLong(msg.target_system, msg.target_component, msg.command, msg.confirmation,
+                              (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                               msg.param7))
+    if i == mm.MSG_ID_COMMAND_ACK:
+        return mm.CommandAck(msg.command, msg.result, msg.target_system, msg.target_component,
+                             msg.progress, msg.result_param2)
+    if i == mm.MSG_ID_STATUSTEXT:
+        return mm.StatusText(msg.severity, _chars(msg, "text"))
+    if i == mm.MSG_ID_SYSTEM_TIME:
+        return mm.SystemTime(msg.time_unix_usec, msg.time_boot_ms)
+    if i == mm.MSG_ID_LOCAL_POSITION_NED:
+        return mm.LocalPositionNed(msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+    if i == mm.MSG_ID_ATTITUDE:
+        return mm.Attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed,
+                           msg.yawspeed)
+    if i == mm.MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+        return mm.SetPositionTargetLocalNed(
+            msg.time_boot_ms, msg.target_system, msg.target_component, msg.coordinate_frame,
+            msg.type_mask, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz,
+            msg.yaw, msg.yaw_rate)
+    if i == mm.MSG_ID_SET_MODE:
+        return mm.SetMode(msg.target_system, msg.base_mode, msg.custom_mode)
+    if i == mm.MSG_ID_PARAM_VALUE:
+        return mm.ParamValue(_chars(msg, "param_id"), msg.param_value, msg.param_type, msg.param_count,
+                             msg.param_index)
+    if i == mm.MSG_ID_PARAM_SET:
+        return mm.ParamSet(msg.target_system, msg.target_component, _chars(msg, "param_id"),
+                           msg.param_value, msg.param_type)
+    if i == mm.MSG_ID_PARAM_REQUEST_READ:
+        return mm.ParamRequestRead(msg.target_system, msg.target_component, _chars(msg, "param_id"),
+                                   msg.param_index)
+    if i == mm.MSG_ID_PARAM_REQUEST_LIST:
+        return mm.ParamRequestList(msg.target_system, msg.target_component)
+    return mm.Other(msg.get_type(), {name: (_chars(msg, name) if ftype == "char" else _plain(getattr(msg, name)))
+                                     for name, ftype in zip(msg.get_fieldnames(), msg.fieldtypes)})
+
+
+_ESC_TELEMETRY_INDEX = {msg_id: index for index, msg_id in mm.ESC_TELEMETRY_MSG_IDS.items()}
+
+
+# ------------------------------------------------------------------------ encoder
+
+
+class Encoder:
+    """Packs messages into MAVLink 2 frames from one (system, component) identity.
+
+    Parameters
+    ----------
+    source_system : int
+        Our MAVLink system id, 1-255.
+    source_component : int
+        Our component id, 0-255.
+    mavlink1 : bool
+        Produce MAVLink 1 frames (only for tests and legacy peers: messages with ids
+        above 255 and MAVLink 2 extension fields cannot be sent this way).
+
+    Notes
+    -----
+    pymavlink's ``MAVLink`` object is not thread-safe (its sequence number); the
+    lock makes :meth:`encode` safe to call from any thread, and the frames come out
+    with consecutive sequence numbers in the order they were encoded.
+    """
+
+    def __init__(self, source_system: int, source_component: int, mavlink1: bool = False):
+        d = dialect()
+        self._mav = d.MAVLink(None, srcSystem=int(source_system), srcComponent=int(source_component))
+        self._mavlink1 = bool(mavlink1)
+        self._lock = threading.Lock()
+
+    def set_source(self, source_system: int, source_component: int) -> None:
+        """Send the next frames as ``(source_system, source_component)``."""
+        with self._lock:
+            self._mav.srcSystem = int(source_system)
+            self._mav.srcComponent = int(source_component)
+
+    @property
+    def source(self) -> tuple[int, int]:
+        """``(system id, component id)`` of the frames being sent."""
+        return self._mav.srcSystem, self._mav.srcComponent
+
+    def encode(self, message) -> bytes:
+        """One MAVLink 2 frame for ``message``.
+
+        Raises
+        ------
+        LinkError
+            The message cannot be encoded (wrong type, value out of its field's range).
+        """
+        pm = to_pymavlink(message)
+        with self._lock:
+            try:
+                frame = pm.pack(self._mav, force_mavlink1=self._mavlink1)
+            except (struct.error, TypeError, ValueError, OverflowError) as exc:
+                raise LinkError(f"cannot encode {type(message).__name__}: {exc}") from exc
+            self._mav.seq = (self._mav.seq + 1) % 256
+        return frame
+
+
+# ------------------------------------------------------------------------- framer
+
+
+class Framer:
+    """Finds and decodes MAVLink frames in received bytes; never raises on bad input.
+
+    Attributes
+    ----------
+    bad_frames : int
+        Runs of bytes that were not a valid frame (see the module docstring).
+    """
+
+    def __init__(self):
+        d = dialect()
+        self._mav = d.MAVLink(None)
+        self._mav.robust_parsing = True
+        self._error = d.MAVError
+        self._unknown = d.MAVLink_unknown
+        self._buf = bytearray()
+        self.bad_frames = 0
+
+    def feed(self, data: bytes, end_of_datagram: bool = False) -> list:
+        """Decode what ``data`` completes.
+
+        Parameters
+        ----------
+        data : bytes
+            Newly received bytes (a stream chunk or a whole datagram).
+        end_of_datagram : bool
+            The bytes end a datagram: a frame cannot continue into the next one, so
+            whatever incomplete frame remains is counted as bad and dropped (otherwise
+            a truncated frame would eat the start of the next datagram).
+
+        Returns
+        -------
+        list of (message, system_id, component_id)
+            Messages as :mod:`mavlink_bridge.messages` dataclasses.
+        """
+        buf = self._buf
+        buf += data
+        out = []
+        i = 0
+        n = len(buf)
+        while i < n:
+            match = _MAGIC_RE.search(buf, i)
+            if match is None:
+                self.bad_frames += 1
+                i = n
+                break
+            j = match.start()
+            if j > i:
+                self.bad_frames += 1
+                i = j
+            if n - i < 3:
+                break
+            if buf[i] == _MAGIC_V2:
+                flags = buf[i + 2]
+                if flags & ~_IFLAG_SIGNED:
+                    self.bad_frames += 1
+                    i += 1
+                    continue
+                total = _HEADER_V2 + buf[i + 1] + 2 + (_SIGNATURE_LEN if flags & _IFLAG_SIGNED else 0)
+            else:
+                total = _HEADER_V1 + buf[i + 1] + 2
+            if n - i < total:
+                break
+            decoded = self._decode(bytearray(buf[i:i + total]))
+            if decoded is None:
+                self.bad_frames += 1
+                i += 1     # resynchronise on the next start byte, as the C library does
+                continue
+            out.append(decoded)
+            i += total
+        del buf[:i]
+        if end_of_datagram and buf:
+            self.bad_frames += 1
+            buf.clear()
+        return out
+
+    def _decode(self, frame: bytearray):
+        try:
+            pm = self._mav.decode(frame)
+        except self._error:
+            return None
+        except Exception:    # pymavlink can fail in unexpected ways on garbage
+            log.debug("pymavlink failed to decode a frame", exc_info=True)
+            return None
+        if isinstance(pm, self._unknown):
+            return None
+        try:
+            message = from_pymavlink(pm)
+        except (TypeError, ValueError, AttributeError):
+            log.debug("cannot convert %s", pm.get_type(), exc_info=True)
+            return None
+        return message, pm.get_srcSystem(), pm.get_srcComponent()
+
+
+# ------------------------------------------------------------------------- checks
+
+
+def check_constants() -> list[str]:
+    """Compare the constants of :mod:`mavlink_bridge.messages` with pymavlink's.
+
+    Returns
+    -------
+    list of str
+        One line per constant whose value differs from the dialect's (empty when all
+        agree). Constants the dialect does not define are skipped, except
+        ``MSG_ID_*``, which must name a message the codec can encode.
+    """
+    d = dialect()
+    problems = []
+    for name in dir(mm):
+        value = getattr(mm, name)
+        if not name.isupper() or not isinstance(value, int):
+            continue
+        theirs_name = "MAVLINK_" + name if name.startswith("MSG_ID_") else name
+        theirs = getattr(d, theirs_name, None)
+        if name.startswith("MSG_ID_"):
+            cls = d.mavlink_map.get(value)
+            if cls is None or cls.msgname != name[len("MSG_ID_"):]:
+                problems.append(f"{name} = {value}: the dialect's message {value} is "
+                                f"{getattr(cls, 'msgname', None)}")
+                continue
+        if theirs is not None and theirs != value:
+            problems.append(f"{name} = {value}, pymavlink has {theirs}")
+    return problems
