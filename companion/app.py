@@ -14,6 +14,7 @@ connection; ``send`` only queues.
 from __future__ import annotations
 
 import logging
+from collections import deque
 import math
 import threading
 import time
@@ -49,7 +50,7 @@ class CompanionStats:
     statustexts_sent: int = 0
     audio_frames: int = 0
     audio_losses: int = 0
-    latencies_s: list = field(default_factory=list)
+    latencies_s: deque = field(default_factory=lambda: deque(maxlen=100_000))
     states: dict = field(default_factory=dict)
 
 
@@ -91,6 +92,9 @@ class Companion:
         self._state: SensorState | None = None
         self._had_estimate = False
         self._overflows = 0
+        self._throttle_announced: str | None = None
+        #: ``vehicle.armed_at_s`` of the arming the last confident estimate came in.
+        self._measured_armed_at: float | None = None
         self._stop = threading.Event()
         self._announced = False
 
@@ -126,11 +130,32 @@ class Companion:
     # ------------------------------------------------------------------ health
     def fault(self, now_s: float) -> str | None:
         """What keeps the sensor from measuring, or None."""
-        if self._audio_fault:
-            return self._audio_fault
-        if self.vehicle.armed and self.vehicle.duty(now_s) is None:
-            return "throttle unknown or stale"
-        return None
+        return self._audio_fault or self._throttle_fault(now_s)
+
+    def _throttle_fault(self, now_s: float) -> str | None:
+        """The fault "throttle unknown or stale": the armed vehicle's throttle is missing.
+
+        Not during the first ``throttle.stale_s`` after the autopilot was found (or came
+        back): its throttle stream is only being requested then.
+        """
+        v = self.vehicle
+        if not v.armed or not v.autopilot_known(now_s) or v.duty(now_s) is not None:
+            return None
+        if v.known_since_s is not None and now_s - v.known_since_s <= self.config.throttle.stale_s:
+            return None
+        return "throttle unknown or stale"
+
+    def _announce_faults(self, now_s: float) -> None:
+        """``STATUSTEXT`` when the throttle goes missing and when it is back (the audio
+        faults have their own, where they are detected)."""
+        fault = self._throttle_fault(now_s)
+        if fault == self._throttle_announced:
+            return
+        if fault is not None:
+            self.status_text(f"{fault}: no readings", _warning())
+        elif self.vehicle.armed and self.vehicle.duty(now_s) is not None:
+            self.status_text("throttle back")
+        self._throttle_announced = fault
 
     def _heartbeat(self, now_s: float) -> None:
         from mavlink_bridge import messages as m
@@ -249,6 +274,7 @@ class Companion:
         """Read one block of audio and do everything that follows from it."""
         now = self.clock()
         self._drain_link(now)
+        self._announce_faults(now)
         self._heartbeat(now)
         block = self._read_audio(now)
         arrived_s = self.clock()
@@ -267,10 +293,13 @@ class Companion:
         self.stats.updates += 1
         fault = self.fault(now)
         ready = e.reason not in ("filling window",) and not (e.reason or "").startswith("throttle")
+        armed_at = self.vehicle.armed_at_s
         state = classify(autopilot_known=self.vehicle.autopilot_known(now),
                          armed=self.vehicle.armed, since_armed_s=self.vehicle.since_armed_s(now),
                          fault=fault, estimate_distance_m=e.distance_m, estimate_ready=ready,
-                         config=self.config.sensor)
+                         config=self.config.sensor,
+                         measured_since_armed=armed_at is not None
+                         and self._measured_armed_at == armed_at)
         self.stats.states[state.value] = self.stats.states.get(state.value, 0) + 1
         if state is not self._state:
             log.info("sensor: %s%s", state.value, f" ({e.reason})" if e.reason else "")
@@ -283,6 +312,7 @@ class Companion:
             self._state = state
         if state is SensorState.MEASURING:
             self._had_estimate = True
+            self._measured_armed_at = armed_at
         reading = reading_for(state, distance_m=e.distance_m, std_m=e.std_m, quality=e.quality,
                               config=self.config.sensor)
         if reading is None:

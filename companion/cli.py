@@ -244,22 +244,41 @@ def cmd_calibrate(args) -> int:
 
 
 def _calibrate_live(args, out) -> int:
+    import signal
+    import threading
+
     from companion.audio import open_audio
     from companion.calibrate import build_table
-    from companion.live import parse_duties, record_free_field
+    from companion.live import CalibrationInterrupted, parse_duties, record_free_field
     from mavlink_bridge.link import open_link
 
     if not args.link:
         raise UserError("--live needs --link URL")
     duties = parse_duties(args.duties)
-    if not 1.0 <= args.seconds <= 600.0:
-        raise UserError(f"--seconds {args.seconds}: expected 1-600")
-    with open_link(args.link, source_system=1, source_component=191) as link, \
-            open_audio(args.audio, sample_rate_hz=args.sample_rate, channel=args.channel) as audio:
-        recordings = record_free_field(link, audio, duties, args.seconds)
-        table = build_table(recordings, audio.sample_rate_hz, nfft=args.nfft,
-                            false_alarm=args.false_alarm, sources=[f"live {args.link}"])
-    table.save(out)
+    if not 1.0 <= args.seconds <= 590.0:
+        raise UserError(f"--seconds {args.seconds}: expected 1-590 (a motor test lasts at "
+                        "most 600 s)")
+    # SIGTERM and SIGHUP (a closed terminal) must stop the motors like Ctrl-C does: as
+    # KeyboardInterrupt they unwind through the motor-stop in record_free_field.
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, signal.default_int_handler)
+    try:
+        with open_link(args.link, source_system=1, source_component=191) as link, \
+                open_audio(args.audio, sample_rate_hz=args.sample_rate,
+                           channel=args.channel) as audio:
+            recordings = record_free_field(link, audio, duties, args.seconds)
+            rate = audio.sample_rate_hz
+        table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
+                            sources=[f"live {args.link}"])
+        table.save(out)
+    except KeyboardInterrupt:
+        raise CalibrationInterrupted("interrupted: the motors were told to stop; no table "
+                                     f"written ({out} is unchanged)") from None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     print(f"wrote {out}: {table.n_rows} row(s), throttle {table.duties[0]:g}-{table.duties[-1]:g}",
           file=sys.stderr)
     return 0

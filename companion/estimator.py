@@ -70,6 +70,8 @@ N_SPEEDS_WIDE = 9
 #: While a wall is tracked, the whole distance range is searched for other walls
 #: every this many updates only (the gate is searched in every update).
 FULL_SEARCH_EVERY = 4
+#: Below this speed a tracked wall counts as still (see ``DefaultEstimator._update``).
+SLOW_WALL_M_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -421,9 +423,12 @@ class StreamingEstimator:
         list of Estimate
         """
         samples = np.asarray(samples, dtype=np.float64).reshape(-1)
-        duty = np.broadcast_to(np.asarray(duty, dtype=np.float64), samples.shape)
-        self._buf = np.concatenate([self._buf, samples])
-        self._duty = np.concatenate([self._duty, duty])
+        if np.ndim(duty) == 0:
+            duty = np.full(samples.shape, float(duty))
+        else:
+            duty = np.broadcast_to(np.asarray(duty, dtype=np.float64), samples.shape)
+        self._buf = np.concatenate([self._buf, samples]) if self._buf.size else samples
+        self._duty = np.concatenate([self._duty, duty]) if self._duty.size else duty
         out = []
         while self._buf.size >= self.nfft:
             seg = self._buf[:self.nfft]
@@ -523,7 +528,10 @@ def segment_problem(seg: np.ndarray) -> str | None:
         return "audio not finite (NaN/inf)"
     if np.count_nonzero(np.abs(seg) >= CLIP_LEVEL) > 0.01 * seg.size:
         return "audio clipped"
-    if digital_silence_mask(seg).any():
+    # A run of SILENCE_RUN_SAMPLES equal samples needs that many equal neighbours:
+    # count them first (cheap), look for the run only when there are enough.
+    if np.count_nonzero(seg[1:] == seg[:-1]) >= SILENCE_RUN_SAMPLES - 1 \
+            and digital_silence_mask(seg).any():
         return "digital silence (constant samples)"
     return None
 
@@ -651,9 +659,16 @@ class DefaultEstimator(StreamingEstimator):
         if np.ptp(meas_db) < 1e-9 or not np.any(valid):
             self.tracker.update(t_s, None, None, self.lag_s)
             return Estimate(t_s, None, 0, reason="silent audio")
-        full = not self.tracker.confirmed or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1
+        v = self.tracker.velocity_m_s
+        # A still wall tracked without a miss: every other update its gate is searched
+        # in the plain spectrum, which costs a tenth of the motion search (its speed is
+        # still measured in the other updates).
+        plain = (v is not None and abs(v) < SLOW_WALL_M_S and not self._missed
+                 and self._n_gated % 2 == 1)
+        full = (not self.tracker.confirmed or plain
+                or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)
         z, trend = self.analyser.analyse(meas_db - ref_db, valid, return_trend=True, spectrum=full)
-        return self._decide(t_s, z, trend, valid)
+        return self._decide(t_s, z, trend, valid, plain)
 
     def _detection(self, pk, threshold):
         delay_s, zp = pk
@@ -670,7 +685,8 @@ class DefaultEstimator(StreamingEstimator):
         return self.analyser.analyse_moving(self._ratio.rows[order], self._ages_s[-n_segments:],
                                             trend, valid, np.asarray(speeds_m_s) * per_m, lo, hi)
 
-    def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray) -> Estimate:
+    def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
+                plain: bool = False) -> Estimate:
         an = self.analyser
         thr = self.threshold_z
         gated = other = None
@@ -694,11 +710,14 @@ class DefaultEstimator(StreamingEstimator):
             # After a miss the wall may have changed speed: search wider.
             n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
             speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
+            if plain:
+                speeds = np.zeros(1)     # the plain spectrum: no motion compensation
             now = centre + v * self.lag_s
             lo = max(0, int(math.floor(an.cell_of_distance(now - half))))
             hi = min(n_cells, int(math.ceil(an.cell_of_distance(now + half))) + 1)
             if hi > lo:
-                zv = self._moving_z(trend, valid, speeds, now, n_seg, lo, hi)
+                zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now,
+                                                                   n_seg, lo, hi)
                 # Same false-alarm rate over fewer cells: lower the threshold by
                 # ln(cells ratio); the speed hypotheses are more cells, raise it by ln(V).
                 base = self._thr_fast if fast else thr
@@ -714,7 +733,7 @@ class DefaultEstimator(StreamingEstimator):
                         den = a - 2 * b + c
                         if den < 0:
                             dv = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
-                    velocity = float(speeds[i] + dv * step)
+                    velocity = None if plain else float(speeds[i] + dv * step)
                     det = self._detection(peaks[i], thr_gate)
                     # Back to the measurement model z = d - v_true * lag: the
                     # compensated peak is the wall now, given the speed used.

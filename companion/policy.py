@@ -15,7 +15,7 @@ disarmed                   keep-alive: ``max_distance + 1 cm``, quality 1       
                                                                                 backend stays alive
 spinning up (armed, less   keep-alive, as above                                 the window is not yet
 than ``spinup_s``, no                                                           full of flight noise
-estimate yet)
+estimate yet since arming)
 flying, confident          the distance (cm), quality 2-100 from the estimate,  a measurement
 estimate                   covariance from its standard deviation
 flying, no confident       nothing: the autopilot's 500 ms timeout reports      never a made-up value,
@@ -32,7 +32,14 @@ signal". It is sent only while the vehicle is disarmed or spinning up on the gro
 where there is nothing to avoid; once the spin-up time is over the sensor either
 measures or says nothing. A confident wall closer than ``min_distance`` is reported
 at ``min_distance`` (a proximity backend would drop a smaller value and so forget a
-wall that is there).
+wall that is there). Spinning up starts only with an arming the companion sees happen
+(a disarmed heartbeat, then an armed one): a vehicle already armed when first heard
+(the companion restarted in flight, the link back after a loss) may be flying, so it
+gets no keep-alives.
+
+The throttle counts as stale (a fault) while the vehicle is armed and no throttle
+message came for ``throttle.stale_s``, except in the first ``throttle.stale_s`` after
+the autopilot was found, while its stream is being requested.
 """
 
 from __future__ import annotations
@@ -71,7 +78,7 @@ COVARIANCE_UNKNOWN = 255
 
 def classify(*, autopilot_known: bool, armed: bool, since_armed_s: float | None,
              fault: str | None, estimate_distance_m: float | None, estimate_ready: bool,
-             config: SensorConfig) -> SensorState:
+             config: SensorConfig, measured_since_armed: bool = False) -> SensorState:
     """The state of the policy table for one update.
 
     Parameters
@@ -87,12 +94,16 @@ def classify(*, autopilot_known: bool, armed: bool, since_armed_s: float | None,
         This update's confident distance.
     estimate_ready : bool
         The estimator has a full window of usable audio (it could measure).
+    measured_since_armed : bool
+        A confident estimate was reported since the vehicle armed: the spin-up is
+        over (a keep-alive now would clear a wall that was just reported).
     """
     if not autopilot_known:
         return SensorState.NO_AUTOPILOT
     if not armed:
         return SensorState.DISARMED
-    spinning = since_armed_s is not None and since_armed_s < config.spinup_s
+    spinning = (since_armed_s is not None and since_armed_s < config.spinup_s
+                and not measured_since_armed)
     if estimate_distance_m is not None and fault is None:
         return SensorState.MEASURING
     if spinning and not estimate_ready:

@@ -55,11 +55,22 @@ def cmd_run(args) -> int:
                           channel=channel, block_frames=config.audio.block_frames)
 
     audio = audio_source()
-    link = open_link(config.link.url, source_system=config.identity.system_id or 1,
-                     source_component=config.identity.component_id, baud=config.link.baud)
-    companion = Companion(config, table, audio, link,
-                          reopen_audio=audio_source if config.audio.source.startswith("mic")
-                          else None)
+    link = None
+    try:
+        # A table for another sample rate is refused before the link is opened, and
+        # whatever was opened is closed again when the start fails (a microphone
+        # stream, the link's socket and I/O thread).
+        table.check_audio(audio.sample_rate_hz)
+        link = open_link(config.link.url, source_system=config.identity.system_id or 1,
+                         source_component=config.identity.component_id, baud=config.link.baud)
+        companion = Companion(config, table, audio, link,
+                              reopen_audio=audio_source if config.audio.source.startswith("mic")
+                              else None)
+    except BaseException:
+        if link is not None:
+            link.close()
+        audio.close()
+        raise
 
     def on_signal(signum, frame):
         log.info("signal %d: stopping", signum)

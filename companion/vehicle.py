@@ -47,6 +47,8 @@ class VehicleState:
         self.custom_mode: int | None = None
         self.armed_at_s: float | None = None
         self._last_heartbeat_s: float | None = None
+        #: When the autopilot was found (or came back after a loss), s.
+        self.known_since_s: float | None = None
         self._lost = False
         self._duty: float | None = None
         self._duty_s: float | None = None
@@ -180,20 +182,29 @@ class VehicleState:
         if self.component_id is not None and rx.component_id != self.component_id:
             return []
         events = []
+        first_sight = False
         if self.component_id is None:
             self.system_id, self.component_id = rx.system_id, rx.component_id
             events.append(Event("autopilot found", f"system {rx.system_id} component "
                                                    f"{rx.component_id}"))
+            first_sight = True
         elif self._lost:
             self._lost = False
             self._requested_s.clear()    # its stream rates may be gone: ask again
             events.append(Event("autopilot back"))
+            first_sight = True
+        if first_sight:
+            self.known_since_s = now_s
         self._last_heartbeat_s = now_s
         self.custom_mode = hb.custom_mode
         armed = bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         if armed != self.armed:
             self.armed = armed
-            self.armed_at_s = now_s if armed else None
+            # Only an arming seen as it happens starts a spin-up. A vehicle that is
+            # already armed when first heard (the companion restarted in flight, the
+            # link back after a loss) may be flying: its arming time is unknown, so it
+            # never counts as spinning up (no keep-alives that could hide a wall).
+            self.armed_at_s = now_s if armed and not first_sight else None
             events.append(Event("armed" if armed else "disarmed"))
         return events
 
