@@ -36,6 +36,8 @@ HEARTBEAT_PERIOD_S = 1.0
 AUDIO_STALL_S = 1.0
 #: How often a lost audio source is reopened, s.
 AUDIO_RETRY_S = 1.0
+#: Audio overflows are reported at most this often, s.
+OVERFLOW_REPORT_S = 5.0
 
 
 @dataclass
@@ -92,6 +94,7 @@ class Companion:
         self._state: SensorState | None = None
         self._had_estimate = False
         self._overflows = 0
+        self._next_overflow_report_s = 0.0
         self._throttle_announced: str | None = None
         #: ``vehicle.armed_at_s`` of the arming the last confident estimate came in.
         self._measured_armed_at: float | None = None
@@ -224,9 +227,10 @@ class Companion:
                 try:
                     self.audio = self.reopen_audio()
                     self.table.check_audio(self.audio.sample_rate_hz)
-                    self._audio_fault = None
+                    # "audio back" only once samples flow again (a device can open
+                    # and still deliver nothing).
+                    self._audio_fault = "audio reopened, waiting for samples"
                     self._last_audio_s = now_s
-                    self.status_text("audio back")
                 except AudioError as exc:
                     log.debug("audio still unavailable: %s", exc)
                     self.audio = None
@@ -239,27 +243,40 @@ class Companion:
             raise
         except AudioLostError as exc:
             self.stats.audio_losses += 1
+            if self.reopen_audio is None:
+                # stdin, a file: nothing will bring it back.
+                raise AudioError(f"audio source failed: {exc}") from exc
             self._lose_audio(f"audio lost ({exc})")
             return np.zeros(0, dtype=np.float32)
         if block.size:
             self._last_audio_s = now_s
-            if self._audio_fault == "audio stalled":
+            if self._audio_fault is not None:
                 self._audio_fault = None
                 self.status_text("audio back")
         elif now_s - self._last_audio_s > AUDIO_STALL_S and self._audio_fault is None:
             self._audio_fault = "audio stalled"
             self.status_text("audio stalled: no samples", _warning())
+        self._report_overflows(now_s)
+        return block
+
+    def _report_overflows(self, now_s: float) -> None:
+        """One STATUSTEXT per ``OVERFLOW_REPORT_S`` at most, with the count since the
+        last one: a device that overruns all the time must not flood a serial link."""
         status = getattr(self.audio, "status", None)
         overflows = getattr(status, "overflows", 0) if status is not None else 0
-        if overflows > self._overflows:
+        if overflows > self._overflows and now_s >= self._next_overflow_report_s:
             self.status_text(f"audio overflow: {overflows - self._overflows} block(s) lost",
                              _warning())
             self._overflows = overflows
-        return block
+            self._next_overflow_report_s = now_s + OVERFLOW_REPORT_S
 
     def _lose_audio(self, why: str) -> None:
         self._audio_fault = why
         self.status_text(why, _warning())
+        if self._state is SensorState.MEASURING:
+            # No update is published while the audio is gone: say it now, not at recovery.
+            self.status_text("estimate lost", _warning())
+            self._state = SensorState.FAULT
         try:
             self.audio.close()
         except Exception:   # noqa: BLE001 - the device is gone already

@@ -91,6 +91,7 @@ class EstimatorConfig:
     detrend_degree: int = 4
     zero_pad: int = 4
     duty_tolerance: float = 0.025
+    max_duty_change: float = 0.05
     fast_wall_m_s: float = 0.05
     fast_wall_window_s: float = 0.25
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -107,6 +108,7 @@ class EstimatorConfig:
             "detrend_degree": 0 <= self.detrend_degree <= 12,
             "zero_pad": 1 <= self.zero_pad <= 64,
             "duty_tolerance": 0.0 <= self.duty_tolerance <= 1.0,
+            "max_duty_change": 0.0 < self.max_duty_change <= 1.0,
         }
         for key, ok in checks.items():
             if not ok:
@@ -652,6 +654,10 @@ class DefaultEstimator(StreamingEstimator):
             self._ratio.push(None)
         if reason is None and not self._meas.full:
             reason = "filling window"
+        if reason is None and np.ptp(self._duty_ring) > self.config.max_duty_change:
+            # A sweep (spin-up, a punch-out) moves the lines faster than the throttle
+            # messages and the window can follow: the reference no longer fits.
+            reason = "throttle changing fast"
         if reason is not None:
             self.tracker.update(t_s, None, None, self.lag_s)
             return Estimate(t_s, None, 0, reason=reason)
