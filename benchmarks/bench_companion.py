@@ -71,10 +71,12 @@ class FakeAutopilot(threading.Thread):
     """Heartbeat (armed, GUIDED) at 1 Hz and VFR_HUD at 20 Hz over UDP; records every
     DISTANCE_SENSOR with its monotonic receive time."""
 
-    def __init__(self, port: int):
+    def __init__(self, port: int, keep: bool = True):
         super().__init__(daemon=True)
         self.link = open_link(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
         self.received: list[tuple[float, m.DistanceSensor]] = []
+        self.keep = keep          # False: count only (the long run measures our memory)
+        self.count = 0
         self.heartbeats = 0
         self.stop = threading.Event()
 
@@ -95,7 +97,9 @@ class FakeAutopilot(threading.Thread):
             rx = self.link.recv(timeout_s=0.005)
             while rx is not None:
                 if isinstance(rx.message, m.DistanceSensor):
-                    self.received.append((time.monotonic(), rx.message))
+                    self.count += 1
+                    if self.keep:
+                        self.received.append((time.monotonic(), rx.message))
                 elif isinstance(rx.message, m.Heartbeat):
                     self.heartbeats += 1
                 rx = self.link.recv(timeout_s=0)
@@ -162,7 +166,7 @@ def long_run(table, seconds: float):
     port = free_port()
     cfg = config(port)
     link = open_link(cfg.link.url, source_system=1, source_component=191)
-    ap = FakeAutopilot(port)
+    ap = FakeAutopilot(port, keep=False)
     ap.start()
     chunk = render(60.0, seed=12)
     reps = int(np.ceil(seconds / 60.0))

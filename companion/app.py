@@ -52,7 +52,7 @@ class CompanionStats:
     statustexts_sent: int = 0
     audio_frames: int = 0
     audio_losses: int = 0
-    latencies_s: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    latencies_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
     states: dict = field(default_factory=dict)
 
 
