@@ -99,7 +99,6 @@ class Companion:
         #: ``vehicle.armed_at_s`` of the arming the last confident estimate came in.
         self._measured_armed_at: float | None = None
         self._stop = threading.Event()
-        self._announced = False
 
     # ------------------------------------------------------------------ helpers
     def time_boot_ms(self) -> int:
@@ -235,7 +234,8 @@ class Companion:
                     log.debug("audio still unavailable: %s", exc)
                     self.audio = None
             if self.audio is None:
-                time.sleep(0.05) if self.clock is time.monotonic else None
+                if self.clock is time.monotonic:   # real time: do not spin while waiting
+                    time.sleep(0.05)
                 return np.zeros(0, dtype=np.float32)
         try:
             block = self.audio.read(self.estimator.hop, timeout_s=0.1)
