@@ -120,3 +120,17 @@ def wall_44k(tmp_path_factory) -> Recording:
 @pytest.fixture(scope="session")
 def wall_22k(tmp_path_factory) -> Recording:
     return _wall(tmp_path_factory, FS_LOW_HZ, SINGLE_ROW_DUTY, 21, "wall22k")
+
+
+def stop_process(proc, timeout_s: float = 5.0) -> None:
+    """End a test's subprocess: SIGTERM, then SIGKILL if it does not exit in time."""
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)

@@ -41,6 +41,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import stop_process
+
 from mavlink_bridge import messages as mm
 from mavlink_bridge import open_link
 
@@ -296,13 +298,7 @@ class CompanionProcess:
         return self.proc.wait(timeout_s)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
+        stop_process(self.proc)
         self._stderr.close()
 
 

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import stop_process
+
 from mavlink_bridge import messages as mm
 from mavlink_bridge import open_link
 from mavlink_bridge.messages import (CommandAck, CommandLong, DistanceSensor, Heartbeat, LocalPositionNed,
@@ -50,13 +52,7 @@ class SimProcess:
         return self.proc.wait(timeout_s)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
+        stop_process(self.proc)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         self._stderr.close()
