@@ -69,16 +69,21 @@ class Companion:
         Monotonic seconds.
     reopen_audio : callable, optional
         ``() -> AudioSource``: how to get the audio back after it was lost.
+    recorder : Recorder, optional
+        Told about every audio block (with the throttle and temperature it was
+        estimated with), every estimate and every message sent (see
+        :class:`Recorder`); ``companion run --record DIR`` passes one.
     """
 
     def __init__(self, config: CompanionConfig, table: FreeFieldTable, audio, link, *,
-                 clock=time.monotonic, reopen_audio=None):
+                 clock=time.monotonic, reopen_audio=None, recorder=None):
         self.config = config
         self.table = table
         self.audio = audio
         self.link = link
         self.clock = clock
         self.reopen_audio = reopen_audio
+        self.recorder = recorder
         table.check_audio(audio.sample_rate_hz)
         self._temperature_c = config.temperature.temperature_c
         settings = replace(config.estimation.settings, temperature_c=self._temperature_c)
@@ -113,6 +118,9 @@ class Companion:
             self.link.send(message)
         except CompanionError as exc:
             log.warning("could not send %s: %s", type(message).__name__, exc)
+            return
+        if self.recorder is not None:
+            self.recorder.on_sent(self.clock(), message)
 
     def status_text(self, text: str, severity: int | None = None) -> None:
         """A ``STATUSTEXT`` (and a log line): the pilot's view of a state change."""
@@ -299,8 +307,12 @@ class Companion:
             return
         self.stats.audio_frames += block.size
         duty = self.vehicle.duty(arrived_s)
+        if self.recorder is not None:
+            self.recorder.on_audio(arrived_s, block, duty, self._temperature_c)
         estimates = self.estimator.process(block, np.nan if duty is None else duty)
         for e in estimates:
+            if self.recorder is not None:
+                self.recorder.on_estimate(arrived_s, e)
             self._publish(e, arrived_s)
 
     def _publish(self, e, arrived_s: float) -> None:
@@ -371,6 +383,25 @@ class Companion:
         except EndOfAudio:
             log.info("end of the audio")
         return 0
+
+
+class Recorder:
+    """What :class:`Companion` tells a session recorder (all methods optional to
+    override; the base class records nothing). Times are the companion's clock, s."""
+
+    def on_audio(self, t_s: float, block: np.ndarray, duty: float | None,
+                 temperature_c: float) -> None:
+        """One block of audio, shape (n,) float32 in [-1, 1], as it arrived at ``t_s``,
+        with the throttle duty (None: unknown) and air temperature (°C) used for it."""
+
+    def on_estimate(self, t_s: float, estimate) -> None:
+        """One :class:`~companion.estimator.Estimate` of the estimator."""
+
+    def on_sent(self, t_s: float, message) -> None:
+        """One message (a :mod:`mavlink_bridge.messages` dataclass) handed to the link."""
+
+    def close(self) -> None:
+        """The run is over: flush and close the files."""
 
 
 def _warning() -> int:
