@@ -22,12 +22,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from companion.config import CompanionConfig
+from companion.config import CompanionConfig, merge
+from companion.engage import MAV_CMD_USER_1, WallHoldSupervisor
 from companion.errors import AudioError, AudioLostError, CompanionError, EndOfAudio
 from companion.estimator import make_estimator
 from companion.policy import SensorState, classify, reading_for
 from companion.table import FreeFieldTable
 from companion.vehicle import VehicleState
+from companion.wallhold import Measurement
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +40,11 @@ AUDIO_STALL_S = 1.0
 AUDIO_RETRY_S = 1.0
 #: Audio overflows are reported at most this often, s.
 OVERFLOW_REPORT_S = 5.0
+#: SET_POSITION_TARGET_LOCAL_NED type mask: use vx, vy, vz and yaw rate (0: hold the
+#: heading); ignore position, acceleration and yaw. A mask that also ignores the yaw rate
+#: (0x0DC7) lets ArduCopter's WP_YAW_BEHAVIOR turn the nose into the direction of
+#: travel, and body-frame setpoints turn with it (measured on ArduCopter 4.7 SITL).
+VELOCITY_TYPE_MASK = 0x05C7
 
 
 @dataclass
@@ -52,6 +59,9 @@ class CompanionStats:
     statustexts_sent: int = 0
     audio_frames: int = 0
     audio_losses: int = 0
+    setpoints_sent: int = 0
+    commands_answered: int = 0
+    params_set: int = 0
     latencies_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
     states: dict = field(default_factory=dict)
 
@@ -73,10 +83,13 @@ class Companion:
         Told about every audio block (with the throttle and temperature it was
         estimated with), every estimate and every message sent (see
         :class:`Recorder`); ``companion run --record DIR`` passes one.
+    config_path : path, optional
+        The TOML file a ``PARAM_SET`` from a ground station is saved to (None: the
+        value holds until the process ends).
     """
 
     def __init__(self, config: CompanionConfig, table: FreeFieldTable, audio, link, *,
-                 clock=time.monotonic, reopen_audio=None, recorder=None):
+                 clock=time.monotonic, reopen_audio=None, recorder=None, config_path=None):
         self.config = config
         self.table = table
         self.audio = audio
@@ -84,6 +97,7 @@ class Companion:
         self.clock = clock
         self.reopen_audio = reopen_audio
         self.recorder = recorder
+        self.config_path = config_path
         table.check_audio(audio.sample_rate_hz)
         self._temperature_c = config.temperature.temperature_c
         settings = replace(config.estimation.settings, temperature_c=self._temperature_c)
@@ -103,6 +117,14 @@ class Companion:
         self._throttle_announced: str | None = None
         #: ``vehicle.armed_at_s`` of the arming the last confident estimate came in.
         self._measured_armed_at: float | None = None
+        self.hold = WallHoldSupervisor(config)
+        #: The latest confident estimate, for wall-hold.
+        self._measurement: Measurement | None = None
+        #: The MAVLink parameter server, made once the system id is known.
+        self.params = None
+        sec = config.security
+        #: Signing configured: commands and parameter writes must come signed.
+        self._signing = bool(sec.signing_passphrase or sec.signing_key_hex)
         self._stop = threading.Event()
 
     # ------------------------------------------------------------------ helpers
@@ -189,12 +211,17 @@ class Companion:
                 break
             for event in self.vehicle.on_message(rx, now_s):
                 self._on_event(event)
+            if isinstance(rx.message, m.CommandLong):
+                self._on_command(rx, now_s)
+            elif isinstance(rx.message, (m.ParamRequestList, m.ParamRequestRead, m.ParamSet)):
+                self._on_param(rx)
             if isinstance(rx.message, m.CommandAck) and rx.message.result != m.MAV_RESULT_ACCEPTED \
                     and rx.message.command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
                 log.warning("the autopilot refused a message interval (result %d)",
                             rx.message.result)
         for event in self.vehicle.tick(now_s):
             self._on_event(event)
+        self.vehicle.want_motion = self.hold.wants_motion
         self._request_streams(now_s)
         temperature = self.vehicle.temperature_c(now_s)
         if abs(temperature - self._temperature_c) >= 0.5:
@@ -205,9 +232,12 @@ class Companion:
     def _on_event(self, event) -> None:
         if event.kind == "autopilot found":
             self._set_source_identity()
+            self._start_params()
             self.status_text(f"started, listening for walls ({self.config.estimation.method})")
         elif event.kind in ("autopilot lost",):
             log.warning("autopilot lost: %s", event.detail)
+        elif event.kind == "mode":
+            log.info("autopilot mode %s", event.detail)
         else:
             self.status_text(f"{event.kind} {event.detail}".strip())
 
@@ -215,6 +245,134 @@ class Companion:
         set_source = getattr(self.link, "set_source", None)
         if set_source is not None and self.vehicle.system_id is not None:
             set_source(self.vehicle.system_id, self.config.identity.component_id)
+
+    # ------------------------------------------------------------------ commands, params
+    def _for_us(self, target_system: int, target_component: int) -> bool:
+        return (target_system in (0, self.vehicle.system_id)
+                and target_component in (0, self.config.identity.component_id))
+
+    def _on_command(self, rx, now_s: float) -> None:
+        from mavlink_bridge import messages as m
+
+        cmd = rx.message
+        if cmd.command != MAV_CMD_USER_1 or self.vehicle.system_id is None \
+                or not self._for_us(cmd.target_system, cmd.target_component):
+            return
+        refusal = self._refuse_sender(rx, "MAV_CMD_USER_1")
+        if refusal is not None:
+            self._send(m.CommandAck(command=cmd.command, result=m.MAV_RESULT_DENIED,
+                                    target_system=rx.system_id, target_component=rx.component_id))
+            self.status_text(refusal, _warning())
+            return
+        fresh = self._measurement is not None and \
+            now_s - self._measurement.t_s <= self.config.wallhold.lost_timeout_s
+        reply = self.hold.on_user_command(cmd.params, now_s, self.vehicle, fresh)
+        self._send(m.CommandAck(command=cmd.command, result=reply.result,
+                                target_system=rx.system_id, target_component=rx.component_id))
+        self.stats.commands_answered += 1
+        log.info("MAV_CMD_USER_1 %s from %d/%d: result %d", cmd.params[:2], rx.system_id,
+                 rx.component_id, reply.result)
+        self.status_text(reply.text, _warning() if reply.warning else None)
+        if reply.result == m.MAV_RESULT_ACCEPTED and self.params is not None:
+            # The set distance is a parameter too: tell the ground stations.
+            distance = self.hold.controller.distance_m
+            if abs(distance - self.config.wallhold.distance_m) > 1e-6:
+                self._apply_config(merge(self.config, {"wallhold": {"distance_m": distance}}),
+                                   announce=True)
+
+    def _refuse_sender(self, rx, what: str) -> str | None:
+        """Why a command or parameter write from ``rx``'s sender is refused, or None.
+
+        Allowed: the autopilot of our vehicle and the ground stations of
+        ``security.gcs_system_ids``; with signing configured, only signed frames (a
+        frame with a wrong signature never gets here: the link drops it).
+        """
+        sec = self.config.security
+        autopilot = (rx.system_id == self.vehicle.system_id
+                     and rx.component_id == self.vehicle.component_id)
+        if not autopilot and rx.system_id not in sec.gcs_system_ids:
+            log.warning("%s from system %d component %d refused: not an allowed ground "
+                        "station (security.gcs_system_ids %s)", what, rx.system_id,
+                        rx.component_id, list(sec.gcs_system_ids))
+            return f"{what} refused: system {rx.system_id} not allowed"
+        if self._signing and not getattr(rx, "signed", False):
+            log.warning("%s from system %d component %d refused: not signed", what,
+                        rx.system_id, rx.component_id)
+            return f"{what} refused: not signed"
+        return None
+
+    def _start_params(self) -> None:
+        from companion.params import ParameterServer
+
+        if self.params is None:
+            self.params = ParameterServer(self.config, system_id=self.vehicle.system_id,
+                                          component_id=self.config.identity.component_id)
+
+    def _on_param(self, rx) -> None:
+        from mavlink_bridge import messages as m
+
+        if self.params is None:
+            return
+        msg = rx.message
+        if isinstance(msg, m.ParamSet) and self._for_us(msg.target_system, msg.target_component):
+            refusal = self._refuse_sender(rx, f"PARAM_SET {msg.param_id}")
+            if refusal is not None:
+                # As for a refused value: the unchanged value, so the GCS sees it did not take.
+                try:
+                    self._send(self.params.value_message(msg.param_id))
+                except KeyError:
+                    pass
+                self.status_text(refusal[:45], _warning())
+                return
+        result = self.params.handle(msg)
+        for reply in result.replies:
+            self._send(reply)
+        if result.error:
+            log.warning("%s", result.error)
+            if result.status is not None:
+                self._send(result.status)
+        if result.config is not None:
+            self.stats.params_set += 1
+            self._apply_config(result.config)
+            log.info("parameter set by %d/%d: %s", rx.system_id, rx.component_id, result.changed)
+            self._persist(result.changed)
+
+    def _apply_config(self, config: CompanionConfig, announce: bool = False) -> None:
+        self.config = config
+        self.vehicle.config = config
+        self.hold.set_config(config)
+        if self.params is not None:
+            for value in self.params.set_config(config):
+                if announce:
+                    self._send(value)
+
+    def _persist(self, changed: dict) -> None:
+        if self.config_path is None:
+            log.info("parameter not saved: no configuration file (--config)")
+            return
+        from companion.params import persist
+        try:
+            persist(self.config_path, changed)
+        except CompanionError as exc:
+            log.error("parameter not saved: %s", exc)
+            self.status_text("parameter not saved to the config file", _warning())
+
+    # ------------------------------------------------------------------ wall-hold
+    def _wall_hold(self, now_s: float) -> None:
+        from mavlink_bridge import messages as m
+
+        out = self.hold.step(now_s, self.vehicle, self._measurement, self.fault(now_s))
+        for text, warning in out.texts:
+            self.status_text(text, _warning() if warning else None)
+        if out.setpoint is None or self.vehicle.system_id is None:
+            return
+        sp = out.setpoint
+        self._send(m.SetPositionTargetLocalNed(
+            time_boot_ms=self.time_boot_ms(), target_system=self.vehicle.system_id,
+            target_component=self.vehicle.component_id or 0,
+            coordinate_frame=m.MAV_FRAME_BODY_NED, type_mask=VELOCITY_TYPE_MASK,
+            vx_m_s=sp.vx_m_s, vy_m_s=sp.vy_m_s, vz_m_s=sp.vz_m_s, yaw_rate_rad_s=0.0))
+        self.stats.setpoints_sent += 1
 
     def _request_streams(self, now_s: float) -> None:
         from mavlink_bridge import messages as m
@@ -242,7 +400,8 @@ class Companion:
                     log.debug("audio still unavailable: %s", exc)
                     self.audio = None
             if self.audio is None:
-                if self.clock is time.monotonic:   # real time: do not spin while waiting
+                if getattr(self.clock, "real_time", self.clock is time.monotonic):
+                    # Not a test's simulated clock: do not spin while waiting.
                     time.sleep(0.05)
                 return np.zeros(0, dtype=np.float32)
         try:
@@ -293,6 +452,8 @@ class Companion:
         # What the estimator holds came before the gap: start its window afresh.
         settings = replace(self.config.estimation.settings, temperature_c=self._temperature_c)
         self.estimator = make_estimator(self.config.estimation.method, self.table, settings)
+        if self.recorder is not None:
+            self.recorder.on_reset(self.clock())
 
     # ------------------------------------------------------------------ one step
     def step(self) -> None:
@@ -304,6 +465,7 @@ class Companion:
         block = self._read_audio(now)
         arrived_s = self.clock()
         if block.size == 0:
+            self._wall_hold(arrived_s)      # its failsafes run without audio too
             return
         self.stats.audio_frames += block.size
         duty = self.vehicle.duty(arrived_s)
@@ -314,6 +476,7 @@ class Companion:
             if self.recorder is not None:
                 self.recorder.on_estimate(arrived_s, e)
             self._publish(e, arrived_s)
+        self._wall_hold(self.clock())
 
     def _publish(self, e, arrived_s: float) -> None:
         from mavlink_bridge import messages as m
@@ -342,6 +505,11 @@ class Companion:
         if state is SensorState.MEASURING:
             self._had_estimate = True
             self._measured_armed_at = armed_at
+            self._measurement = Measurement(t_s=arrived_s, distance_m=e.distance_m,
+                                            rate_m_s=e.velocity_m_s)
+            if self.config.logging.named_values:
+                self._send(m.NamedValueFloat(time_boot_ms=self.time_boot_ms(), name="ACW_DIST",
+                                             value=float(e.distance_m)))
         reading = reading_for(state, distance_m=e.distance_m, std_m=e.std_m, quality=e.quality,
                               config=self.config.sensor)
         if reading is None:
@@ -399,6 +567,10 @@ class Recorder:
 
     def on_sent(self, t_s: float, message) -> None:
         """One message (a :mod:`mavlink_bridge.messages` dataclass) handed to the link."""
+
+    def on_reset(self, t_s: float) -> None:
+        """The estimator was made afresh (after the audio was lost): a replay must
+        start a new one at the same block."""
 
     def close(self) -> None:
         """The run is over: flush and close the files."""

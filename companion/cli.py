@@ -146,9 +146,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("default", "paper"))
     p.add_argument("--log-file", metavar="FILE", help="also log to this rotating file")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long")
+    p.add_argument("--record", metavar="DIR", default=None,
+                   help="record the session (audio, throttle, estimates, messages) into DIR, "
+                        "new or empty, for `companion replay DIR`")
+    p.add_argument("--wall-hold", type=float, metavar="D_M", default=None,
+                   help="engage wall-hold at D_M metres once the vehicle is armed in "
+                        "GUIDED / OFFBOARD (also: [wallhold] engage, MAV_CMD_USER_1)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="simulation only: the clock runs X times faster (to match "
+                        "`python -m sim --speed X`)")
+
+    p = sub.add_parser("sim", help="closed-loop simulation: simulated ArduCopter + companion "
+                                   "over UDP, wall-hold scenario, CSV, plot and metrics")
+    from sim.session import add_arguments as _sim_arguments
+    _sim_arguments(p)
 
     sub.add_parser("sim-autopilot", help="the simulated autopilot (python -m sim --help)",
                    add_help=False)
+
+    p = sub.add_parser("replay", help="re-run the estimator on a session recorded by "
+                                      "`companion run --record DIR`",
+                       description="Re-run the estimator on a recorded session, block by block "
+                                   "with the recorded throttle and temperature, as fast as the "
+                                   "CPU allows. The method and the estimator options default to "
+                                   "the recorded ones (the defaults shown are `estimate`'s); "
+                                   "--temperature-c replaces the recorded temperature.")
+    p.add_argument("session", metavar="DIR", help="the session directory")
+    p.add_argument("--method", choices=("default", "paper"), default=None,
+                   help="estimation method (default: the recorded one)")
+    p.add_argument("--table", metavar="PATH", default=None,
+                   help="free-field table (default: the copy in DIR)")
+    p.add_argument("--csv", metavar="OUT", default=None,
+                   help="write one row per update: t_s, frame, distance_m, quality, duty, "
+                        "recorded_distance_m")
+    p.add_argument("--plot", metavar="PNG", default=None,
+                   help="plot the replayed and the recorded estimates, quality and throttle "
+                        "(needs matplotlib)")
+    _estimator_args(p)
+    probe = argparse.ArgumentParser(add_help=False)
+    _estimator_args(probe)
+    given = tuple(vars(probe.parse_args([])))
+    p.set_defaults(estimator_options=given, **dict.fromkeys(given))   # None: as recorded
 
     p = sub.add_parser("demo", help="offline demo: simulate, calibrate, estimate, print")
     p.add_argument("--distance-m", type=float, default=0.37, help="simulated wall distance")
@@ -181,6 +219,12 @@ def main(argv=None) -> int:
         if args.command == "run":
             from companion.run import cmd_run
             return cmd_run(args)
+        if args.command == "replay":
+            from companion.replay import cmd_replay
+            return cmd_replay(args)
+        if args.command == "sim":
+            from sim.session import cmd_sim
+            return cmd_sim(args)
     except UserError as exc:
         if args.debug:
             raise

@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 from companion.estimator import EstimatorConfig, config_from_mapping
+from companion.wallhold import WallHoldConfig
 
 #: The example configuration installed with the sources.
 DEFAULT_CONFIG_PATH = Path("params/companion.toml")
@@ -91,6 +92,22 @@ class LoggingConfig:
     file: str = ""                       # also log to this rotating file
     file_max_bytes: int = 5_000_000
     file_backups: int = 3
+    #: Also send each confident estimate as NAMED_VALUE_FLOAT "ACW_DIST" (m, full
+    #: resolution: DISTANCE_SENSOR has 1 cm steps), for MAVProxy graphs and the simulator.
+    named_values: bool = False
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    #: Ground stations allowed to command wall-hold and write parameters (besides the
+    #: autopilot itself). QGroundControl and MAVProxy use system id 255 by default.
+    gcs_system_ids: tuple[int, ...] = (255,)
+    #: MAVLink 2 signing: a passphrase (its SHA-256 is the key, as MAVProxy's
+    #: ``signing setup PASSPHRASE``) or the 32-byte key as 64 hex digits. Set: the
+    #: companion signs what it sends and refuses unsigned commands and parameter writes.
+    signing_passphrase: str = ""
+    signing_key_hex: str = ""
+    signing_link_id: int = 0
 
 
 @dataclass(frozen=True)
@@ -103,6 +120,8 @@ class CompanionConfig:
     temperature: TemperatureConfig = field(default_factory=TemperatureConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
+    wallhold: WallHoldConfig = field(default_factory=WallHoldConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
     def __post_init__(self):
         validate(self)
@@ -261,6 +280,15 @@ def validate(c: CompanionConfig) -> None:
         ("logging.level", c.logging.level.lower() in ("debug", "info", "warning", "error")),
         ("logging.file_max_bytes", c.logging.file_max_bytes > 0),
         ("logging.file_backups", c.logging.file_backups >= 0),
+        ("wallhold.distance_m", c.sensor.min_distance_m <= c.wallhold.distance_m
+         <= c.sensor.max_distance_m),
+        ("security.gcs_system_ids", all(1 <= i <= 255 for i in c.security.gcs_system_ids)),
+        ("security.signing_key_hex", not c.security.signing_key_hex
+         or (len(c.security.signing_key_hex) == 64
+             and all(ch in "0123456789abcdefABCDEF" for ch in c.security.signing_key_hex))),
+        ("security.signing_passphrase", not (c.security.signing_passphrase
+                                             and c.security.signing_key_hex)),
+        ("security.signing_link_id", 0 <= c.security.signing_link_id <= 255),
     ]
     for key, ok in checks:
         if not ok:

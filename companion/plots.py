@@ -105,3 +105,64 @@ def last_analysis(estimator):
     cells = an.j_min + np.arange(z.size)
     dist = an.distance_of_delay(cells * an.dq_s)
     return an.freqs_hz, diff, dist, z, estimator.threshold_z
+
+
+#: Event kinds of a closed-loop run drawn as vertical lines, and their colours.
+_EVENT_COLOURS = {"action": "tab:blue", "mode_seen": "tab:purple", "refused": "tab:red",
+                  "gave up": "tab:red"}
+
+
+def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle, events, *,
+                     title: str = "") -> None:
+    """Write a PNG of a closed-loop wall-hold run (``companion sim``).
+
+    Parameters
+    ----------
+    path : str or Path
+    t_s : ndarray, shape (n,)
+        Time, s.
+    true_m, estimate_m, set_m : ndarray, shape (n,)
+        True distance, the companion's estimate and the set distance (NaN: none), m.
+    command_m_s : ndarray, shape (n,)
+        Commanded velocity toward the wall (NaN: no setpoint), m/s.
+    throttle : ndarray, shape (n,)
+        Collective throttle, 0-1 (NaN: unknown).
+    events : list of (t_s, kind, detail)
+        Ground-station actions, mode changes and the companion's status texts.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, constrained_layout=True,
+                             gridspec_kw={"height_ratios": [3, 1.4, 1]})
+    ax = axes[0]
+    ax.plot(t_s, true_m, color="k", lw=1.2, label="true distance")
+    ax.plot(t_s, estimate_m, ".", color="tab:orange", ms=2.5, label="estimate (ACW_DIST)")
+    ax.plot(t_s, set_m, color="tab:green", ls="--", lw=1.2, label="set distance")
+    ax.set_ylabel("distance to the wall, m")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    for ts, kind, detail in events:
+        colour = _EVENT_COLOURS.get(kind)
+        text = detail
+        if kind == "statustext" and not detail.startswith("autopilot"):
+            colour, text = "tab:gray", detail.removeprefix("ACW: ")
+        if colour is None:
+            continue
+        for a in axes:
+            a.axvline(ts, color=colour, lw=0.6, alpha=0.5)
+        ax.annotate(text, (ts, 1.0), xycoords=("data", "axes fraction"), rotation=90,
+                    fontsize=6, va="top", ha="right", color=colour)
+    ax = axes[1]
+    ax.plot(t_s, command_m_s, color="tab:red", lw=1, label="commanded velocity toward the wall")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_ylabel("m/s")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[2]
+    ax.plot(t_s, throttle, color="tab:brown", lw=1)
+    ax.set_ylabel("throttle")
+    ax.set_xlabel("time (autopilot), s")
+    ax.grid(alpha=0.3)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import logging.handlers
 import signal
+import time
 
 log = logging.getLogger("companion")
 
@@ -22,6 +23,8 @@ def _cli_overrides(args) -> dict:
         "sensor": {"orientation": args.orientation},
         "estimation": {"calibration": args.calibration, "method": args.method},
         "logging": {"file": args.log_file},
+        "wallhold": ({"engage": True, "distance_m": args.wall_hold}
+                     if getattr(args, "wall_hold", None) is not None else {}),
     }
     return {section: {k: v for k, v in values.items() if v is not None}
             for section, values in o.items()}
@@ -38,6 +41,41 @@ def _file_logging(config) -> None:
         root.addHandler(handler)
 
 
+def signing_config(security):
+    """The link's :class:`~mavlink_bridge.SigningConfig` from ``[security]``, or None."""
+    from companion.errors import ConfigError
+    from mavlink_bridge import SigningConfig, key_from_hex, key_from_passphrase
+
+    if not (security.signing_passphrase or security.signing_key_hex):
+        return None
+    try:
+        key = (key_from_passphrase(security.signing_passphrase) if security.signing_passphrase
+               else key_from_hex(security.signing_key_hex))
+        # Unsigned frames still arrive (telemetry from an autopilot that does not sign):
+        # the companion refuses unsigned commands and parameter writes itself.
+        config = SigningConfig(key=key, link_id=security.signing_link_id, sign_outgoing=True,
+                               accept_unsigned=True)
+    except ConfigError as exc:
+        raise ConfigError(f"security: {exc}") from None
+    log.info("MAVLink 2 signing on (key %s, link id %d)", config.fingerprint, config.link_id)
+    return config
+
+
+class ScaledClock:
+    """Monotonic seconds times ``scale``: the companion's clock when it runs against a
+    simulator that runs ``scale`` times faster than real time (``--time-scale``)."""
+
+    #: It advances by itself (the loop may sleep while it waits for audio).
+    real_time = True
+
+    def __init__(self, scale: float):
+        self.scale = float(scale)
+        self._t0 = time.monotonic()
+
+    def __call__(self) -> float:
+        return (time.monotonic() - self._t0) * self.scale
+
+
 def cmd_run(args) -> int:
     from companion.app import Companion
     from companion.audio import open_audio
@@ -45,7 +83,15 @@ def cmd_run(args) -> int:
     from companion.table import FreeFieldTable
     from mavlink_bridge.link import open_link
 
+    from companion.config import DEFAULT_CONFIG_PATH
+    from companion.errors import UserError
+
+    time_scale = getattr(args, "time_scale", 1.0)
+    if not 0.01 <= time_scale <= 100.0:
+        raise UserError(f"--time-scale {time_scale:g} is out of range (0.01 to 100)")
     config = load_config(args.config, cli=_cli_overrides(args))
+    config_path = args.config if args.config is not None else (
+        DEFAULT_CONFIG_PATH if DEFAULT_CONFIG_PATH.is_file() else None)
     _file_logging(config)
     table = FreeFieldTable.load(config.estimation.calibration)
     channel = None if config.audio.channel < 0 else config.audio.channel
@@ -55,18 +101,24 @@ def cmd_run(args) -> int:
                           channel=channel, block_frames=config.audio.block_frames)
 
     audio = audio_source()
-    link = None
+    link = recorder = None
     try:
         # A table for another sample rate is refused before the link is opened, and
         # whatever was opened is closed again when the start fails (a microphone
         # stream, the link's socket and I/O thread).
         table.check_audio(audio.sample_rate_hz)
         link = open_link(config.link.url, source_system=config.identity.system_id or 1,
-                         source_component=config.identity.component_id, baud=config.link.baud)
-        companion = Companion(config, table, audio, link,
+                         source_component=config.identity.component_id, baud=config.link.baud,
+                         signing=signing_config(config.security))
+        if getattr(args, "record", None):
+            recorder = _session_recorder(args.record, audio, config)
+        companion = Companion(config, table, audio, link, recorder=recorder,
                               reopen_audio=audio_source if config.audio.source.startswith("mic")
-                              else None)
+                              else None, config_path=config_path,
+                              **({} if time_scale == 1.0 else {"clock": ScaledClock(time_scale)}))
     except BaseException:
+        if recorder is not None:
+            recorder.close()
         if link is not None:
             link.close()
         audio.close()
@@ -88,3 +140,17 @@ def cmd_run(args) -> int:
         link.close()
         if companion.audio is not None:
             companion.audio.close()
+        if recorder is not None:
+            recorder.close()
+
+
+def _session_recorder(directory, audio, config):
+    """``--record DIR``: 16-bit sources (microphone, stdin) are recorded as 16-bit PCM,
+    which holds their samples exactly; anything else (WAV files of any format) as
+    32-bit float."""
+    from companion.record import SessionRecorder
+
+    kind = config.audio.source.strip().partition(":")[0]
+    return SessionRecorder(directory, sample_rate_hz=audio.sample_rate_hz, config=config,
+                           table_path=config.estimation.calibration,
+                           sample_format="pcm16" if kind in ("mic", "stdin") else "float32")

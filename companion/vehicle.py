@@ -10,8 +10,11 @@ import logging
 from dataclasses import dataclass
 
 from companion.config import CompanionConfig
-from mavlink_bridge.messages import (MAV_AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED,
+from mavlink_bridge.messages import (MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_INVALID,
+                                     MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_SAFETY_ARMED,
+                                     MSG_ID_ATTITUDE as MSG_ATTITUDE,
                                      MSG_ID_ESC_STATUS as MSG_ESC_STATUS,
+                                     MSG_ID_LOCAL_POSITION_NED as MSG_LOCAL_POSITION_NED,
                                      MSG_ID_SCALED_PRESSURE as MSG_SCALED_PRESSURE,
                                      MSG_ID_SERVO_OUTPUT_RAW as MSG_SERVO_OUTPUT_RAW,
                                      MSG_ID_SYSTEM_TIME as MSG_SYSTEM_TIME,
@@ -25,12 +28,26 @@ NOT_AUTOPILOT_TYPES = {6, 18, 26, 27, 30, 31}
 
 #: A stream that does not arrive is requested again after this long, s.
 REQUEST_RETRY_S = 2.0
+#: The vehicle's velocity and heading count as known for this long after a message, s.
+MOTION_STALE_S = 0.5
+#: Rate of LOCAL_POSITION_NED and ATTITUDE while wall-hold may need them, Hz.
+MOTION_RATE_HZ = 20.0
+#: ArduCopter's GUIDED custom mode.
+COPTER_MODE_GUIDED = 4
+#: PX4's OFFBOARD main mode (custom_mode bits 16-23, see px4_custom_mode.h).
+PX4_MAIN_MODE_OFFBOARD = 6
+#: ArduCopter's custom modes by number (for logs and STATUSTEXT).
+COPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
+                6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 16: "POSHOLD",
+                17: "BRAKE", 18: "THROW", 20: "GUIDED_NOGPS", 21: "SMART_RTL"}
+PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+                  7: "STABILIZED", 8: "RATTITUDE"}
 
 
 @dataclass(frozen=True)
 class Event:
     """Something that changed: ``kind`` in {"autopilot found", "autopilot lost",
-    "autopilot back", "autopilot rebooted", "armed", "disarmed"}."""
+    "autopilot back", "autopilot rebooted", "armed", "disarmed", "mode"}."""
 
     kind: str
     detail: str = ""
@@ -45,6 +62,13 @@ class VehicleState:
         self.component_id: int | None = None
         self.armed = False
         self.custom_mode: int | None = None
+        self.autopilot_type: int | None = None      # MAV_AUTOPILOT_* of the heartbeat
+        #: Ask for LOCAL_POSITION_NED and ATTITUDE (wall-hold needs the velocity).
+        self.want_motion = False
+        self._velocity_ned: tuple[float, float, float] | None = None
+        self._velocity_s: float | None = None
+        self._yaw_rad: float | None = None
+        self._yaw_s: float | None = None
         self.armed_at_s: float | None = None
         self._last_heartbeat_s: float | None = None
         #: When the autopilot was found (or came back after a loss), s.
@@ -79,6 +103,36 @@ class VehicleState:
             return self._temperature_c
         return t.temperature_c
 
+    def mode_name(self) -> str:
+        """The flight mode as the autopilot's ground station would name it."""
+        if self.custom_mode is None:
+            return "unknown"
+        if self.autopilot_type == MAV_AUTOPILOT_PX4:
+            main = (self.custom_mode >> 16) & 0xFF
+            return PX4_MAIN_MODES.get(main, f"mode {main}")
+        return COPTER_MODES.get(self.custom_mode, f"mode {self.custom_mode}")
+
+    def in_offboard_control(self) -> bool:
+        """Armed in the mode that takes velocity setpoints from a companion: GUIDED
+        (ArduPilot) or OFFBOARD (PX4)."""
+        if not self.armed or self.custom_mode is None:
+            return False
+        if self.autopilot_type == MAV_AUTOPILOT_PX4:
+            return (self.custom_mode >> 16) & 0xFF == PX4_MAIN_MODE_OFFBOARD
+        return self.custom_mode == COPTER_MODE_GUIDED
+
+    def velocity_ned_m_s(self, now_s: float) -> tuple[float, float, float] | None:
+        """The vehicle's velocity (LOCAL_POSITION_NED), or None when unknown or stale."""
+        if self._velocity_s is None or now_s - self._velocity_s > MOTION_STALE_S:
+            return None
+        return self._velocity_ned
+
+    def yaw_rad(self, now_s: float) -> float | None:
+        """The heading (ATTITUDE.yaw), or None when unknown or stale."""
+        if self._yaw_s is None or now_s - self._yaw_s > MOTION_STALE_S:
+            return None
+        return self._yaw_rad
+
     def wanted_streams(self) -> dict[int, int]:
         """``{message id: interval µs}`` the companion needs from the autopilot."""
         interval = int(round(1e6 / self.config.link.stream_rate_hz))
@@ -87,6 +141,10 @@ class VehicleState:
         out = {ids[self.config.throttle.source]: interval, MSG_SYSTEM_TIME: 1_000_000}
         if self.config.temperature.source == "scaled_pressure":
             out[MSG_SCALED_PRESSURE] = 1_000_000
+        if self.want_motion:
+            motion_us = int(round(1e6 / MOTION_RATE_HZ))
+            out[MSG_LOCAL_POSITION_NED] = motion_us
+            out[MSG_ATTITUDE] = motion_us
         return out
 
     def streams_to_request(self, now_s: float) -> dict[int, int]:
@@ -146,6 +204,13 @@ class VehicleState:
         elif name == "SystemTime":
             self._seen(MSG_SYSTEM_TIME, now_s)
             events += self._boot_time(msg.time_boot_ms)
+        elif name == "LocalPositionNed":
+            self._seen(MSG_LOCAL_POSITION_NED, now_s)
+            self._velocity_ned = (float(msg.vx_m_s), float(msg.vy_m_s), float(msg.vz_m_s))
+            self._velocity_s = now_s
+        elif name == "Attitude":
+            self._seen(MSG_ATTITUDE, now_s)
+            self._yaw_rad, self._yaw_s = float(msg.yaw_rad), now_s
         return events
 
     def _seen(self, msg_id: int, now_s: float) -> None:
@@ -196,7 +261,11 @@ class VehicleState:
         if first_sight:
             self.known_since_s = now_s
         self._last_heartbeat_s = now_s
-        self.custom_mode = hb.custom_mode
+        self.autopilot_type = hb.autopilot
+        if hb.custom_mode != self.custom_mode:
+            previous, self.custom_mode = self.custom_mode, hb.custom_mode
+            if previous is not None:
+                events.append(Event("mode", self.mode_name()))
         armed = bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         if armed != self.armed:
             self.armed = armed

@@ -18,6 +18,7 @@ See :mod:`mavlink_bridge.link` for the URL forms, threads, queues and reconnecti
 from companion.errors import LinkClosedError, LinkError, LinkOpenError
 from mavlink_bridge.link import Link, LinkStats, open_link
 from mavlink_bridge import messages
+from mavlink_bridge.signing import SigningConfig, key_from_hex, key_from_passphrase
 from mavlink_bridge.messages import (Attitude, CommandAck, CommandLong, DistanceSensor, EscStatus,
                                      EscTelemetry, Heartbeat, LocalPositionNed, Other, ParamRequestList,
                                      ParamRequestRead, ParamSet, ParamValue, Received, ScaledPressure,
@@ -25,6 +26,7 @@ from mavlink_bridge.messages import (Attitude, CommandAck, CommandLong, Distance
                                      SystemTime, VfrHud)
 
 __all__ = [
+    "SigningConfig", "key_from_passphrase", "key_from_hex",
     "messages", "open_link", "Link", "LinkStats", "LinkError", "LinkOpenError", "LinkClosedError",
     "Received", "Heartbeat", "VfrHud", "ServoOutputRaw", "EscStatus", "EscTelemetry",
     "ScaledPressure", "DistanceSensor", "CommandLong", "CommandAck", "StatusText", "SystemTime",

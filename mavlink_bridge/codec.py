@@ -21,8 +21,14 @@ decoded.
   pymavlink's generated dialects; :func:`dialect` adds it to the dialect's message
   map (only when it is missing) so that it encodes and decodes like the others.
 
-Signing: frames with the signed flag are decoded without checking the signature (no
-key is configured); this bridge does not sign outgoing frames.
+Signing (:mod:`mavlink_bridge.signing`): given a signing configuration, the
+:class:`Encoder` signs its MAVLink 2 frames (pymavlink computes the signature, with
+our timestamps) and the :class:`Framer` checks every CRC-valid frame: a wrong
+signature or a replayed/old timestamp drops the frame (counted in ``bad_signatures``),
+a good one gives ``signed=True``, an unsigned frame is decoded with ``signed=False``
+(or dropped if unsigned frames are not accepted), counted in ``unsigned``. Without a
+configuration, signed frames are decoded without checking the signature (no key),
+also with ``signed=False``.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import threading
 
 from companion.errors import LinkError
 from mavlink_bridge import messages as mm
+from mavlink_bridge.signing import SignatureCheck, signing_state
 
 log = logging.getLogger(__name__)
 
@@ -214,6 +221,10 @@ def to_pymavlink(message):
                                                         m.param_index)
         if isinstance(m, mm.ParamRequestList):
             return d.MAVLink_param_request_list_message(m.target_system, m.target_component)
+        if isinstance(m, mm.NamedValueFloat):
+            return d.MAVLink_named_value_float_message(
+                m.time_boot_ms, _text(m.name, mm.NAMED_VALUE_NAME_MAX_BYTES, "NAMED_VALUE_FLOAT name"),
+                m.value)
         if isinstance(m, mm.Other):
             return _other_to_pymavlink(d, m)
     except LinkError:
@@ -322,6 +333,8 @@ def from_pymavlink(msg):
                                    msg.param_index)
     if i == mm.MSG_ID_PARAM_REQUEST_LIST:
         return mm.ParamRequestList(msg.target_system, msg.target_component)
+    if i == mm.MSG_ID_NAMED_VALUE_FLOAT:
+        return mm.NamedValueFloat(msg.time_boot_ms, _chars(msg, "name"), msg.value)
     return mm.Other(msg.get_type(), {name: (_chars(msg, name) if ftype == "char" else _plain(getattr(msg, name)))
                                      for name, ftype in zip(msg.get_fieldnames(), msg.fieldtypes)})
 
@@ -344,19 +357,33 @@ class Encoder:
     mavlink1 : bool
         Produce MAVLink 1 frames (only for tests and legacy peers: messages with ids
         above 255 and MAVLink 2 extension fields cannot be sent this way).
+    signing : SigningConfig or SigningState or None
+        Sign the frames (when its ``sign_outgoing`` is set; never MAVLink 1 frames).
+        A :class:`~mavlink_bridge.signing.SigningState` is shared with the link's
+        :class:`Framer`, so that our timestamps follow the peer's.
 
     Notes
     -----
-    pymavlink's ``MAVLink`` object is not thread-safe (its sequence number); the
-    lock makes :meth:`encode` safe to call from any thread, and the frames come out
-    with consecutive sequence numbers in the order they were encoded.
+    pymavlink's ``MAVLink`` object is not thread-safe (its sequence number, its
+    signing timestamp); the lock makes :meth:`encode` safe to call from any thread,
+    and the frames come out with consecutive sequence numbers (and increasing signing
+    timestamps) in the order they were encoded.
     """
 
-    def __init__(self, source_system: int, source_component: int, mavlink1: bool = False):
+    def __init__(self, source_system: int, source_component: int, mavlink1: bool = False,
+                 signing=None):
         d = dialect()
         self._mav = d.MAVLink(None, srcSystem=int(source_system), srcComponent=int(source_component))
         self._mavlink1 = bool(mavlink1)
         self._lock = threading.Lock()
+        state = signing_state(signing)
+        self._signing = state if state is not None and state.config.sign_outgoing and not mavlink1 else None
+        if self._signing is not None:
+            # pymavlink signs in MAVLink_message._pack when these are set; the timestamp
+            # is set from our clock before every frame (see encode).
+            self._mav.signing.secret_key = state.config.key
+            self._mav.signing.link_id = state.config.link_id
+            self._mav.signing.sign_outgoing = True
 
     def set_source(self, source_system: int, source_component: int) -> None:
         """Send the next frames as ``(source_system, source_component)``."""
@@ -379,6 +406,8 @@ class Encoder:
         """
         pm = to_pymavlink(message)
         with self._lock:
+            if self._signing is not None:
+                self._mav.signing.timestamp = self._signing.clock.next()
             try:
                 frame = pm.pack(self._mav, force_mavlink1=self._mavlink1)
             except (struct.error, TypeError, ValueError, OverflowError) as exc:
@@ -393,20 +422,40 @@ class Encoder:
 class Framer:
     """Finds and decodes MAVLink frames in received bytes; never raises on bad input.
 
+    Parameters
+    ----------
+    signing : SigningConfig or SigningState or None
+        Check signatures (see the module docstring); a
+        :class:`~mavlink_bridge.signing.SigningState` is shared with the link's
+        :class:`Encoder`.
+
     Attributes
     ----------
     bad_frames : int
         Runs of bytes that were not a valid frame (see the module docstring).
+    bad_signatures : int
+        CRC-valid frames dropped by the signature check: wrong signature (another key,
+        altered bytes), a timestamp not newer than the last one of its stream (a
+        replay), or a new stream starting more than a minute in the past. Always 0
+        without signing.
+    unsigned : int
+        Unsigned frames received with signing configured (decoded if the
+        configuration accepts unsigned frames, else dropped). Always 0 without signing.
     """
 
-    def __init__(self):
+    def __init__(self, signing=None):
         d = dialect()
         self._mav = d.MAVLink(None)
         self._mav.robust_parsing = True
         self._error = d.MAVError
         self._unknown = d.MAVLink_unknown
         self._buf = bytearray()
+        self._signing = signing_state(signing)
+        self._quiet = 0
+        self._drops_logged: set = set()
         self.bad_frames = 0
+        self.bad_signatures = 0
+        self.unsigned = 0
 
     def feed(self, data: bytes, end_of_datagram: bool = False) -> list:
         """Decode what ``data`` completes.
@@ -416,55 +465,110 @@ class Framer:
         data : bytes
             Newly received bytes (a stream chunk or a whole datagram).
         end_of_datagram : bool
-            The bytes end a datagram: a frame cannot continue into the next one, so
-            whatever incomplete frame remains is counted as bad and dropped (otherwise
-            a truncated frame would eat the start of the next datagram).
+            The bytes end a datagram: a frame cannot continue into the next one, so a
+            frame start whose frame would run past the end is not a frame (the search
+            goes on one byte further, so a corrupted length never hides the frames
+            after it in the same datagram) and whatever incomplete frame remains is
+            counted as bad and dropped (otherwise a truncated frame would eat the start
+            of the next datagram).
 
         Returns
         -------
         list of (message, system_id, component_id)
             Messages as :mod:`mavlink_bridge.messages` dataclasses.
         """
+        return [(m, s, c) for m, s, c, _ in self.feed_frames(data, end_of_datagram)]
+
+    def feed_frames(self, data: bytes, end_of_datagram: bool = False) -> list:
+        """:meth:`feed`, with whether each frame's signature was verified.
+
+        Returns
+        -------
+        list of (message, system_id, component_id, signed)
+            ``signed`` is True only for a frame whose signature and timestamp were
+            checked with our key.
+        """
         buf = self._buf
         buf += data
         out = []
         i = 0
         n = len(buf)
+        # Bytes before ``quiet`` are the signature block of a frame already counted in
+        # bad_signatures: searched again for a frame start, not counted as junk.
+        quiet = self._quiet
         while i < n:
             match = _MAGIC_RE.search(buf, i)
             if match is None:
-                self.bad_frames += 1
+                self.bad_frames += n > quiet
                 i = n
                 break
             j = match.start()
             if j > i:
-                self.bad_frames += 1
+                self.bad_frames += j > quiet
                 i = j
             if n - i < 3:
                 break
             if buf[i] == _MAGIC_V2:
                 flags = buf[i + 2]
                 if flags & ~_IFLAG_SIGNED:
-                    self.bad_frames += 1
+                    self.bad_frames += i >= quiet
                     i += 1
                     continue
                 total = _HEADER_V2 + buf[i + 1] + 2 + (_SIGNATURE_LEN if flags & _IFLAG_SIGNED else 0)
             else:
                 total = _HEADER_V1 + buf[i + 1] + 2
             if n - i < total:
-                break
-            decoded = self._decode(bytearray(buf[i:i + total]))
+                if not end_of_datagram:
+                    break      # wait for the rest of the frame
+                self.bad_frames += i >= quiet
+                i += 1
+                continue
+            frame = bytearray(buf[i:i + total])
+            decoded = self._decode(frame)
             if decoded is None:
-                self.bad_frames += 1
+                self.bad_frames += i >= quiet
                 i += 1     # resynchronise on the next start byte, as the C library does
                 continue
-            out.append(decoded)
-            i += total
+            i += total     # a CRC-valid frame: its bytes are not searched again
+            signed = False
+            if self._signing is not None:
+                verdict = self._signing.check(frame)
+                if verdict is SignatureCheck.SIGNED:
+                    signed = True
+                elif verdict is SignatureCheck.UNSIGNED:
+                    self.unsigned += 1
+                    if not self._signing.config.accept_unsigned:
+                        self._log_drop(verdict, decoded)
+                        continue
+                else:
+                    self.bad_signatures += 1
+                    self._log_drop(verdict, decoded)
+                    if verdict is SignatureCheck.BAD_SIGNATURE:
+                        # The CRC does not cover the 13 signature bytes: a frame cut short
+                        # there took them from the next frame. Search them again.
+                        quiet = i
+                        restart = _MAGIC_RE.search(buf, i - _SIGNATURE_LEN, i)
+                        if restart is not None:
+                            i = restart.start()
+                    continue
+            out.append((*decoded, signed))
         del buf[:i]
+        self._quiet = max(quiet - i, 0)
         if end_of_datagram and buf:
-            self.bad_frames += 1
+            self.bad_frames += len(buf) > self._quiet
             buf.clear()
+            self._quiet = 0
         return out
+
+    def _log_drop(self, verdict, decoded) -> None:
+        if verdict in self._drops_logged:      # once per reason, not per frame
+            return
+        self._drops_logged.add(verdict)
+        message, system_id, component_id = decoded
+        log.warning("dropping %s frames (first: %s from %d/%d)%s", verdict.value,
+                    type(message).__name__, system_id, component_id,
+                    "; counted in stats.unsigned" if verdict is SignatureCheck.UNSIGNED
+                    else "; counted in stats.bad_signatures")
 
     def _decode(self, frame: bytearray):
         try:

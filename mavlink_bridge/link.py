@@ -51,11 +51,16 @@ oldest dropped when full) for :meth:`Link.recv`.
 
 Bad input never stops the I/O thread: junk bytes, corrupted and truncated frames are
 counted in :attr:`LinkStats.bad_frames` and skipped.
+
+Signing: ``open_link(..., signing=SigningConfig(key))`` signs every frame the link
+sends and checks every frame it receives (:mod:`mavlink_bridge.signing`): forged and
+replayed frames are dropped and counted, verified ones arrive with ``Received.signed``.
 """
 
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import os
 import select
@@ -113,6 +118,12 @@ class LinkStats:
         Outgoing frames dropped: queue full, transport down, or no udpin peer yet.
     receive_dropped : int
         Received messages dropped because nobody called :meth:`Link.recv` in time.
+    bad_signatures : int
+        Signed frames dropped (links opened with ``signing``): wrong signature, or a
+        replayed or too old timestamp.
+    unsigned : int
+        Unsigned frames received on a link opened with ``signing`` (delivered with
+        ``Received.signed`` False if it accepts unsigned frames, else dropped).
     """
 
     sent: int
@@ -122,6 +133,8 @@ class LinkStats:
     last_receive_s: float | None
     send_dropped: int = 0
     receive_dropped: int = 0
+    bad_signatures: int = 0
+    unsigned: int = 0
 
 
 class _DropOldestQueue:
@@ -188,11 +201,15 @@ class Link:
         The URL it was opened with.
     """
 
-    def __init__(self, url: str, source_system: int, source_component: int):
+    def __init__(self, url: str, source_system: int, source_component: int, signing=None):
         from mavlink_bridge.codec import Encoder, Framer   # pymavlink is imported here
+        from mavlink_bridge.signing import signing_state
         self.url = url
-        self._encoder = Encoder(source_system, source_component)
-        self._framer_factory = Framer
+        # One signing state per link: its framer's accepted timestamps move the clock
+        # its encoder signs with.
+        self._signing = signing_state(signing)
+        self._encoder = Encoder(source_system, source_component, signing=self._signing)
+        self._framer_factory = functools.partial(Framer, signing=self._signing)
         self._inbox = _DropOldestQueue(RECEIVE_QUEUE_MESSAGES)
         self._closed = False
         self._stats_lock = threading.Lock()
@@ -301,7 +318,9 @@ class Link:
         bad = sum(f.bad_frames for f in self._framers)
         return LinkStats(sent=c["sent"], received=c["received"], bad_frames=bad,
                          reconnects=c["reconnects"], last_receive_s=last,
-                         send_dropped=c["send_dropped"], receive_dropped=c["receive_dropped"])
+                         send_dropped=c["send_dropped"], receive_dropped=c["receive_dropped"],
+                         bad_signatures=sum(f.bad_signatures for f in self._framers),
+                         unsigned=sum(f.unsigned for f in self._framers))
 
     @property
     def connected(self) -> bool:
@@ -337,13 +356,13 @@ class Link:
                         self.url, why)
 
     def _deliver(self, framer, data: bytes, end_of_datagram: bool) -> None:
-        decoded = framer.feed(data, end_of_datagram)
+        decoded = framer.feed_frames(data, end_of_datagram)
         if not decoded:
             return
         now = time.monotonic()
         dropped = 0
-        for message, system_id, component_id in decoded:
-            dropped += self._inbox.put(Received(message, system_id, component_id, now))
+        for message, system_id, component_id, signed in decoded:
+            dropped += self._inbox.put(Received(message, system_id, component_id, now, signed))
         with self._stats_lock:
             self._counts["received"] += len(decoded)
             self._counts["receive_dropped"] += dropped
@@ -373,8 +392,9 @@ _channels_lock = threading.Lock()
 class _VirtualLink(Link):
     """``sim://NAME``: delivers each frame to the other links of the same name."""
 
-    def __init__(self, url: str, name: str, source_system: int, source_component: int):
-        super().__init__(url, source_system, source_component)
+    def __init__(self, url: str, name: str, source_system: int, source_component: int,
+                 signing=None):
+        super().__init__(url, source_system, source_component, signing)
         self._name = name
         self._framer = self._new_framer()
         self._framer_lock = threading.Lock()
@@ -788,8 +808,8 @@ class _TransportLink(Link):
     """A link over a socket or serial transport, driven by one I/O thread."""
 
     def __init__(self, url: str, transport_factory, source_system: int, source_component: int,
-                 reconnect: bool):
-        super().__init__(url, source_system, source_component)
+                 reconnect: bool, signing=None):
+        super().__init__(url, source_system, source_component, signing)
         self._outbox = _DropOldestQueue(SEND_QUEUE_FRAMES)
         self._reconnect = reconnect
         self._stop = threading.Event()
@@ -992,7 +1012,7 @@ def _is_serial_device(url: str) -> bool:
 
 
 def open_link(url: str, *, source_system: int, source_component: int = 191, baud: int = 57600,
-              reconnect: bool = True) -> Link:
+              reconnect: bool = True, signing=None) -> Link:
     """Open a MAVLink 2 link.
 
     Parameters
@@ -1009,6 +1029,11 @@ def open_link(url: str, *, source_system: int, source_component: int = 191, baud
         Serial baud rate (a ``,BAUD`` suffix of the device wins).
     reconnect : bool
         Re-establish lost TCP connections and serial devices in the background.
+    signing : mavlink_bridge.signing.SigningConfig or None
+        MAVLink 2 signing for this link (every transport, ``sim://`` included): sign
+        what it sends, check what it receives (:attr:`Received.signed`,
+        :attr:`LinkStats.bad_signatures`, :attr:`LinkStats.unsigned`). None: nothing
+        is signed or checked.
 
     Returns
     -------
@@ -1030,13 +1055,17 @@ def open_link(url: str, *, source_system: int, source_component: int = 191, baud
         raise LinkOpenError(f"link {url}: source_system must be 1-255, got {source_system!r}")
     if not (isinstance(source_component, int) and 0 <= source_component <= 255):
         raise LinkOpenError(f"link {url}: source_component must be 0-255, got {source_component!r}")
+    from mavlink_bridge.signing import SigningConfig
+    if signing is not None and not isinstance(signing, SigningConfig):
+        raise LinkOpenError(f"link {url}: signing must be a SigningConfig or None, "
+                            f"got {type(signing).__name__}")
     scheme, sep, rest = url.partition(":")
     scheme = scheme.lower()
     if url.lower().startswith("sim://"):
         name = url[len("sim://"):]
         if not name:
             raise LinkOpenError(f"bad link URL {url!r}: sim:// needs a channel name (sim://NAME)")
-        return _VirtualLink(url, name, source_system, source_component)
+        return _VirtualLink(url, name, source_system, source_component, signing)
     if sep and scheme in ("udpin", "udp", "udpout", "tcp", "tcpin"):
         host, port = _host_port(url, rest, allow_zero_port=scheme in ("udpin", "udp", "tcpin"))
         if scheme in ("udpin", "udp"):
@@ -1047,7 +1076,7 @@ def open_link(url: str, *, source_system: int, source_component: int = 191, baud
             factory = lambda _cb: _TcpClient(host, port)  # noqa: E731
         else:
             factory = lambda cb: _TcpServer(host, port, cb)  # noqa: E731
-        return _TransportLink(url, factory, source_system, source_component, reconnect)
+        return _TransportLink(url, factory, source_system, source_component, reconnect, signing)
     if _is_serial_device(url):
         device, _, baud_text = url.partition(",")
         if baud_text:
@@ -1057,6 +1086,6 @@ def open_link(url: str, *, source_system: int, source_component: int = 191, baud
         if not (isinstance(baud, int) and baud > 0):
             raise LinkOpenError(f"link {url}: baud must be a positive integer, got {baud!r}")
         return _TransportLink(url, lambda _cb: _Serial(device, baud), source_system, source_component,
-                              reconnect)
+                              reconnect, signing)
     raise LinkOpenError(f"bad link URL {url!r}: expected {_URL_FORMS}")
 

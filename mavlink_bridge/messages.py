@@ -46,6 +46,7 @@ MSG_ID_COMMAND_ACK = 77
 MSG_ID_SET_POSITION_TARGET_LOCAL_NED = 84
 MSG_ID_DISTANCE_SENSOR = 132
 MSG_ID_MESSAGE_INTERVAL = 244
+MSG_ID_NAMED_VALUE_FLOAT = 251
 MSG_ID_STATUSTEXT = 253
 #: ``ESC_STATUS`` is ``<wip/>`` in ``common.xml``: pymavlink's generated dialects leave
 #: it out, so :mod:`mavlink_bridge.codec` defines it (CRC extra 10, 57-byte payload).
@@ -506,6 +507,29 @@ class ParamRequestList:
     target_component: int
 
 
+#: Longest ``NAMED_VALUE_FLOAT`` name, bytes.
+NAMED_VALUE_NAME_MAX_BYTES = 10
+
+
+@dataclass(frozen=True)
+class NamedValueFloat:
+    """``NAMED_VALUE_FLOAT`` (251): a named debug value (the simulator's ``SIM_*`` truth).
+
+    ``name`` is at most :data:`NAMED_VALUE_NAME_MAX_BYTES` UTF-8 bytes (longer names
+    raise ValueError: a truncated name would be another value's).
+    """
+
+    MSG_ID: ClassVar[int] = MSG_ID_NAMED_VALUE_FLOAT
+    time_boot_ms: int
+    name: str
+    value: float
+
+    def __post_init__(self):
+        if len(str(self.name).encode("utf-8")) > NAMED_VALUE_NAME_MAX_BYTES:
+            raise ValueError(f"NamedValueFloat.name {self.name!r} is longer than "
+                             f"{NAMED_VALUE_NAME_MAX_BYTES} bytes")
+
+
 @dataclass(frozen=True)
 class Other:
     """Any message not modelled above, by its MAVLink name and field values.
@@ -530,13 +554,13 @@ class Other:
 Message = Union[Heartbeat, VfrHud, ServoOutputRaw, EscStatus, EscTelemetry, ScaledPressure,
                 DistanceSensor, CommandLong, CommandAck, StatusText, SystemTime, LocalPositionNed,
                 Attitude, SetPositionTargetLocalNed, SetMode, ParamValue, ParamSet,
-                ParamRequestRead, ParamRequestList, Other]
+                ParamRequestRead, ParamRequestList, NamedValueFloat, Other]
 
 #: Every modelled message class (``Other`` excluded).
 MESSAGE_CLASSES = (Heartbeat, VfrHud, ServoOutputRaw, EscStatus, EscTelemetry, ScaledPressure,
                    DistanceSensor, CommandLong, CommandAck, StatusText, SystemTime,
                    LocalPositionNed, Attitude, SetPositionTargetLocalNed, SetMode, ParamValue,
-                   ParamSet, ParamRequestRead, ParamRequestList)
+                   ParamSet, ParamRequestRead, ParamRequestList, NamedValueFloat)
 
 
 @dataclass(frozen=True)
@@ -550,12 +574,16 @@ class Received:
         Sender's MAVLink ids from the frame header.
     time_s : float
         ``time.monotonic()`` when the frame was decoded.
+    signed : bool
+        The frame's MAVLink 2 signature and timestamp were verified with the link's
+        key (always False on a link opened without ``signing``).
     """
 
     message: Message
     system_id: int
     component_id: int
     time_s: float
+    signed: bool = False
 
 
 def float32(value: float) -> float:

@@ -1,0 +1,195 @@
+"""Who may fly the vehicle: wall-hold engagement, its commands and its failsafes (pure).
+
+:class:`WallHoldSupervisor` sits between the pure controller
+(:class:`companion.wallhold.WallHoldController`) and the companion loop. It decides when
+the controller may send setpoints and answers the ground station's ``MAV_CMD_USER_1``;
+it does no I/O (the loop sends what it returns), so every rule below is tested alone.
+
+Rules (the autopilot keeps authority)
+-------------------------------------
+* Setpoints only while the autopilot is armed in GUIDED (ArduPilot) or OFFBOARD (PX4),
+  as its heartbeat says. When the pilot changes mode, disarms, or the autopilot is lost,
+  wall-hold is off at once (no further setpoint) and stays off until asked again.
+* Asked for by ``[wallhold] engage = true`` / ``companion run --wall-hold D`` (a standing
+  request: engages when the vehicle is next armed in GUIDED, once) or by ``COMMAND_LONG``
+  ``MAV_CMD_USER_1`` (31010) to the companion's component: param1 = 1 engage (param2 = set
+  distance in m, 0 or NaN keeps the current one; while engaged it changes the set
+  distance), param1 = 0 disengage. Answered with ``COMMAND_ACK``: ACCEPTED;
+  TEMPORARILY_REJECTED when the vehicle is not armed in GUIDED/OFFBOARD or no wall is
+  measured now; DENIED for a distance outside the sensor's range or inside the minimum
+  safe distance, or a param1 other than 0/1. Every refusal also gives the reason as a
+  ``STATUSTEXT``.
+* Failsafes are the controller's: no confident estimate for ``lost_timeout_s`` (or the
+  throttle or audio lost) -> zero velocity for ``brake_s``, then no setpoints, so the
+  autopilot's own guided timeout takes over; holding resumes when the estimate is back
+  (the vehicle is still in GUIDED, so the pilot has not taken over).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from companion.wallhold import (Command, HoldState, Measurement, WallHoldController, axis_vector,
+                                body_from_ned, velocity_along)
+
+#: ``COMMAND_LONG`` command that engages / disengages wall-hold.
+MAV_CMD_USER_1 = 31010
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """One velocity setpoint in the body frame (FRD), m/s."""
+
+    vx_m_s: float
+    vy_m_s: float
+    vz_m_s: float
+
+
+@dataclass(frozen=True)
+class HoldOutput:
+    """What one :meth:`WallHoldSupervisor.step` asks the loop to do.
+
+    Attributes
+    ----------
+    setpoint : Setpoint or None
+        Send this setpoint now (None: send nothing now).
+    command : Command or None
+        The controller's output (for logs and plots), None while off.
+    texts : tuple of (str, bool)
+        Status texts to send, with True for a warning.
+    """
+
+    setpoint: Setpoint | None
+    command: Command | None
+    texts: tuple[tuple[str, bool], ...] = ()
+
+
+@dataclass(frozen=True)
+class CommandReply:
+    """The answer to a ``MAV_CMD_USER_1``: a MAV_RESULT and the reason of a refusal."""
+
+    result: int
+    text: str
+    warning: bool = False
+
+
+class WallHoldSupervisor:
+    """Engagement, commands and setpoint timing of wall-hold. See the module docstring.
+
+    Parameters
+    ----------
+    config : CompanionConfig
+    """
+
+    def __init__(self, config):
+        self.config = config
+        self.controller = WallHoldController(config.wallhold)
+        #: A standing request: engage when the vehicle is next armed in GUIDED/OFFBOARD.
+        self.requested = bool(config.wallhold.engage)
+        self._next_setpoint_s = -math.inf
+        self._last_state = HoldState.OFF
+        self.setpoints_sent = 0
+
+    # ------------------------------------------------------------------ settings
+    def set_config(self, config) -> None:
+        """New settings (a PARAM_SET, a new set distance): the controller keeps its state."""
+        self.config = config
+        self.controller.set_config(config.wallhold)      # adopts a changed set distance
+
+    @property
+    def engaged(self) -> bool:
+        return self.controller.state is not HoldState.OFF
+
+    @property
+    def wants_motion(self) -> bool:
+        """Wall-hold is engaged or asked for: the vehicle's velocity is needed."""
+        return self.requested or self.engaged
+
+    # ------------------------------------------------------------------ commands
+    def on_user_command(self, params, now_s: float, vehicle, measurement_fresh: bool) -> CommandReply:
+        """Answer ``MAV_CMD_USER_1`` with ``params`` (7 floats)."""
+        from mavlink_bridge import messages as m
+
+        enable, distance = params[0], params[1]
+        if enable == 0:
+            self.requested = False
+            if self.engaged:
+                self.controller.disengage(now_s, "ground station")
+                return CommandReply(m.MAV_RESULT_ACCEPTED, "wall-hold off: ground station")
+            return CommandReply(m.MAV_RESULT_ACCEPTED, "wall-hold already off")
+        if enable != 1:
+            return CommandReply(m.MAV_RESULT_DENIED,
+                                f"hold refused: param1 {enable:g} (1 on, 0 off)", True)
+        target = self.controller.distance_m if not (math.isfinite(distance) and distance > 0) \
+            else float(distance)
+        s = self.config.sensor
+        reason = self.controller.check_distance(target, min_m=s.min_distance_m,
+                                                max_m=s.max_distance_m)
+        if reason is not None:
+            return CommandReply(m.MAV_RESULT_DENIED, f"hold refused: {reason}", True)
+        if self.engaged:
+            self.controller.set_distance(target)
+            return CommandReply(m.MAV_RESULT_ACCEPTED, f"wall-hold set distance {target:.2f} m")
+        if not vehicle.in_offboard_control():
+            return CommandReply(m.MAV_RESULT_TEMPORARILY_REJECTED,
+                                f"hold refused: not armed in {self._mode_wanted(vehicle)}",
+                                True)
+        if not measurement_fresh:
+            return CommandReply(m.MAV_RESULT_TEMPORARILY_REJECTED,
+                                "hold refused: no wall measured", True)
+        self.requested = False
+        events = self.controller.engage(now_s, target)
+        return CommandReply(m.MAV_RESULT_ACCEPTED, events[0] if events else
+                            f"wall-hold on: {target:.2f} m")
+
+    @staticmethod
+    def _mode_wanted(vehicle) -> str:
+        from mavlink_bridge import messages as m
+        return "OFFBOARD" if vehicle.autopilot_type == m.MAV_AUTOPILOT_PX4 else "GUIDED"
+
+    # ------------------------------------------------------------------ loop
+    def step(self, now_s: float, vehicle, measurement: Measurement | None,
+             fault: str | None) -> HoldOutput:
+        """Engage/disengage from the vehicle's state, run the controller, time setpoints."""
+        texts: list[tuple[str, bool]] = []
+        allowed = vehicle.autopilot_known(now_s) and vehicle.in_offboard_control()
+        if self.engaged and not allowed:
+            why = ("autopilot lost" if not vehicle.autopilot_known(now_s) else
+                   "disarmed" if not vehicle.armed else f"mode {vehicle.mode_name()}")
+            texts += [(t, True) for t in self.controller.disengage(now_s, why)]
+            self.requested = False
+        elif not self.engaged and self.requested and allowed:
+            self.requested = False
+            texts += [(t, False) for t in self.controller.engage(now_s, None)]
+        if not self.engaged:
+            self._last_state = HoldState.OFF
+            return HoldOutput(None, None, tuple(texts))
+        toward = self._velocity_toward(now_s, vehicle)
+        cmd = self.controller.update(now_s, measurement, toward, fault)
+        texts += [(t, cmd.state is not HoldState.HOLDING) for t in cmd.events]
+        setpoint = None
+        if cmd.velocity_m_s is not None:
+            # A new state (braking above all) goes out at once, else at rate_hz.
+            if now_s >= self._next_setpoint_s or cmd.state is not self._last_state:
+                period = 1.0 / self.config.wallhold.rate_hz
+                # Keep the schedule's phase (the loop runs once per audio block, so
+                # "now + period" would give fewer than rate_hz setpoints per second).
+                self._next_setpoint_s += period
+                if self._next_setpoint_s <= now_s:       # the first one, or late
+                    self._next_setpoint_s = now_s + period
+                ax = axis_vector(self.config.sensor.orientation)
+                v = cmd.velocity_m_s
+                setpoint = Setpoint(ax[0] * v, ax[1] * v, ax[2] * v)
+                self.setpoints_sent += 1
+        self._last_state = cmd.state
+        return HoldOutput(setpoint, cmd, tuple(texts))
+
+    def _velocity_toward(self, now_s: float, vehicle) -> float | None:
+        ned = vehicle.velocity_ned_m_s(now_s)
+        if ned is None:
+            return None
+        yaw = vehicle.yaw_rad(now_s)
+        if yaw is None:
+            return None
+        return velocity_along(self.config.sensor.orientation, body_from_ned(*ned, yaw))

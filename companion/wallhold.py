@@ -1,0 +1,638 @@
+"""Wall-hold: velocity setpoints along the sensor axis that hold a set distance to a wall.
+
+Pure control code: arrays and numbers in, values out; no I/O, clock or sockets (the
+caller passes the time). See :class:`WallHoldController`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from companion.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class WallHoldConfig:
+    """Settings of the wall-hold controller (``[wallhold]`` in the TOML file).
+
+    Attributes
+    ----------
+    engage : bool
+        Ask for wall-hold at start (``companion run --wall-hold D`` sets it): the
+        controller engages once the vehicle is armed in GUIDED / OFFBOARD.
+    distance_m : float
+        Set distance to the wall, m.
+    min_safe_m : float
+        Below this distance the controller never commands a velocity toward the wall, m.
+    kp_1_s : float
+        Proportional gain, (m/s) per m of distance error.
+    ki_1_s2 : float
+        Integral gain, (m/s) per m·s.
+    kd : float
+        Derivative gain on the measured rate of the distance, (m/s) per (m/s).
+    ff : float
+        Feed-forward gain of the wall's own velocity (1: follow a moving wall).
+    max_speed_m_s : float
+        Largest commanded speed along the axis, m/s.
+    max_accel_m_s2 : float
+        Largest change of the commanded velocity per second, m/s².
+    deadband_m : float
+        Distance errors smaller than this command nothing, m.
+    integral_limit_m_s : float
+        Largest contribution of the integral term, m/s (anti-windup).
+    lost_timeout_s : float
+        No confident estimate for this long: brake (zero velocity), s.
+    brake_s : float
+        Zero velocity is sent this long, then nothing (the autopilot's own guided
+        timeout takes over), s.
+    rate_hz : float
+        Setpoint rate, Hz (ArduPilot and PX4 want >= 2 Hz; >= 10 Hz here).
+    """
+
+    engage: bool = False
+    distance_m: float = 0.5
+    min_safe_m: float = 0.2
+    kp_1_s: float = 9.0
+    ki_1_s2: float = 0.5
+    kd: float = 2.7
+    ff: float = 1.0
+    max_speed_m_s: float = 1.0
+    max_accel_m_s2: float = 8.0
+    deadband_m: float = 0.002
+    integral_limit_m_s: float = 0.2
+    lost_timeout_s: float = 0.3
+    brake_s: float = 1.0
+    rate_hz: float = 20.0
+
+    def __post_init__(self):
+        checks = {
+            "distance_m": 0.0 < self.distance_m <= 20.0 and self.distance_m > self.min_safe_m,
+            "min_safe_m": 0.0 <= self.min_safe_m < 20.0,
+            "kp_1_s": 0.0 <= self.kp_1_s <= 20.0,
+            "ki_1_s2": 0.0 <= self.ki_1_s2 <= 20.0,
+            "kd": 0.0 <= self.kd <= 20.0,
+            "ff": 0.0 <= self.ff <= 2.0,
+            "max_speed_m_s": 0.0 < self.max_speed_m_s <= 5.0,
+            "max_accel_m_s2": 0.0 < self.max_accel_m_s2 <= 20.0,
+            "deadband_m": 0.0 <= self.deadband_m <= 0.5,
+            "integral_limit_m_s": 0.0 <= self.integral_limit_m_s <= 5.0,
+            "lost_timeout_s": 0.0 < self.lost_timeout_s <= 10.0,
+            "brake_s": 0.0 <= self.brake_s <= 10.0,
+            "rate_hz": 10.0 <= self.rate_hz <= 50.0,
+        }
+        for key, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"wallhold.{key} = {getattr(self, key)!r} is out of range")
+
+
+WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
+
+#: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
+EVENT_MAX_CHARS = 45
+#: The vehicle "does not follow" when its velocity differs from the commands by more
+#: than max(NOT_FOLLOWED_MIN_M_S, NOT_FOLLOWED_FRACTION * |command|) ...
+NOT_FOLLOWED_MIN_M_S = 0.1
+NOT_FOLLOWED_FRACTION = 0.5
+#: ... for longer than this, s. A vehicle that lags (its ~0.5 s velocity response) is
+#: somewhere between the commands of the last NOT_FOLLOWED_S, so its velocity is
+#: compared with that band rather than with the previous command alone.
+NOT_FOLLOWED_S = 0.5
+#: Longest time step the integrator and the slew limit take from one update, s (a late
+#: update must not integrate or jump as if the vehicle had been controlled meanwhile).
+MAX_DT_S = 0.2
+#: Longest time an estimate is carried forward to "now" with the vehicle's measured
+#: velocity (latency compensation), s.
+PREDICT_MAX_S = 0.5
+#: The wall's own motion is tracked by a constant-velocity Kalman filter on its position
+#: in a frame that moves with the vehicle's dead-reckoned displacement (distance +
+#: vehicle displacement), helped by the estimate's rate + the vehicle's velocity. These
+#: are its assumptions: how fast a wall changes speed (m/s²), ...
+WALL_ACCEL_STD_M_S2 = 0.3
+#: ... the noise of one distance estimate (m), ...
+DISTANCE_STD_M = 0.003
+#: ... of one rate (m/s; loose on purpose, the tracker's rate comes from the same
+#: distances), ...
+RATE_STD_M_S = 0.05
+#: ... a distance that jumps by more than this is another wall: start again (m).
+WALL_JUMP_M = 0.05
+
+#: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
+_AXES = {
+    0: (1.0, 0.0, 0.0),      # MAV_SENSOR_ROTATION_NONE: forward
+    2: (0.0, 1.0, 0.0),      # YAW_90: right
+    4: (-1.0, 0.0, 0.0),     # YAW_180: back
+    6: (0.0, -1.0, 0.0),     # YAW_270: left
+    24: (0.0, 0.0, -1.0),    # PITCH_90: up
+    25: (0.0, 0.0, 1.0),     # PITCH_270: down
+}
+
+
+class HoldState(str, enum.Enum):
+    """What the controller is doing."""
+
+    OFF = "off"                  # not engaged: no setpoints
+    HOLDING = "holding"          # closed loop on the distance estimate
+    BRAKING = "braking"          # estimate lost or a fault: zero velocity for brake_s
+    SUSPENDED = "suspended"      # engaged, waiting for an estimate: no setpoints
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One confident distance estimate.
+
+    Attributes
+    ----------
+    t_s : float
+        Time the estimate describes (the newest audio sample it used), s, on the clock
+        of ``now_s``.
+    distance_m : float
+        Distance to the wall along the sensor axis, m.
+    rate_m_s : float or None
+        d(distance)/dt from the tracker, m/s (positive: the wall gets farther); None
+        when unknown.
+    """
+
+    t_s: float
+    distance_m: float
+    rate_m_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Command:
+    """The controller's output for one update.
+
+    Attributes
+    ----------
+    t_s : float
+        Time of the update, s.
+    state : HoldState
+        State after the update.
+    velocity_m_s : float or None
+        Velocity setpoint along the sensor axis, m/s, positive toward the wall; None:
+        send nothing.
+    error_m : float or None
+        Distance minus set distance (before the deadband), m; None when not holding.
+    p_m_s, i_m_s, d_m_s, ff_m_s : float
+        Proportional, integral, derivative and feed-forward terms, m/s.
+    saturated : bool
+        The speed limit, the acceleration (slew) limit or the safety clamp changed the
+        sum of the terms.
+    events : tuple of str
+        Transitions in this update, each at most :data:`EVENT_MAX_CHARS` characters.
+    """
+
+    t_s: float
+    state: HoldState
+    velocity_m_s: float | None
+    error_m: float | None = None
+    p_m_s: float = 0.0
+    i_m_s: float = 0.0
+    d_m_s: float = 0.0
+    ff_m_s: float = 0.0
+    saturated: bool = False
+    events: tuple[str, ...] = ()
+
+
+def _event(text: str) -> str:
+    return text[:EVENT_MAX_CHARS]
+
+
+def _finite(value: float | None) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def _clip(value: float, limit: float) -> float:
+    return float(np.clip(value, -limit, limit))
+
+
+class WallHoldController:
+    """PID + feed-forward wall-hold on the acoustic distance estimate (pure).
+
+    The caller calls :meth:`update` at ``config.rate_hz`` with the latest confident
+    estimate and the vehicle's measured velocity toward the wall, and sends the returned
+    ``velocity_m_s`` (when not None) as a velocity setpoint along the sensor axis
+    (positive toward the wall).
+
+    The law works from measurements only, so that a setpoint the autopilot does not
+    execute (avoidance overriding it) does no harm::
+
+        d     = the estimate carried from its time to now with the vehicle's measured
+                displacement since (latency compensation)
+        e     = deadband(d - d_ref)                continuous: 0 inside +-deadband_m
+        w     = the wall's own velocity: a Kalman filter on distance + vehicle
+                displacement, with rate + vehicle velocity (clip +-max_speed_m_s);
+                0 (a still wall) when the estimate has no rate
+        p     = kp_1_s * e
+        d     = kd * (w - v_vehicle)               d(distance)/dt now, without the
+                                                   rate's noise and latency
+        ff    = ff * w
+        i     = clip(ki_1_s2 * integral(e dt))     not while saturated toward e, nor
+                while the vehicle does not follow, nor while |p| > integral_limit_m_s
+        cmd   = slew(clip(p + i + d + ff, max_speed_m_s), max_accel_m_s2)
+        cmd   = min(cmd, 0) when d < min_safe_m    never toward a wall that is too close
+
+    Without a vehicle velocity it falls back to the plain law: d = kd * rate, no
+    feed-forward, the estimate carried forward with its own rate.
+
+    A lost estimate (older than ``lost_timeout_s``) or a fault brakes at once: exactly
+    0.0 for ``brake_s`` from the update that saw it, then nothing (SUSPENDED) until a
+    fresh estimate comes back, when the command slews from the vehicle's velocity.
+
+    Parameters
+    ----------
+    config : WallHoldConfig
+        Gains and limits; :meth:`set_config` replaces them at runtime.
+    """
+
+    def __init__(self, config: WallHoldConfig):
+        self._config = config
+        self._distance_m = config.distance_m
+        self._state = HoldState.OFF
+        self._measurement: Measurement | None = None
+        self._velocity_m_s: float | None = None
+        self._t_s: float | None = None          # time of the previous update
+        self._command_m_s = 0.0                 # the previous command (slew origin)
+        self._integral_m_s = 0.0
+        self._brake_t_s = 0.0
+        self._reason: str | None = None         # why braking / suspended; None: not yet held
+        self._mismatch_t_s: float | None = None
+        self._not_followed = False
+        self._too_close = False
+        self._commands: deque[tuple[float, float]] = deque(maxlen=64)   # (t_s, m/s)
+        # (t_s, velocity m/s, displacement toward the wall m) of the recent updates, to
+        # line the vehicle's motion up with the estimates' (older) times,
+        self._history: deque[tuple[float, float, float]] = deque(maxlen=256)
+        # and the wall filter: state [position m, velocity m/s], covariance, time.
+        self._wall_x: np.ndarray | None = None
+        self._wall_p: np.ndarray | None = None
+        self._wall_t_s: float | None = None
+
+    # ------------------------------------------------------------------ settings
+    @property
+    def config(self) -> WallHoldConfig:
+        return self._config
+
+    def set_config(self, config: WallHoldConfig) -> None:
+        """Use new gains and limits from the next update on; the state is kept.
+
+        A changed ``config.distance_m`` becomes the set distance in use (a
+        ``PARAM_SET`` of the hold distance); otherwise the one in use stays.
+        """
+        if not isinstance(config, WallHoldConfig):
+            raise TypeError(f"expected a WallHoldConfig, got {type(config).__name__}")
+        if config.distance_m != self._config.distance_m:
+            self._distance_m = config.distance_m
+        self._integral_m_s = _clip(self._integral_m_s, config.integral_limit_m_s)
+        self._config = config
+
+    @property
+    def state(self) -> HoldState:
+        return self._state
+
+    @property
+    def distance_m(self) -> float:
+        """The set distance in use, m."""
+        return self._distance_m
+
+    def check_distance(self, distance_m: float, *, min_m: float, max_m: float) -> str | None:
+        """Why a set distance is refused, or None when it can be held.
+
+        Parameters
+        ----------
+        distance_m : float
+            Asked set distance, m.
+        min_m, max_m : float
+            The sensor's range, m.
+
+        Returns
+        -------
+        str or None
+            A short reason (fits a STATUSTEXT), None when accepted.
+        """
+        try:
+            distance_m = float(distance_m)
+        except (TypeError, ValueError):
+            return f"set distance {distance_m!r} is not a number"
+        if not math.isfinite(distance_m):
+            return f"set distance {distance_m} is not finite"
+        safe_m = self._config.min_safe_m + self._config.deadband_m
+        if distance_m < safe_m:
+            return f"{distance_m:.2f} m < safe min {safe_m:.2f} m"
+        if not min_m <= distance_m <= max_m:
+            return f"{distance_m:.2f} m not in {min_m:.2f}-{max_m:.2f} m"
+        return None
+
+    def set_distance(self, distance_m: float) -> None:
+        """Hold ``distance_m`` from now on (m); the integrator is kept.
+
+        Raises
+        ------
+        ConfigError
+            Not finite, or closer than ``min_safe_m + deadband_m`` (check the sensor's
+            range with :meth:`check_distance` first).
+        """
+        reason = self.check_distance(distance_m, min_m=-math.inf, max_m=math.inf)
+        if reason is not None:
+            raise ConfigError(f"wallhold.distance_m = {distance_m!r}: {reason}")
+        self._distance_m = float(distance_m)
+
+    # ------------------------------------------------------------------ engage
+    def _fresh(self, now_s: float, measurement: Measurement | None) -> bool:
+        return (measurement is not None and _finite(measurement.distance_m) is not None
+                and now_s - measurement.t_s <= self._config.lost_timeout_s)
+
+    def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
+        self._t_s = now_s
+        self._command_m_s = _clip(start_m_s or 0.0, self._config.max_speed_m_s)
+        self._integral_m_s = 0.0
+        self._mismatch_t_s = None
+        self._not_followed = False
+        self._too_close = False
+        self._commands.clear()
+        self._commands.append((now_s, self._command_m_s))
+
+    def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
+        """Start holding ``distance_m`` (None: the one in use).
+
+        HOLDING when the latest measurement passed to :meth:`update` is still fresh,
+        else SUSPENDED until one arrives. Engaging again while engaged only changes the
+        set distance.
+
+        Returns
+        -------
+        tuple of str
+            Events.
+
+        Raises
+        ------
+        ConfigError
+            ``distance_m`` refused (see :meth:`set_distance`).
+        """
+        if distance_m is not None:
+            self.set_distance(distance_m)
+        events = [_event(f"wall-hold on: {self._distance_m:.2f} m")]
+        if self._state is not HoldState.OFF:
+            return tuple(events)
+        self._reset_loop(now_s, self._velocity_m_s)
+        self._reason = None
+        if self._fresh(now_s, self._measurement):
+            self._state = HoldState.HOLDING
+        else:
+            self._state = HoldState.SUSPENDED
+            events.append("waiting for an estimate")
+        return tuple(events)
+
+    def disengage(self, now_s: float, reason: str) -> tuple[str, ...]:
+        """Stop at once (OFF: no more setpoints). Returns the events (none if already off)."""
+        if self._state is HoldState.OFF:
+            return ()
+        self._state = HoldState.OFF
+        self._reset_loop(now_s, 0.0)
+        return (_event(f"wall-hold off: {reason}"),)
+
+    # ------------------------------------------------------------------ update
+    def update(self, now_s: float, measurement: Measurement | None,
+               vehicle_velocity_m_s: float | None, fault: str | None = None) -> Command:
+        """One control step.
+
+        Parameters
+        ----------
+        now_s : float
+            Time of this update, s (same clock as ``measurement.t_s``).
+        measurement : Measurement or None
+            The latest confident estimate (the same object again until a new one
+            arrives); None: no estimate.
+        vehicle_velocity_m_s : float or None
+            The vehicle's measured velocity toward the wall along the sensor axis, m/s;
+            None when unknown.
+        fault : str or None
+            Something that makes the estimate untrustworthy now (throttle or audio
+            lost): brake at once; the events name it.
+
+        Returns
+        -------
+        Command
+        """
+        cfg = self._config
+        self._measurement = measurement
+        velocity = self._velocity_m_s = _finite(vehicle_velocity_m_s)
+        self._remember(now_s, velocity, measurement)
+        if self._state is HoldState.OFF:
+            self._t_s = now_s
+            return Command(now_s, self._state, None)
+
+        events: list[str] = []
+        if fault is not None or not self._fresh(now_s, measurement):
+            if self._state is HoldState.HOLDING:
+                self._reason = fault if fault is not None else "estimate lost"
+                self._state = HoldState.BRAKING
+                self._brake_t_s = now_s
+                self._reset_loop(now_s, 0.0)
+                events.append(_event(f"{self._reason}: braking"))
+            if self._state is HoldState.BRAKING and now_s - self._brake_t_s >= cfg.brake_s:
+                self._state = HoldState.SUSPENDED
+                events.append(_event(f"{self._reason}: setpoints stopped"))
+            self._t_s = now_s
+            self._command_m_s = 0.0
+            velocity_m_s = 0.0 if self._state is HoldState.BRAKING else None
+            return Command(now_s, self._state, velocity_m_s, events=tuple(events))
+
+        if self._state is not HoldState.HOLDING:
+            if self._reason is None:
+                head = "estimate found"
+            elif self._reason == "estimate lost":
+                head = "estimate back"
+            else:
+                head = "resumed"          # the braking event named the fault
+            events.append(_event(f"{head}: holding {self._distance_m:.2f} m"))
+            self._state = HoldState.HOLDING
+            # Slew from what the vehicle does now, not from the zero it was told.
+            self._reset_loop(now_s, velocity)
+        return self._control(now_s, measurement, velocity, events)
+
+    # ------------------------------------------------------------------ internals
+    def _remember(self, now_s: float, velocity: float | None,
+                  measurement: Measurement | None) -> None:
+        """Keep the vehicle's dead-reckoned motion and the wall filter current."""
+        keep_s = PREDICT_MAX_S + self._config.lost_timeout_s + 1.0
+        if velocity is None or (self._history and self._history[-1][0] > now_s):
+            # No vehicle motion known, or a clock that went back: nothing lines up.
+            self._history.clear()
+            self._wall_x = None
+            if velocity is None:
+                return
+        while self._history and self._history[0][0] < now_s - keep_s:
+            self._history.popleft()
+        if self._history:
+            t0, v0, x0 = self._history[-1]
+            x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
+        else:
+            x = 0.0
+        self._history.append((now_s, velocity, x))
+        if measurement is not None and measurement.t_s != self._wall_t_s \
+                and _finite(measurement.distance_m) is not None:
+            self._track_wall(measurement)
+
+    def _vehicle_at(self, t_s: float) -> tuple[float, float]:
+        """(velocity m/s, displacement m) of the vehicle at ``t_s`` (held at the ends)."""
+        times, velocities, displacements = np.array(self._history).T
+        return (float(np.interp(t_s, times, velocities)),
+                float(np.interp(t_s, times, displacements)))
+
+    def _track_wall(self, m: Measurement) -> None:
+        """One Kalman step of the wall's position and velocity at the estimate's time."""
+        velocity_then, moved_then = self._vehicle_at(m.t_s)
+        position = float(m.distance_m) + moved_then
+        rate = _finite(m.rate_m_s)
+        gap_s = math.inf if self._wall_t_s is None else m.t_s - self._wall_t_s
+        self._wall_t_s = m.t_s
+        if self._wall_x is not None and 0.0 < gap_s <= self._config.lost_timeout_s:
+            f = np.array([[1.0, gap_s], [0.0, 1.0]])
+            q = WALL_ACCEL_STD_M_S2 ** 2 * np.array(
+                [[gap_s ** 4 / 4, gap_s ** 3 / 2], [gap_s ** 3 / 2, gap_s ** 2]])
+            x, p = f @ self._wall_x, f @ self._wall_p @ f.T + q
+            if abs(position - x[0]) > WALL_JUMP_M:
+                x = None
+        else:
+            x = None
+        if x is None:
+            # A still wall until the estimates show otherwise.
+            x = np.array([position, 0.0])
+            p = np.diag([DISTANCE_STD_M ** 2, self._config.max_speed_m_s ** 2])
+        z, h, r = [position], [[1.0, 0.0]], [DISTANCE_STD_M ** 2]
+        if rate is not None:
+            # The rate describes m.t_s: add the vehicle's velocity of that moment, not
+            # of now, or every acceleration would look like a moving wall.
+            z, h, r = z + [rate + velocity_then], h + [[0.0, 1.0]], r + [RATE_STD_M_S ** 2]
+        h = np.array(h)
+        s = h @ p @ h.T + np.diag(r)
+        gain = np.linalg.solve(s, h @ p).T
+        self._wall_x = x + gain @ (np.array(z) - h @ x)
+        self._wall_p = (np.eye(2) - gain @ h) @ p
+
+    def _control(self, now_s: float, m: Measurement, velocity: float | None,
+                 events: list[str]) -> Command:
+        cfg = self._config
+        dt_s = float(np.clip(now_s - self._t_s, 0.0, MAX_DT_S))
+        self._t_s = now_s
+        rate = _finite(m.rate_m_s)
+        # The estimate is 30-60 ms old: carry it to now with what the vehicle did since
+        # (its velocity is measured and clean) and what the wall is doing.
+        age_s = float(np.clip(now_s - m.t_s, 0.0, PREDICT_MAX_S))
+        distance_m = float(m.distance_m)
+        if velocity is not None and self._wall_x is not None:
+            # The wall's own velocity; with no rate given, a still wall is assumed.
+            wall_rate = _clip(self._wall_x[1], cfg.max_speed_m_s) if rate is not None else 0.0
+            moved_m = self._history[-1][2] - self._vehicle_at(now_s - age_s)[1]
+            distance_m += wall_rate * age_s - moved_m
+            # d(distance)/dt now: the estimate's rate without its noise and latency.
+            rate_now = wall_rate - velocity
+        else:
+            wall_rate = None
+            rate_now = rate if rate is not None else (
+                -velocity if velocity is not None else None)
+            if rate is not None:
+                distance_m += rate * age_s
+        error_m = distance_m - self._distance_m
+        e_m = math.copysign(max(abs(error_m) - cfg.deadband_m, 0.0), error_m)
+
+        p = cfg.kp_1_s * e_m
+        d = cfg.kd * rate_now if rate_now is not None else 0.0
+        ff = cfg.ff * wall_rate if wall_rate is not None else 0.0
+
+        # Does the vehicle follow the setpoints? (avoidance may override them)
+        if velocity is not None:
+            while len(self._commands) > 1 and self._commands[1][0] <= now_s - NOT_FOLLOWED_S:
+                self._commands.popleft()     # keep the last command older than the window
+            commands = np.array([c for _, c in self._commands])
+            tolerance = np.maximum(NOT_FOLLOWED_MIN_M_S, NOT_FOLLOWED_FRACTION * np.abs(commands))
+            if not np.min(commands - tolerance) <= velocity <= np.max(commands + tolerance):
+                if self._mismatch_t_s is None:
+                    self._mismatch_t_s = now_s
+                if now_s - self._mismatch_t_s > NOT_FOLLOWED_S and not self._not_followed:
+                    self._not_followed = True
+                    events.append("setpoints not followed: integrator frozen")
+            else:
+                self._mismatch_t_s = None
+                self._not_followed = False
+
+        nearest_m = min(distance_m, float(m.distance_m))
+        too_close = nearest_m < cfg.min_safe_m
+        if too_close and not self._too_close:
+            events.append(_event(f"too close ({nearest_m:.2f} m): moving away only"))
+        self._too_close = too_close
+
+        def limited(total: float) -> float:
+            out = _clip(total, cfg.max_speed_m_s)
+            step = cfg.max_accel_m_s2 * dt_s
+            out = float(np.clip(out, self._command_m_s - step, self._command_m_s + step))
+            return min(out, 0.0) if too_close else out
+
+        integral = min(self._integral_m_s, 0.0) if too_close else self._integral_m_s
+        total = p + integral + d + ff
+        out = limited(total)
+        # Conditional integration: not while the output is held back in the direction
+        # the error pushes, nor while the vehicle ignores the setpoints, nor while the
+        # error is so large that P alone exceeds what I may add (a step of the set
+        # distance would wind it up, and it would take kp/ki seconds to unwind).
+        if (not self._not_followed and not (total - out) * e_m > 0.0
+                and abs(p) <= cfg.integral_limit_m_s):
+            integral = _clip(integral + cfg.ki_1_s2 * e_m * dt_s, cfg.integral_limit_m_s)
+            if too_close:
+                integral = min(integral, 0.0)
+            total = p + integral + d + ff
+            out = limited(total)
+        self._integral_m_s = integral
+        self._command_m_s = out
+        self._commands.append((now_s, out))
+        return Command(now_s, HoldState.HOLDING, out, error_m=error_m, p_m_s=p,
+                       i_m_s=integral, d_m_s=d, ff_m_s=ff,
+                       saturated=not math.isclose(out, total, abs_tol=1e-12),
+                       events=tuple(events))
+
+
+# ---------------------------------------------------------------------- geometry
+def axis_vector(orientation: int) -> tuple[float, float, float]:
+    """Unit vector of a ``MAV_SENSOR_ORIENTATION`` in the body frame (x forward, y right,
+    z down).
+
+    Raises
+    ------
+    ConfigError
+        An orientation wall-hold does not support (naming ``sensor.orientation``).
+    """
+    try:
+        axis = None if isinstance(orientation, bool) else _AXES.get(orientation)
+    except TypeError:                       # unhashable: not an orientation either
+        axis = None
+    if axis is None:
+        supported = ", ".join(str(k) for k in _AXES)
+        raise ConfigError(f"sensor.orientation = {orientation}: wall-hold supports "
+                          f"{supported}")
+    return axis
+
+
+def body_from_ned(vx_m_s: float, vy_m_s: float, vz_m_s: float,
+                  yaw_rad: float) -> tuple[float, float, float]:
+    """A NED velocity (m/s) in the body frame rotated by the heading only.
+
+    Roll and pitch are left out: a multirotor holding a wall flies nearly level, and
+    the few degrees of tilt change the along-axis speed by under 1 %.
+
+    Returns
+    -------
+    (forward, right, down) : tuple of float, m/s
+    """
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    forward, right = np.array([[c, s], [-s, c]]) @ np.array([vx_m_s, vy_m_s])
+    return float(forward), float(right), float(vz_m_s)
+
+
+def velocity_along(orientation: int, v_body: tuple[float, float, float]) -> float:
+    """The vehicle's velocity toward where the sensor looks, m/s (body-frame ``v_body``)."""
+    return float(np.dot(axis_vector(orientation), v_body))

@@ -1,0 +1,214 @@
+"""Wall-hold engagement (companion.engage): who may fly the vehicle, message by message."""
+
+import math
+
+import pytest
+
+from companion.config import CompanionConfig, merge
+from companion.engage import MAV_CMD_USER_1, WallHoldSupervisor
+from companion.vehicle import VehicleState
+from companion.wallhold import HoldState, Measurement
+from mavlink_bridge import messages as m
+
+GUIDED, LOITER = 4, 5
+PX4_OFFBOARD = 6 << 16
+PX4_POSCTL = 3 << 16
+
+
+def config(**wallhold):
+    return merge(CompanionConfig(), {"wallhold": wallhold}) if wallhold else CompanionConfig()
+
+
+def heartbeat(vehicle, now_s, *, armed=True, mode=GUIDED, autopilot=m.MAV_AUTOPILOT_ARDUPILOTMEGA):
+    hb = m.Heartbeat(type=m.MAV_TYPE_QUADROTOR, autopilot=autopilot,
+                     base_mode=m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                     | (m.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0),
+                     custom_mode=mode, system_status=m.MAV_STATE_ACTIVE)
+    return vehicle.on_message(m.Received(hb, 1, 1, now_s), now_s)
+
+
+def motion(vehicle, now_s, vx=0.0):
+    vehicle.on_message(m.Received(m.LocalPositionNed(int(now_s * 1000), 0, 0, 0, vx, 0, 0), 1, 1,
+                                  now_s), now_s)
+    vehicle.on_message(m.Received(m.Attitude(int(now_s * 1000), 0, 0, 0.0, 0, 0, 0), 1, 1,
+                                  now_s), now_s)
+
+
+@pytest.fixture
+def setup():
+    cfg = config()
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0)
+    motion(vehicle, 0.0)
+    return WallHoldSupervisor(cfg), vehicle
+
+
+def user1(sup, vehicle, now_s, enable, distance=0.0, fresh=True):
+    return sup.on_user_command((enable, distance, 0, 0, 0, 0, 0), now_s, vehicle, fresh)
+
+
+def test_user1_accepted_engages_and_changes_the_set_distance(setup):
+    sup, vehicle = setup
+    reply = user1(sup, vehicle, 0.0, 1, 0.4)
+    assert reply.result == m.MAV_RESULT_ACCEPTED and sup.engaged
+    assert sup.controller.distance_m == pytest.approx(0.4)
+    reply = user1(sup, vehicle, 0.1, 1, 0.3)
+    assert reply.result == m.MAV_RESULT_ACCEPTED and sup.controller.distance_m == pytest.approx(0.3)
+    assert "0.30" in reply.text
+    reply = user1(sup, vehicle, 0.2, 0)
+    assert reply.result == m.MAV_RESULT_ACCEPTED and not sup.engaged
+
+
+@pytest.mark.parametrize("params, result, words", [
+    ((1, 0.01), m.MAV_RESULT_DENIED, "refused"),       # inside the sensor's minimum
+    ((1, 5.0), m.MAV_RESULT_DENIED, "refused"),        # beyond the sensor's range
+    ((1, 0.15), m.MAV_RESULT_DENIED, "refused"),       # inside min_safe_m (0.2)
+    ((2, 0.4), m.MAV_RESULT_DENIED, "param1"),
+])
+def test_user1_denied_with_a_reason(setup, params, result, words):
+    sup, vehicle = setup
+    reply = user1(sup, vehicle, 0.0, *params)
+    assert reply.result == result and words in reply.text and reply.warning
+    assert not sup.engaged
+    assert len(reply.text) <= 45
+
+
+def test_user1_temporarily_rejected_when_not_in_guided_or_without_a_wall(setup):
+    sup, vehicle = setup
+    reply = user1(sup, vehicle, 0.0, 1, 0.4, fresh=False)
+    assert reply.result == m.MAV_RESULT_TEMPORARILY_REJECTED and "no wall" in reply.text
+    heartbeat(vehicle, 0.5, mode=LOITER)
+    reply = user1(sup, vehicle, 0.5, 1, 0.4)
+    assert reply.result == m.MAV_RESULT_TEMPORARILY_REJECTED and "GUIDED" in reply.text
+    heartbeat(vehicle, 1.0, armed=False, mode=GUIDED)
+    assert user1(sup, vehicle, 1.0, 1, 0.4).result == m.MAV_RESULT_TEMPORARILY_REJECTED
+    assert not sup.engaged
+
+
+def test_px4_offboard_is_the_mode_that_allows_setpoints():
+    cfg = config()
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
+    sup = WallHoldSupervisor(cfg)
+    reply = user1(sup, vehicle, 0.0, 1, 0.4)
+    assert reply.result == m.MAV_RESULT_TEMPORARILY_REJECTED and "OFFBOARD" in reply.text
+    heartbeat(vehicle, 0.5, mode=PX4_OFFBOARD, autopilot=m.MAV_AUTOPILOT_PX4)
+    assert vehicle.mode_name() == "OFFBOARD"
+    assert user1(sup, vehicle, 0.5, 1, 0.4).result == m.MAV_RESULT_ACCEPTED
+
+
+def run(sup, vehicle, t0, t1, distance_m=0.5, step_s=0.0232, fault=None, measured=True):
+    """Step the supervisor as the companion loop does (once per audio block)."""
+    outs = []
+    t = t0
+    while t < t1 - 1e-9:
+        if measured:
+            sup._m = Measurement(t, distance_m, 0.0)
+        motion(vehicle, t)
+        vehicle._last_heartbeat_s = t       # the autopilot is alive
+        outs.append((t, sup.step(t, vehicle, getattr(sup, "_m", None), fault)))
+        t += step_s
+    return outs
+
+
+def test_setpoints_at_the_configured_rate_while_holding(setup):
+    sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    outs = run(sup, vehicle, 0.0, 10.0)
+    times = [t for t, o in outs if o.setpoint is not None]
+    rate_hz = (len(times) - 1) / (times[-1] - times[0])
+    assert rate_hz == pytest.approx(sup.config.wallhold.rate_hz, rel=0.05)
+    # Too far (0.5 m for 0.4 m): toward the wall, along body x for a forward sensor.
+    sp = [o.setpoint for t, o in outs if o.setpoint is not None][5]
+    assert sp.vx_m_s > 0 and sp.vy_m_s == 0 and sp.vz_m_s == 0
+
+
+def test_a_downward_sensor_commands_along_body_z():
+    cfg = merge(CompanionConfig(), {"sensor": {"orientation": 25}})
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0)
+    motion(vehicle, 0.0)
+    sup = WallHoldSupervisor(cfg)
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    outs = run(sup, vehicle, 0.0, 1.0)
+    sp = [o.setpoint for t, o in outs if o.setpoint is not None][-1]
+    assert sp.vz_m_s > 0 and sp.vx_m_s == 0      # down (toward the floor) is +z in FRD
+
+
+def test_mode_change_disengages_at_once_and_does_not_re_engage(setup):
+    sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    run(sup, vehicle, 0.0, 2.0)
+    heartbeat(vehicle, 2.0, mode=LOITER)
+    out = sup.step(2.0, vehicle, Measurement(2.0, 0.5, 0.0), None)
+    assert out.setpoint is None and not sup.engaged
+    assert any("LOITER" in text for text, warning in out.texts)
+    heartbeat(vehicle, 3.0, mode=GUIDED)          # back in GUIDED: still off
+    outs = run(sup, vehicle, 3.0, 5.0)
+    assert all(o.setpoint is None for t, o in outs) and not sup.engaged
+
+
+def test_disarm_disengages(setup):
+    sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    run(sup, vehicle, 0.0, 1.0)
+    heartbeat(vehicle, 1.0, armed=False)
+    assert sup.step(1.0, vehicle, Measurement(1.0, 0.5, 0.0), None).setpoint is None
+    assert not sup.engaged
+
+
+def test_standing_request_engages_once_when_guided():
+    cfg = config(engage=True, distance_m=0.45)
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, mode=LOITER)
+    sup = WallHoldSupervisor(cfg)
+    assert sup.wants_motion
+    assert sup.step(0.0, vehicle, Measurement(0.0, 0.5, 0.0), None).setpoint is None
+    heartbeat(vehicle, 1.0, mode=GUIDED)
+    motion(vehicle, 1.0)
+    out = sup.step(1.0, vehicle, Measurement(1.0, 0.5, 0.0), None)
+    assert sup.engaged and out.setpoint is not None
+    assert sup.controller.distance_m == pytest.approx(0.45)
+    heartbeat(vehicle, 2.0, mode=LOITER)
+    sup.step(2.0, vehicle, Measurement(2.0, 0.5, 0.0), None)
+    heartbeat(vehicle, 3.0, mode=GUIDED)
+    sup.step(3.0, vehicle, Measurement(3.0, 0.5, 0.0), None)
+    assert not sup.engaged                           # the request was used up
+
+
+def test_lost_estimate_brakes_at_once_then_stops(setup):
+    sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    outs = run(sup, vehicle, 0.0, 2.0)
+    last_good = outs[-1][0]
+    w = sup.config.wallhold
+    outs = run(sup, vehicle, 2.0, 5.0, measured=False)
+    sent = [(t, o.setpoint.vx_m_s) for t, o in outs if o.setpoint is not None]
+    zero = [t for t, v in sent if v == 0.0]
+    assert zero and zero[0] - last_good <= 0.5
+    assert sent[-1][0] - last_good <= w.lost_timeout_s + w.brake_s + 1.0 / w.rate_hz + 0.03
+    assert all(v == 0.0 for t, v in sent if t >= zero[0])
+
+
+def test_audio_fault_brakes_at_once(setup):
+    sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    run(sup, vehicle, 0.0, 1.0)
+    out = sup.step(1.0, vehicle, Measurement(1.0, 0.5, 0.0), "audio lost")
+    assert out.setpoint is not None and out.setpoint.vx_m_s == 0.0
+    assert sup.controller.state is HoldState.BRAKING
+    assert any("audio lost" in text for text, warning in out.texts)
+
+
+def test_autopilot_lost_disengages(setup):
+    sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    run(sup, vehicle, 0.0, 1.0)
+    now = 1.0 + sup.config.link.autopilot_timeout_s + 0.1
+    out = sup.step(now, vehicle, Measurement(now, 0.5, 0.0), None)
+    assert out.setpoint is None and not sup.engaged
+
+
+def test_user1_constant_is_mavlinks():
+    assert MAV_CMD_USER_1 == m.MAV_CMD_USER_1 == 31010
+    assert math.isfinite(CompanionConfig().wallhold.distance_m)

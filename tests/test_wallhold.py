@@ -1,0 +1,572 @@
+"""Wall-hold controller on its own: limits, safety, loss handling, closed-loop figures.
+
+The closed-loop tests fly a tiny vehicle model: the autopilot's velocity response along
+the sensor axis is first order (``tau_s`` 0.5 s) with a 2.5 m/s² acceleration limit, a
+disturbance velocity is added on top of it (wind the autopilot does not correct), the
+distance estimate arrives at 43 Hz, 50 ms late, with 1 mm Gaussian noise and a rate with
+2 cm/s noise, and the controller runs at 20 Hz.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from companion.errors import ConfigError
+from companion.wallhold import (
+    EVENT_MAX_CHARS,
+    Command,
+    HoldState,
+    Measurement,
+    WallHoldConfig,
+    WallHoldController,
+    axis_vector,
+    body_from_ned,
+    velocity_along,
+    WALLHOLD_KEYS,
+)
+
+DEFAULTS = WallHoldConfig()
+PERIOD_S = 1.0 / DEFAULTS.rate_hz
+LATENCY_S = 0.05
+ESTIMATE_HZ = 43.0
+DISTANCE_NOISE_M = 0.001
+RATE_NOISE_M_S = 0.02
+SIM_DT_S = 0.001
+TOL_M_S = 1e-9
+
+
+# ------------------------------------------------------------------ the vehicle model
+@dataclass
+class FirstOrderVehicle:
+    """Velocity toward the wall follows the setpoint first-order, acceleration-limited.
+
+    ``None`` (no setpoint) is taken as zero (the autopilot's guided timeout stops it).
+    """
+
+    distance_m: float
+    tau_s: float = 0.5
+    accel_limit_m_s2: float = 2.5
+    own_m_s: float = 0.0          # the velocity the autopilot produces
+
+    def step(self, setpoint_m_s: float | None, dt_s: float, disturbance_m_s: float = 0.0,
+             wall_m_s: float = 0.0) -> None:
+        target = 0.0 if setpoint_m_s is None else setpoint_m_s
+        accel = np.clip((target - self.own_m_s) / self.tau_s,
+                        -self.accel_limit_m_s2, self.accel_limit_m_s2)
+        self.own_m_s += accel * dt_s
+        self.distance_m += (wall_m_s - self.own_m_s - disturbance_m_s) * dt_s
+
+
+@dataclass
+class Flight:
+    t_s: np.ndarray               # (n,) simulation times, s
+    distance_m: np.ndarray        # (n,) true distance, m
+    commands: list[Command]       # one per controller update
+
+    def after(self, t_s: float) -> np.ndarray:
+        return self.distance_m[self.t_s >= t_s]
+
+
+def _zero(t_s: float) -> float:
+    return 0.0
+
+
+def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
+        set_distance: tuple[tuple[float, float], ...] = (), disturbance=_zero,
+        wall=_zero, override=lambda t_s: None, tau_s: float = 0.5,
+        velocity_delay_s: float = 0.0) -> Flight:
+    """Closed loop: engaged at t = 0 (SUSPENDED until the first estimate).
+
+    ``disturbance(t)`` and ``wall(t)`` are velocities (m/s, toward the wall / the wall
+    moving away); ``override(t)`` is the velocity the autopilot flies instead of the
+    setpoint (avoidance), or None.
+    """
+    rng = np.random.default_rng(seed)
+    vehicle = FirstOrderVehicle(start_m, tau_s=tau_s)
+    controller = WallHoldController(config)
+    controller.engage(0.0)
+    n = int(round(seconds / SIM_DT_S))
+    t = np.arange(n) * SIM_DT_S
+    distance = np.empty(n)
+    rate = np.empty(n)
+    velocity = np.empty(n)
+    lag = int(round(LATENCY_S / SIM_DT_S))
+    velocity_lag = int(round(velocity_delay_s / SIM_DT_S))
+    changes = sorted(set_distance)
+    next_estimate_s, next_update_s = LATENCY_S, 0.0
+    measurement, setpoint, commands = None, None, []
+    for k in range(n):
+        g, w = disturbance(t[k]), wall(t[k])
+        distance[k] = vehicle.distance_m
+        velocity[k] = vehicle.own_m_s + g
+        rate[k] = w - velocity[k]
+        if t[k] >= next_estimate_s - 1e-9:
+            next_estimate_s += 1.0 / ESTIMATE_HZ
+            j = k - lag
+            measurement = Measurement(t[j], distance[j] + rng.normal(0.0, DISTANCE_NOISE_M),
+                                      rate[j] + rng.normal(0.0, RATE_NOISE_M_S))
+        if t[k] >= next_update_s - 1e-9:
+            next_update_s += 1.0 / config.rate_hz
+            while changes and changes[0][0] <= t[k]:
+                controller.set_distance(changes.pop(0)[1])
+            command = controller.update(t[k], measurement, velocity[max(k - velocity_lag, 0)])
+            commands.append(command)
+            setpoint = command.velocity_m_s
+        flown = override(t[k])
+        vehicle.step(setpoint if flown is None else flown, SIM_DT_S, g, w)
+    return Flight(t, distance, commands)
+
+
+def ou_velocity(seed: int, std_m_s: float, tau_s: float, seconds: float):
+    """A random (Ornstein-Uhlenbeck) velocity disturbance, as a function of time."""
+    a = math.exp(-SIM_DT_S / tau_s)
+    white = np.random.default_rng(seed).normal(0.0, std_m_s * math.sqrt(1 - a * a),
+                                              int(seconds / SIM_DT_S) + 2)
+    samples = lfilter([1.0], [1.0, -a], white)
+    return lambda t_s: samples[int(t_s / SIM_DT_S)]
+
+
+# ------------------------------------------------------------------ open-loop driving
+def holding(config=DEFAULTS, *, distance_m=None, velocity_m_s=0.0, t_s=0.0):
+    """A controller HOLDING at ``t_s`` with a fresh estimate at ``distance_m``."""
+    ctl = WallHoldController(config)
+    d = config.distance_m if distance_m is None else distance_m
+    ctl.update(t_s, Measurement(t_s, d, 0.0), velocity_m_s)
+    assert ctl.engage(t_s) == (f"wall-hold on: {config.distance_m:.2f} m",)
+    assert ctl.state is HoldState.HOLDING
+    return ctl
+
+
+def drive(ctl, t0_s, seconds, wall_m, *, wall_rate_m_s=0.0, velocity=0.0, fault=None,
+          period_s=PERIOD_S):
+    """Updates every ``period_s`` with a fresh estimate of a consistent little world.
+
+    ``wall_m`` (m, or a function of t) is where the wall is, measured from where the
+    vehicle was at ``t0_s``; the vehicle flies ``velocity`` (m/s; "follow": the commands,
+    first order with a 0.5 s time constant; or a function of the previous command) and
+    the estimate is its distance now (no latency) with rate ``wall_rate_m_s - velocity``.
+    """
+    out, previous, moved_m, last_v = [], 0.0, 0.0, None
+    follow = -math.expm1(-period_s / 0.5)
+    for i in range(1, int(round(seconds / period_s)) + 1):
+        t = t0_s + i * period_s
+        if velocity == "follow":
+            v = (last_v or 0.0) + follow * (previous - (last_v or 0.0))
+        elif callable(velocity):
+            v = velocity(previous)
+        else:
+            v = velocity
+        v_m_s = 0.0 if v is None else v
+        moved_m += 0.5 * ((v_m_s if last_v is None else last_v) + v_m_s) * period_s
+        last_v = v_m_s
+        d = (wall_m(t) if callable(wall_m) else wall_m) - moved_m
+        cmd = ctl.update(t, Measurement(t, d, wall_rate_m_s - v_m_s), v, fault)
+        previous = cmd.velocity_m_s if cmd.velocity_m_s is not None else 0.0
+        out.append(cmd)
+    return out
+
+
+def all_events(commands) -> list[str]:
+    return [e for c in commands for e in c.events]
+
+
+# ------------------------------------------------------------------ limits
+@pytest.mark.parametrize("offset_m, sign", [(0.8, 1.0), (-0.25, -1.0)])
+def test_speed_is_limited_and_the_sign_is_toward_the_wall_when_too_far(offset_m, sign):
+    # The vehicle does not move (so the error stays): the command saturates.
+    d = DEFAULTS.distance_m + offset_m
+    cmds = drive(holding(distance_m=d), 0.0, 3.0, d)
+    v = np.array([c.velocity_m_s for c in cmds])
+    assert np.all(np.abs(v) <= DEFAULTS.max_speed_m_s + TOL_M_S)
+    assert v[-1] == pytest.approx(sign * DEFAULTS.max_speed_m_s, abs=TOL_M_S)
+    assert cmds[-1].saturated
+
+
+@pytest.mark.parametrize("period_s", [0.05, 0.1, 0.5])
+def test_command_changes_by_at_most_max_accel_per_second(period_s):
+    config = replace(DEFAULTS, max_accel_m_s2=1.0)
+    d = config.distance_m + 0.5
+    cmds = drive(holding(config, distance_m=d), 0.0, 2.0, d, period_s=period_s)
+    v = np.array([0.0] + [c.velocity_m_s for c in cmds])
+    # A late update (> 0.2 s) may not jump as if the vehicle had been controlled meanwhile.
+    step_m_s = config.max_accel_m_s2 * min(period_s, 0.2)
+    assert np.max(np.abs(np.diff(v))) <= step_m_s + TOL_M_S
+    assert np.max(np.abs(np.diff(v))) == pytest.approx(step_m_s, abs=TOL_M_S)
+
+
+@pytest.mark.parametrize("fraction", [-0.9, -0.3, 0.0, 0.5, 0.95])
+def test_no_command_inside_the_deadband(fraction):
+    d = DEFAULTS.distance_m + fraction * DEFAULTS.deadband_m
+    for cmd in drive(holding(distance_m=d), 0.0, 2.0, d):
+        assert cmd.velocity_m_s == 0.0
+        assert cmd.p_m_s == 0.0 and cmd.i_m_s == 0.0
+        assert cmd.error_m == pytest.approx(fraction * DEFAULTS.deadband_m, abs=1e-12)
+
+
+@pytest.mark.parametrize("outside_m", [0.001, 0.01])
+def test_deadband_is_continuous_and_signed(outside_m):
+    for sign in (1.0, -1.0):
+        d = DEFAULTS.distance_m + sign * (DEFAULTS.deadband_m + outside_m)
+        cmd = drive(holding(distance_m=d), 0.0, PERIOD_S, d)[0]
+        assert cmd.p_m_s == pytest.approx(sign * DEFAULTS.kp_1_s * outside_m, rel=1e-9)
+        assert math.copysign(1.0, cmd.velocity_m_s) == sign
+
+
+# ------------------------------------------------------------------ anti-windup
+def test_no_integration_while_saturated_toward_the_error():
+    # A still vehicle 6 mm outside the deadband: P alone is 0.054 m/s, small enough to
+    # integrate, and within the "follows" tolerance of a vehicle at rest.
+    d = DEFAULTS.distance_m + DEFAULTS.deadband_m + 0.006
+    slow = replace(DEFAULTS, max_speed_m_s=0.03)
+    cmds = drive(holding(slow, distance_m=d), 0.0, 5.0, d)
+    assert all(c.saturated for c in cmds)
+    assert max(abs(c.i_m_s) for c in cmds) == 0.0
+    # The same error without saturation does integrate (so the check above can fail).
+    cmds = drive(holding(distance_m=d), 0.0, 5.0, d)
+    assert not any(c.saturated for c in cmds[5:])
+    assert cmds[-1].i_m_s == pytest.approx(DEFAULTS.ki_1_s2 * 0.006 * 5.0, rel=0.05)
+
+
+def test_integrator_frozen_while_the_vehicle_does_not_follow():
+    config = replace(DEFAULTS, ki_1_s2=2.0)
+    d = config.distance_m + 0.012
+    ctl = holding(config, distance_m=d)
+    # The vehicle stays put (avoidance holds it) 12 mm too far from the wall.
+    cmds = drive(ctl, 0.0, 10.0, d, velocity=0.0)
+    events = all_events(cmds)
+    assert events == ["setpoints not followed: integrator frozen"]
+    frozen_at = next(i for i, c in enumerate(cmds) if c.events)
+    frozen_i = cmds[frozen_at].i_m_s
+    assert 0.0 < frozen_i < config.integral_limit_m_s
+    assert all(c.i_m_s == frozen_i for c in cmds[frozen_at:])
+    # Following again unfreezes it.
+    later = drive(ctl, 10.0, 2.0, d, velocity="follow")
+    assert any(c.i_m_s != frozen_i for c in later)
+    assert all_events(later) == []
+
+
+def test_integrator_is_bounded():
+    config = replace(DEFAULTS, kp_1_s=2.0, ki_1_s2=20.0, integral_limit_m_s=0.05)
+    d = config.distance_m + 0.01
+    cmds = drive(holding(config, distance_m=d), 0.0, 5.0, d)
+    assert max(c.i_m_s for c in cmds) == pytest.approx(config.integral_limit_m_s)
+
+
+def test_avoidance_backing_away_does_not_wind_up():
+    d_ref_m = 0.4
+    config = replace(DEFAULTS, distance_m=d_ref_m)
+    overridden = (2.0, 3.0)
+    flight = fly(config, start_m=d_ref_m, seconds=8.0, seed=21,
+                 override=lambda t: -0.75 if overridden[0] <= t < overridden[1] else None)
+    assert all_events(flight.commands).count("setpoints not followed: integrator frozen") == 1
+    assert max(abs(c.i_m_s) for c in flight.commands) <= config.integral_limit_m_s
+    assert flight.distance_m[flight.t_s < overridden[1]].max() > d_ref_m + 0.3
+    overshoot_tol_m = 0.02
+    assert flight.after(overridden[1]).min() >= d_ref_m - overshoot_tol_m
+    settled_tol_m = 0.01
+    assert np.all(np.abs(flight.after(overridden[1] + 3.0) - d_ref_m) < settled_tol_m)
+
+
+# ------------------------------------------------------------------ safety
+def test_too_close_never_commands_toward_the_wall_even_with_ff_and_i():
+    # kp = 0: only I, D and FF act. The integrator is wound positive first, then the
+    # wall recedes (FF and D push toward it) while it is closer than min_safe_m.
+    config = replace(DEFAULTS, kp_1_s=0.0, ki_1_s2=5.0, distance_m=0.3)
+    ctl = holding(config, distance_m=0.32)
+    wound = drive(ctl, 0.0, 2.0, 0.32)
+    assert wound[-1].i_m_s > 0.05
+
+    def receding(t_s):
+        return 0.12 + 0.03 * (t_s - 2.0)           # 0.12 -> 0.18 m, below min_safe_m
+
+    # The vehicle does not move away (avoidance, say), so it stays too close.
+    cmds = drive(ctl, 2.0, 2.0, receding, wall_rate_m_s=0.03)
+    assert all(c.velocity_m_s <= 0.0 for c in cmds)
+    assert all(c.i_m_s <= 0.0 for c in cmds)
+    assert cmds[-1].ff_m_s > 0.02 and cmds[-1].d_m_s > 0.05     # they did push
+    assert all_events(cmds)[0] == "too close (0.12 m): moving away only"
+    assert "too close" not in " ".join(all_events(cmds)[1:])
+    # A receding wall above min_safe_m is followed (so the checks can fail).
+    ctl = holding(replace(DEFAULTS, distance_m=0.3))
+    cmds = drive(ctl, 0.0, 2.0, lambda t: 0.3 + 0.03 * t, wall_rate_m_s=0.03,
+                 velocity="follow")
+    assert cmds[-1].velocity_m_s > 0.02
+
+
+def test_too_close_never_toward_the_wall_for_random_inputs():
+    rng = np.random.default_rng(5)
+    ctl = holding()
+    for i in range(1, 2001):
+        t = i * PERIOD_S
+        m = Measurement(t - rng.uniform(0.0, 0.25), rng.uniform(0.03, DEFAULTS.min_safe_m),
+                        rng.uniform(-1.0, 1.0) if rng.random() < 0.8 else None)
+        cmd = ctl.update(t, m, rng.uniform(-1.5, 1.5) if rng.random() < 0.9 else None)
+        assert cmd.state is HoldState.HOLDING
+        assert cmd.velocity_m_s <= 0.0 and cmd.i_m_s <= 0.0
+
+
+# ------------------------------------------------------------------ loss and faults
+@pytest.mark.parametrize("after_loss", ["same", "none"])
+def test_lost_estimate_brakes_then_stops_setpoints(after_loss):
+    ctl = holding(distance_m=DEFAULTS.distance_m + 0.1)
+    cmds = drive(ctl, 0.0, 1.0, DEFAULTS.distance_m + 0.1)
+    assert cmds[-1].velocity_m_s > 0.1
+    last = Measurement(1.0 - LATENCY_S, DEFAULTS.distance_m + 0.1, 0.0)
+    ctl.update(1.0, last, cmds[-1].velocity_m_s)
+    out = []
+    for i in range(1, 60):
+        t = 1.0 + i * PERIOD_S
+        out.append(ctl.update(t, last if after_loss == "same" else None, 0.0))
+    if after_loss == "same":
+        fresh = [c for c in out if c.t_s - last.t_s <= DEFAULTS.lost_timeout_s]
+        assert all(c.state is HoldState.HOLDING for c in fresh)
+    braking = [c for c in out if c.state is HoldState.BRAKING]
+    lost_at = braking[0].t_s
+    assert lost_at - last.t_s <= DEFAULTS.lost_timeout_s + PERIOD_S + 1e-9
+    assert braking[0].events == ("estimate lost: braking",)
+    assert all(c.velocity_m_s == 0.0 for c in braking)
+    assert braking[-1].t_s - lost_at < DEFAULTS.brake_s
+    stopped = [c for c in out if c.t_s > lost_at and c.state is HoldState.SUSPENDED]
+    assert stopped[0].events == ("estimate lost: setpoints stopped",)
+    assert stopped[0].t_s - lost_at == pytest.approx(DEFAULTS.brake_s, abs=PERIOD_S + 1e-9)
+    assert all(c.velocity_m_s is None for c in stopped)
+    assert all(c.events == () for c in stopped[1:])
+
+
+def test_fault_brakes_at_once_and_names_the_fault():
+    ctl = holding(distance_m=DEFAULTS.distance_m + 0.1)
+    drive(ctl, 0.0, 1.0, DEFAULTS.distance_m + 0.1)
+    cmds = drive(ctl, 1.0, 2.0, DEFAULTS.distance_m + 0.1, fault="throttle lost")
+    assert cmds[0].state is HoldState.BRAKING and cmds[0].velocity_m_s == 0.0
+    assert cmds[0].events == ("throttle lost: braking",)
+    assert cmds[0].i_m_s == 0.0
+    assert "throttle lost: setpoints stopped" in all_events(cmds)
+    assert cmds[-1].state is HoldState.SUSPENDED and cmds[-1].velocity_m_s is None
+    back = drive(ctl, 3.0, 0.5, DEFAULTS.distance_m)
+    assert back[0].state is HoldState.HOLDING
+    assert back[0].events == (f"resumed: holding {DEFAULTS.distance_m:.2f} m",)
+
+
+@pytest.mark.parametrize("vehicle_m_s", [None, -0.2, 0.3])
+def test_estimate_back_resumes_slewing_from_the_vehicle_velocity(vehicle_m_s):
+    ctl = holding()
+    drive(ctl, 0.0, 1.0, DEFAULTS.distance_m)
+    for i in range(1, 41):                           # 2 s without an estimate
+        ctl.update(1.0 + i * PERIOD_S, None, vehicle_m_s)
+    assert ctl.state is HoldState.SUSPENDED
+    cmds = drive(ctl, 3.0, 1.0, DEFAULTS.distance_m + 0.3, velocity=vehicle_m_s)
+    assert cmds[0].events == (f"estimate back: holding {DEFAULTS.distance_m:.2f} m",)
+    assert cmds[0].velocity_m_s == pytest.approx(vehicle_m_s or 0.0, abs=TOL_M_S)
+    v = np.array([c.velocity_m_s for c in cmds])
+    assert np.max(np.abs(np.diff(v))) <= DEFAULTS.max_accel_m_s2 * PERIOD_S + TOL_M_S
+
+
+def test_off_and_disengage_send_nothing():
+    ctl = WallHoldController(DEFAULTS)
+    cmd = ctl.update(0.0, Measurement(0.0, 0.4, 0.0), 0.0)
+    assert ctl.state is HoldState.OFF and cmd.velocity_m_s is None and cmd.events == ()
+    ctl.engage(0.05)
+    assert ctl.update(0.05, Measurement(0.01, 0.4, 0.0), 0.0).velocity_m_s is not None
+    assert ctl.disengage(0.1, "pilot took over") == ("wall-hold off: pilot took over",)
+    assert ctl.state is HoldState.OFF
+    assert ctl.update(0.15, Measurement(0.1, 0.4, 0.0), 0.0).velocity_m_s is None
+    assert ctl.disengage(0.2, "again") == ()
+
+
+def test_engage_without_estimate_waits_then_holds():
+    ctl = WallHoldController(DEFAULTS)
+    assert ctl.engage(0.0, 0.4) == ("wall-hold on: 0.40 m", "waiting for an estimate")
+    assert ctl.state is HoldState.SUSPENDED and ctl.distance_m == 0.4
+    assert ctl.update(0.05, None, 0.0).velocity_m_s is None
+    stale = Measurement(0.05 - DEFAULTS.lost_timeout_s - 0.01, 0.5, 0.0)
+    assert ctl.update(0.05, stale, 0.0).velocity_m_s is None
+    cmd = ctl.update(0.1, Measurement(0.08, 0.5, 0.0), 0.0)
+    assert cmd.state is HoldState.HOLDING
+    assert cmd.events == ("estimate found: holding 0.40 m",)
+    assert cmd.velocity_m_s == 0.0                   # slewing from the still vehicle
+    assert ctl.update(0.15, Measurement(0.1, 0.5, 0.0), 0.0).velocity_m_s > 0.0
+
+
+def test_events_fit_a_statustext():
+    ctl = holding()
+    events = ctl.disengage(1.0, "a very long reason that would never fit in a STATUSTEXT")
+    assert len(events[0]) <= EVENT_MAX_CHARS == 45
+    ctl = holding()
+    cmd = ctl.update(1.0, None, 0.0, fault="x" * 80)
+    assert all(len(e) <= EVENT_MAX_CHARS for e in cmd.events)
+
+
+# ------------------------------------------------------------------ settings
+@pytest.mark.parametrize("distance_m, min_m, max_m, reason", [
+    (float("nan"), 0.05, 1.5, "not finite"),
+    (float("inf"), 0.05, 1.5, "not finite"),
+    (DEFAULTS.min_safe_m, 0.05, 1.5, "safe min"),
+    (DEFAULTS.min_safe_m + DEFAULTS.deadband_m / 2, 0.05, 1.5, "safe min"),
+    (1.6, 0.05, 1.5, "not in"),
+    (0.3, 0.35, 1.5, "not in"),
+    (0.5, 0.05, 1.5, None),
+    (1.5, 0.05, 1.5, None),
+])
+def test_check_distance_reasons(distance_m, min_m, max_m, reason):
+    got = WallHoldController(DEFAULTS).check_distance(distance_m, min_m=min_m, max_m=max_m)
+    if reason is None:
+        assert got is None
+    else:
+        assert reason in got and len(got) <= EVENT_MAX_CHARS
+
+
+@pytest.mark.parametrize("distance_m", [float("nan"), 0.1])
+def test_refused_distances_raise_naming_the_key(distance_m):
+    ctl = WallHoldController(DEFAULTS)
+    with pytest.raises(ConfigError, match="wallhold.distance_m"):
+        ctl.set_distance(distance_m)
+    with pytest.raises(ConfigError, match="wallhold.distance_m"):
+        ctl.engage(0.0, distance_m)
+    assert ctl.state is HoldState.OFF and ctl.distance_m == DEFAULTS.distance_m
+
+
+def test_set_config_keeps_state_and_applies_new_limits():
+    ctl = holding(distance_m=0.46)
+    ctl.set_distance(0.45)
+    cmds = drive(ctl, 0.0, 3.0, 0.46)
+    i_before = cmds[-1].i_m_s
+    assert i_before > 0.0
+    ctl.set_config(replace(DEFAULTS, kp_1_s=5.0, max_speed_m_s=0.05))
+    assert ctl.state is HoldState.HOLDING and ctl.distance_m == 0.45
+    cmd = drive(ctl, 3.0, PERIOD_S, 0.46)[0]
+    assert cmd.i_m_s >= i_before and cmd.events == ()
+    assert cmd.p_m_s == pytest.approx(5.0 * (0.01 - DEFAULTS.deadband_m), rel=1e-9)
+    assert drive(ctl, 3.05, 1.0, 1.0)[-1].velocity_m_s == pytest.approx(0.05)
+    # A smaller integral limit clips the integrator at once; a new set distance is used.
+    ctl.set_config(replace(DEFAULTS, integral_limit_m_s=0.001, distance_m=0.6))
+    assert ctl.distance_m == 0.6 and ctl.state is HoldState.HOLDING
+    assert abs(drive(ctl, 4.05, PERIOD_S, 0.6)[0].i_m_s) <= 0.001
+
+
+@pytest.mark.parametrize("key, value", [
+    ("distance_m", 0.1), ("distance_m", float("nan")), ("min_safe_m", -0.1),
+    ("kp_1_s", -1.0), ("ki_1_s2", 21.0), ("kd", -0.5), ("ff", 3.0),
+    ("max_speed_m_s", 0.0), ("max_accel_m_s2", 0.0), ("deadband_m", 0.6),
+    ("integral_limit_m_s", -0.1), ("lost_timeout_s", 0.0), ("brake_s", 11.0),
+    ("rate_hz", 5.0),
+])
+def test_config_validation_names_the_key(key, value):
+    assert key in WALLHOLD_KEYS
+    with pytest.raises(ConfigError, match=rf"wallhold\.{key} ="):
+        WallHoldConfig(**{key: value})
+
+
+# ------------------------------------------------------------------ closed loop
+def test_step_of_the_set_distance_settles_without_overshoot():
+    settle_max_s, band_m, overshoot_tol_m = 3.0, 0.02, 0.03
+    step_s, target_m = 2.0, 0.35
+    flight = fly(replace(DEFAULTS, distance_m=0.6), start_m=0.6, seconds=step_s + 5.0,
+                 seed=1, set_distance=((step_s, target_m),))
+    before = flight.distance_m[(flight.t_s > 1.0) & (flight.t_s < step_s)]
+    assert np.all(np.abs(before - 0.6) < 0.005)
+    error = flight.after(step_s) - target_m
+    outside = np.flatnonzero(np.abs(error) > band_m)
+    settle_s = (outside[-1] + 1) * SIM_DT_S
+    assert settle_s <= settle_max_s
+    assert -error.min() <= overshoot_tol_m
+    assert np.all(np.abs(error[-1000:]) < 0.005)
+
+
+def test_hold_rms_with_a_random_velocity_disturbance():
+    rms_tol_m = 0.005
+    seconds = 22.0
+    push = ou_velocity(seed=31, std_m_s=0.02, tau_s=1.0, seconds=seconds)
+    flight = fly(replace(DEFAULTS, distance_m=0.4), start_m=0.4, seconds=seconds, seed=32,
+                 disturbance=push)
+    error = flight.after(2.0) - 0.4
+    assert np.sqrt(np.mean(error ** 2)) < rms_tol_m
+    # The disturbance alone would have moved the vehicle a lot (so the check can fail).
+    drift_m = np.cumsum([push(t) for t in flight.t_s]) * SIM_DT_S
+    assert np.ptp(drift_m) > 0.1
+
+
+def test_gust_toward_the_wall_keeps_its_distance():
+    closest_allowed_m = 0.15
+    gust = (2.0, 4.0)
+    flight = fly(replace(DEFAULTS, distance_m=0.3), start_m=0.3, seconds=7.0, seed=41,
+                 disturbance=lambda t: 0.3 if gust[0] <= t < gust[1] else 0.0)
+    assert flight.distance_m.min() > closest_allowed_m
+    assert flight.distance_m.min() < 0.29                 # the gust did push
+    assert np.all(np.abs(flight.after(gust[1] + 2.0) - 0.3) < 0.005)
+
+
+@pytest.mark.parametrize("wall_m_s", [0.1, -0.1])
+def test_moving_wall_is_followed_better_with_feed_forward(wall_m_s):
+    moving = (2.0, 8.0)
+
+    def mean_error_m(ff):
+        flight = fly(replace(DEFAULTS, distance_m=0.5, ff=ff), start_m=0.5, seconds=9.0,
+                     seed=51, wall=lambda t: wall_m_s if moving[0] <= t < moving[1] else 0.0)
+        during = (flight.t_s >= moving[0] + 1.0) & (flight.t_s < moving[1])
+        return float(np.mean(np.abs(flight.distance_m[during] - 0.5)))
+
+    with_ff, without_ff = mean_error_m(1.0), mean_error_m(0.0)
+    assert with_ff < 0.5 * without_ff
+    assert with_ff < 0.005
+
+
+@pytest.mark.parametrize("tau_s", [0.3, 0.8])
+def test_step_settles_with_another_vehicle_and_late_velocity_reports(tau_s):
+    settle_max_s, band_m, overshoot_tol_m = 3.0, 0.02, 0.03
+    flight = fly(replace(DEFAULTS, distance_m=0.6), start_m=0.6, seconds=7.0, seed=61,
+                 set_distance=((2.0, 0.35),), tau_s=tau_s, velocity_delay_s=0.05)
+    error = flight.after(2.0) - 0.35
+    outside = np.flatnonzero(np.abs(error) > band_m)
+    assert (outside[-1] + 1) * SIM_DT_S <= settle_max_s
+    assert -error.min() <= overshoot_tol_m
+    assert np.all(np.abs(error[-1000:]) < 0.005)
+
+
+# ------------------------------------------------------------------ geometry
+@pytest.mark.parametrize("orientation, axis", [
+    (0, (1, 0, 0)), (2, (0, 1, 0)), (4, (-1, 0, 0)), (6, (0, -1, 0)),
+    (24, (0, 0, -1)), (25, (0, 0, 1)),
+])
+def test_axis_vector(orientation, axis):
+    assert axis_vector(orientation) == axis
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 8, 26, 100, 2.5, None])
+def test_axis_vector_refuses_other_orientations(orientation):
+    with pytest.raises(ConfigError, match=rf"sensor\.orientation = {orientation}: "
+                                          r"wall-hold supports 0, 2, 4, 6, 24, 25"):
+        axis_vector(orientation)
+
+
+@pytest.mark.parametrize("yaw_deg, ned, body", [
+    (0.0, (1.0, 0.0, 0.2), (1.0, 0.0, 0.2)),
+    (90.0, (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)),     # facing east, moving north: to the left
+    (90.0, (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)),      # facing east, moving east: forward
+    (180.0, (1.0, 2.0, -0.5), (-1.0, -2.0, -0.5)),
+    (-45.0, (1.0, -1.0, 0.0), (math.sqrt(2), 0.0, 0.0)),
+])
+def test_body_from_ned(yaw_deg, ned, body):
+    got = body_from_ned(*ned, math.radians(yaw_deg))
+    assert got == pytest.approx(body, abs=1e-12)
+
+
+@pytest.mark.parametrize("orientation, expected_m_s", [
+    (0, 0.5), (2, -0.2), (4, -0.5), (6, 0.2), (24, 0.1), (25, -0.1),
+])
+def test_velocity_along(orientation, expected_m_s):
+    v_body = (0.5, -0.2, -0.1)                      # forward, left, climbing
+    assert velocity_along(orientation, v_body) == pytest.approx(expected_m_s, abs=1e-12)
+
+
+def test_dataclasses_are_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Measurement(0.0, 0.4).distance_m = 0.5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Command(0.0, HoldState.OFF, None).velocity_m_s = 1.0
+    assert HoldState.HOLDING == "holding"
