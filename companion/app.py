@@ -40,6 +40,12 @@ AUDIO_STALL_S = 1.0
 AUDIO_RETRY_S = 1.0
 #: Audio overflows are reported at most this often, s.
 OVERFLOW_REPORT_S = 5.0
+#: Estimator reasons meaning the samples themselves cannot be measured (a muted or dead
+#: microphone, a gain far too high, a broken driver): a fault, not "no wall".
+UNUSABLE_AUDIO_REASONS = ("digital silence", "audio clipped", "audio not finite")
+#: Usable audio for this long clears that fault (so that a bang now and then cannot
+#: flood the link with STATUSTEXTs), s.
+UNUSABLE_CLEAR_S = 1.0
 #: SET_POSITION_TARGET_LOCAL_NED type mask: use vx, vy, vz and yaw rate (0: hold the
 #: heading); ignore position, acceleration and yaw. A mask that also ignores the yaw rate
 #: (0x0DC7) lets ArduCopter's WP_YAW_BEHAVIOR turn the nose into the direction of
@@ -114,6 +120,8 @@ class Companion:
         self._had_estimate = False
         self._overflows = 0
         self._next_overflow_report_s = 0.0
+        self._unusable: str | None = None
+        self._usable_since_s: float | None = None
         self._throttle_announced: str | None = None
         #: ``vehicle.armed_at_s`` of the arming the last confident estimate came in.
         self._measured_armed_at: float | None = None
@@ -162,7 +170,7 @@ class Companion:
     # ------------------------------------------------------------------ health
     def fault(self, now_s: float) -> str | None:
         """What keeps the sensor from measuring, or None."""
-        return self._audio_fault or self._throttle_fault(now_s)
+        return self._audio_fault or self._unusable or self._throttle_fault(now_s)
 
     def _throttle_fault(self, now_s: float) -> str | None:
         """The fault "throttle unknown or stale": the armed vehicle's throttle is missing.
@@ -294,7 +302,8 @@ class Companion:
             log.warning("%s from system %d component %d refused: not an allowed ground "
                         "station (security.gcs_system_ids %s)", what, rx.system_id,
                         rx.component_id, list(sec.gcs_system_ids))
-            return f"{what} refused: system {rx.system_id} not allowed"
+            # "sysid", not "system": the reason must fit one STATUSTEXT with "ACW: ".
+            return f"{what} refused: sysid {rx.system_id} not allowed"
         if self._signing and not getattr(rx, "signed", False):
             log.warning("%s from system %d component %d refused: not signed", what,
                         rx.system_id, rx.component_id)
@@ -322,7 +331,9 @@ class Companion:
                     self._send(self.params.value_message(msg.param_id))
                 except KeyError:
                     pass
-                self.status_text(refusal[:45], _warning())
+                # The parameter's name says it is a write: "PARAM_SET " would push the
+                # reason past the 50 characters of a STATUSTEXT.
+                self.status_text(refusal.removeprefix("PARAM_SET ")[:45], _warning())
                 return
         result = self.params.handle(msg)
         for reply in result.replies:
@@ -437,6 +448,30 @@ class Companion:
             self._overflows = overflows
             self._next_overflow_report_s = now_s + OVERFLOW_REPORT_S
 
+    def _check_usable(self, reason: str | None, now_s: float) -> None:
+        """Digital silence, clipping or NaN in the newest segment (the estimator's
+        ``reason``) while armed: a fault said once (STATUSTEXT, heartbeat CRITICAL),
+        cleared after ``UNUSABLE_CLEAR_S`` of usable segments."""
+        if not self.vehicle.armed:
+            # The propellers are still: nothing to measure, and a quiet microphone is
+            # no fault (some gate their output to digital zeros; ``--audio null``).
+            self._unusable = self._usable_since_s = None
+            return
+        if reason is not None and reason.startswith(UNUSABLE_AUDIO_REASONS):
+            self._usable_since_s = None
+            if self._unusable is None:
+                self._unusable = reason.split(" (")[0]
+                self.status_text(f"{self._unusable}: no readings", _warning())
+                if self._state is SensorState.MEASURING:
+                    self.status_text("estimate lost", _warning())
+                    self._state = SensorState.FAULT
+        elif self._unusable is not None:
+            if self._usable_since_s is None:
+                self._usable_since_s = now_s
+            elif now_s - self._usable_since_s >= UNUSABLE_CLEAR_S:
+                self._unusable = None
+                self.status_text("audio usable again")
+
     def _lose_audio(self, why: str) -> None:
         self._audio_fault = why
         self.status_text(why, _warning())
@@ -483,6 +518,7 @@ class Companion:
 
         now = self.clock()
         self.stats.updates += 1
+        self._check_usable(e.reason, now)
         fault = self.fault(now)
         ready = e.reason not in ("filling window",) and not (e.reason or "").startswith("throttle")
         armed_at = self.vehicle.armed_at_s

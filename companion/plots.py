@@ -113,7 +113,7 @@ _EVENT_COLOURS = {"action": "tab:blue", "mode_seen": "tab:purple", "refused": "t
 
 
 def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle, events, *,
-                     title: str = "") -> None:
+                     spans=(), title: str = "") -> None:
     """Write a PNG of a closed-loop wall-hold run (``companion sim``).
 
     Parameters
@@ -128,7 +128,10 @@ def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle
     throttle : ndarray, shape (n,)
         Collective throttle, 0-1 (NaN: unknown).
     events : list of (t_s, kind, detail)
-        Ground-station actions, mode changes and the companion's status texts.
+        Ground-station actions, mode changes and the companion's status texts; the
+        wall-hold transitions among them are drawn and labelled.
+    spans : sequence of (t0_s, t1_s, label)
+        Intervals to shade (a gust, a noise burst at the microphone).
     """
     plt = _pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, constrained_layout=True,
@@ -141,11 +144,21 @@ def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
+    for t0, t1, label in spans:
+        for a in axes:
+            a.axvspan(t0, t1, color="tab:cyan", alpha=0.15, lw=0)
+        ax.annotate(label, (0.5 * (t0 + t1), 0.02), xycoords=("data", "axes fraction"),
+                    fontsize=7, ha="center", color="tab:blue")
     for ts, kind, detail in events:
         colour = _EVENT_COLOURS.get(kind)
         text = detail
         if kind == "statustext" and not detail.startswith("autopilot"):
-            colour, text = "tab:gray", detail.removeprefix("ACW: ")
+            text = detail.removeprefix("ACW: ")
+            # The wall-hold transitions; the sensor's own come and go too often to label.
+            if not any(w in text for w in ("wall-hold", "braking", "stopped", "holding",
+                                           "too close", "not followed")):
+                continue
+            colour = "tab:gray"
         if colour is None:
             continue
         for a in axes:

@@ -133,10 +133,11 @@ def cmd_run(args) -> int:
     try:
         return companion.run(duration_s=args.duration_s)
     finally:
-        stats = companion.stats
-        log.info("%d updates: %d readings, %d keep-alives, %d silent; %d heartbeats",
-                 stats.updates, stats.readings_sent, stats.keepalives_sent,
-                 stats.silent_updates, stats.heartbeats_sent)
+        stats, link_stats = companion.stats, link.stats
+        log.info("%d updates: %d readings, %d keep-alives, %d silent; %d heartbeats; "
+                 "link: %d messages in, %d bad frames", stats.updates, stats.readings_sent,
+                 stats.keepalives_sent, stats.silent_updates, stats.heartbeats_sent,
+                 link_stats.received, link_stats.bad_frames)
         link.close()
         if companion.audio is not None:
             companion.audio.close()

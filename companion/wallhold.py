@@ -57,12 +57,12 @@ class WallHoldConfig:
     engage: bool = False
     distance_m: float = 0.5
     min_safe_m: float = 0.2
-    kp_1_s: float = 9.0
+    kp_1_s: float = 4.0
     ki_1_s2: float = 0.5
-    kd: float = 2.7
+    kd: float = 1.0
     ff: float = 1.0
-    max_speed_m_s: float = 1.0
-    max_accel_m_s2: float = 8.0
+    max_speed_m_s: float = 0.3
+    max_accel_m_s2: float = 1.0
     deadband_m: float = 0.002
     integral_limit_m_s: float = 0.2
     lost_timeout_s: float = 0.3
@@ -130,6 +130,11 @@ _AXES = {
     24: (0.0, 0.0, -1.0),    # PITCH_90: up
     25: (0.0, 0.0, 1.0),     # PITCH_270: down
 }
+
+
+#: Slowing the commanded velocity toward zero may be this many times faster than
+#: ``max_accel_m_s2`` (speeding up is never).
+BRAKE_ACCEL_FACTOR = 3.0
 
 
 class HoldState(str, enum.Enum):
@@ -570,7 +575,14 @@ class WallHoldController:
         def limited(total: float) -> float:
             out = _clip(total, cfg.max_speed_m_s)
             step = cfg.max_accel_m_s2 * dt_s
-            out = float(np.clip(out, self._command_m_s - step, self._command_m_s + step))
+            prev = self._command_m_s
+            # Slowing down (toward zero, not through it) may go faster: a late stop
+            # near a wall costs more than a brisk one, and the autopilot limits its own
+            # deceleration anyway.
+            slowing = prev != 0.0 and out * prev >= 0.0 and abs(out) < abs(prev)
+            if slowing:
+                step *= BRAKE_ACCEL_FACTOR
+            out = float(np.clip(out, prev - step, prev + step))
             return min(out, 0.0) if too_close else out
 
         integral = min(self._integral_m_s, 0.0) if too_close else self._integral_m_s

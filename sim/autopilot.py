@@ -41,13 +41,51 @@ Vehicle
       for the timeout with a pause of half the timeout between them. A new test
       replaces the running one; throttle 0 stops it.
     * ``SET_POSITION_TARGET_LOCAL_NED`` is used in GUIDED only, as a velocity target
-      (position ignored), in the local or body frames (yaw stays 0, so they agree);
-      without a new target for 3 s the target falls to zero (ArduCopter's
-      ``GUID_TIMEOUT``). The velocity follows the target with a 0.5 s time constant.
+      (position ignored, z held), in the frames LOCAL_NED (1), LOCAL_OFFSET_NED (7),
+      BODY_NED (8) and BODY_OFFSET_NED (9) (yaw stays 0, so they agree) when the
+      velocity bits are not ignored; without a new target for 3 s the target falls to
+      zero (ArduCopter's ``GUID_TIMEOUT``), and it is zero whenever the vehicle is not
+      armed in GUIDED. A target that ignores both yaw and yaw rate (e.g. type mask
+      ``0x0DC7``) is counted and logged once as a warning: ArduCopter would then turn
+      the nose along the flight direction (``WP_YAW_BEHAVIOR``); yaw still stays 0
+      here. Send yaw rate 0 (``0x05C7``) to hold the heading.
+    * Motion (:mod:`sim.dynamics`, the local NED x and y axes, fixed 5 ms steps of
+      simulated time): a point mass (``--mass-kg``, 1.2) with linear drag on the
+      air-relative velocity (``--drag`` N per m/s, 0.4) under an ArduPilot-like velocity
+      controller: the target is shaped to change at most ``--accel-max`` (2.5 m/s²,
+      like ``WPNAV_ACCEL``) per second, then a PI loop (P = 1/0.5 s, I = 0.5 /s², drag
+      feed-forward) commands an acceleration clipped to ``--accel-max``; a step of the
+      target gives a roughly first-order response with a 0.5 s time constant (the
+      integrator overshoots by < 10 %). Wind: Ornstein-Uhlenbeck turbulence
+      (``--turbulence-m-s`` standard deviation per axis, 1 s correlation) plus
+      ``--gust T:SPEED:DURATION`` gusts along +x (toward the wall, raised-cosine edges
+      of 0.3 s). On the ground (disarmed) nothing moves. ``LOCAL_POSITION_NED`` is the
+      dynamics' position and velocity (plus ~0.01 m/s of EKF-like noise on the
+      velocity while armed), ``ATTITUDE`` tilts into the thrust's acceleration.
+    * The armed duty (ramp and wander above) is multiplied by the throttle the motion
+      needs: thrust ``T = m sqrt(g^2 + a^2)`` for the horizontal thrust acceleration
+      ``a`` (including the drag of fighting the wind), and since thrust goes as rpm²
+      and rpm as ``duty ** rpm_exponent``, duty = hover * ``(T / m g) ** (1 / (2
+      rpm_exponent))`` (exactly the hover throttle in a still hover).
     * The wall is ``--wall-m D`` ahead of the start position along the sensor (body x)
       axis, or moves with ``--wall-profile T:D,T:D,...`` (piecewise linear in
       simulated time); the microphone-to-wall distance is the wall position minus the
-      vehicle's x.
+      vehicle's x, read by the audio from the dynamics' history at each sample's time.
+      Closer than 2 cm is a collision: logged as a warning, counted, and the vehicle is
+      held 2 cm from the wall.
+    * ``--avoid-margin-m M`` (default off): ArduCopter's simple avoidance
+      (``AVOID_MARGIN``) from the latest in-range reading of a healthy forward
+      (orientation 0) DISTANCE_SENSOR: outside the margin the speed toward it is
+      limited to ArduCopter's ``get_max_speed``, the square-root controller with the
+      position gain ``PSC_POSXY_P`` = 1/s: ``sqrt(2 a (d - M - a / 2))`` far out,
+      ``(d - M) * 1/s`` within ``a`` metres of the margin (``a`` = ``--accel-max``;
+      the plain ``sqrt(2 a (d - M))`` is its zero-gain form, which a vehicle lagging
+      its target by 0.5 s would overshoot by 0.1-0.3 m); inside the margin it backs
+      away whatever the setpoint at up to 0.75 m/s (``AVOID_BACKUP_SPD``; slower for a
+      breach of less than 0.75 m, as ``calc_backup_velocity_2D``). Activations are
+      counted.
+    * ``--mode-change T:MODE,...``: the pilot flips the RC mode switch at T s to
+      STABILIZE, GUIDED or LOITER; a heartbeat goes out at once.
 DISTANCE_SENSOR (consumed like ArduPilot's MAVLink proximity/rangefinder backends)
     The latest reading per (sensor id, orientation) is kept; a reading outside the
     message's own min/max is no obstacle but still keeps the sensor alive (ArduPilot's
@@ -61,7 +99,18 @@ Audio
     (``sim.acoustics.AcousticWorld`` streaming: mean motor duty and wall distance per
     sample) is written as raw signed 16-bit little-endian mono PCM at
     ``--sample-rate``, paced in real time (``--speed X``: X times faster). When the
-    reader closes the pipe the simulator stops cleanly. Logging goes to stderr.
+    reader closes the pipe the simulator stops cleanly. Logging goes to stderr; a
+    warning is logged once if the rendering falls 1 s behind the simulated clock.
+    ``--mic-noise T:DURATION[:LEVEL_DB],...`` adds a loud broadband (white) noise burst
+    at the microphone over that interval (wind on the mic; 50 ms raised-cosine edges),
+    ``LEVEL_DB`` (default +20 dB) above the RMS of the propeller sound at the hover
+    throttle; at +10 dB and above the default estimator finds no wall during the burst
+    (at +20 dB the microphone also clips).
+Truth
+    ``--truth`` (simulation only, not an ArduPilot message stream) sends
+    ``NAMED_VALUE_FLOAT`` at 20 Hz simulated with ``time_boot_ms``: ``SIM_DIST`` (true
+    microphone-to-wall distance, m; not sent without a wall), ``SIM_VX`` (true velocity
+    along x, m/s) and ``SIM_WIND`` (wind along x, m/s).
 Time
     Everything runs on one simulated clock, ``--speed`` times the wall clock: stream
     rates, ``time_boot_ms``, timeouts, ``--duration`` and ``--reboot-after`` are in
@@ -69,7 +118,12 @@ Time
 Report
     ``--report FILE`` writes a JSON summary at exit: DISTANCE_SENSOR counts, last
     reading and staleness episodes per sensor, the requested message intervals and
-    their history, commands and results, reboots, STATUSTEXTs sent, audio samples.
+    their history, commands and results, reboots, STATUSTEXTs sent, audio samples;
+    ``setpoints`` (SET_POSITION_TARGET_LOCAL_NED received: count, first and last time,
+    ignored while not armed in GUIDED, without yaw rate), ``min_wall_distance_m`` (true,
+    null without a wall), ``collisions``, ``avoidance`` (margin, activations, back-ups,
+    activation times), ``mode_changes`` (time, mode, by command or RC) and the
+    ``gusts`` and ``mic_noise`` intervals.
 
 SIGTERM / SIGINT stop it cleanly (report written, exit status 0).
 """
@@ -92,6 +146,7 @@ import numpy as np
 
 from companion.errors import CompanionError, LinkError, UserError
 from mavlink_bridge import messages as mm
+from sim.dynamics import DynamicsParams, Gust, MultirotorDynamics, simple_avoidance
 
 log = logging.getLogger("sim.autopilot")
 
@@ -105,12 +160,24 @@ DISTANCE_SENSOR_TIMEOUT_S = 0.5
 GUIDED_TIMEOUT_S = 3.0
 MOTOR_TEST_TIMEOUT_MAX_S = 600.0
 MOTOR_TEST_SPIN_UP_S = 0.3
-VELOCITY_TIME_CONSTANT_S = 0.5
+#: Closest the vehicle gets to the wall: nearer is a collision (logged, clamped), m.
+COLLISION_DISTANCE_M = 0.02
+#: Interval of the ``--truth`` NAMED_VALUE_FLOAT stream (20 Hz simulated), s.
+TRUTH_INTERVAL_S = 0.05
+#: Rise and fall of a ``--mic-noise`` burst (raised cosine), s.
+MIC_NOISE_EDGE_S = 0.05
+#: Default level of a ``--mic-noise`` burst above the propeller sound at hover, dB.
+MIC_NOISE_LEVEL_DB = 20.0
+#: Standard deviation of the EKF-like noise on LOCAL_POSITION_NED velocities, m/s.
+LOCAL_VELOCITY_NOISE_M_S = 0.01
 #: Per-motor PWM differences on SERVO_OUTPUT_RAW, µs.
 MOTOR_PWM_OFFSETS_US = (4, -3, 2, -5)
 ARMABLE_MODES = {mm.COPTER_MODE_STABILIZE: "STABILIZE", mm.COPTER_MODE_GUIDED: "GUIDED",
                  mm.COPTER_MODE_LOITER: "LOITER"}
+MODE_BY_NAME = {name: mode for mode, name in ARMABLE_MODES.items()}
 _TICK_S = 0.005
+#: Audio write period at 22.05 kHz, samples (twice that at 44.1/48 kHz: ~23 ms, a USB
+#: microphone's usual period; the per-call cost of rendering makes smaller blocks slow).
 _AUDIO_BLOCK = 512
 _ARM_FORCE_MAGIC = 21196
 
@@ -179,6 +246,25 @@ class AutopilotConfig:
     prx_arming_check : bool
         Refuse arming while a proximity sensor reports no data (ArduPilot with
         ``PRX1_TYPE=2``).
+    mass_kg : float
+        Vehicle mass, kg.
+    drag_n_per_m_s : float
+        Linear drag on the air-relative velocity, N per m/s.
+    accel_max_m_s2 : float
+        Acceleration limit of the velocity controller (``WPNAV_ACCEL``), m/s².
+    turbulence_m_s : float
+        Standard deviation of the wind turbulence per horizontal axis, m/s.
+    gusts : tuple of (start_s, speed_m_s, duration_s)
+        Scripted gusts along +x (toward the wall).
+    mic_noise : tuple of (start_s, duration_s, level_db)
+        Broadband noise bursts at the microphone (wind on the mic), ``level_db``
+        above the propeller sound's RMS at hover.
+    mode_changes : tuple of (t_s, custom_mode)
+        RC mode-switch flips.
+    truth : bool
+        Stream the true distance, velocity and wind as NAMED_VALUE_FLOAT.
+    avoid_margin_m : float or None
+        Simple avoidance margin from the forward proximity sensor, m (None = off).
     """
 
     link_url: str = DEFAULT_LINK
@@ -198,6 +284,15 @@ class AutopilotConfig:
     seed: int = 0
     arm_at_start: bool = False
     prx_arming_check: bool = False
+    mass_kg: float = 1.2
+    drag_n_per_m_s: float = 0.4
+    accel_max_m_s2: float = 2.5
+    turbulence_m_s: float = 0.0
+    gusts: tuple[tuple[float, float, float], ...] = ()
+    mic_noise: tuple[tuple[float, float, float], ...] = ()
+    mode_changes: tuple[tuple[float, int], ...] = ()
+    truth: bool = False
+    avoid_margin_m: float | None = None
 
     def __post_init__(self):
         checks = {
@@ -211,16 +306,42 @@ class AutopilotConfig:
             "duration_s": self.duration_s is None or self.duration_s > 0,
             "reboot_after_s": self.reboot_after_s is None or self.reboot_after_s >= 0,
             "reboot_duration_s": self.reboot_duration_s >= 0,
+            "mass_kg": 0.05 <= self.mass_kg <= 100.0,
+            "drag_n_per_m_s": 0.0 <= self.drag_n_per_m_s <= 50.0,
+            "accel_max_m_s2": 0.1 <= self.accel_max_m_s2 <= 20.0,
+            "turbulence_m_s": 0.0 <= self.turbulence_m_s <= 10.0,
+            "avoid_margin_m": self.avoid_margin_m is None or 0.0 < self.avoid_margin_m <= 10.0,
         }
         for key, ok in checks.items():
-            if not ok:
+            # not (ok) also catches NaN, which fails every comparison
+            if not ok or not _finite(getattr(self, key)):
                 raise UserError(f"sim-autopilot: {key} = {getattr(self, key)!r} is out of range")
+        for t_s, speed_m_s, duration_s in self.gusts:
+            if not (_finite(t_s, speed_m_s, duration_s) and t_s >= 0 and duration_s > 0
+                    and abs(speed_m_s) <= 30.0):
+                raise UserError(f"sim-autopilot: gust {t_s:g}:{speed_m_s:g}:{duration_s:g} needs a time "
+                                f">= 0 s, a speed within ±30 m/s and a duration > 0 s")
+        for t_s, duration_s, level_db in self.mic_noise:
+            if not (_finite(t_s, duration_s, level_db) and t_s >= 0 and duration_s > 0
+                    and -40.0 <= level_db <= 40.0):
+                raise UserError(f"sim-autopilot: mic noise {t_s:g}:{duration_s:g}:{level_db:g} needs a time "
+                                f">= 0 s, a duration > 0 s and a level within ±40 dB")
+        for t_s, mode in self.mode_changes:
+            if not (_finite(t_s) and t_s >= 0):
+                raise UserError(f"sim-autopilot: mode change time {t_s!r} must be >= 0 s")
+            if mode not in ARMABLE_MODES:
+                raise UserError(f"sim-autopilot: mode change to mode {mode!r}: the simulator has "
+                                f"{', '.join(ARMABLE_MODES.values())}")
         if self.wall_profile is not None:
             times = [t for t, _ in self.wall_profile]
             if not self.wall_profile or times != sorted(times) or any(
                     not 0.0 < d <= 20.0 for _, d in self.wall_profile):
                 raise UserError("sim-autopilot: wall_profile needs increasing times and "
                                 "distances in (0, 20] m")
+
+
+def _finite(*values) -> bool:
+    return all(v is None or isinstance(v, bool) or math.isfinite(v) for v in values)
 
 
 # -------------------------------------------------------------------------- clock
@@ -256,9 +377,11 @@ class _Segment:
 class Vehicle:
     """Throttle, motion and wall of the simulated copter.
 
-    The motor duty is a pure function of time over a short history of segments (off,
-    armed since t, motor test schedule), so the audio thread can render any instant,
-    even slightly in the past, with exactly the state of that instant.
+    The motor duty is a function of time over a short history of segments (off, armed
+    since t, motor test schedule) and of the dynamics' duty factor history, so the
+    audio thread can render any instant, even slightly in the past, with exactly the
+    state of that instant. The motion is :class:`sim.dynamics.MultirotorDynamics`
+    (velocity controller, drag, wind), stepped by :meth:`update`.
     """
 
     def __init__(self, config: AutopilotConfig, rpm_max: float, rpm_exponent: float, spread: float):
@@ -276,14 +399,32 @@ class Vehicle:
         self._noise_phase = rng.uniform(0, 2 * np.pi, 6)
         self._noise_amp = np.full(6, math.sqrt(2.0 / 6.0))
         # Motion along the local NED axes (the sensor axis is x: yaw stays 0).
-        self.position_m = np.zeros(3)
-        self.velocity_m_s = np.zeros(3)
+        wall = config.wall_profile if config.wall_profile is not None else \
+            ((0.0, config.wall_m),) if config.wall_m is not None else None
+        params = DynamicsParams(mass_kg=config.mass_kg, drag_n_per_m_s=config.drag_n_per_m_s,
+                                accel_max_m_s2=config.accel_max_m_s2, turbulence_m_s=config.turbulence_m_s,
+                                gusts=tuple(Gust(*g) for g in config.gusts), rpm_exponent=rpm_exponent)
+        self.dynamics = MultirotorDynamics(params, seed=config.seed + 11, wall_profile=wall,
+                                           min_wall_gap_m=COLLISION_DISTANCE_M)
         self.target_velocity_m_s = np.zeros(3)
         self.target_time_s: float | None = None
-        self._motion = (0.0, 0.0, 0.0)     # (t_s, x_m, vx_m_s) read by the audio thread
+        self._flown = (0.0, 0.0)          # the velocity the dynamics was last told to fly
         self._guided_timeout_logged = False
-        self._collision_logged = False
-        self._last_update_s = 0.0
+        self._collisions_logged = 0
+        self.avoidance_active = False
+        self.avoidance = {"margin_m": config.avoid_margin_m, "activations": 0, "backups": 0,
+                          "activation_times_s": []}
+        self._backing_up = False
+
+    @property
+    def position_m(self) -> np.ndarray:
+        """Local NED position (x toward the wall), shape (3,), m (the dynamics' live state)."""
+        return self.dynamics.position_m
+
+    @property
+    def velocity_m_s(self) -> np.ndarray:
+        """Local NED velocity, shape (3,), m/s (the dynamics' live state)."""
+        return self.dynamics.velocity_m_s
 
     # -- motors ------------------------------------------------------------------------
 
@@ -294,11 +435,13 @@ class Vehicle:
 
     def arm(self, t_s: float) -> None:
         self.armed = True
+        self.dynamics.set_flying(t_s, True)
         self._push(_Segment(t_s, "armed"))
 
     def disarm(self, t_s: float) -> None:
         self.armed = False
         self.target_velocity_m_s[:] = 0.0
+        self.dynamics.set_flying(t_s, False)
         self._push(_Segment(t_s, "off"))
 
     def start_motor_test(self, t_s: float, tests: tuple) -> None:
@@ -310,7 +453,11 @@ class Vehicle:
         return seg.kind == "test" and any(t_s < end for _, end, _, _ in seg.tests)
 
     def motor_duty(self, t_s) -> np.ndarray:
-        """Duty of each motor at times ``t_s``, shape (n, 4) (or (4,) for a scalar)."""
+        """Duty of each motor at times ``t_s``, shape (n, 4) (or (4,) for a scalar).
+
+        Armed: the hover ramp plus the wander, times the dynamics' duty factor (the
+        extra thrust of accelerating and of fighting the wind).
+        """
         t = np.atleast_1d(np.asarray(t_s, dtype=float))
         with self._lock:
             segments = list(self._segments)
@@ -327,7 +474,8 @@ class Vehicle:
             if seg.kind == "armed":
                 ramp = np.clip((ts - seg.start_s) / cfg.spin_up_s, 0.0, 1.0) if cfg.spin_up_s > 0 \
                     else np.ones(ts.size)
-                d = ramp * (cfg.hover_throttle + cfg.throttle_noise * self._noise(ts))
+                _, _, factor = self.dynamics.sample(ts)
+                d = ramp * (cfg.hover_throttle + cfg.throttle_noise * self._noise(ts)) * factor
                 out[sel] = np.clip(d, 0.0, 1.0)[:, None]
             elif seg.kind == "test":
                 block = np.zeros((ts.size, N_MOTORS))
@@ -357,10 +505,17 @@ class Vehicle:
         self.target_time_s = t_s
         self._guided_timeout_logged = False
 
-    def update(self, t_s: float) -> None:
-        """Advance the motion to ``t_s``."""
-        dt = max(0.0, t_s - self._last_update_s)
-        self._last_update_s = t_s
+    def update(self, t_s: float, obstacle_m: float | None = None) -> None:
+        """Advance the motion to ``t_s``.
+
+        Parameters
+        ----------
+        t_s : float
+            Simulated time, s.
+        obstacle_m : float, optional
+            Latest in-range reading of a healthy forward proximity sensor, m (simple
+            avoidance with ``avoid_margin_m``).
+        """
         if self.target_time_s is not None and t_s - self.target_time_s > GUIDED_TIMEOUT_S:
             if not self._guided_timeout_logged and np.any(self.target_velocity_m_s):
                 log.info("GUIDED: no velocity target for %.0f s: stopping", GUIDED_TIMEOUT_S)
@@ -368,10 +523,30 @@ class Vehicle:
             self.target_velocity_m_s = np.zeros(3)
         if not self.armed or self.mode != mm.COPTER_MODE_GUIDED:
             self.target_velocity_m_s = np.zeros(3)
-        alpha = 1.0 - math.exp(-dt / VELOCITY_TIME_CONSTANT_S)
-        self.velocity_m_s = self.velocity_m_s + alpha * (self.target_velocity_m_s - self.velocity_m_s)
-        self.position_m = self.position_m + self.velocity_m_s * dt
-        self._motion = (t_s, float(self.position_m[0]), float(self.velocity_m_s[0]))
+        vx, vy = float(self.target_velocity_m_s[0]), float(self.target_velocity_m_s[1])
+        margin = self.config.avoid_margin_m
+        active = backing_up = False
+        if margin is not None and self.armed and obstacle_m is not None:
+            vx, active = simple_avoidance(vx, obstacle_m, margin, self.config.accel_max_m_s2)
+            backing_up = active and obstacle_m < margin
+        if active and not self.avoidance_active:
+            self.avoidance["activations"] += 1
+            if len(self.avoidance["activation_times_s"]) < 100:
+                self.avoidance["activation_times_s"].append(round(t_s, 3))
+            log.info("avoidance: %s (obstacle at %.2f m, margin %.2f m)",
+                     "backing away" if backing_up else "limiting the speed toward the obstacle",
+                     obstacle_m, margin)
+        if backing_up and not self._backing_up:
+            self.avoidance["backups"] += 1
+        self.avoidance_active, self._backing_up = active, backing_up
+        if (vx, vy) != self._flown:
+            self.dynamics.set_target_velocity(t_s, vx, vy)
+            self._flown = (vx, vy)
+        self.dynamics.step(t_s)
+        if self.dynamics.collisions > self._collisions_logged:
+            self._collisions_logged = self.dynamics.collisions
+            log.warning("the vehicle hit the wall at t = %.2f s (held %.0f mm from it)", t_s,
+                        1000 * COLLISION_DISTANCE_M)
 
     def wall_position_m(self, t_s) -> np.ndarray | None:
         cfg = self.config
@@ -384,19 +559,17 @@ class Vehicle:
         return None
 
     def wall_distance_m(self, t_s) -> np.ndarray:
-        """Microphone-to-wall distance at times ``t_s`` (inf for no wall), m."""
+        """Microphone-to-wall distance at times ``t_s`` (inf for no wall), m.
+
+        The vehicle's x comes from the dynamics' history (interpolated; a few ms past
+        its newest state it is extrapolated with the velocity).
+        """
         t = np.asarray(t_s, dtype=float)
         wall = self.wall_position_m(t)
         if wall is None:
             return np.full(t.shape, np.inf)
-        t_motion, x_m, vx_m_s = self._motion
-        x = x_m + vx_m_s * np.clip(t - t_motion, -0.1, 0.1)
-        d = wall - x
-        if np.any(d < 0.01):
-            if not self._collision_logged:
-                log.warning("the vehicle reached the wall (distance %.3f m)", float(np.min(d)))
-                self._collision_logged = True
-            d = np.maximum(d, 0.01)
+        x, _, _ = self.dynamics.sample(t)
+        d = np.maximum(wall - x, COLLISION_DISTANCE_M)
         return np.where(d > 19.0, np.inf, d)
 
 
@@ -479,6 +652,12 @@ class DistanceSensors:
                 texts.append(f"{s.name}: No Data")
         return texts
 
+    def forward_obstacle_m(self) -> float | None:
+        """Latest in-range reading of a healthy forward (orientation 0) sensor, m, or None."""
+        readings = [s.distance_cm for s in self.sensors.values()
+                    if s.orientation == mm.MAV_SENSOR_ROTATION_NONE and s.healthy and s.distance_cm is not None]
+        return 0.01 * min(readings) if readings else None
+
     def proximity_problem(self) -> str | None:
         """Why arming would fail with a proximity backend configured, or None."""
         prx = [s for s in self.sensors.values() if s.is_proximity]
@@ -528,16 +707,24 @@ class AudioWriter(threading.Thread):
         Called (from this thread) when the sink's reader went away.
     limit_s : float, optional
         Never render past this simulated time (the run's duration).
+    mic_noise : sequence of (start_s, end_s, rms)
+        White-noise bursts added at the microphone (wind on the mic): RMS in full-scale
+        units, raised-cosine edges of :data:`MIC_NOISE_EDGE_S`.
+    seed : int
+        Seed of the bursts' noise.
     """
 
     def __init__(self, vehicle: Vehicle, clock: SimClock, world, sink, on_broken_pipe,
-                 limit_s: float | None = None):
+                 limit_s: float | None = None, mic_noise=(), seed: int = 0):
         super().__init__(name="sim-audio", daemon=True)
         self.limit_s = limit_s
+        self.mic_noise = tuple(mic_noise)
+        self._noise_rng = np.random.default_rng(seed)
         self.vehicle = vehicle
         self.clock = clock
         self.world = world
         self.fs = int(round(world.sample_rate_hz))
+        self.block = _AUDIO_BLOCK * max(1, round(self.fs / 22050))
         self.sink = sink
         self.on_broken_pipe = on_broken_pipe
         self.samples_written = 0
@@ -576,20 +763,39 @@ class AudioWriter(threading.Thread):
                 now = min(now, self.limit_s)     # never past --duration, whoever stops first
             target = int(now * fs)
             todo = target - self.samples_written
-            if todo < _AUDIO_BLOCK and not (finishing and todo > 0):
+            block = self.block
+            if todo < block and not (finishing and todo > 0):
                 if finishing:
                     return
-                self._finish.wait(self.clock.wall_delay_s((_AUDIO_BLOCK - todo) / fs))
+                self._finish.wait(self.clock.wall_delay_s((block - todo) / fs))
                 continue
             if todo > fs and not finishing and not self._lag_logged:
                 self._lag_logged = True
                 log.warning("audio rendering is %.1f s behind the simulated clock: lower --speed", todo / fs)
-            n = min(todo, 8 * _AUDIO_BLOCK) if finishing else _AUDIO_BLOCK * min(todo // _AUDIO_BLOCK, 8)
+            n = min(todo, 8 * block) if finishing else block * min(todo // block, 8)
             t = (self.samples_written + np.arange(n)) / fs
             y = self.world.render(self.vehicle.duty(t), self.vehicle.wall_distance_m(t))
+            if self.mic_noise:
+                y = self._add_mic_noise(t, y)
             pcm = np.clip(np.round(y * 32768.0), -32768, 32767).astype("<i2")
             self.sink(pcm.tobytes())
             self.samples_written += n
+
+
+    def _add_mic_noise(self, t: np.ndarray, y: np.ndarray) -> np.ndarray:
+        gain = np.zeros(t.size)
+        for start, end, rms in self.mic_noise:
+            edge = min(MIC_NOISE_EDGE_S, 0.5 * (end - start))
+            u = np.clip(np.minimum(t - start, end - t) / edge, 0.0, 1.0)
+            gain += rms * 0.5 * (1.0 - np.cos(np.pi * u))
+        on = gain > 0.0
+        if not np.any(on):
+            return y
+        y = y.copy()
+        # Drawn only for the samples inside bursts, in sample order: the same noise
+        # whatever the block sizes.
+        y[on] += gain[on] * self._noise_rng.standard_normal(int(np.count_nonzero(on)))
+        return y
 
 
 def _open_audio_sink(path: str):
@@ -677,6 +883,13 @@ class SimAutopilot:
         self._reboots: list[dict] = []
         self._guided_targets = 0
         self._position_targets_ignored = 0
+        self._setpoints = {"count": 0, "first_t_s": None, "last_t_s": None, "ignored_not_guided": 0,
+                           "without_yaw_rate": 0}
+        self._yaw_warning_logged = False
+        self._mode_changes: list[dict] = []
+        self._pending_modes = sorted(config.mode_changes)
+        self._truth_due: float | None = 0.0 if config.truth else None
+        self._velocity_noise_rng = np.random.default_rng(config.seed + 13)
         self._messages_received = 0
         self._audio: AudioWriter | None = None
         self._audio_close = None
@@ -741,12 +954,25 @@ class SimAutopilot:
             except OSError as exc:
                 raise UserError(f"sim-autopilot: cannot open --audio-out {cfg.audio_out}: {exc}") from exc
         self._audio_close = close
+        reference_rms = self.propeller_rms(cfg.hover_throttle)
+        bursts = [(t_s, t_s + duration_s, reference_rms * 10.0 ** (level_db / 20.0))
+                  for t_s, duration_s, level_db in cfg.mic_noise]
         self._audio = AudioWriter(self.vehicle, self.clock, world, sink,
                                   on_broken_pipe=lambda: self.stop("audio reader closed the pipe"),
-                                  limit_s=cfg.duration_s)
+                                  limit_s=cfg.duration_s, mic_noise=bursts, seed=cfg.seed + 17)
         self._audio.start()
         log.info("audio: %d Hz int16 mono PCM to %s", cfg.sample_rate_hz,
                  "stdout" if cfg.audio_out == "-" else (cfg.audio_out or "an in-process sink"))
+
+    def propeller_rms(self, duty: float) -> float:
+        """RMS of the propeller sound at the microphone (direct path) at ``duty``, full scale.
+
+        The source model's level law (``sim.acoustics.SourceParams``); ``--mic-noise``
+        levels are relative to it at the hover throttle.
+        """
+        p = self.source
+        return 10.0 ** (p.level_at_half_duty_dbfs / 20.0) * (2.0 * duty) ** (
+            p.rpm_exponent * p.level_exponent_db_per_decade_rpm / 20.0)
 
     def _loop(self) -> None:
         cfg = self.config
@@ -764,11 +990,17 @@ class SimAutopilot:
                 else:
                     self.stop_event.wait(self.clock.wall_delay_s(min(self._rebooting_until_s - now, 0.05)))
                 continue
-            self.vehicle.update(now)
+            while self._pending_modes and now >= self._pending_modes[0][0]:
+                self._rc_mode_switch(now, self._pending_modes.pop(0)[1])
             for text in self.sensors.check(now):
                 self._statustext(mm.MAV_SEVERITY_WARNING, text)
+            self.vehicle.update(now, self.sensors.forward_obstacle_m())
             self._send_streams(now)
-            wait_s = min([t for t in self._next_due.values()] + [now + _TICK_S * cfg.speed]) - now
+            self._send_truth(now)
+            due = list(self._next_due.values()) + [now + _TICK_S * cfg.speed]
+            if self._truth_due is not None:
+                due.append(self._truth_due)
+            wait_s = min(due) - now
             received = self._link.recv(timeout_s=max(0.0, min(self.clock.wall_delay_s(wait_s), _TICK_S)))
             while received is not None:
                 self._handle(self.clock.now_s(), received)
@@ -844,6 +1076,20 @@ class SimAutopilot:
             # Keep the phase, but never burst to catch up after a stall.
             self._next_due[msg_id] = max(due + interval, now + 0.5 * interval)
 
+    def _send_truth(self, now: float) -> None:
+        """``--truth``: the simulation's ground truth as NAMED_VALUE_FLOAT (not ArduPilot's)."""
+        if self._truth_due is None or now < self._truth_due:
+            return
+        self._truth_due = max(self._truth_due + TRUTH_INTERVAL_S, now + 0.5 * TRUTH_INTERVAL_S)
+        v = self.vehicle
+        boot_ms = self.time_boot_ms(now)
+        distance = float(v.wall_distance_m(now))
+        if math.isfinite(distance):
+            self._send(mm.NamedValueFloat(boot_ms, "SIM_DIST", distance))
+        state = v.dynamics.state
+        self._send(mm.NamedValueFloat(boot_ms, "SIM_VX", state.velocity_m_s[0]))
+        self._send(mm.NamedValueFloat(boot_ms, "SIM_WIND", state.wind_m_s[0]))
+
     def heartbeat(self) -> mm.Heartbeat:
         v = self.vehicle
         base = (mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mm.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -874,12 +1120,15 @@ class SimAutopilot:
             press = 1013.25 - 0.12 * float(-v.position_m[2])
             return mm.ScaledPressure(boot_ms, press, 0.0, round(self.config.temperature_c, 2))
         if msg_id == mm.MSG_ID_LOCAL_POSITION_NED:
-            p, vel = v.position_m, v.velocity_m_s
+            # The EKF's velocity is a little noisy; position is its (smooth) integral.
+            p = v.position_m
+            vel = v.velocity_m_s + (LOCAL_VELOCITY_NOISE_M_S * self._velocity_noise_rng.standard_normal(3)
+                                    if v.armed else 0.0)
             return mm.LocalPositionNed(boot_ms, *map(float, p), *map(float, vel))
         if msg_id == mm.MSG_ID_ATTITUDE:
-            # Tilt into the acceleration; a tiny wobble while the motors run.
+            # Tilt into the thrust's horizontal acceleration; a tiny wobble while the motors run.
             wobble = 0.005 * duty * math.sin(2 * math.pi * 0.7 * now)
-            accel = (v.target_velocity_m_s - v.velocity_m_s) / VELOCITY_TIME_CONSTANT_S
+            accel = v.dynamics.state.accel_m_s2
             pitch = float(-math.atan2(accel[0], 9.81)) + wobble
             roll = float(math.atan2(accel[1], 9.81)) - wobble
             return mm.Attitude(boot_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
@@ -996,8 +1245,17 @@ class SimAutopilot:
             return mm.MAV_RESULT_FAILED
         if custom_mode != self.vehicle.mode:
             log.info("mode %s", ARMABLE_MODES[custom_mode])
+            self._mode_changes.append({"t_s": round(self.clock.now_s(), 4), "mode": ARMABLE_MODES[custom_mode],
+                                       "by": "command"})
         self.vehicle.mode = custom_mode
         return mm.MAV_RESULT_ACCEPTED
+
+    def _rc_mode_switch(self, now: float, custom_mode: int) -> None:
+        """``--mode-change``: the pilot flips the mode switch; a heartbeat tells at once."""
+        log.info("RC mode switch: %s", ARMABLE_MODES[custom_mode])
+        self._mode_changes.append({"t_s": round(now, 4), "mode": ARMABLE_MODES[custom_mode], "by": "rc"})
+        self.vehicle.mode = custom_mode
+        self._send(self.heartbeat())
 
     def _set_interval(self, now: float, msg_id: int, interval_us: float, received) -> int:
         if msg_id not in STREAM_DEFAULTS:
@@ -1062,8 +1320,22 @@ class SimAutopilot:
         v = self.vehicle
         if msg.target_system not in (0, SYSTEM_ID):
             return
+        sp = self._setpoints
+        sp["count"] += 1
+        sp["first_t_s"] = round(now, 4) if sp["first_t_s"] is None else sp["first_t_s"]
+        sp["last_t_s"] = round(now, 4)
+        yaw_free = mm.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mm.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        if msg.type_mask & yaw_free == yaw_free:
+            sp["without_yaw_rate"] += 1
+            if not self._yaw_warning_logged:
+                self._yaw_warning_logged = True
+                log.warning("SET_POSITION_TARGET_LOCAL_NED ignores both yaw and yaw rate (type_mask 0x%04X): "
+                            "ArduCopter would turn the nose toward the direction of travel "
+                            "(WP_YAW_BEHAVIOR); send yaw rate 0 (type_mask 0x05C7) to hold the heading",
+                            msg.type_mask)
         if v.mode != mm.COPTER_MODE_GUIDED or not v.armed:
             self._position_targets_ignored += 1
+            sp["ignored_not_guided"] += 1
             return
         position_ignored = msg.type_mask & 0b111 == 0b111
         velocity_used = msg.type_mask & 0b111000 != 0b111000
@@ -1074,12 +1346,15 @@ class SimAutopilot:
             log.debug("ignoring a non-velocity position target (type_mask %d)", msg.type_mask)
             return
         self._guided_targets += 1
+        log.debug("GUIDED velocity target (%.3f, %.3f) m/s, frame %d", msg.vx_m_s, msg.vy_m_s,
+                  msg.coordinate_frame)
         v.set_velocity_target(now, (msg.vx_m_s, msg.vy_m_s, msg.vz_m_s))
 
     # -- report ----------------------------------------------------------------------
 
     def report(self, end_s: float) -> dict:
         """The JSON-able summary written by ``--report``."""
+        v = self.vehicle
         link_stats = None
         if self._link is not None:
             s = self._link.stats
@@ -1097,6 +1372,16 @@ class SimAutopilot:
             "reboots": self._reboots,
             "guided_velocity_targets": self._guided_targets,
             "position_targets_ignored": self._position_targets_ignored,
+            "setpoints": dict(self._setpoints),
+            "min_wall_distance_m": (round(v.dynamics.min_wall_distance_m, 4)
+                                    if math.isfinite(v.dynamics.min_wall_distance_m) else None),
+            "collisions": v.dynamics.collisions,
+            "avoidance": dict(v.avoidance),
+            "mode_changes": self._mode_changes,
+            "gusts": [{"start_s": t, "end_s": round(t + d, 4), "speed_m_s": speed}
+                      for t, speed, d in self.config.gusts],
+            "mic_noise": [{"start_s": t, "end_s": round(t + d, 4), "level_db": level}
+                          for t, d, level in self.config.mic_noise],
             "messages_received": self._messages_received,
             "armed": self.vehicle.armed,
             "mode": self.vehicle.mode,
@@ -1131,6 +1416,54 @@ def _wall_profile(text: str):
         raise argparse.ArgumentTypeError(f"expected T:D,T:D,... (seconds:metres), got {text!r}") from None
 
 
+def _floats(item: str, n_min: int, n_max: int) -> list[float]:
+    parts = item.split(":")
+    if not n_min <= len(parts) <= n_max:
+        raise ValueError(item)
+    values = [float(x) for x in parts]
+    if not all(math.isfinite(x) for x in values):
+        raise ValueError(item)
+    return values
+
+
+def _gusts(text: str):
+    try:
+        return tuple(tuple(_floats(item, 3, 3)) for item in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected T:SPEED:DURATION,... (seconds:m/s:seconds), got {text!r}") from None
+
+
+def _mic_noise(text: str):
+    try:
+        out = []
+        for item in text.split(","):
+            values = _floats(item, 2, 3)
+            out.append((values[0], values[1], values[2] if len(values) == 3 else MIC_NOISE_LEVEL_DB))
+        return tuple(out)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected T:DURATION[:LEVEL_DB],... (seconds:seconds:dB), got {text!r}") from None
+
+
+def _mode_changes(text: str):
+    out = []
+    for item in text.split(","):
+        t, sep, name = item.partition(":")
+        try:
+            t_s = float(t)
+        except ValueError:
+            t_s = math.nan
+        if not sep or not math.isfinite(t_s):
+            raise argparse.ArgumentTypeError(f"expected T:MODE,... (seconds:mode name), got {text!r}")
+        mode = MODE_BY_NAME.get(name.strip().upper())
+        if mode is None:
+            raise argparse.ArgumentTypeError(f"unknown mode {name!r} (the simulator has "
+                                             f"{', '.join(MODE_BY_NAME)})")
+        out.append((t_s, mode))
+    return tuple(out)
+
+
 class _ArgumentParser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
@@ -1161,8 +1494,9 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     p.add_argument("--sample-rate", type=int, default=44100, metavar="HZ",
                    help="audio sample rate (default %(default)s)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="run X times faster than real time (default %(default)s); the audio "
-                        "renders at roughly 10-15x real time at 44.1 kHz on one core")
+                   help="run X times faster than real time (default %(default)s); with --audio-out at "
+                        "44.1 kHz the simulator takes ~65%% of a core at 4x and keeps up to ~5-6x "
+                        "(a warning says when the audio falls behind)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--reboot-after", type=float, default=None, metavar="S",
                    help="simulate an autopilot reboot after S seconds")
@@ -1171,6 +1505,31 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     p.add_argument("--arm", action="store_true", help="start armed")
     p.add_argument("--prx-arming-check", action="store_true",
                    help="refuse arming while a proximity sensor has no data (PRX1_TYPE=2)")
+    dyn = p.add_argument_group("vehicle dynamics and scenario events (simulated seconds)")
+    dyn.add_argument("--mass-kg", type=float, default=1.2, metavar="KG",
+                     help="vehicle mass (default %(default)s)")
+    dyn.add_argument("--drag", type=float, default=0.4, metavar="N_PER_M_S",
+                     help="linear drag on the air-relative velocity, N per m/s (default %(default)s)")
+    dyn.add_argument("--accel-max", type=float, default=2.5, metavar="M_S2",
+                     help="acceleration limit of the velocity controller, like WPNAV_ACCEL "
+                          "(default %(default)s)")
+    dyn.add_argument("--turbulence-m-s", type=float, default=0.0, metavar="STD",
+                     help="wind turbulence per horizontal axis, m/s (1 s correlation; default %(default)s)")
+    dyn.add_argument("--gust", type=_gusts, default=(), metavar="T:SPEED:DURATION[,...]",
+                     help="gusts toward the wall (+x) from T s at SPEED m/s for DURATION s "
+                          "(0.3 s raised-cosine edges)")
+    dyn.add_argument("--mic-noise", type=_mic_noise, default=(), metavar="T:DURATION[:LEVEL_DB][,...]",
+                     help="loud broadband noise at the microphone (wind on the mic) from T s for DURATION "
+                          f"s, LEVEL_DB above the propeller sound at hover (default +{MIC_NOISE_LEVEL_DB:g})")
+    dyn.add_argument("--mode-change", type=_mode_changes, default=(), metavar="T:MODE[,...]",
+                     help="the pilot flips the RC mode switch at T s to MODE "
+                          f"({'/'.join(MODE_BY_NAME)}); a heartbeat goes out at once")
+    dyn.add_argument("--avoid-margin-m", type=float, default=None, metavar="M",
+                     help="simple avoidance from the forward DISTANCE_SENSOR: approach speed limited to "
+                          "sqrt(2 accel-max (d - M)), back away at up to 0.75 m/s inside M (default off)")
+    dyn.add_argument("--truth", action="store_true",
+                     help="stream NAMED_VALUE_FLOAT SIM_DIST (true distance to the wall, m), SIM_VX "
+                          "(velocity along x, m/s) and SIM_WIND (wind along x, m/s) at 20 Hz")
     p.add_argument("--report", default=None, metavar="FILE", help="write a JSON report at exit")
     p.add_argument("--seed", type=int, default=0, help="seed of the audio and throttle noise")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -1185,7 +1544,10 @@ def config_from_args(args: argparse.Namespace) -> AutopilotConfig:
         wall_profile=args.wall_profile, sample_rate_hz=args.sample_rate, audio_out=args.audio_out,
         speed=args.speed, duration_s=args.duration, reboot_after_s=args.reboot_after,
         reboot_duration_s=args.reboot_duration, report_path=args.report, seed=args.seed,
-        arm_at_start=args.arm, prx_arming_check=args.prx_arming_check)
+        arm_at_start=args.arm, prx_arming_check=args.prx_arming_check, mass_kg=args.mass_kg,
+        drag_n_per_m_s=args.drag, accel_max_m_s2=args.accel_max, turbulence_m_s=args.turbulence_m_s,
+        gusts=args.gust, mic_noise=args.mic_noise, mode_changes=args.mode_change, truth=args.truth,
+        avoid_margin_m=args.avoid_margin_m)
 
 
 def main(argv=None, prog: str = "python -m sim") -> int:

@@ -90,18 +90,21 @@ class RunLog:
 class Router:
     """UDP relay between the autopilot and the companion plus a ground station.
 
-    Both peers use ``udpout:`` to one of our two ports; we learn their addresses from
-    their first datagram. Datagrams are forwarded untouched (the real bytes); a copy
-    is decoded for the log.
+    The autopilot sends to our first port (``udpout:``, as ArduPilot SITL or a serial
+    bridge would); the companion listens on its own port (``udpin:``, its default) and
+    we send to it, as ``mavproxy.py --out udpout:127.0.0.1:14550`` does. Datagrams are
+    forwarded untouched (the real bytes); a copy is decoded for the log.
     """
 
     def __init__(self):
         from mavlink_bridge.codec import Encoder, Framer
+        global Received
+        from mavlink_bridge.messages import Received
 
         self.ap_sock = self._bind()
         self.co_sock = self._bind()
         self.ap_addr = None
-        self.co_addr = None
+        self.co_addr = ("127.0.0.1", _free_udp_port())
         self._ap_framer = Framer()
         self._co_framer = Framer()
         self.encoder = Encoder(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
@@ -120,7 +123,8 @@ class Router:
 
     @property
     def co_port(self) -> int:
-        return self.co_sock.getsockname()[1]
+        """The companion's own (udpin) port."""
+        return self.co_addr[1]
 
     def poll(self, timeout_s: float) -> list[tuple[str, object]]:
         """Forward what arrived; returns ``[("autopilot"|"companion", Received), ...]``."""
@@ -138,12 +142,14 @@ class Router:
                     self.ap_addr = addr
                     self._forward(self.co_sock, self.co_addr, data)
                     self.forwarded["autopilot"] += 1
-                    out += [("autopilot", rx) for rx in self._ap_framer.feed(data, True)]
+                    side, framer = "autopilot", self._ap_framer
                 else:
-                    self.co_addr = addr
                     self._forward(self.ap_sock, self.ap_addr, data)
                     self.forwarded["companion"] += 1
-                    out += [("companion", rx) for rx in self._co_framer.feed(data, True)]
+                    side, framer = "companion", self._co_framer
+                now = time.monotonic()
+                out += [(side, Received(msg, sys_id, comp_id, now))
+                        for msg, sys_id, comp_id in framer.feed(data, True)]
         return out
 
     @staticmethod
@@ -167,6 +173,12 @@ class Router:
         self.co_sock.close()
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 # ------------------------------------------------------------------------ set-up
 
 
@@ -178,17 +190,30 @@ def calibrate(out_dir: Path, sample_rate_hz: int, seed: int) -> Path:
 
     recordings = {d: render_recording(sample_rate_hz, TABLE_SECONDS, d, None, seed=seed + 50 + i)
                   for i, d in enumerate(TABLE_DUTIES)}
-    table = build_table(recordings, sample_rate_hz)
+    # Simulated free field is stationary: a few seconds per row are enough here (the
+    # calibration's advice of 10-30 s is for real recordings).
+    calib_log = logging.getLogger("companion.calibrate")
+    level = calib_log.level
+    calib_log.setLevel(logging.ERROR)
+    try:
+        table = build_table(recordings, sample_rate_hz)
+    finally:
+        calib_log.setLevel(level)
     path = out_dir / "table.npz"
     table.save(path)
     return path
 
 
-def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_port: int) -> Path:
-    """The companion's TOML file for the run (PARAM_SETs from a GCS are saved here)."""
+def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_port: int,
+                     settings: dict | None = None) -> Path:
+    """The companion's TOML file for the run (PARAM_SETs from a GCS are saved here).
+
+    ``settings`` ({section: {key: value text}}) come from ``--set SECTION.KEY=VALUE``.
+    """
+    extra = settings or {}
     text = f"""# companion sim: the companion's configuration for this run
 [link]
-url = "udpout:127.0.0.1:{co_port}"
+url = "udpin:127.0.0.1:{co_port}"
 
 [audio]
 source = "stdin"
@@ -207,9 +232,41 @@ named_values = true
 [wallhold]
 engage = false
 """
+    sections = _toml_sections(text)
+    for section, values in extra.items():
+        sections.setdefault(section, {}).update(values)
     path = out_dir / "companion.toml"
-    path.write_text(text)
+    path.write_text("# companion sim: the companion's configuration for this run\n" + "".join(
+        f"\n[{name}]\n" + "".join(f"{k} = {v}\n" for k, v in values.items())
+        for name, values in sections.items()))
+    from companion.config import load_config
+    load_config(path)           # a bad --set is a one-line error now, not a dead companion
     return path
+
+
+def _toml_sections(text: str) -> dict:
+    out: dict = {}
+    section = None
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith("[") and line.endswith("]"):
+            section = out.setdefault(line[1:-1], {})
+        elif "=" in line and section is not None:
+            k, v = line.split("=", 1)
+            section[k.strip()] = v.strip()
+    return out
+
+
+def parse_settings(items) -> dict:
+    """``["wallhold.kp_1_s=4", ...]`` -> ``{"wallhold": {"kp_1_s": "4"}}`` (TOML values)."""
+    out: dict = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not section or not name or not value.strip():
+            raise UserError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. wallhold.kp_1_s=4")
+        out.setdefault(section, {})[name] = value.strip()
+    return out
 
 
 # ------------------------------------------------------------------------ run
@@ -243,7 +300,7 @@ class Session:
         """The autopilot's time: its last time_boot_ms plus what passed since, s."""
         wall = time.monotonic()
         if self._t_ref is None:
-            return (wall - self._start_wall) * self.speed
+            return 0.0          # the scenario starts with the autopilot's clock
         t_ap, t_wall = self._t_ref
         return t_ap + (wall - t_wall) * self.speed
 
@@ -296,6 +353,9 @@ class Session:
             now = self.now_s()
             if now >= end_s:
                 break
+            if self._t_ref is None and time.monotonic() - self._start_wall > 30.0:
+                raise UserError("no message from the simulated autopilot in 30 s; see "
+                                f"{self.out_dir / 'sim.log'}")
             for p, name in ((self.sim, "simulated autopilot"), (self.comp, "companion")):
                 if p.poll() is not None:
                     raise UserError(f"the {name} stopped early (exit status {p.returncode}); "
@@ -478,8 +538,12 @@ def write_outputs(session: Session, out_dir: Path, plot: bool) -> Metrics:
         indent=2, allow_nan=True) + "\n")
     if plot:
         from companion.plots import plot_closed_loop
+        spans = [(a.t_s, a.t_s + a.duration_s, f"gust {a.value:g} m/s")
+                 for a in session.scenario.of_kind("gust")]
+        spans += [(a.t_s, a.t_s + a.duration_s, "noise at the mic")
+                  for a in session.scenario.of_kind("mic_noise")]
         plot_closed_loop(out_dir / "run.png", t, truth[:, 1], est_at, setd[:, 1], cmd_at,
-                         thr_at, lg.events, title=f"companion sim: {session.scenario.name} — "
+                         thr_at, lg.events, spans=spans, title=f"companion sim: {session.scenario.name} — "
                                                   f"{session.scenario.description}")
     return result
 
@@ -503,6 +567,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-rate", type=int, default=44100)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-plot", action="store_true", help="skip the PNG (no matplotlib needed)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="a companion setting for the run, e.g. wallhold.kp_1_s=6 or "
+                        "estimation.window_s=0.5 (TOML values; repeat)")
 
 
 def cmd_sim(args) -> int:
@@ -542,7 +609,8 @@ def cmd_sim(args) -> int:
     out.write(f"{time.perf_counter() - t0:.1f} s\n")
     session = Session(scenario, out_dir, speed=args.speed, sample_rate_hz=args.sample_rate,
                       seed=args.seed, progress=_progress_printer(out, tty))
-    config_path = companion_config(out_dir, table_path, args.sample_rate, session.router.co_port)
+    config_path = companion_config(out_dir, table_path, args.sample_rate, session.router.co_port,
+                                   parse_settings(args.set))
     out.write(f"2. simulated ArduCopter + companion over UDP, {scenario.duration_s:g} s at "
               f"{args.speed:g}x (logs: {out_dir}/sim.log, {out_dir}/companion.log)\n")
     stopped = []

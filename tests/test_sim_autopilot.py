@@ -476,3 +476,49 @@ def test_wall_profile_and_vehicle_motion_set_the_distance():
     v.update(0.0)
     assert np.allclose(v.wall_distance_m(np.array([5.0])), [0.55])
     assert np.all(np.isinf(Vehicle(AutopilotConfig(), 22000.0, 0.5, 0.0).wall_distance_m(np.zeros(3))))
+
+
+# ------------------------------------------------------- closed-loop dynamics, events
+
+
+def test_mic_noise_burst_makes_the_estimator_lose_the_wall_until_it_ends(start_sim, hover_table):
+    from companion.estimator import make_estimator
+    fs_hz, wall_m = 44100, 0.4
+    sim, _ = start_sim("--audio-out", "-", "--arm", "--wall-m", str(wall_m), "--duration", "7", "--speed", "6",
+                       "--throttle-noise", "0", "--seed", "6", "--mic-noise", "3.5:1.5", stdout=subprocess.PIPE)
+    pcm = sim.proc.stdout.read()
+    assert sim.proc.wait(30) == 0, sim.stderr()
+    x = np.frombuffer(pcm, "<i2").astype(np.float64) / 32768.0
+    assert len(x) == 7 * fs_hz
+    rms = lambda a, b: np.sqrt(np.mean(x[int(a * fs_hz):int(b * fs_hz)] ** 2))   # noqa: E731
+    assert 20 * np.log10(rms(3.7, 4.8) / rms(2.0, 3.4)) > 15         # +20 dB over the propellers (clipping)
+    estimates = make_estimator("default", hover_table).process(x[int(1.5 * fs_hz):], duty=0.5)
+
+    def found(lo_s, hi_s):
+        sel = [e for e in estimates if lo_s <= e.t_s + 1.5 < hi_s]
+        return sel, [e.distance_m for e in sel if e.distance_m is not None]
+
+    before, before_found = found(2.5, 3.5)
+    during, during_found = found(3.7, 5.0)
+    after, after_found = found(6.0, 7.0)
+    assert len(before_found) >= 0.8 * len(before) and abs(np.median(before_found) - wall_m) < 0.01
+    assert during and not during_found                               # lost for the whole burst
+    assert len(after_found) >= 0.5 * len(after) and abs(np.median(after_found) - wall_m) < 0.01
+
+
+def test_the_dynamics_duty_factor_reaches_the_motors_and_the_wall_distance():
+    from sim.autopilot import AutopilotConfig, Vehicle
+    v = Vehicle(AutopilotConfig(wall_m=2.0, throttle_noise=0.0, spin_up_s=0.0), 22000.0, 0.5, 0.0)
+    v.arm(0.0)
+    v.mode = mm.COPTER_MODE_GUIDED
+    v.update(1.0)
+    assert v.duty(1.0) == pytest.approx(0.5)                          # still hover: the hover throttle
+    v.set_velocity_target(1.0, (2.0, 0.0, 0.0))
+    duties = []
+    for k in range(1, 201):
+        v.update(1.0 + 0.005 * k)
+        duties.append(float(v.duty(1.0 + 0.005 * k)))
+    assert max(duties) > 0.5 * 1.01                                   # accelerating takes thrust
+    t = np.array([1.5, 1.7, 1.9])
+    x, _, _ = v.dynamics.sample(t)
+    assert np.allclose(v.wall_distance_m(t), 2.0 - x) and x[2] > x[0] > 0

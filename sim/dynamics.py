@@ -1,0 +1,580 @@
+"""Horizontal point-mass dynamics of a multirotor under an ArduPilot-like velocity controller.
+
+Pure and deterministic given a seed (numpy only, no clock or I/O): the simulated
+autopilot (:mod:`sim.autopilot`) feeds it time-stamped inputs and asks it where the
+vehicle is and how hard the motors work, sample by sample, for the microphone audio.
+
+Model (local NED x and y; z is held and yaw stays 0, so the body frame is the local frame)
+    * **Vehicle**: mass ``m``, linear drag ``D`` on the air-relative velocity::
+
+          m dv/dt = m a_h - D (v - w)
+
+      ``a_h`` is the horizontal acceleration the thrust produces (the commanded one),
+      ``w`` the wind.
+    * **Velocity controller** (ArduCopter's position controller in velocity mode,
+      simplified): the target velocity is shaped so that it changes by at most
+      ``accel_max`` per second (``WPNAV_ACCEL``); a PI loop on the shaped target,
+      ``a = (v_des - v) / tau + I + (D / m) v`` with ``I' = k_i (v_des - v)``, the
+      last term feeding forward the drag at the vehicle's own (ground) speed (the
+      wind is unknown to it, and the integrator takes it out); ``|a|`` is clipped to
+      ``accel_max`` and the integrator stops integrating while the output saturates.
+    * **Wind** along x and y: Ornstein-Uhlenbeck turbulence of standard deviation
+      ``turbulence_m_s`` and correlation time ``turbulence_correlation_s`` per axis
+      (started from its stationary distribution), plus scripted :class:`Gust` s along
+      +x (toward the wall) with raised-cosine edges of :data:`GUST_EDGE_S`.
+    * **Throttle**: the thrust must carry the weight and give ``a_h``:
+      ``T = m sqrt(g^2 + |a_h|^2)``. Thrust goes as rpm², and rpm as
+      ``duty ** rpm_exponent`` (the acoustic source model), so the collective duty is
+      ``hover_duty * (T / (m g)) ** (1 / (2 rpm_exponent))``; :attr:`DynamicsState.duty_factor`
+      is that factor (exactly 1 in a still hover).
+    * **Ground**: while not flying (disarmed) the vehicle sits still, the controller is
+      reset and the factor is 1.
+    * **Wall** (optional, piecewise linear in time along x): the vehicle cannot get
+      closer than ``min_wall_gap_m``; contacts are counted and the closest distance kept.
+    * **Simple avoidance** (:func:`simple_avoidance`, applied by the caller to the
+      target): ArduCopter's ``AC_Avoid`` speed limit toward an obstacle and back-away
+      inside its margin.
+
+Integration: semi-implicit Euler in fixed steps of ``step_s`` (<= 5 ms) of simulated
+time on the grid ``k * step_s``, whatever the call pattern: :meth:`MultirotorDynamics.step`
+advances to the last grid time not after its argument, and inputs take effect at the
+first grid step that starts at or after their time stamp. Two runs with the same seed
+and the same time-stamped inputs give the same states however often ``step`` is called.
+A short history of ``(t, x, vx, duty_factor)`` (``history_s``) can be read from another
+thread (the audio renderer) at any time, interpolated.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["GRAVITY_M_S2", "GUST_EDGE_S", "MAX_STEP_S", "AVOID_BACKUP_SPEED_M_S", "AVOID_POSITION_P_1_S",
+           "Gust", "DynamicsParams", "DynamicsState", "MultirotorDynamics", "gust_wind_m_s", "duty_factor",
+           "simple_avoidance", "sqrt_controller"]
+
+#: Standard gravity, m/s².
+GRAVITY_M_S2 = 9.80665
+#: Rise and fall time of a gust's raised-cosine edges, s.
+GUST_EDGE_S = 0.3
+#: Longest integration step, s.
+MAX_STEP_S = 0.005
+#: ArduPilot's ``AVOID_BACKUP_SPD``: fastest back-away inside the avoidance margin, m/s.
+AVOID_BACKUP_SPEED_M_S = 0.75
+#: ArduCopter's horizontal position P gain (``PSC_POSXY_P``), which simple avoidance uses, 1/s.
+AVOID_POSITION_P_1_S = 1.0
+#: How far past the newest history entry a position is extrapolated with its velocity, s.
+_EXTRAPOLATE_MAX_S = 0.1
+_NORMALS_BLOCK = 256
+
+
+@dataclass(frozen=True)
+class Gust:
+    """A scripted gust along +x (toward the wall): ``speed_m_s`` for ``duration_s`` from ``start_s``.
+
+    The wind rises from 0 over the first :data:`GUST_EDGE_S` and falls back over the
+    last (raised-cosine edges, shortened to half the duration for short gusts), so the
+    full speed holds for ``duration_s - 2 * GUST_EDGE_S``. Negative speeds blow along -x.
+    """
+
+    start_s: float
+    speed_m_s: float
+    duration_s: float
+
+    def __post_init__(self):
+        if not (math.isfinite(self.start_s) and self.start_s >= 0.0):
+            raise ValueError(f"Gust.start_s must be >= 0, got {self.start_s!r}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
+            raise ValueError(f"Gust.duration_s must be > 0, got {self.duration_s!r}")
+        if not math.isfinite(self.speed_m_s):
+            raise ValueError(f"Gust.speed_m_s must be finite, got {self.speed_m_s!r}")
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+
+def gust_wind_m_s(gusts, t_s) -> np.ndarray:
+    """Wind along +x of the scripted gusts at times ``t_s``.
+
+    Parameters
+    ----------
+    gusts : sequence of Gust
+    t_s : float or ndarray, shape (n,)
+        Simulated times, s.
+
+    Returns
+    -------
+    ndarray, shape of ``t_s``
+        Sum of the gusts' speeds at those times, m/s.
+    """
+    t = np.asarray(t_s, dtype=float)
+    out = np.zeros(t.shape)
+    for g in gusts:
+        edge = min(GUST_EDGE_S, 0.5 * g.duration_s)
+        rise = np.clip((t - g.start_s) / edge, 0.0, 1.0)
+        fall = np.clip((g.end_s - t) / edge, 0.0, 1.0)
+        out += g.speed_m_s * 0.5 * (1.0 - np.cos(np.pi * np.minimum(rise, fall)))
+    return out
+
+
+def _gusts_at(gusts, t_s: float) -> float:
+    """:func:`gust_wind_m_s` for one time, in plain floats (the integration's hot path)."""
+    total = 0.0
+    for g in gusts:
+        if g.start_s < t_s < g.end_s:
+            edge = min(GUST_EDGE_S, 0.5 * g.duration_s)
+            u = min((t_s - g.start_s) / edge, (g.end_s - t_s) / edge, 1.0)
+            total += g.speed_m_s * 0.5 * (1.0 - math.cos(math.pi * u))
+    return total
+
+
+def duty_factor(accel_m_s2, rpm_exponent: float, gravity_m_s2: float = GRAVITY_M_S2):
+    """Collective duty relative to hover for a horizontal thrust acceleration.
+
+    Parameters
+    ----------
+    accel_m_s2 : float or ndarray
+        Magnitude of the horizontal acceleration the thrust produces, m/s².
+    rpm_exponent : float
+        ``rpm = rpm_max * duty ** rpm_exponent``.
+    gravity_m_s2 : float
+
+    Returns
+    -------
+    float or ndarray
+        ``(sqrt(g^2 + a^2) / g) ** (1 / (2 rpm_exponent))``, >= 1.
+    """
+    thrust_ratio = np.hypot(gravity_m_s2, accel_m_s2) / gravity_m_s2
+    return thrust_ratio ** (0.5 / rpm_exponent)
+
+
+def sqrt_controller(error: float, p: float, second_order_limit: float) -> float:
+    """ArduPilot's square-root controller: the rate that closes ``error`` at a bounded
+    deceleration.
+
+    Linear (``p * error``) within ``second_order_limit / p**2`` of zero, beyond that
+    ``sqrt(2 limit (|error| - limit / (2 p**2)))`` with the sign of the error (the two
+    meet with equal slope); ``p = 0`` is the pure ``sqrt(2 limit |error|)``.
+
+    Parameters
+    ----------
+    error : float
+        Distance to close, m.
+    p : float
+        Linear gain, 1/s.
+    second_order_limit : float
+        Deceleration, m/s².
+
+    Returns
+    -------
+    float
+        Rate, m/s.
+    """
+    if second_order_limit <= 0.0:
+        return p * error
+    if p == 0.0:
+        return math.copysign(math.sqrt(2.0 * second_order_limit * abs(error)), error)
+    linear_m = second_order_limit / p ** 2
+    if abs(error) <= linear_m:
+        return p * error
+    return math.copysign(math.sqrt(2.0 * second_order_limit * (abs(error) - 0.5 * linear_m)), error)
+
+
+def simple_avoidance(velocity_m_s: float, distance_m: float, margin_m: float, accel_max_m_s2: float,
+                     kp_1_s: float = AVOID_POSITION_P_1_S,
+                     backup_speed_m_s: float = AVOID_BACKUP_SPEED_M_S) -> tuple[float, bool]:
+    """ArduCopter's simple avoidance (``AC_Avoid``, slide behaviour) of one obstacle ahead.
+
+    Outside the margin the speed toward the obstacle is limited to
+    ``sqrt_controller(distance - margin, kp, accel_max)`` (``get_max_speed``): with
+    ``kp = 0`` that is ``sqrt(2 accel_max (distance - margin))``, with ArduCopter's
+    position gain (``PSC_POSXY_P`` = 1, the default here) it falls linearly to 0 over
+    the last ``accel_max / kp**2`` metres, which a vehicle whose velocity lags its
+    target can still follow without overshooting into the margin. Inside the margin
+    it backs away whatever the request (unless the request already backs away
+    faster) at ``sqrt_controller(breach, kp, 0.4 accel_max)``, at most
+    ``AVOID_BACKUP_SPD`` (as ``calc_backup_velocity_2D``).
+
+    Parameters
+    ----------
+    velocity_m_s : float
+        Requested velocity, positive toward the obstacle, m/s.
+    distance_m : float
+        Distance to the obstacle, m.
+    margin_m : float
+        ``AVOID_MARGIN``, m.
+    accel_max_m_s2 : float
+        Deceleration the limit assumes, m/s².
+    kp_1_s : float
+        Position P gain, 1/s (0: pure square root).
+    backup_speed_m_s : float
+        ``AVOID_BACKUP_SPD``, m/s.
+
+    Returns
+    -------
+    velocity_m_s : float
+        The velocity to fly, m/s.
+    active : bool
+        True when avoidance changed the request.
+    """
+    if distance_m < margin_m:
+        backup = min(backup_speed_m_s, sqrt_controller(margin_m - distance_m, kp_1_s, 0.4 * accel_max_m_s2))
+        if velocity_m_s <= -backup:
+            return velocity_m_s, False
+        return -backup, True
+    limit = sqrt_controller(distance_m - margin_m, kp_1_s, accel_max_m_s2)
+    if velocity_m_s > limit:
+        return limit, True
+    return velocity_m_s, False
+
+
+@dataclass(frozen=True)
+class DynamicsParams:
+    """Vehicle, controller and wind of :class:`MultirotorDynamics` (units in the names).
+
+    Attributes
+    ----------
+    mass_kg : float
+        Vehicle mass, kg.
+    drag_n_per_m_s : float
+        Linear drag coefficient on the air-relative velocity, N per m/s.
+    accel_max_m_s2 : float
+        Limit of the target shaping and of the commanded acceleration (``WPNAV_ACCEL``), m/s².
+    velocity_tau_s : float
+        Time constant of the velocity loop (its P gain is ``1 / velocity_tau_s``), s.
+    velocity_i_1_s2 : float
+        I gain of the velocity loop, (m/s²) per (m/s·s).
+    turbulence_m_s : float
+        Standard deviation of the turbulence per horizontal axis, m/s.
+    turbulence_correlation_s : float
+        Correlation time of the turbulence, s.
+    gusts : tuple of Gust
+        Scripted gusts along +x.
+    rpm_exponent : float
+        Exponent of the rpm-duty law of the source (``sim.acoustics.SourceParams``).
+    step_s : float
+        Integration step, s (at most :data:`MAX_STEP_S`).
+    history_s : float
+        Length of the readable history, s.
+    """
+
+    mass_kg: float = 1.2
+    drag_n_per_m_s: float = 0.4
+    accel_max_m_s2: float = 2.5
+    velocity_tau_s: float = 0.5
+    velocity_i_1_s2: float = 0.5
+    turbulence_m_s: float = 0.0
+    turbulence_correlation_s: float = 1.0
+    gusts: tuple = ()
+    rpm_exponent: float = 0.5
+    step_s: float = MAX_STEP_S
+    history_s: float = 4.0
+
+    def __post_init__(self):
+        checks = {
+            "mass_kg": self.mass_kg > 0.0,
+            "drag_n_per_m_s": self.drag_n_per_m_s >= 0.0,
+            "accel_max_m_s2": self.accel_max_m_s2 > 0.0,
+            "velocity_tau_s": self.velocity_tau_s > 0.0,
+            "velocity_i_1_s2": self.velocity_i_1_s2 >= 0.0,
+            "turbulence_m_s": self.turbulence_m_s >= 0.0,
+            "turbulence_correlation_s": self.turbulence_correlation_s > 0.0,
+            "rpm_exponent": self.rpm_exponent > 0.0,
+            "step_s": 0.0 < self.step_s <= MAX_STEP_S,
+            "history_s": self.history_s > 0.0,
+        }
+        for key, ok in checks.items():
+            value = getattr(self, key)
+            if not (ok and math.isfinite(value)):
+                raise ValueError(f"DynamicsParams.{key} = {value!r} is out of range")
+        object.__setattr__(self, "gusts", tuple(self.gusts))
+        if not all(isinstance(g, Gust) for g in self.gusts):
+            raise ValueError("DynamicsParams.gusts must be Gust instances")
+
+
+@dataclass(frozen=True)
+class DynamicsState:
+    """The state at one grid time (x and y components; m, m/s, m/s²).
+
+    Attributes
+    ----------
+    t_s : float
+    position_m, velocity_m_s : tuple of 2 float
+        Local NED x, y (ground frame).
+    wind_m_s : tuple of 2 float
+        Wind (turbulence plus gusts).
+    target_velocity_m_s : tuple of 2 float
+        The latest target input.
+    shaped_velocity_m_s : tuple of 2 float
+        The acceleration-limited target the PI loop follows.
+    accel_m_s2 : tuple of 2 float
+        Horizontal acceleration the thrust produces (the clipped command).
+    duty_factor : float
+        Collective duty relative to hover.
+    flying : bool
+    """
+
+    t_s: float
+    position_m: tuple
+    velocity_m_s: tuple
+    wind_m_s: tuple
+    target_velocity_m_s: tuple
+    shaped_velocity_m_s: tuple
+    accel_m_s2: tuple
+    duty_factor: float
+    flying: bool
+
+
+class MultirotorDynamics:
+    """The vehicle's horizontal motion, stepped on a fixed grid (see the module docstring).
+
+    Parameters
+    ----------
+    params : DynamicsParams
+    seed : int
+        Seed of the turbulence.
+    wall_profile : tuple of (t_s, x_m), optional
+        Wall position along x over time (piecewise linear, constant outside), m.
+    min_wall_gap_m : float
+        Closest the vehicle gets to the wall (a collision clamps it there), m.
+
+    Attributes
+    ----------
+    position_m, velocity_m_s : ndarray, shape (3,)
+        Current x, y, z state (z is held). Assigning to them between steps places the
+        vehicle (a test convenience); the history records it at the next :meth:`step`.
+    collisions : int
+        Contacts with the wall (entries into ``min_wall_gap_m``).
+    min_wall_distance_m : float
+        Smallest vehicle-to-wall distance so far (inf without a wall), m.
+    """
+
+    def __init__(self, params: DynamicsParams = DynamicsParams(), seed: int = 0,
+                 wall_profile=None, min_wall_gap_m: float = 0.02):
+        self.params = params
+        p = params
+        self._dt = p.step_s
+        self._k = p.drag_n_per_m_s / p.mass_kg
+        self._kp = 1.0 / p.velocity_tau_s
+        self._rng = np.random.default_rng(seed)
+        self._normals = np.empty((0, 2))
+        self._normal_i = 0
+        self._rho = math.exp(-self._dt / p.turbulence_correlation_s)
+        self._turb_gain = p.turbulence_m_s * math.sqrt(1.0 - self._rho ** 2)
+        if p.turbulence_m_s > 0.0:
+            w0 = self._rng.standard_normal(2) * p.turbulence_m_s
+            self._turb = [float(w0[0]), float(w0[1])]
+        else:
+            self._turb = [0.0, 0.0]
+        self._gusts = p.gusts
+        if wall_profile is not None:
+            self._wall_t = np.array([float(t) for t, _ in wall_profile])
+            self._wall_x = np.array([float(x) for _, x in wall_profile])
+        else:
+            self._wall_t = self._wall_x = None
+        self.min_wall_gap_m = float(min_wall_gap_m)
+        self.collisions = 0
+        self.min_wall_distance_m = math.inf
+        self._in_contact = False
+        self._k_step = 0                       # grid index of the current state
+        self.position_m = np.zeros(3)
+        self.velocity_m_s = np.zeros(3)
+        self._shaped = [0.0, 0.0]
+        self._integ = [0.0, 0.0]
+        self._accel = [0.0, 0.0]
+        self._factor = 1.0
+        self._target = (0.0, 0.0)
+        self._flying = False
+        self._events: list[tuple[float, str, object]] = []     # (t_s, kind, value), time order
+        cap = int(math.ceil(p.history_s / self._dt)) + 2
+        self._hist = np.zeros((cap, 4))        # rows t, x, vx, duty_factor (ring)
+        self._hist_start = 0
+        self._hist_n = 1                       # the initial state at t = 0
+        self._hist_k0 = 0                      # grid step of the oldest row
+        self._hist_lock = threading.Lock()
+        self._last_recorded = (0.0, 0.0)
+
+    # -- inputs ------------------------------------------------------------------------
+
+    def set_target_velocity(self, t_s: float, vx_m_s: float, vy_m_s: float) -> None:
+        """From grid time ``t_s`` on, follow the target velocity ``(vx, vy)``, m/s."""
+        self._events.append((float(t_s), "target", (float(vx_m_s), float(vy_m_s))))
+
+    def set_flying(self, t_s: float, flying: bool) -> None:
+        """From ``t_s`` on, fly (armed) or sit on the ground (disarmed)."""
+        self._events.append((float(t_s), "flying", bool(flying)))
+
+    # -- queries -----------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Grid time of the current state, s."""
+        return self._k_step * self._dt
+
+    @property
+    def state(self) -> DynamicsState:
+        """The current state."""
+        t = self.t_s
+        pos, vel = self.position_m, self.velocity_m_s
+        wind = (self._turb[0] + _gusts_at(self._gusts, t), self._turb[1])
+        return DynamicsState(t, (float(pos[0]), float(pos[1])), (float(vel[0]), float(vel[1])), wind,
+                             self._target, tuple(self._shaped), tuple(self._accel), self._factor,
+                             self._flying)
+
+    def wall_x_m(self, t_s):
+        """Wall position along x at ``t_s`` (None without a wall), m."""
+        if self._wall_t is None:
+            return None
+        return np.interp(t_s, self._wall_t, self._wall_x)
+
+    def sample(self, t_s):
+        """Position, velocity and duty factor at times ``t_s`` from the history.
+
+        Linear interpolation between grid states; before the history the oldest entry
+        holds; after the newest the position is extrapolated with its velocity (for at
+        most 0.1 s) and the duty factor holds. Safe to call from any thread.
+
+        Parameters
+        ----------
+        t_s : float or ndarray, shape (n,)
+
+        Returns
+        -------
+        x_m, vx_m_s, duty_factor : ndarray, shape of ``t_s``
+        """
+        t = np.asarray(t_s, dtype=float)
+        if t.size == 0:
+            return t.copy(), t.copy(), t.copy()
+        # Row j of the history is grid step k0 + j: copy only the rows around the times asked.
+        k_lo = int(math.floor(float(np.min(t)) / self._dt)) - 1
+        k_hi = int(math.ceil(float(np.max(t)) / self._dt)) + 1
+        with self._hist_lock:
+            lo = min(max(k_lo - self._hist_k0, 0), self._hist_n - 1)
+            hi = min(max(k_hi - self._hist_k0, lo), self._hist_n - 1)
+            idx = (self._hist_start + np.arange(lo, hi + 1)) % self._hist.shape[0]
+            h = self._hist[idx]
+            newest = self._hist[(self._hist_start + self._hist_n - 1) % self._hist.shape[0]].copy()
+        ht, hx, hv, hf = h[:, 0], h[:, 1], h[:, 2], h[:, 3]
+        x = np.interp(t, ht, hx)
+        v = np.interp(t, ht, hv)
+        f = np.interp(t, ht, hf)
+        ahead = np.clip(t - newest[0], 0.0, _EXTRAPOLATE_MAX_S)
+        x = x + newest[2] * ahead
+        return x, v, f
+
+    # -- stepping ----------------------------------------------------------------------
+
+    def _record(self, rows: list) -> None:
+        with self._hist_lock:
+            cap = self._hist.shape[0]
+            for row in rows:
+                if self._hist_n < cap:
+                    self._hist[(self._hist_start + self._hist_n) % cap] = row
+                    self._hist_n += 1
+                else:
+                    self._hist[self._hist_start] = row
+                    self._hist_start = (self._hist_start + 1) % cap
+                    self._hist_k0 += 1
+
+    def _replace_last(self, row) -> None:
+        with self._hist_lock:
+            cap = self._hist.shape[0]
+            self._hist[(self._hist_start + self._hist_n - 1) % cap] = row
+
+    def _normal_pair(self) -> tuple[float, float]:
+        if self._normal_i >= self._normals.shape[0]:
+            self._normals = self._rng.standard_normal((_NORMALS_BLOCK, 2))
+            self._normal_i = 0
+        n = self._normals[self._normal_i]
+        self._normal_i += 1
+        return float(n[0]), float(n[1])
+
+    def step(self, t_s: float) -> DynamicsState:
+        """Advance to the last grid time not after ``t_s`` (never backwards).
+
+        Returns
+        -------
+        DynamicsState
+            The state at that grid time.
+        """
+        p = self.params
+        dt, k, kp, ki, a_max = self._dt, self._k, self._kp, p.velocity_i_1_s2, p.accel_max_m_s2
+        x, y = float(self.position_m[0]), float(self.position_m[1])
+        vx, vy = float(self.velocity_m_s[0]), float(self.velocity_m_s[1])
+        if (x, vx) != self._last_recorded:       # placed from outside since the last step
+            self._replace_last((self.t_s, x, vx, self._factor))
+        n_target = int(math.floor(t_s / dt + 1e-9))
+        rows = []
+        sx, sy = self._shaped
+        ix, iy = self._integ
+        ax, ay = self._accel
+        factor = self._factor
+        turbulent = p.turbulence_m_s > 0.0
+        while self._k_step < n_target:
+            t0 = self._k_step * dt
+            while self._events and self._events[0][0] <= t0 + 1e-9:
+                _, kind, value = self._events.pop(0)
+                if kind == "target":
+                    self._target = value
+                else:
+                    self._flying = value
+            wx = self._turb[0] + (_gusts_at(self._gusts, t0) if self._gusts else 0.0)
+            wy = self._turb[1]
+            if self._flying:
+                # Target shaping: the shaped velocity moves toward the target at <= a_max.
+                dx, dy = self._target[0] - sx, self._target[1] - sy
+                dv = math.hypot(dx, dy)
+                if dv > a_max * dt:
+                    dx, dy = dx * a_max * dt / dv, dy * a_max * dt / dv
+                sx, sy = sx + dx, sy + dy
+                ex, ey = sx - vx, sy - vy
+                ux, uy = kp * ex + ix + k * vx, kp * ey + iy + k * vy
+                u = math.hypot(ux, uy)
+                if u > a_max:
+                    ax, ay = ux * a_max / u, uy * a_max / u
+                else:
+                    ax, ay = ux, uy
+                    ix, iy = ix + ki * ex * dt, iy + ki * ey * dt     # no wind-up while saturated
+                vx += (ax - k * (vx - wx)) * dt
+                vy += (ay - k * (vy - wy)) * dt
+                x += vx * dt
+                y += vy * dt
+                factor = float(duty_factor(math.hypot(ax, ay), p.rpm_exponent))
+            else:
+                vx = vy = sx = sy = ix = iy = ax = ay = 0.0
+                factor = 1.0
+            if turbulent:
+                nx, ny = self._normal_pair()
+                self._turb[0] = self._turb[0] * self._rho + self._turb_gain * nx
+                self._turb[1] = self._turb[1] * self._rho + self._turb_gain * ny
+            self._k_step += 1
+            t1 = self._k_step * dt
+            if self._wall_x is not None:
+                wall = float(np.interp(t1, self._wall_t, self._wall_x))
+                gap = wall - x
+                if gap < self.min_wall_gap_m:
+                    if not self._in_contact:
+                        self.collisions += 1
+                        self._in_contact = True
+                    x = wall - self.min_wall_gap_m
+                    wall_v = float(np.interp(t1 + dt, self._wall_t, self._wall_x) - wall) / dt
+                    vx = min(vx, wall_v)
+                    gap = self.min_wall_gap_m
+                elif gap > self.min_wall_gap_m + 0.005:
+                    self._in_contact = False
+                self.min_wall_distance_m = min(self.min_wall_distance_m, gap)
+            rows.append((t1, x, vx, factor))
+        self._shaped = [sx, sy]
+        self._integ = [ix, iy]
+        self._accel = [ax, ay]
+        self._factor = factor
+        self.position_m[0], self.position_m[1] = x, y
+        self.velocity_m_s[0], self.velocity_m_s[1] = vx, vy
+        self._last_recorded = (x, vx)
+        if rows:
+            self._record(rows)
+        return self.state
