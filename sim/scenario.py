@@ -22,8 +22,8 @@ class Action:
     ``"mode"`` (the ground station sets ``value``, e.g. ``"GUIDED"``), ``"arm"``,
     ``"engage"`` (``MAV_CMD_USER_1`` on at ``value`` m), ``"set"`` (a new set distance,
     m), ``"disengage"``, ``"gust"`` (``value`` m/s toward the wall for ``duration_s``),
-    ``"mic_noise"`` (a noise burst at the microphone for ``duration_s``: the estimate is
-    lost), ``"pilot_mode"`` (the pilot's RC switch to mode ``value``).
+    ``"mic_noise"`` (a noise burst at the microphone for ``duration_s``, ``value`` dB
+    above the propeller noise: the estimate is lost; +10 dB does not clip), ``"pilot_mode"`` (the pilot's RC switch to mode ``value``).
     """
 
     t_s: float
@@ -51,7 +51,8 @@ class Scenario:
         args = ["--wall-m", f"{self.start_distance_m:g}",
                 "--turbulence-m-s", f"{self.turbulence_m_s:g}"]
         gusts = [f"{a.t_s:g}:{a.value:g}:{a.duration_s:g}" for a in self.of_kind("gust")]
-        noise = [f"{a.t_s:g}:{a.duration_s:g}" for a in self.of_kind("mic_noise")]
+        noise = [f"{a.t_s:g}:{a.duration_s:g}" + ("" if a.value is None else f":{a.value:g}")
+                 for a in self.of_kind("mic_noise")]
         modes = [f"{a.t_s:g}:{a.value}" for a in self.of_kind("pilot_mode")]
         if gusts:
             args += ["--gust", ",".join(gusts)]
@@ -76,7 +77,7 @@ SCENARIOS: dict[str, Scenario] = {
         start_distance_m=0.8, duration_s=36.0, turbulence_m_s=0.03,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0, "engage", 0.4), Action(11.0, "set", 0.3),
-                 Action(17.0, "gust", 0.3, 2.0), Action(24.0, "mic_noise", None, 2.5),
+                 Action(17.0, "gust", 0.3, 2.0), Action(24.0, "mic_noise", 10.0, 2.5),
                  Action(33.0, "pilot_mode", "LOITER"))),
     "bench": Scenario(
         name="bench",
@@ -85,7 +86,7 @@ SCENARIOS: dict[str, Scenario] = {
         start_distance_m=0.6, duration_s=60.0, turbulence_m_s=0.05,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0, "engage", 0.6), Action(9.0, "set", 0.35),
-                 Action(34.0, "gust", 0.3, 2.0), Action(42.0, "mic_noise", None, 2.5),
+                 Action(34.0, "gust", 0.3, 2.0), Action(42.0, "mic_noise", 10.0, 2.5),
                  Action(56.0, "pilot_mode", "LOITER"))),
     "hold": Scenario(
         name="hold", description="hold 0.4 m for 30 s in turbulence",

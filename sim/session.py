@@ -7,7 +7,7 @@ Three processes and real MAVLink over UDP, as on a vehicle:
   its stdout;
 * the companion (``python -m companion run --audio stdin``), whose stdin is that audio;
 * this process: the ground station and the MAVLink router between them (the role
-  MAVProxy or mavlink-router plays on a vehicle). It forwards every datagram between
+  mavlink-router plays on a vehicle). It forwards every datagram between
   the autopilot and the companion, sends its own ``HEARTBEAT`` as a GCS, plays the
   scenario's ground-station actions (GUIDED, arm, ``MAV_CMD_USER_1``) at their times,
   and records what passes: the simulator's truth stream (``NAMED_VALUE_FLOAT``
