@@ -31,8 +31,13 @@ from companion.wallhold import (
     WALLHOLD_KEYS,
 )
 
-DEFAULTS = WallHoldConfig()
-PERIOD_S = 1.0 / DEFAULTS.rate_hz
+#: Gains for this file's idealized vehicle, whose disturbances add straight to its
+#: velocity (no autopilot loop rejects them): it needs a stiffer, faster controller
+#: than the product defaults, which are tuned in closed loop against the simulated
+#: ArduCopter (``companion sim --scenario bench``, README).
+TUNED = WallHoldConfig(kp_1_s=9.0, ki_1_s2=0.5, kd=2.7, max_speed_m_s=1.0, max_accel_m_s2=8.0,
+                       deadband_m=0.002, integral_limit_m_s=0.2)
+PERIOD_S = 1.0 / TUNED.rate_hz
 LATENCY_S = 0.05
 ESTIMATE_HZ = 43.0
 DISTANCE_NOISE_M = 0.001
@@ -133,7 +138,7 @@ def ou_velocity(seed: int, std_m_s: float, tau_s: float, seconds: float):
 
 
 # ------------------------------------------------------------------ open-loop driving
-def holding(config=DEFAULTS, *, distance_m=None, velocity_m_s=0.0, t_s=0.0):
+def holding(config=TUNED, *, distance_m=None, velocity_m_s=0.0, t_s=0.0):
     """A controller HOLDING at ``t_s`` with a fresh estimate at ``distance_m``."""
     ctl = WallHoldController(config)
     d = config.distance_m if distance_m is None else distance_m
@@ -180,17 +185,17 @@ def all_events(commands) -> list[str]:
 @pytest.mark.parametrize("offset_m, sign", [(0.8, 1.0), (-0.25, -1.0)])
 def test_speed_is_limited_and_the_sign_is_toward_the_wall_when_too_far(offset_m, sign):
     # The vehicle does not move (so the error stays): the command saturates.
-    d = DEFAULTS.distance_m + offset_m
+    d = TUNED.distance_m + offset_m
     cmds = drive(holding(distance_m=d), 0.0, 3.0, d)
     v = np.array([c.velocity_m_s for c in cmds])
-    assert np.all(np.abs(v) <= DEFAULTS.max_speed_m_s + TOL_M_S)
-    assert v[-1] == pytest.approx(sign * DEFAULTS.max_speed_m_s, abs=TOL_M_S)
+    assert np.all(np.abs(v) <= TUNED.max_speed_m_s + TOL_M_S)
+    assert v[-1] == pytest.approx(sign * TUNED.max_speed_m_s, abs=TOL_M_S)
     assert cmds[-1].saturated
 
 
 @pytest.mark.parametrize("period_s", [0.05, 0.1, 0.5])
 def test_command_changes_by_at_most_max_accel_per_second(period_s):
-    config = replace(DEFAULTS, max_accel_m_s2=1.0)
+    config = replace(TUNED, max_accel_m_s2=1.0)
     d = config.distance_m + 0.5
     cmds = drive(holding(config, distance_m=d), 0.0, 2.0, d, period_s=period_s)
     v = np.array([0.0] + [c.velocity_m_s for c in cmds])
@@ -200,21 +205,36 @@ def test_command_changes_by_at_most_max_accel_per_second(period_s):
     assert np.max(np.abs(np.diff(v))) == pytest.approx(step_m_s, abs=TOL_M_S)
 
 
+def test_slowing_down_may_be_faster_than_speeding_up():
+    from companion.wallhold import BRAKE_ACCEL_FACTOR
+    config = replace(TUNED, max_accel_m_s2=1.0, max_speed_m_s=0.3)
+    d = config.distance_m + 0.5
+    ctl = holding(config, distance_m=d)
+    cmds = drive(ctl, 0.0, 1.0, d)
+    assert cmds[-1].velocity_m_s == pytest.approx(0.3, abs=TOL_M_S)     # at full speed
+    # Now at the set distance: the command falls to ~0 up to 3x faster than it rose.
+    slow = drive(ctl, 1.0, 0.5, config.distance_m)
+    v = np.array([cmds[-1].velocity_m_s] + [c.velocity_m_s for c in slow])
+    drops = -np.diff(v)
+    assert np.max(drops) <= BRAKE_ACCEL_FACTOR * 1.0 * PERIOD_S + TOL_M_S
+    assert np.max(drops) > 1.5 * 1.0 * PERIOD_S
+
+
 @pytest.mark.parametrize("fraction", [-0.9, -0.3, 0.0, 0.5, 0.95])
 def test_no_command_inside_the_deadband(fraction):
-    d = DEFAULTS.distance_m + fraction * DEFAULTS.deadband_m
+    d = TUNED.distance_m + fraction * TUNED.deadband_m
     for cmd in drive(holding(distance_m=d), 0.0, 2.0, d):
         assert cmd.velocity_m_s == 0.0
         assert cmd.p_m_s == 0.0 and cmd.i_m_s == 0.0
-        assert cmd.error_m == pytest.approx(fraction * DEFAULTS.deadband_m, abs=1e-12)
+        assert cmd.error_m == pytest.approx(fraction * TUNED.deadband_m, abs=1e-12)
 
 
 @pytest.mark.parametrize("outside_m", [0.001, 0.01])
 def test_deadband_is_continuous_and_signed(outside_m):
     for sign in (1.0, -1.0):
-        d = DEFAULTS.distance_m + sign * (DEFAULTS.deadband_m + outside_m)
+        d = TUNED.distance_m + sign * (TUNED.deadband_m + outside_m)
         cmd = drive(holding(distance_m=d), 0.0, PERIOD_S, d)[0]
-        assert cmd.p_m_s == pytest.approx(sign * DEFAULTS.kp_1_s * outside_m, rel=1e-9)
+        assert cmd.p_m_s == pytest.approx(sign * TUNED.kp_1_s * outside_m, rel=1e-9)
         assert math.copysign(1.0, cmd.velocity_m_s) == sign
 
 
@@ -222,19 +242,19 @@ def test_deadband_is_continuous_and_signed(outside_m):
 def test_no_integration_while_saturated_toward_the_error():
     # A still vehicle 6 mm outside the deadband: P alone is 0.054 m/s, small enough to
     # integrate, and within the "follows" tolerance of a vehicle at rest.
-    d = DEFAULTS.distance_m + DEFAULTS.deadband_m + 0.006
-    slow = replace(DEFAULTS, max_speed_m_s=0.03)
+    d = TUNED.distance_m + TUNED.deadband_m + 0.006
+    slow = replace(TUNED, max_speed_m_s=0.03)
     cmds = drive(holding(slow, distance_m=d), 0.0, 5.0, d)
     assert all(c.saturated for c in cmds)
     assert max(abs(c.i_m_s) for c in cmds) == 0.0
     # The same error without saturation does integrate (so the check above can fail).
     cmds = drive(holding(distance_m=d), 0.0, 5.0, d)
     assert not any(c.saturated for c in cmds[5:])
-    assert cmds[-1].i_m_s == pytest.approx(DEFAULTS.ki_1_s2 * 0.006 * 5.0, rel=0.05)
+    assert cmds[-1].i_m_s == pytest.approx(TUNED.ki_1_s2 * 0.006 * 5.0, rel=0.05)
 
 
 def test_integrator_frozen_while_the_vehicle_does_not_follow():
-    config = replace(DEFAULTS, ki_1_s2=2.0)
+    config = replace(TUNED, ki_1_s2=2.0)
     d = config.distance_m + 0.012
     ctl = holding(config, distance_m=d)
     # The vehicle stays put (avoidance holds it) 12 mm too far from the wall.
@@ -252,7 +272,7 @@ def test_integrator_frozen_while_the_vehicle_does_not_follow():
 
 
 def test_integrator_is_bounded():
-    config = replace(DEFAULTS, kp_1_s=2.0, ki_1_s2=20.0, integral_limit_m_s=0.05)
+    config = replace(TUNED, kp_1_s=2.0, ki_1_s2=20.0, integral_limit_m_s=0.05)
     d = config.distance_m + 0.01
     cmds = drive(holding(config, distance_m=d), 0.0, 5.0, d)
     assert max(c.i_m_s for c in cmds) == pytest.approx(config.integral_limit_m_s)
@@ -260,7 +280,7 @@ def test_integrator_is_bounded():
 
 def test_avoidance_backing_away_does_not_wind_up():
     d_ref_m = 0.4
-    config = replace(DEFAULTS, distance_m=d_ref_m)
+    config = replace(TUNED, distance_m=d_ref_m)
     overridden = (2.0, 3.0)
     flight = fly(config, start_m=d_ref_m, seconds=8.0, seed=21,
                  override=lambda t: -0.75 if overridden[0] <= t < overridden[1] else None)
@@ -277,7 +297,7 @@ def test_avoidance_backing_away_does_not_wind_up():
 def test_too_close_never_commands_toward_the_wall_even_with_ff_and_i():
     # kp = 0: only I, D and FF act. The integrator is wound positive first, then the
     # wall recedes (FF and D push toward it) while it is closer than min_safe_m.
-    config = replace(DEFAULTS, kp_1_s=0.0, ki_1_s2=5.0, distance_m=0.3)
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=5.0, distance_m=0.3)
     ctl = holding(config, distance_m=0.32)
     wound = drive(ctl, 0.0, 2.0, 0.32)
     assert wound[-1].i_m_s > 0.05
@@ -293,7 +313,7 @@ def test_too_close_never_commands_toward_the_wall_even_with_ff_and_i():
     assert all_events(cmds)[0] == "too close (0.12 m): moving away only"
     assert "too close" not in " ".join(all_events(cmds)[1:])
     # A receding wall above min_safe_m is followed (so the checks can fail).
-    ctl = holding(replace(DEFAULTS, distance_m=0.3))
+    ctl = holding(replace(TUNED, distance_m=0.3))
     cmds = drive(ctl, 0.0, 2.0, lambda t: 0.3 + 0.03 * t, wall_rate_m_s=0.03,
                  velocity="follow")
     assert cmds[-1].velocity_m_s > 0.02
@@ -304,7 +324,7 @@ def test_too_close_never_toward_the_wall_for_random_inputs():
     ctl = holding()
     for i in range(1, 2001):
         t = i * PERIOD_S
-        m = Measurement(t - rng.uniform(0.0, 0.25), rng.uniform(0.03, DEFAULTS.min_safe_m),
+        m = Measurement(t - rng.uniform(0.0, 0.25), rng.uniform(0.03, TUNED.min_safe_m),
                         rng.uniform(-1.0, 1.0) if rng.random() < 0.8 else None)
         cmd = ctl.update(t, m, rng.uniform(-1.5, 1.5) if rng.random() < 0.9 else None)
         assert cmd.state is HoldState.HOLDING
@@ -314,61 +334,61 @@ def test_too_close_never_toward_the_wall_for_random_inputs():
 # ------------------------------------------------------------------ loss and faults
 @pytest.mark.parametrize("after_loss", ["same", "none"])
 def test_lost_estimate_brakes_then_stops_setpoints(after_loss):
-    ctl = holding(distance_m=DEFAULTS.distance_m + 0.1)
-    cmds = drive(ctl, 0.0, 1.0, DEFAULTS.distance_m + 0.1)
+    ctl = holding(distance_m=TUNED.distance_m + 0.1)
+    cmds = drive(ctl, 0.0, 1.0, TUNED.distance_m + 0.1)
     assert cmds[-1].velocity_m_s > 0.1
-    last = Measurement(1.0 - LATENCY_S, DEFAULTS.distance_m + 0.1, 0.0)
+    last = Measurement(1.0 - LATENCY_S, TUNED.distance_m + 0.1, 0.0)
     ctl.update(1.0, last, cmds[-1].velocity_m_s)
     out = []
     for i in range(1, 60):
         t = 1.0 + i * PERIOD_S
         out.append(ctl.update(t, last if after_loss == "same" else None, 0.0))
     if after_loss == "same":
-        fresh = [c for c in out if c.t_s - last.t_s <= DEFAULTS.lost_timeout_s]
+        fresh = [c for c in out if c.t_s - last.t_s <= TUNED.lost_timeout_s]
         assert all(c.state is HoldState.HOLDING for c in fresh)
     braking = [c for c in out if c.state is HoldState.BRAKING]
     lost_at = braking[0].t_s
-    assert lost_at - last.t_s <= DEFAULTS.lost_timeout_s + PERIOD_S + 1e-9
+    assert lost_at - last.t_s <= TUNED.lost_timeout_s + PERIOD_S + 1e-9
     assert braking[0].events == ("estimate lost: braking",)
     assert all(c.velocity_m_s == 0.0 for c in braking)
-    assert braking[-1].t_s - lost_at < DEFAULTS.brake_s
+    assert braking[-1].t_s - lost_at < TUNED.brake_s
     stopped = [c for c in out if c.t_s > lost_at and c.state is HoldState.SUSPENDED]
     assert stopped[0].events == ("estimate lost: setpoints stopped",)
-    assert stopped[0].t_s - lost_at == pytest.approx(DEFAULTS.brake_s, abs=PERIOD_S + 1e-9)
+    assert stopped[0].t_s - lost_at == pytest.approx(TUNED.brake_s, abs=PERIOD_S + 1e-9)
     assert all(c.velocity_m_s is None for c in stopped)
     assert all(c.events == () for c in stopped[1:])
 
 
 def test_fault_brakes_at_once_and_names_the_fault():
-    ctl = holding(distance_m=DEFAULTS.distance_m + 0.1)
-    drive(ctl, 0.0, 1.0, DEFAULTS.distance_m + 0.1)
-    cmds = drive(ctl, 1.0, 2.0, DEFAULTS.distance_m + 0.1, fault="throttle lost")
+    ctl = holding(distance_m=TUNED.distance_m + 0.1)
+    drive(ctl, 0.0, 1.0, TUNED.distance_m + 0.1)
+    cmds = drive(ctl, 1.0, 2.0, TUNED.distance_m + 0.1, fault="throttle lost")
     assert cmds[0].state is HoldState.BRAKING and cmds[0].velocity_m_s == 0.0
     assert cmds[0].events == ("throttle lost: braking",)
     assert cmds[0].i_m_s == 0.0
     assert "throttle lost: setpoints stopped" in all_events(cmds)
     assert cmds[-1].state is HoldState.SUSPENDED and cmds[-1].velocity_m_s is None
-    back = drive(ctl, 3.0, 0.5, DEFAULTS.distance_m)
+    back = drive(ctl, 3.0, 0.5, TUNED.distance_m)
     assert back[0].state is HoldState.HOLDING
-    assert back[0].events == (f"resumed: holding {DEFAULTS.distance_m:.2f} m",)
+    assert back[0].events == (f"resumed: holding {TUNED.distance_m:.2f} m",)
 
 
 @pytest.mark.parametrize("vehicle_m_s", [None, -0.2, 0.3])
 def test_estimate_back_resumes_slewing_from_the_vehicle_velocity(vehicle_m_s):
     ctl = holding()
-    drive(ctl, 0.0, 1.0, DEFAULTS.distance_m)
+    drive(ctl, 0.0, 1.0, TUNED.distance_m)
     for i in range(1, 41):                           # 2 s without an estimate
         ctl.update(1.0 + i * PERIOD_S, None, vehicle_m_s)
     assert ctl.state is HoldState.SUSPENDED
-    cmds = drive(ctl, 3.0, 1.0, DEFAULTS.distance_m + 0.3, velocity=vehicle_m_s)
-    assert cmds[0].events == (f"estimate back: holding {DEFAULTS.distance_m:.2f} m",)
+    cmds = drive(ctl, 3.0, 1.0, TUNED.distance_m + 0.3, velocity=vehicle_m_s)
+    assert cmds[0].events == (f"estimate back: holding {TUNED.distance_m:.2f} m",)
     assert cmds[0].velocity_m_s == pytest.approx(vehicle_m_s or 0.0, abs=TOL_M_S)
     v = np.array([c.velocity_m_s for c in cmds])
-    assert np.max(np.abs(np.diff(v))) <= DEFAULTS.max_accel_m_s2 * PERIOD_S + TOL_M_S
+    assert np.max(np.abs(np.diff(v))) <= TUNED.max_accel_m_s2 * PERIOD_S + TOL_M_S
 
 
 def test_off_and_disengage_send_nothing():
-    ctl = WallHoldController(DEFAULTS)
+    ctl = WallHoldController(TUNED)
     cmd = ctl.update(0.0, Measurement(0.0, 0.4, 0.0), 0.0)
     assert ctl.state is HoldState.OFF and cmd.velocity_m_s is None and cmd.events == ()
     ctl.engage(0.05)
@@ -380,11 +400,11 @@ def test_off_and_disengage_send_nothing():
 
 
 def test_engage_without_estimate_waits_then_holds():
-    ctl = WallHoldController(DEFAULTS)
+    ctl = WallHoldController(TUNED)
     assert ctl.engage(0.0, 0.4) == ("wall-hold on: 0.40 m", "waiting for an estimate")
     assert ctl.state is HoldState.SUSPENDED and ctl.distance_m == 0.4
     assert ctl.update(0.05, None, 0.0).velocity_m_s is None
-    stale = Measurement(0.05 - DEFAULTS.lost_timeout_s - 0.01, 0.5, 0.0)
+    stale = Measurement(0.05 - TUNED.lost_timeout_s - 0.01, 0.5, 0.0)
     assert ctl.update(0.05, stale, 0.0).velocity_m_s is None
     cmd = ctl.update(0.1, Measurement(0.08, 0.5, 0.0), 0.0)
     assert cmd.state is HoldState.HOLDING
@@ -406,15 +426,15 @@ def test_events_fit_a_statustext():
 @pytest.mark.parametrize("distance_m, min_m, max_m, reason", [
     (float("nan"), 0.05, 1.5, "not finite"),
     (float("inf"), 0.05, 1.5, "not finite"),
-    (DEFAULTS.min_safe_m, 0.05, 1.5, "safe min"),
-    (DEFAULTS.min_safe_m + DEFAULTS.deadband_m / 2, 0.05, 1.5, "safe min"),
+    (TUNED.min_safe_m, 0.05, 1.5, "safe min"),
+    (TUNED.min_safe_m + TUNED.deadband_m / 2, 0.05, 1.5, "safe min"),
     (1.6, 0.05, 1.5, "not in"),
     (0.3, 0.35, 1.5, "not in"),
     (0.5, 0.05, 1.5, None),
     (1.5, 0.05, 1.5, None),
 ])
 def test_check_distance_reasons(distance_m, min_m, max_m, reason):
-    got = WallHoldController(DEFAULTS).check_distance(distance_m, min_m=min_m, max_m=max_m)
+    got = WallHoldController(TUNED).check_distance(distance_m, min_m=min_m, max_m=max_m)
     if reason is None:
         assert got is None
     else:
@@ -423,12 +443,12 @@ def test_check_distance_reasons(distance_m, min_m, max_m, reason):
 
 @pytest.mark.parametrize("distance_m", [float("nan"), 0.1])
 def test_refused_distances_raise_naming_the_key(distance_m):
-    ctl = WallHoldController(DEFAULTS)
+    ctl = WallHoldController(TUNED)
     with pytest.raises(ConfigError, match="wallhold.distance_m"):
         ctl.set_distance(distance_m)
     with pytest.raises(ConfigError, match="wallhold.distance_m"):
         ctl.engage(0.0, distance_m)
-    assert ctl.state is HoldState.OFF and ctl.distance_m == DEFAULTS.distance_m
+    assert ctl.state is HoldState.OFF and ctl.distance_m == TUNED.distance_m
 
 
 def test_set_config_keeps_state_and_applies_new_limits():
@@ -437,14 +457,14 @@ def test_set_config_keeps_state_and_applies_new_limits():
     cmds = drive(ctl, 0.0, 3.0, 0.46)
     i_before = cmds[-1].i_m_s
     assert i_before > 0.0
-    ctl.set_config(replace(DEFAULTS, kp_1_s=5.0, max_speed_m_s=0.05))
+    ctl.set_config(replace(TUNED, kp_1_s=5.0, max_speed_m_s=0.05))
     assert ctl.state is HoldState.HOLDING and ctl.distance_m == 0.45
     cmd = drive(ctl, 3.0, PERIOD_S, 0.46)[0]
     assert cmd.i_m_s >= i_before and cmd.events == ()
-    assert cmd.p_m_s == pytest.approx(5.0 * (0.01 - DEFAULTS.deadband_m), rel=1e-9)
+    assert cmd.p_m_s == pytest.approx(5.0 * (0.01 - TUNED.deadband_m), rel=1e-9)
     assert drive(ctl, 3.05, 1.0, 1.0)[-1].velocity_m_s == pytest.approx(0.05)
     # A smaller integral limit clips the integrator at once; a new set distance is used.
-    ctl.set_config(replace(DEFAULTS, integral_limit_m_s=0.001, distance_m=0.6))
+    ctl.set_config(replace(TUNED, integral_limit_m_s=0.001, distance_m=0.6))
     assert ctl.distance_m == 0.6 and ctl.state is HoldState.HOLDING
     assert abs(drive(ctl, 4.05, PERIOD_S, 0.6)[0].i_m_s) <= 0.001
 
@@ -466,7 +486,7 @@ def test_config_validation_names_the_key(key, value):
 def test_step_of_the_set_distance_settles_without_overshoot():
     settle_max_s, band_m, overshoot_tol_m = 3.0, 0.02, 0.03
     step_s, target_m = 2.0, 0.35
-    flight = fly(replace(DEFAULTS, distance_m=0.6), start_m=0.6, seconds=step_s + 5.0,
+    flight = fly(replace(TUNED, distance_m=0.6), start_m=0.6, seconds=step_s + 5.0,
                  seed=1, set_distance=((step_s, target_m),))
     before = flight.distance_m[(flight.t_s > 1.0) & (flight.t_s < step_s)]
     assert np.all(np.abs(before - 0.6) < 0.005)
@@ -482,7 +502,7 @@ def test_hold_rms_with_a_random_velocity_disturbance():
     rms_tol_m = 0.005
     seconds = 22.0
     push = ou_velocity(seed=31, std_m_s=0.02, tau_s=1.0, seconds=seconds)
-    flight = fly(replace(DEFAULTS, distance_m=0.4), start_m=0.4, seconds=seconds, seed=32,
+    flight = fly(replace(TUNED, distance_m=0.4), start_m=0.4, seconds=seconds, seed=32,
                  disturbance=push)
     error = flight.after(2.0) - 0.4
     assert np.sqrt(np.mean(error ** 2)) < rms_tol_m
@@ -494,7 +514,7 @@ def test_hold_rms_with_a_random_velocity_disturbance():
 def test_gust_toward_the_wall_keeps_its_distance():
     closest_allowed_m = 0.15
     gust = (2.0, 4.0)
-    flight = fly(replace(DEFAULTS, distance_m=0.3), start_m=0.3, seconds=7.0, seed=41,
+    flight = fly(replace(TUNED, distance_m=0.3), start_m=0.3, seconds=7.0, seed=41,
                  disturbance=lambda t: 0.3 if gust[0] <= t < gust[1] else 0.0)
     assert flight.distance_m.min() > closest_allowed_m
     assert flight.distance_m.min() < 0.29                 # the gust did push
@@ -506,7 +526,7 @@ def test_moving_wall_is_followed_better_with_feed_forward(wall_m_s):
     moving = (2.0, 8.0)
 
     def mean_error_m(ff):
-        flight = fly(replace(DEFAULTS, distance_m=0.5, ff=ff), start_m=0.5, seconds=9.0,
+        flight = fly(replace(TUNED, distance_m=0.5, ff=ff), start_m=0.5, seconds=9.0,
                      seed=51, wall=lambda t: wall_m_s if moving[0] <= t < moving[1] else 0.0)
         during = (flight.t_s >= moving[0] + 1.0) & (flight.t_s < moving[1])
         return float(np.mean(np.abs(flight.distance_m[during] - 0.5)))
@@ -519,7 +539,7 @@ def test_moving_wall_is_followed_better_with_feed_forward(wall_m_s):
 @pytest.mark.parametrize("tau_s", [0.3, 0.8])
 def test_step_settles_with_another_vehicle_and_late_velocity_reports(tau_s):
     settle_max_s, band_m, overshoot_tol_m = 3.0, 0.02, 0.03
-    flight = fly(replace(DEFAULTS, distance_m=0.6), start_m=0.6, seconds=7.0, seed=61,
+    flight = fly(replace(TUNED, distance_m=0.6), start_m=0.6, seconds=7.0, seed=61,
                  set_distance=((2.0, 0.35),), tau_s=tau_s, velocity_delay_s=0.05)
     error = flight.after(2.0) - 0.35
     outside = np.flatnonzero(np.abs(error) > band_m)
