@@ -43,9 +43,9 @@ OVERFLOW_REPORT_S = 5.0
 #: Estimator reasons meaning the samples themselves cannot be measured (a muted or dead
 #: microphone, a gain far too high, a broken driver): a fault, not "no wall".
 UNUSABLE_AUDIO_REASONS = ("digital silence", "audio clipped", "audio not finite")
-#: Usable audio for this long clears that fault (so that a bang now and then cannot
-#: flood the link with STATUSTEXTs), s.
-UNUSABLE_CLEAR_S = 1.0
+#: That fault is said at most this often (a bang now and then must not flood a serial
+#: link with STATUSTEXTs), s.
+UNUSABLE_REPORT_S = 5.0
 #: SET_POSITION_TARGET_LOCAL_NED type mask: use vx, vy, vz and yaw rate (0: hold the
 #: heading); ignore position, acceleration and yaw. A mask that also ignores the yaw rate
 #: (0x0DC7) lets ArduCopter's WP_YAW_BEHAVIOR turn the nose into the direction of
@@ -121,7 +121,9 @@ class Companion:
         self._overflows = 0
         self._next_overflow_report_s = 0.0
         self._unusable: str | None = None
-        self._usable_since_s: float | None = None
+        self._unusable_said = False
+        #: The unusable-audio fault said last, and when it may be said again.
+        self._unusable_report: tuple[str, float] = ("", 0.0)
         self._throttle_announced: str | None = None
         #: ``vehicle.armed_at_s`` of the arming the last confident estimate came in.
         self._measured_armed_at: float | None = None
@@ -450,26 +452,29 @@ class Companion:
 
     def _check_usable(self, reason: str | None, now_s: float) -> None:
         """Digital silence, clipping or NaN in the newest segment (the estimator's
-        ``reason``) while armed: a fault said once (STATUSTEXT, heartbeat CRITICAL),
-        cleared after ``UNUSABLE_CLEAR_S`` of usable segments."""
+        ``reason``) while armed: a fault (heartbeat CRITICAL) until the estimator's window
+        holds usable audio again, which is as soon as it could measure again. The same
+        fault is said at most every ``UNUSABLE_REPORT_S``, and "audio usable again" when
+        a said one ends."""
         if not self.vehicle.armed:
             # The propellers are still: nothing to measure, and a quiet microphone is
             # no fault (some gate their output to digital zeros; ``--audio null``).
-            self._unusable = self._usable_since_s = None
+            self._unusable = None
             return
         if reason is not None and reason.startswith(UNUSABLE_AUDIO_REASONS):
-            self._usable_since_s = None
             if self._unusable is None:
                 self._unusable = reason.split(" (")[0]
-                self.status_text(f"{self._unusable}: no readings", _warning())
+                last, again_s = self._unusable_report
+                self._unusable_said = self._unusable != last or now_s >= again_s
+                if self._unusable_said:
+                    self._unusable_report = (self._unusable, now_s + UNUSABLE_REPORT_S)
+                    self.status_text(f"{self._unusable}: no readings", _warning())
                 if self._state is SensorState.MEASURING:
                     self.status_text("estimate lost", _warning())
                     self._state = SensorState.FAULT
-        elif self._unusable is not None:
-            if self._usable_since_s is None:
-                self._usable_since_s = now_s
-            elif now_s - self._usable_since_s >= UNUSABLE_CLEAR_S:
-                self._unusable = None
+        elif self._unusable is not None and reason != "filling window":
+            self._unusable = None
+            if self._unusable_said:
                 self.status_text("audio usable again")
 
     def _lose_audio(self, why: str) -> None:
