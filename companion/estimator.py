@@ -92,6 +92,8 @@ class EstimatorConfig:
     zero_pad: int = 4
     duty_tolerance: float = 0.025
     max_duty_change: float = 0.05
+    max_level_change_db: float = 4.0
+    max_level_offset_db: float = 8.0
     fast_wall_m_s: float = 0.05
     fast_wall_window_s: float = 0.25
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -109,6 +111,8 @@ class EstimatorConfig:
             "zero_pad": 1 <= self.zero_pad <= 64,
             "duty_tolerance": 0.0 <= self.duty_tolerance <= 1.0,
             "max_duty_change": 0.0 < self.max_duty_change <= 1.0,
+            "max_level_change_db": 0.0 < self.max_level_change_db <= 60.0,
+            "max_level_offset_db": 0.0 < self.max_level_offset_db <= 60.0,
         }
         for key, ok in checks.items():
             if not ok:
@@ -579,6 +583,8 @@ class DefaultEstimator(StreamingEstimator):
         self._mask_cache = (None, None)
         self._duty_ring = np.full(self.n_segments, np.nan)
         self._duty_i = 0
+        #: Each segment's level against the reference over the band, dB (NaN: none).
+        self._level_ring = np.full(self.n_segments, np.nan)
         self._ratio = _Window(self.n_segments, band.size)
         self._band_in = slice(band[0] - self._lo, band[0] - self._lo + band.size)
         hop_s = self.hop / self.sample_rate_hz
@@ -645,8 +651,10 @@ class DefaultEstimator(StreamingEstimator):
             ref = self._reference(duty)
             self._meas.push(meas)
             self._ref.push(ref)
-            self._ratio.push(meas[self._band_in] / ref[self._band_in])
+            ratio = meas[self._band_in] / ref[self._band_in]
+            self._ratio.push(ratio)
             self._duty_ring[self._duty_i] = duty
+            self._level_ring[self._duty_i] = 10.0 * math.log10(max(float(np.mean(ratio)), 1e-30))
             self._duty_i = (self._duty_i + 1) % self.n_segments
         else:
             self._meas.push(None)
@@ -658,6 +666,17 @@ class DefaultEstimator(StreamingEstimator):
             # A sweep (spin-up, a punch-out) moves the lines faster than the throttle
             # messages and the window can follow: the reference no longer fits.
             reason = "throttle changing fast"
+        if reason is None:
+            # Sound that is not the vehicle's own (wind on the microphone, a shout, a
+            # loud machine nearby) starting or ending inside the window leaves a slow
+            # ripple in the dB difference that looks like a very near wall; and while it
+            # lasts the reference does not describe what is heard. A wall's reflection
+            # moves the band's level by a dB or so at most.
+            level = self._level_ring
+            if np.ptp(level) > self.config.max_level_change_db:
+                reason = "sound level changing fast"
+            elif abs(float(np.mean(level))) > self.config.max_level_offset_db:
+                reason = "sound level off the table"
         if reason is not None:
             self.tracker.update(t_s, None, None, self.lag_s)
             return Estimate(t_s, None, 0, reason=reason)

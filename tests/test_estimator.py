@@ -171,3 +171,26 @@ def test_single_row_table_and_22_khz(table):
     y = render_recording(fs, 3.0, 0.6, 0.35, source=src, seed=20)
     ds = distances(make_estimator("default", one).process(y, 0.6))
     assert ds.size and abs(np.median(ds) - 0.35) < 0.003
+
+
+@pytest.mark.parametrize("level_db", [6.0, 10.0, 20.0])
+def test_a_noise_burst_never_becomes_a_distance(table, level_db):
+    """Wind on the microphone for 1 s: no distance during it, none at its edges (where
+    a half-loud window leaves a slow ripple that looks like a very near wall), and the
+    wall again after it."""
+    d_m = 0.35
+    x = rec(4.0, 0.5, d_m, 90)
+    rng = np.random.default_rng(4)
+    burst = slice(int(1.5 * FS), int(2.5 * FS))
+    rms = float(np.sqrt(np.mean(x ** 2)))
+    x = x.copy()
+    x[burst] += rng.normal(0.0, rms * 10 ** (level_db / 20.0), burst.stop - burst.start)
+    x = np.clip(x, -0.98, 0.98)
+    est = make_estimator("default", table, EstimatorConfig(window_s=0.25)).process(x, 0.5)
+    wrong = [e for e in est if e.distance_m is not None and abs(e.distance_m - d_m) > 0.05]
+    assert wrong == []
+    during = [e for e in est if 1.6 < e.t_s < 2.5]
+    assert during and all(e.distance_m is None for e in during)
+    assert any(e.reason and e.reason.startswith("sound level") for e in during)
+    after = [e for e in est if e.t_s > 3.2]
+    assert np.mean([e.distance_m is not None for e in after]) > 0.8
