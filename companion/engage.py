@@ -16,7 +16,9 @@ Rules (the autopilot keeps authority)
   distance in m, 0 or NaN keeps the current one; while engaged it changes the set
   distance), param1 = 0 disengage. Answered with ``COMMAND_ACK``: ACCEPTED;
   TEMPORARILY_REJECTED when the vehicle is not armed in GUIDED/OFFBOARD or no wall is
-  measured now; DENIED for a distance outside the sensor's range or inside the minimum
+  measured now (on PX4 an armed vehicle with a wall measured is ACCEPTED as a standing
+  request: PX4 enters OFFBOARD only while setpoints already stream, so zero-velocity
+  setpoints go out until the pilot selects OFFBOARD, which engages); DENIED for a distance outside the sensor's range or inside the minimum
   safe distance, or a param1 other than 0/1. Every refusal also gives the reason as a
   ``STATUSTEXT``.
 * Failsafes are the controller's: no confident estimate for ``lost_timeout_s`` (or the
@@ -131,6 +133,13 @@ class WallHoldSupervisor:
         if self.engaged:
             self.controller.set_distance(target)
             return CommandReply(m.MAV_RESULT_ACCEPTED, f"wall-hold set distance {target:.2f} m")
+        if not vehicle.in_offboard_control() and self._is_px4(vehicle) and vehicle.armed \
+                and measurement_fresh:
+            # PX4: a standing request; setpoints stream so that OFFBOARD can be selected.
+            self.controller.set_distance(target)
+            self.requested = True
+            return CommandReply(m.MAV_RESULT_ACCEPTED,
+                                f"hold ready at {target:.2f} m: select OFFBOARD")
         if not vehicle.in_offboard_control():
             return CommandReply(m.MAV_RESULT_TEMPORARILY_REJECTED,
                                 f"hold refused: not armed in {self._mode_wanted(vehicle)}",
@@ -164,6 +173,8 @@ class WallHoldSupervisor:
             texts += [(t, False) for t in self.controller.engage(now_s, None)]
         if not self.engaged:
             self._last_state = HoldState.OFF
+            if self._pre_stream(now_s, vehicle) and self._due(now_s, False):
+                return HoldOutput(Setpoint(0.0, 0.0, 0.0), None, tuple(texts))
             return HoldOutput(None, None, tuple(texts))
         toward = self._velocity_toward(now_s, vehicle)
         cmd = self.controller.update(now_s, measurement, toward, fault)
@@ -171,19 +182,37 @@ class WallHoldSupervisor:
         setpoint = None
         if cmd.velocity_m_s is not None:
             # A new state (braking above all) goes out at once, else at rate_hz.
-            if now_s >= self._next_setpoint_s or cmd.state is not self._last_state:
-                period = 1.0 / self.config.wallhold.rate_hz
-                # Keep the schedule's phase (the loop runs once per audio block, so
-                # "now + period" would give fewer than rate_hz setpoints per second).
-                self._next_setpoint_s += period
-                if self._next_setpoint_s <= now_s:       # the first one, or late
-                    self._next_setpoint_s = now_s + period
+            if self._due(now_s, cmd.state is not self._last_state):
                 ax = axis_vector(self.config.sensor.orientation)
                 v = cmd.velocity_m_s
                 setpoint = Setpoint(ax[0] * v, ax[1] * v, ax[2] * v)
                 self.setpoints_sent += 1
         self._last_state = cmd.state
         return HoldOutput(setpoint, cmd, tuple(texts))
+
+    def _due(self, now_s: float, at_once: bool) -> bool:
+        """Is a setpoint due now (``rate_hz``), or ``at_once``? Advances the schedule."""
+        if not (at_once or now_s >= self._next_setpoint_s):
+            return False
+        period = 1.0 / self.config.wallhold.rate_hz
+        # Keep the schedule's phase (the loop runs once per audio block, so
+        # "now + period" would give fewer than rate_hz setpoints per second).
+        self._next_setpoint_s += period
+        if self._next_setpoint_s <= now_s:       # the first one, or late
+            self._next_setpoint_s = now_s + period
+        return True
+
+    @staticmethod
+    def _is_px4(vehicle) -> bool:
+        from mavlink_bridge import messages as m
+        return vehicle.autopilot_type == m.MAV_AUTOPILOT_PX4
+
+    def _pre_stream(self, now_s: float, vehicle) -> bool:
+        """PX4 enters OFFBOARD only while setpoints already stream: while wall-hold is
+        asked for on an armed PX4 vehicle in another mode, zero-velocity setpoints go out
+        (PX4 ignores them outside OFFBOARD) so that the pilot can select OFFBOARD."""
+        return (self.requested and self._is_px4(vehicle) and vehicle.armed
+                and vehicle.autopilot_known(now_s) and not vehicle.in_offboard_control())
 
     def _velocity_toward(self, now_s: float, vehicle) -> float | None:
         ned = vehicle.velocity_ned_m_s(now_s)

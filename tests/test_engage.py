@@ -85,16 +85,43 @@ def test_user1_temporarily_rejected_when_not_in_guided_or_without_a_wall(setup):
     assert not sup.engaged
 
 
-def test_px4_offboard_is_the_mode_that_allows_setpoints():
+def test_px4_a_request_streams_zero_setpoints_until_offboard_is_selected():
+    """PX4 enters OFFBOARD only while setpoints stream: an accepted request in POSCTL
+    streams zero velocity; OFFBOARD engages; leaving it ends everything."""
     cfg = config()
     vehicle = VehicleState(cfg)
-    heartbeat(vehicle, 0.0, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
     sup = WallHoldSupervisor(cfg)
+    heartbeat(vehicle, 0.0, armed=False, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
     reply = user1(sup, vehicle, 0.0, 1, 0.4)
     assert reply.result == m.MAV_RESULT_TEMPORARILY_REJECTED and "OFFBOARD" in reply.text
-    heartbeat(vehicle, 0.5, mode=PX4_OFFBOARD, autopilot=m.MAV_AUTOPILOT_PX4)
+    assert sup.step(0.0, vehicle, Measurement(0.0, 0.5, 0.0), None).setpoint is None
+    heartbeat(vehicle, 0.5, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
+    motion(vehicle, 0.5)
+    reply = user1(sup, vehicle, 0.5, 1, 0.4)
+    assert reply.result == m.MAV_RESULT_ACCEPTED and "select OFFBOARD" in reply.text
+    assert not sup.engaged
+    outs = run(sup, vehicle, 0.5, 1.5)
+    zeros = [o.setpoint for t, o in outs if o.setpoint is not None]
+    assert len(zeros) == pytest.approx(20, abs=2)               # rate_hz, before OFFBOARD
+    assert all((sp.vx_m_s, sp.vy_m_s, sp.vz_m_s) == (0.0, 0.0, 0.0) for sp in zeros)
+    heartbeat(vehicle, 1.5, mode=PX4_OFFBOARD, autopilot=m.MAV_AUTOPILOT_PX4)
     assert vehicle.mode_name() == "OFFBOARD"
-    assert user1(sup, vehicle, 0.5, 1, 0.4).result == m.MAV_RESULT_ACCEPTED
+    outs = run(sup, vehicle, 1.5, 2.5)
+    assert sup.engaged and sup.controller.distance_m == pytest.approx(0.4)
+    assert max(o.setpoint.vx_m_s for t, o in outs if o.setpoint is not None) > 0.0
+    heartbeat(vehicle, 2.5, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
+    outs = run(sup, vehicle, 2.5, 3.5)
+    assert not sup.engaged and all(o.setpoint is None for t, o in outs)
+
+
+def test_ardupilot_never_streams_before_guided():
+    cfg = config(engage=True)
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, mode=LOITER)
+    motion(vehicle, 0.0)
+    sup = WallHoldSupervisor(cfg)
+    outs = run(sup, vehicle, 0.0, 1.0)
+    assert sup.requested and all(o.setpoint is None for t, o in outs)
 
 
 def run(sup, vehicle, t0, t1, distance_m=0.5, step_s=0.0232, fault=None, measured=True):
