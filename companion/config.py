@@ -244,12 +244,19 @@ def load_config(path=None, cli: dict | None = None, environ=os.environ) -> Compa
     return merge(config, {k: v for k, v in (cli or {}).items() if v})
 
 
+def _looks_like_link_url(url: str) -> bool:
+    """A connection string's shape (``scheme:...``, ``/dev/...``, ``COM3``); the link
+    itself checks the rest when it opens."""
+    url = url.strip()
+    return ":" in url or url.startswith("/") or url.upper().startswith("COM")
+
+
 def validate(c: CompanionConfig) -> None:
     """Raise ConfigError naming the first out-of-range key."""
     checks = [
         ("identity.system_id", 0 <= c.identity.system_id <= 255),
         ("identity.component_id", 1 <= c.identity.component_id <= 255),
-        ("link.url", bool(c.link.url.strip())),
+        ("link.url", bool(c.link.url.strip()) and _looks_like_link_url(c.link.url)),
         ("link.baud", c.link.baud > 0),
         ("link.autopilot_timeout_s", c.link.autopilot_timeout_s > 0),
         ("link.stream_rate_hz", 0 < c.link.stream_rate_hz <= 100),

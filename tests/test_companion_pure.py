@@ -37,6 +37,7 @@ def test_precedence_cli_over_environment_over_file(tmp_path):
     ("[estimation]\nwindow_s = 0\n", "window_s"),
     ("[estimation]\nbogus = 1\n", "bogus"),
     ("[link\nurl=1", "not valid TOML"),
+    ("[link]\nurl = 5\n", "link.url"),
 ])
 def test_bad_config_names_the_key(tmp_path, text, key):
     f = tmp_path / "bad.toml"
