@@ -509,8 +509,15 @@ class Companion:
             return
         self.stats.audio_frames += block.size
         duty = self.vehicle.duty(arrived_s)
+        # The vehicle's own velocity tells the estimator how a still wall's distance
+        # changes (it finds the wall while the vehicle flies toward or away from it).
+        toward = self.hold.velocity_toward(arrived_s, self.vehicle)
+        hint = None if toward is None else -toward
+        set_hint = getattr(self.estimator, "set_rate_hint", None)
+        if set_hint is not None:
+            set_hint(hint)
         if self.recorder is not None:
-            self.recorder.on_audio(arrived_s, block, duty, self._temperature_c)
+            self.recorder.on_audio(arrived_s, block, duty, self._temperature_c, hint)
         estimates = self.estimator.process(block, np.nan if duty is None else duty)
         for e in estimates:
             if self.recorder is not None:
@@ -599,9 +606,10 @@ class Recorder:
     override; the base class records nothing). Times are the companion's clock, s."""
 
     def on_audio(self, t_s: float, block: np.ndarray, duty: float | None,
-                 temperature_c: float) -> None:
+                 temperature_c: float, rate_hint_m_s: float | None = None) -> None:
         """One block of audio, shape (n,) float32 in [-1, 1], as it arrived at ``t_s``,
-        with the throttle duty (None: unknown) and air temperature (°C) used for it."""
+        with the throttle duty (None: unknown), air temperature (°C) and the distance
+        rate hint (m/s, None: none; see ``DefaultEstimator.set_rate_hint``) used for it."""
 
     def on_estimate(self, t_s: float, estimate) -> None:
         """One :class:`~companion.estimator.Estimate` of the estimator."""

@@ -214,6 +214,11 @@ class WallHoldSupervisor:
         return (self.requested and self._is_px4(vehicle) and vehicle.armed
                 and vehicle.autopilot_known(now_s) and not vehicle.in_offboard_control())
 
+    def velocity_toward(self, now_s: float, vehicle) -> float | None:
+        """The vehicle's velocity toward the wall along the sensor axis (m/s), from
+        ``LOCAL_POSITION_NED`` and ``ATTITUDE``; None when either is unknown or stale."""
+        return self._velocity_toward(now_s, vehicle)
+
     def _velocity_toward(self, now_s: float, vehicle) -> float | None:
         ned = vehicle.velocity_ned_m_s(now_s)
         if ned is None:

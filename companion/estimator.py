@@ -72,6 +72,9 @@ N_SPEEDS_WIDE = 9
 FULL_SEARCH_EVERY = 4
 #: Below this speed a tracked wall counts as still (see ``DefaultEstimator._update``).
 SLOW_WALL_M_S = 0.01
+#: Distance at which a rate hint is turned into a rate of the extra path when no wall
+#: is tracked yet (the conversion varies little beyond a few source offsets), m.
+HINT_NOMINAL_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -609,6 +612,20 @@ class DefaultEstimator(StreamingEstimator):
         self._vstep_fast = self.analyser.velocity_resolution_m_s(
             self._n_fast * self.hop / self.sample_rate_hz)
         self._thr_fast = table.z_threshold(fast_s) + (thr - table.z_threshold(config.window_s))
+        self._rate_hint_m_s: float | None = None
+
+    def set_rate_hint(self, rate_m_s: float | None) -> None:
+        """The rate of change of the distance to expect (m/s), or None.
+
+        A companion knows its vehicle's own velocity: for a still wall the distance
+        changes at minus that velocity along the sensor's axis. With a hint, the gate is
+        also searched around that speed (the vehicle may accelerate faster than the
+        track follows), and without a track the search for a wall is made in the
+        spectrum moved at that speed instead of the plain one, so that a wall the
+        vehicle is flying toward is found while it flies.
+        """
+        self._rate_hint_m_s = None if rate_m_s is None or not math.isfinite(rate_m_s) \
+            else float(rate_m_s)
 
     def set_temperature_c(self, temperature_c: float) -> None:
         """Air temperature from now on (for the speed of sound), °C; keeps the window
@@ -716,6 +733,14 @@ class DefaultEstimator(StreamingEstimator):
         thr = self.threshold_z
         gated = other = None
         velocity = None
+        hint = self._rate_hint_m_s
+        if (z is not None and hint is not None and abs(hint) > self.config.fast_wall_m_s
+                and not self.tracker.confirmed):
+            # No track while the vehicle moves: look for the wall in the spectrum moved
+            # at the vehicle's own speed, over the short window (it may accelerate).
+            z = self._moving_z(trend, valid, [hint], HINT_NOMINAL_M, self._n_fast, 0,
+                               an.n_cells)[0]
+            thr = self._thr_fast
         best = an.peak(z) if z is not None else (0.0, 0.0)
         n_cells = an.n_cells
         gate = self.tracker.gate(t_s, self.lag_s, an.std_of(1.0, thr))
@@ -735,6 +760,9 @@ class DefaultEstimator(StreamingEstimator):
             # After a miss the wall may have changed speed: search wider.
             n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
             speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
+            hint = self._rate_hint_m_s
+            if hint is not None and not plain and abs(hint - v) > step * (n_speeds // 2):
+                speeds = np.concatenate([speeds, hint + step * np.arange(-1, 2, dtype=float)])
             if plain:
                 speeds = np.zeros(1)     # the plain spectrum: no motion compensation
             now = centre + v * self.lag_s
@@ -753,7 +781,9 @@ class DefaultEstimator(StreamingEstimator):
                 i = int(np.argmax(heights))
                 if heights[i] >= thr_gate:
                     dv = 0.0
-                    if 0 < i < len(speeds) - 1:
+                    if 0 < i < len(speeds) - 1 and math.isclose(
+                            speeds[i + 1] - speeds[i], step) and math.isclose(
+                            speeds[i] - speeds[i - 1], step):
                         a, b, c = np.log(heights[i - 1:i + 2])
                         den = a - 2 * b + c
                         if den < 0:

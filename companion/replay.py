@@ -48,6 +48,7 @@ class Blocks:
     duty: np.ndarray           # float64, NaN: unknown
     temperature_c: np.ndarray  # float64, °C
     new_estimator: np.ndarray  # bool
+    rate_hint_m_s: np.ndarray  # float64, NaN: none (absent in older sessions)
 
     def __len__(self) -> int:
         return self.t_s.size
@@ -221,6 +222,7 @@ def _csv_rows(path: Path, columns: tuple[str, ...]):
 
 def _read_blocks(path: Path) -> Blocks:
     cols = {c: [] for c in BLOCK_COLUMNS}
+    hints = []
     for lineno, row in _csv_rows(path, BLOCK_COLUMNS):
         try:
             t = float(row[0])
@@ -228,6 +230,7 @@ def _read_blocks(path: Path) -> Blocks:
             duty = float(row[3]) if row[3] else math.nan
             temp = float(row[4])
             new = bool(int(row[5]))
+            hint = float(row[6]) if len(row) > 6 and row[6] else math.nan
         except ValueError:
             raise InputFileError(f"{path}:{lineno}: not numbers: {','.join(row)!r}") from None
         expected = cols["first_frame"][-1] + cols["n_frames"][-1] if cols["t_s"] else 0
@@ -240,11 +243,13 @@ def _read_blocks(path: Path) -> Blocks:
             raise InputFileError(f"{path}:{lineno}: values out of range: {','.join(row)!r}")
         for c, v in zip(BLOCK_COLUMNS, (t, first, n, duty, temp, new)):
             cols[c].append(v)
+        hints.append(hint)
     if not cols["t_s"]:
         raise InputFileError(f"{path}: no audio blocks")
     return Blocks(np.array(cols["t_s"], float), np.array(cols["first_frame"], np.int64),
                   np.array(cols["n_frames"], np.int64), np.array(cols["duty"], float),
-                  np.array(cols["temperature_c"], float), np.array(cols["new_estimator"], bool))
+                  np.array(cols["temperature_c"], float), np.array(cols["new_estimator"], bool),
+                  np.array(hints, float))
 
 
 def _read_estimates(path: Path) -> list:
@@ -309,6 +314,10 @@ def replay(session: Session, table, method: str, settings, *,
             current_c = temp
         duty = float(b.duty[i])
         t_s = float(b.t_s[i])
+        set_hint = getattr(est, "set_rate_hint", None)
+        if set_hint is not None:
+            hint = float(b.rate_hint_m_s[i])
+            set_hint(None if math.isnan(hint) else hint)
         for e in est.process(x[first:first + n], duty):
             updates.append(ReplayedEstimate(t_s, origin + int(round(e.t_s * fs)), duty, e))
     elapsed = time.perf_counter() - t0

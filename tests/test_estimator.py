@@ -194,3 +194,37 @@ def test_a_noise_burst_never_becomes_a_distance(table, level_db):
     assert any(e.reason and e.reason.startswith("sound level") for e in during)
     after = [e for e in est if e.t_s > 3.2]
     assert np.mean([e.distance_m is not None for e in after]) > 0.8
+
+
+def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
+    """Approaching from 0.85 m, accelerating to 0.3 m/s: the plain search loses a wall
+    moving that fast; told the vehicle's own velocity, the estimator finds it in flight."""
+    speed, accel = 0.3, 1.0
+
+    def traj(t):
+        t = np.asarray(t, dtype=float) - 1.0
+        t_acc = speed / accel
+        moving = np.where(t < t_acc, 0.5 * accel * t ** 2,
+                          0.5 * accel * t_acc ** 2 + speed * (t - t_acc))
+        return 0.85 - np.where(t > 0, moving, 0.0)
+
+    def rate(t):
+        t = t - 1.0
+        return 0.0 if t <= 0 else -min(accel * t, speed)
+
+    x = rec(2.8, BETWEEN, traj, 16)
+    found = {}
+    for hinted in (False, True):
+        est = make_estimator("default", table, EstimatorConfig(window_s=0.25))
+        out = []
+        for i in range(0, x.size, est.hop):
+            if hinted:
+                est.set_rate_hint(rate((i + est.hop) / FS))
+            out += est.process(x[i:i + est.hop], BETWEEN)
+        moving = [e for e in out if 1.2 < e.t_s < 2.7]
+        got = [(e.t_s, e.distance_m) for e in moving if e.distance_m is not None]
+        found[hinted] = len(got) / len(moving)
+        if hinted:
+            t, d = np.array(got).T
+            assert np.max(np.abs(d - traj(t))) < 0.01
+    assert found[False] < 0.2 and found[True] > 0.5

@@ -109,10 +109,10 @@ class Tee(Recorder):
         if self.first_t_s is None:
             self.first_t_s = t_s
 
-    def on_audio(self, t_s, block, duty, temperature_c):
+    def on_audio(self, t_s, block, duty, temperature_c, rate_hint_m_s=None):
         self._t(t_s)
         self.blocks.append((t_s, block.copy(), duty, temperature_c))
-        self.inner.on_audio(t_s, block, duty, temperature_c)
+        self.inner.on_audio(t_s, block, duty, temperature_c, rate_hint_m_s)
 
     def on_estimate(self, t_s, estimate):
         self._t(t_s)
