@@ -106,8 +106,7 @@ class Companion:
         self.config_path = config_path
         table.check_audio(audio.sample_rate_hz)
         self._temperature_c = config.temperature.temperature_c
-        settings = replace(config.estimation.settings, temperature_c=self._temperature_c)
-        self.estimator = make_estimator(config.estimation.method, table, settings)
+        self.estimator = self._new_estimator()
         self.vehicle = VehicleState(config)
         self.stats = CompanionStats()
         self._boot_s = clock()
@@ -306,7 +305,7 @@ class Companion:
                         rx.component_id, list(sec.gcs_system_ids))
             # "sysid", not "system": the reason must fit one STATUSTEXT with "ACW: ".
             return f"{what} refused: sysid {rx.system_id} not allowed"
-        if self._signing and not getattr(rx, "signed", False):
+        if self._signing and not rx.signed:
             log.warning("%s from system %d component %d refused: not signed", what,
                         rx.system_id, rx.component_id)
             return f"{what} refused: not signed"
@@ -469,29 +468,34 @@ class Companion:
                 if self._unusable_said:
                     self._unusable_report = (self._unusable, now_s + UNUSABLE_REPORT_S)
                     self.status_text(f"{self._unusable}: no readings", _warning())
-                if self._state is SensorState.MEASURING:
-                    self.status_text("estimate lost", _warning())
-                    self._state = SensorState.FAULT
+                self._estimate_lost_now()
         elif self._unusable is not None and reason != "filling window":
             self._unusable = None
             if self._unusable_said:
                 self.status_text("audio usable again")
 
+    def _new_estimator(self):
+        settings = replace(self.config.estimation.settings, temperature_c=self._temperature_c)
+        return make_estimator(self.config.estimation.method, self.table, settings)
+
+    def _estimate_lost_now(self) -> None:
+        """A fault while measuring: "estimate lost" at once (the sensor state is FAULT)."""
+        if self._state is SensorState.MEASURING:
+            self.status_text("estimate lost", _warning())
+            self._state = SensorState.FAULT
+
     def _lose_audio(self, why: str) -> None:
         self._audio_fault = why
         self.status_text(why, _warning())
-        if self._state is SensorState.MEASURING:
-            # No update is published while the audio is gone: say it now, not at recovery.
-            self.status_text("estimate lost", _warning())
-            self._state = SensorState.FAULT
+        # No update is published while the audio is gone: say it now, not at recovery.
+        self._estimate_lost_now()
         try:
             self.audio.close()
         except Exception:   # noqa: BLE001 - the device is gone already
             pass
         self.audio = None if self.reopen_audio is not None else self.audio
         # What the estimator holds came before the gap: start its window afresh.
-        settings = replace(self.config.estimation.settings, temperature_c=self._temperature_c)
-        self.estimator = make_estimator(self.config.estimation.method, self.table, settings)
+        self.estimator = self._new_estimator()
         if self.recorder is not None:
             self.recorder.on_reset(self.clock())
 

@@ -34,9 +34,8 @@ from dataclasses import dataclass
 
 from companion.wallhold import (Command, HoldState, Measurement, WallHoldController, axis_vector,
                                 body_from_ned, velocity_along)
-
-#: ``COMMAND_LONG`` command that engages / disengages wall-hold.
-MAV_CMD_USER_1 = 31010
+# The COMMAND_LONG command that engages / disengages wall-hold (re-exported for the loop).
+from mavlink_bridge.messages import MAV_CMD_USER_1  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,6 @@ class WallHoldSupervisor:
         self.requested = bool(config.wallhold.engage)
         self._next_setpoint_s = -math.inf
         self._last_state = HoldState.OFF
-        self.setpoints_sent = 0
 
     # ------------------------------------------------------------------ settings
     def set_config(self, config) -> None:
@@ -152,10 +150,9 @@ class WallHoldSupervisor:
         return CommandReply(m.MAV_RESULT_ACCEPTED, events[0] if events else
                             f"wall-hold on: {target:.2f} m")
 
-    @staticmethod
-    def _mode_wanted(vehicle) -> str:
-        from mavlink_bridge import messages as m
-        return "OFFBOARD" if vehicle.autopilot_type == m.MAV_AUTOPILOT_PX4 else "GUIDED"
+    @classmethod
+    def _mode_wanted(cls, vehicle) -> str:
+        return "OFFBOARD" if cls._is_px4(vehicle) else "GUIDED"
 
     # ------------------------------------------------------------------ loop
     def step(self, now_s: float, vehicle, measurement: Measurement | None,
@@ -176,7 +173,7 @@ class WallHoldSupervisor:
             if self._pre_stream(now_s, vehicle) and self._due(now_s, False):
                 return HoldOutput(Setpoint(0.0, 0.0, 0.0), None, tuple(texts))
             return HoldOutput(None, None, tuple(texts))
-        toward = self._velocity_toward(now_s, vehicle)
+        toward = self.velocity_toward(now_s, vehicle)
         cmd = self.controller.update(now_s, measurement, toward, fault)
         texts += [(t, cmd.state is not HoldState.HOLDING) for t in cmd.events]
         setpoint = None
@@ -186,7 +183,6 @@ class WallHoldSupervisor:
                 ax = axis_vector(self.config.sensor.orientation)
                 v = cmd.velocity_m_s
                 setpoint = Setpoint(ax[0] * v, ax[1] * v, ax[2] * v)
-                self.setpoints_sent += 1
         self._last_state = cmd.state
         return HoldOutput(setpoint, cmd, tuple(texts))
 
@@ -217,9 +213,6 @@ class WallHoldSupervisor:
     def velocity_toward(self, now_s: float, vehicle) -> float | None:
         """The vehicle's velocity toward the wall along the sensor axis (m/s), from
         ``LOCAL_POSITION_NED`` and ``ATTITUDE``; None when either is unknown or stale."""
-        return self._velocity_toward(now_s, vehicle)
-
-    def _velocity_toward(self, now_s: float, vehicle) -> float | None:
         ned = vehicle.velocity_ned_m_s(now_s)
         if ned is None:
             return None

@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.errors import UserError
+from companion.vehicle import COPTER_MODES as VEHICLE_MODES
+from mavlink_bridge.messages import MAV_COMP_ID_ONBOARD_COMPUTER, Received
 from sim.scenario import SCENARIOS, Metrics, Scenario, metrics
 
 log = logging.getLogger(__name__)
@@ -49,14 +51,11 @@ log = logging.getLogger(__name__)
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190
 AUTOPILOT = (1, 1)
-COMPANION_COMPONENT_ID = 191
+COMPANION_COMPONENT_ID = MAV_COMP_ID_ONBOARD_COMPUTER
 TABLE_DUTIES = (0.40, 0.45, 0.50, 0.55, 0.60)
 TABLE_SECONDS = 4.0
-#: ArduCopter custom modes the scenarios use.
-COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "BRAKE": 17}
-_MAV_CMD_DO_SET_MODE = 176
-_MAV_CMD_COMPONENT_ARM_DISARM = 400
-_MAV_CMD_USER_1 = 31010
+#: ArduCopter's custom modes by name (the companion's own table, turned round).
+COPTER_MODES = {name: number for number, name in VEHICLE_MODES.items()}
 #: A refused or unanswered ground-station command is sent again this often, s (sim).
 RETRY_S = 0.5
 #: ... for at most this long, s (sim).
@@ -98,8 +97,6 @@ class Router:
 
     def __init__(self):
         from mavlink_bridge.codec import Encoder, Framer
-        global Received
-        from mavlink_bridge.messages import Received
 
         self.ap_sock = self._bind()
         self.co_sock = self._bind()
@@ -210,30 +207,16 @@ def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_po
 
     ``settings`` ({section: {key: value text}}) come from ``--set SECTION.KEY=VALUE``.
     """
-    extra = settings or {}
-    text = f"""# companion sim: the companion's configuration for this run
-[link]
-url = "udpin:127.0.0.1:{co_port}"
-
-[audio]
-source = "stdin"
-sample_rate_hz = {sample_rate_hz}
-
-[throttle]
-source = "servo_output_raw"
-
-[estimation]
-calibration = "{table_path.as_posix()}"
-window_s = 0.25
-
-[logging]
-named_values = true
-
-[wallhold]
-engage = false
-"""
-    sections = _toml_sections(text)
-    for section, values in extra.items():
+    # TOML value texts, so that --set values (already TOML) go in as they are.
+    sections = {
+        "link": {"url": f'"udpin:127.0.0.1:{co_port}"'},
+        "audio": {"source": '"stdin"', "sample_rate_hz": str(sample_rate_hz)},
+        "throttle": {"source": '"servo_output_raw"'},
+        "estimation": {"calibration": f'"{table_path.as_posix()}"', "window_s": "0.25"},
+        "logging": {"named_values": "true"},
+        "wallhold": {"engage": "false"},
+    }
+    for section, values in (settings or {}).items():
         sections.setdefault(section, {}).update(values)
     path = out_dir / "companion.toml"
     path.write_text("# companion sim: the companion's configuration for this run\n" + "".join(
@@ -242,19 +225,6 @@ engage = false
     from companion.config import load_config
     load_config(path)           # a bad --set is a one-line error now, not a dead companion
     return path
-
-
-def _toml_sections(text: str) -> dict:
-    out: dict = {}
-    section = None
-    for line in text.splitlines():
-        line = line.strip()
-        if line.startswith("[") and line.endswith("]"):
-            section = out.setdefault(line[1:-1], {})
-        elif "=" in line and section is not None:
-            k, v = line.split("=", 1)
-            section[k.strip()] = v.strip()
-    return out
 
 
 def parse_settings(items) -> dict:
@@ -390,7 +360,7 @@ class Session:
             elif name == "Heartbeat" and (rx.system_id, rx.component_id) == AUTOPILOT:
                 if msg.custom_mode != self._mode:
                     if self._mode is not None:
-                        lg.events.append((now, "mode_seen", _mode_name(msg.custom_mode)))
+                        lg.events.append((now, "mode_seen", VEHICLE_MODES.get(msg.custom_mode, f"mode {msg.custom_mode}")))
                     self._mode = msg.custom_mode
             elif name == "ServoOutputRaw":
                 pwm = [p for p in msg.servo_raw_us[:4] if p > 0]
@@ -466,27 +436,20 @@ class Session:
         if a.kind == "mode":
             mode = COPTER_MODES[str(a.value)]
             return (m.CommandLong(target_system=1, target_component=1,
-                                  command=_MAV_CMD_DO_SET_MODE,
+                                  command=m.MAV_CMD_DO_SET_MODE,
                                   params=(1.0, float(mode), 0, 0, 0, 0, 0)), AUTOPILOT,
                     f"mode {a.value}")
         if a.kind == "arm":
             return (m.CommandLong(target_system=1, target_component=1,
-                                  command=_MAV_CMD_COMPONENT_ARM_DISARM,
+                                  command=m.MAV_CMD_COMPONENT_ARM_DISARM,
                                   params=(1.0, 0, 0, 0, 0, 0, 0)), AUTOPILOT, "arm")
         enable = 0.0 if a.kind == "disengage" else 1.0
         distance = 0.0 if a.value is None else float(a.value)
         label = f"{a.kind} {distance:g}" if a.kind != "disengage" else "disengage"
         return (m.CommandLong(target_system=1, target_component=COMPANION_COMPONENT_ID,
-                              command=_MAV_CMD_USER_1,
+                              command=m.MAV_CMD_USER_1,
                               params=(enable, distance, 0, 0, 0, 0, 0)),
                 (1, COMPANION_COMPONENT_ID), label)
-
-
-def _mode_name(custom_mode: int) -> str:
-    for name, number in COPTER_MODES.items():
-        if number == custom_mode:
-            return name
-    return f"mode {custom_mode}"
 
 
 # ------------------------------------------------------------------------ outputs

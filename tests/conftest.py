@@ -26,6 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import time
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,15 @@ def stop_process(proc, timeout_s: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout_s)
+
+
+def wait_for(predicate, timeout_s: float, poll_s: float = 0.02):
+    """``predicate()`` once it is truthy, or None after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(poll_s)

@@ -494,3 +494,30 @@ def test_plot_writes_a_png_and_keeps_the_output(table_44k_path, wall_44k, tmp_pa
     assert plotted == plain                       # the plot changes nothing printed
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--time-scale", "1000"], "--time-scale"),
+    (["--time-scale", "0"], "--time-scale"),
+    (["--wall-hold", "5"], "wallhold.distance_m"),
+    (["--wall-hold", "0.1"], "wallhold.distance_m"),      # inside min_safe_m
+])
+def test_run_wall_hold_and_time_scale_errors_are_one_line(args, words, capsys, tmp_path):
+    from companion.cli import main
+
+    config = tmp_path / "c.toml"
+    config.write_text("")
+    code = main(["run", "--config", str(config), "--audio", "stdin", *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and words in err[0], err
+
+
+def test_run_an_unusable_signing_key_is_one_line(capsys, tmp_path, table_44k_path):
+    from companion.cli import main
+
+    config = tmp_path / "c.toml"
+    config.write_text('[security]\nsigning_key_hex = "' + "00" * 32 + '"\n')
+    code = main(["run", "--config", str(config), "--audio", "stdin", "--link", "udpin:127.0.0.1:0",
+                 "--calibration", str(table_44k_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "security" in err[0] and "zeros" in err[0], err

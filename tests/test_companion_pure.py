@@ -175,3 +175,19 @@ def test_temperature_from_scaled_pressure_when_configured():
     v.on_message(rx(m.ScaledPressure(1000, 1013.0, 0.0, 31.5)), 0.1)
     assert v.temperature_c(0.2) == pytest.approx(31.5)
     assert v.temperature_c(20.0) == 20.0                   # stale: back to the configured value
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[security]\nsigning_key_hex = "zz"\n', "security.signing_key_hex"),
+    ('[security]\ngcs_system_ids = [0]\n', "security.gcs_system_ids"),
+    ('[security]\nsigning_passphrase = "a"\nsigning_key_hex = "' + "ab" * 32 + '"\n',
+     "security.signing_passphrase"),
+    ("[wallhold]\nrate_hz = 5\n", "wallhold.rate_hz"),
+    ("[wallhold]\ndistance_m = 0.1\n", "wallhold.distance_m"),
+])
+def test_bad_security_and_wallhold_settings_name_the_key(tmp_path, text, key):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_config(f, environ={})
+    assert key in str(exc.value) and "\n" not in str(exc.value)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import stop_process
+from conftest import stop_process, wait_for
 
 from mavlink_bridge import messages as mm
 from mavlink_bridge import open_link
@@ -57,17 +57,6 @@ def free_udp_port() -> int:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
-
-def wait_for(predicate, timeout_s: float, poll_s: float = 0.02):
-    """``predicate()`` once it is truthy, or None after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() >= deadline:
-            return None
-        time.sleep(poll_s)
 
 
 def _env() -> dict:

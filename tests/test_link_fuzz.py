@@ -28,6 +28,8 @@ from mavlink_bridge.codec import Encoder, Framer, dialect
 from relay import LossyRelay
 
 KEY = key_from_passphrase("fuzz")
+from conftest import wait_for
+
 RECV_TIMEOUT_S = 2.0
 #: Longer than any MAVLink frame (10 + 255 + 2 + 13 bytes): after it, a bogus frame
 #: start in the junk before the last frame has been completed and rejected.
@@ -294,7 +296,7 @@ def test_udpin_link_survives_a_megabyte_of_junk_then_delivers_every_valid_frame(
         assert got == expected
         assert link.stats.bad_frames > 1000
         link.send(Heartbeat(18, 8, 0, 0, 4))       # the I/O thread still runs
-        assert _wait(lambda: link.stats.sent == 1)
+        assert _until(lambda: link.stats.sent == 1)
 
 
 def test_tcp_stream_survives_a_megabyte_of_junk_then_delivers_every_valid_frame():
@@ -315,13 +317,6 @@ def test_tcp_stream_survives_a_megabyte_of_junk_then_delivers_every_valid_frame(
         assert got == list(range(60))
 
 
-def _wait(predicate, timeout_s: float = RECV_TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def _send_numbered_through(relay_kw: dict, count: int, signing: SigningConfig | None = None):
@@ -333,7 +328,7 @@ def _send_numbered_through(relay_kw: dict, count: int, signing: SigningConfig | 
             client.send(_numbered(n))
             if n % 10 == 9:
                 time.sleep(0.002)                  # no kernel drops: only the relay loses
-        assert _wait(lambda: relay.stats.to_server.received == count, 5.0)
+        assert _until(lambda: relay.stats.to_server.received == count, 5.0)
         got = [n for r in _recv_all(server) if (n := _number(r)) is not None]
         return got, relay.stats, server.stats
 
@@ -381,7 +376,7 @@ def test_relay_carries_answers_back_and_pauses():
         for n in range(3, 8):
             client.send(_numbered(n))
             server.send(_numbered(n))
-        assert _wait(lambda: relay.stats.to_server.paused == 5 and relay.stats.to_client.paused == 5)
+        assert _until(lambda: relay.stats.to_server.paused == 5 and relay.stats.to_client.paused == 5)
         assert _recv_all(server, 0.2) == [] and _recv_all(client, 0.1) == []
         relay.resume()                             # and back
         client.send(_numbered(9))
@@ -397,3 +392,7 @@ def test_relay_rejects_bad_settings():
         LossyRelay()
     with pytest.raises(ValueError, match="loss"):
         LossyRelay(forward_to=("127.0.0.1", 9), loss=1.5)
+
+
+def _until(predicate, timeout_s: float = RECV_TIMEOUT_S):
+    return wait_for(predicate, timeout_s, poll_s=0.01)

@@ -20,18 +20,13 @@ from mavlink_bridge.codec import Encoder, Framer, dialect
 from mavlink_bridge.signing import (MAVLINK_SIGNING_EPOCH_UNIX_S, TIMESTAMP_UNITS_PER_S, SigningClock,
                                     SigningState, signing_timestamp_from_unix)
 
+from conftest import wait_for
+
 RECV_TIMEOUT_S = 2.0
 KEY = key_from_passphrase("wall sensor test key")
 OTHER_KEY = key_from_passphrase("somebody else")
 
 
-def _wait_for(predicate, timeout_s: float = RECV_TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def _drain(link, quiet_s: float = 0.2) -> list:
@@ -99,7 +94,7 @@ def test_frames_signed_with_another_key_are_dropped_and_counted(receiver):
     intruder = Encoder(2, 1, signing=SigningConfig(OTHER_KEY, link_id=1))
     for i in range(5):
         send(intruder.encode(_status(f"forged {i}")))
-    assert _wait_for(lambda: link.stats.bad_signatures == 5)
+    assert _until(lambda: link.stats.bad_signatures == 5)
     send(Encoder(2, 1, signing=SigningConfig(KEY, link_id=1)).encode(_status("genuine")))
     got = _drain(link)
     assert [(_text(r), r.signed) for r in got] == [("genuine", True)]
@@ -117,7 +112,7 @@ def test_altered_frame_with_recomputed_crc_fails_the_signature(receiver):
     framer = Framer()                                    # no key: only the CRC is checked
     assert [m.text for m, _, _ in framer.feed(bytes(frame), True)] == ["eisarm"]
     send(bytes(frame))
-    assert _wait_for(lambda: link.stats.bad_signatures == 1)
+    assert _until(lambda: link.stats.bad_signatures == 1)
     assert _drain(link) == []
 
 
@@ -128,7 +123,7 @@ def test_unsigned_frames(accept_unsigned):
             open_link(f"udpout:127.0.0.1:{a.local_address[1]}", source_system=3) as plain:
         for i in range(4):
             plain.send(_status(f"plain {i}"))
-        assert _wait_for(lambda: a.stats.unsigned == 4)
+        assert _until(lambda: a.stats.unsigned == 4)
         got = _drain(a)
         if accept_unsigned:
             assert [(_text(r), r.signed) for r in got] == [(f"plain {i}", False) for i in range(4)]
@@ -145,11 +140,11 @@ def test_replayed_frames_are_dropped(receiver):
     send(one)
     assert _recv_text(link, "one").signed
     send(one)                                  # the same bytes again
-    assert _wait_for(lambda: link.stats.bad_signatures == 1)
+    assert _until(lambda: link.stats.bad_signatures == 1)
     send(two)
     assert _recv_text(link, "two").signed
     send(one)                                  # an older captured frame
-    assert _wait_for(lambda: link.stats.bad_signatures == 2)
+    assert _until(lambda: link.stats.bad_signatures == 2)
     send(three)
     assert _recv_text(link, "three").signed
     assert _drain(link) == []
@@ -166,7 +161,7 @@ def test_a_new_stream_may_start_at_most_a_minute_in_the_past(receiver):
         return Encoder(system_id, 1, signing=SigningState(SigningConfig(KEY), clock))
 
     send(sender(2, 120.0).encode(_status("two minutes old")))
-    assert _wait_for(lambda: link.stats.bad_signatures == 1)
+    assert _until(lambda: link.stats.bad_signatures == 1)
     send(sender(3, 30.0).encode(_status("thirty seconds old")))
     assert _recv_text(link, "thirty seconds old").signed
     assert _drain(link) == []
@@ -181,7 +176,7 @@ def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_stream(receiver
     year_ahead = SigningClock(wall_clock_s=lambda: time.time() + 365 * 86400.0)
     forger = Encoder(2, 1, signing=SigningState(SigningConfig(OTHER_KEY, link_id=1), year_ahead))
     send(forger.encode(_status("forged")))
-    assert _wait_for(lambda: link.stats.bad_signatures == 1)
+    assert _until(lambda: link.stats.bad_signatures == 1)
     send(genuine.encode(_status("still accepted")))
     assert _recv_text(link, "still accepted").signed
 
@@ -364,5 +359,9 @@ def test_we_verify_frames_signed_by_pymavlink(receiver):
     assert all(r is not None and r.signed for r in got)
     wrong = _pymavlink(OTHER_KEY, 9, 6)
     send(wrong.statustext_encode(mm.MAV_SEVERITY_INFO, b"wrong key").pack(wrong))
-    assert _wait_for(lambda: link.stats.bad_signatures == 1)
+    assert _until(lambda: link.stats.bad_signatures == 1)
     assert _drain(link) == []
+
+
+def _until(predicate, timeout_s: float = RECV_TIMEOUT_S):
+    return wait_for(predicate, timeout_s, poll_s=0.01)
