@@ -709,8 +709,17 @@ class DefaultEstimator(StreamingEstimator):
                  and self._n_gated % 2 == 1)
         full = (not self.tracker.confirmed or plain
                 or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)
-        z, trend = self.analyser.analyse(meas_db - ref_db, valid, return_trend=True, spectrum=full)
+        # A hinted search replaces the plain spectrum (see _decide): do not compute it.
+        z, trend = self.analyser.analyse(meas_db - ref_db, valid, return_trend=True,
+                                         spectrum=full and not self._hinted_search())
         return self._decide(t_s, z, trend, valid, plain)
+
+    def _hinted_search(self) -> bool:
+        """No track while the vehicle moves: the whole range is searched in the spectrum
+        moved at the hinted speed instead of the plain one."""
+        hint = self._rate_hint_m_s
+        return (hint is not None and abs(hint) > self.config.fast_wall_m_s
+                and not self.tracker.confirmed)
 
     def _detection(self, pk, threshold):
         delay_s, zp = pk
@@ -734,8 +743,7 @@ class DefaultEstimator(StreamingEstimator):
         gated = other = None
         velocity = None
         hint = self._rate_hint_m_s
-        if (z is not None and hint is not None and abs(hint) > self.config.fast_wall_m_s
-                and not self.tracker.confirmed):
+        if self._hinted_search():
             # No track while the vehicle moves: look for the wall in the spectrum moved
             # at the vehicle's own speed, over the short window (it may accelerate).
             z = self._moving_z(trend, valid, [hint], HINT_NOMINAL_M, self._n_fast, 0,
