@@ -22,10 +22,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from companion.component import ComponentServices
 from companion.config import CompanionConfig, merge
 from companion.engage import MAV_CMD_USER_1, WallHoldSupervisor
 from companion.errors import AudioError, AudioLostError, CompanionError, EndOfAudio
 from companion.estimator import make_estimator
+from companion.params import ParameterServer
 from companion.policy import SensorState, classify, reading_for
 from companion.table import FreeFieldTable
 from companion.vehicle import VehicleState
@@ -129,8 +131,14 @@ class Companion:
         self.hold = WallHoldSupervisor(config)
         #: The latest confident estimate, for wall-hold.
         self._measurement: Measurement | None = None
-        #: The MAVLink parameter server, made once the system id is known.
-        self.params = None
+        #: The MAVLink parameter server (answered from start-up, before any autopilot).
+        self.params = ParameterServer(config, system_id=self.vehicle.own_system_id,
+                                      component_id=config.identity.component_id)
+        #: The latest DISTANCE_SENSOR sent (for MAV_CMD_REQUEST_MESSAGE).
+        self._last_reading = None
+        self.services = ComponentServices(config.identity.component_id, self.params,
+                                          heartbeat=self._heartbeat_message,
+                                          last_reading=lambda: self._last_reading)
         sec = config.security
         #: Signing configured: commands and parameter writes must come signed.
         self._signing = bool(sec.signing_passphrase or sec.signing_key_hex)
@@ -160,9 +168,8 @@ class Companion:
         severity = m.MAV_SEVERITY_INFO if severity is None else severity
         level = logging.WARNING if severity <= m.MAV_SEVERITY_WARNING else logging.INFO
         log.log(level, "%s", text)
-        if self.vehicle.system_id is not None:
-            self._send(m.StatusText(severity=severity, text=f"ACW: {text}"[:50]))
-            self.stats.statustexts_sent += 1
+        self._send(m.StatusText(severity=severity, text=f"ACW: {text}"[:50]))
+        self.stats.statustexts_sent += 1
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (thread-safe)."""
@@ -199,16 +206,20 @@ class Companion:
         self._throttle_announced = fault
 
     def _heartbeat(self, now_s: float) -> None:
-        from mavlink_bridge import messages as m
-
-        if now_s < self._next_heartbeat_s or self.vehicle.system_id is None:
+        # From start-up, before any autopilot is heard: a peer that answers only whoever
+        # wrote to it first (a udpin router, MAVProxy's --out udpin) must hear us.
+        if now_s < self._next_heartbeat_s:
             return
         self._next_heartbeat_s = now_s + HEARTBEAT_PERIOD_S
-        status = m.MAV_STATE_CRITICAL if self.fault(now_s) else m.MAV_STATE_ACTIVE
-        self._send(m.Heartbeat(type=m.MAV_TYPE_ONBOARD_CONTROLLER,
-                               autopilot=m.MAV_AUTOPILOT_INVALID, base_mode=0, custom_mode=0,
-                               system_status=status))
+        self._send(self._heartbeat_message())
         self.stats.heartbeats_sent += 1
+
+    def _heartbeat_message(self):
+        from mavlink_bridge import messages as m
+
+        status = m.MAV_STATE_CRITICAL if self.fault(self.clock()) else m.MAV_STATE_ACTIVE
+        return m.Heartbeat(type=m.MAV_TYPE_ONBOARD_CONTROLLER, autopilot=m.MAV_AUTOPILOT_INVALID,
+                           base_mode=0, custom_mode=0, system_status=status)
 
     # ------------------------------------------------------------------ inbound
     def _drain_link(self, now_s: float) -> None:
@@ -220,10 +231,13 @@ class Companion:
                 break
             for event in self.vehicle.on_message(rx, now_s):
                 self._on_event(event)
-            if isinstance(rx.message, m.CommandLong):
+            if isinstance(rx.message, (m.CommandLong, m.CommandInt)):
                 self._on_command(rx, now_s)
             elif isinstance(rx.message, (m.ParamRequestList, m.ParamRequestRead, m.ParamSet)):
                 self._on_param(rx)
+            elif isinstance(rx.message, m.FileTransferProtocol):
+                for reply in self.services.file_transfer(rx, self.vehicle.own_system_id):
+                    self._send(reply)
             if isinstance(rx.message, m.CommandAck) and rx.message.result != m.MAV_RESULT_ACCEPTED \
                     and rx.message.command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
                 log.warning("the autopilot refused a message interval (result %d)",
@@ -239,11 +253,15 @@ class Companion:
             log.info("air temperature %.1f °C", temperature)
 
     def _on_event(self, event) -> None:
+        if event.kind in ("autopilot found", "autopilot back"):
+            # Let it know us at once (it may have missed the heartbeats before it was up).
+            self._next_heartbeat_s = self.clock()
         if event.kind == "autopilot found":
             self._set_source_identity()
-            self._start_params()
+            # QGroundControl reads integer parameters bytewise on PX4, C-cast on ArduPilot.
+            self.params.set_bytewise(self.vehicle.is_px4)
             self.status_text(f"started, listening for walls ({self.config.estimation.method})")
-        elif event.kind in ("autopilot lost",):
+        elif event.kind == "autopilot lost":
             log.warning("autopilot lost: %s", event.detail)
         elif event.kind == "mode":
             log.info("autopilot mode %s", event.detail)
@@ -251,22 +269,42 @@ class Companion:
             self.status_text(f"{event.kind} {event.detail}".strip())
 
     def _set_source_identity(self) -> None:
+        """Speak with the vehicle's system id from now on (a component shares its
+        vehicle's id); said in a STATUSTEXT and the log when it changes."""
+        system_id = self.vehicle.own_system_id
+        if system_id == self.params.system_id:
+            return
+        before = self.params.system_id
         set_source = getattr(self.link, "set_source", None)
-        if set_source is not None and self.vehicle.system_id is not None:
-            set_source(self.vehicle.system_id, self.config.identity.component_id)
+        if set_source is not None:
+            set_source(system_id, self.config.identity.component_id)
+        self.params.set_system_id(system_id)
+        self.status_text(f"system id {before} -> {system_id} (the autopilot's)")
 
     # ------------------------------------------------------------------ commands, params
     def _for_us(self, target_system: int, target_component: int) -> bool:
-        return (target_system in (0, self.vehicle.system_id)
+        return (target_system in (0, self.vehicle.own_system_id)
                 and target_component in (0, self.config.identity.component_id))
 
     def _on_command(self, rx, now_s: float) -> None:
+        """``COMMAND_LONG`` or ``COMMAND_INT``: wall-hold's own command here, every other
+        one addressed to us by :class:`~companion.component.ComponentServices`."""
         from mavlink_bridge import messages as m
 
         cmd = rx.message
-        if cmd.command != MAV_CMD_USER_1 or self.vehicle.system_id is None \
-                or not self._for_us(cmd.target_system, cmd.target_component):
+        if not self._for_us(cmd.target_system, cmd.target_component):
             return
+        if cmd.command != MAV_CMD_USER_1:
+            answer = self.services.command(rx, self.vehicle.own_system_id)
+            for message in answer.messages:
+                self._send(message)
+            if answer.messages:
+                self.stats.commands_answered += 1
+                log.log(logging.INFO if answer.handled else logging.DEBUG,
+                        "command %d from %d/%d: result %d", cmd.command, rx.system_id,
+                        rx.component_id, answer.messages[0].result)
+            return
+        params = cmd.all_params if isinstance(cmd, m.CommandInt) else cmd.params
         refusal = self._refuse_sender(rx, "MAV_CMD_USER_1")
         if refusal is not None:
             self._send(m.CommandAck(command=cmd.command, result=m.MAV_RESULT_DENIED,
@@ -275,14 +313,14 @@ class Companion:
             return
         fresh = self._measurement is not None and \
             now_s - self._measurement.t_s <= self.config.wallhold.lost_timeout_s
-        reply = self.hold.on_user_command(cmd.params, now_s, self.vehicle, fresh)
+        reply = self.hold.on_user_command(params, now_s, self.vehicle, fresh)
         self._send(m.CommandAck(command=cmd.command, result=reply.result,
                                 target_system=rx.system_id, target_component=rx.component_id))
         self.stats.commands_answered += 1
-        log.info("MAV_CMD_USER_1 %s from %d/%d: result %d", cmd.params[:2], rx.system_id,
+        log.info("MAV_CMD_USER_1 %s from %d/%d: result %d", params[:2], rx.system_id,
                  rx.component_id, reply.result)
         self.status_text(reply.text, _warning() if reply.warning else None)
-        if reply.result == m.MAV_RESULT_ACCEPTED and self.params is not None:
+        if reply.result == m.MAV_RESULT_ACCEPTED:
             # The set distance is a parameter too: tell the ground stations.
             distance = self.hold.controller.distance_m
             if abs(distance - self.config.wallhold.distance_m) > 1e-6:
@@ -311,18 +349,9 @@ class Companion:
             return f"{what} refused: not signed"
         return None
 
-    def _start_params(self) -> None:
-        from companion.params import ParameterServer
-
-        if self.params is None:
-            self.params = ParameterServer(self.config, system_id=self.vehicle.system_id,
-                                          component_id=self.config.identity.component_id)
-
     def _on_param(self, rx) -> None:
         from mavlink_bridge import messages as m
 
-        if self.params is None:
-            return
         msg = rx.message
         if isinstance(msg, m.ParamSet) and self._for_us(msg.target_system, msg.target_component):
             refusal = self._refuse_sender(rx, f"PARAM_SET {msg.param_id}")
@@ -342,7 +371,9 @@ class Companion:
         if result.error:
             log.warning("%s", result.error)
             if result.status is not None:
-                self._send(result.status)
+                # With the "ACW: " every other STATUSTEXT of the companion has.
+                self._send(replace(result.status, text=f"ACW: {result.status.text}"[:50]))
+                self.stats.statustexts_sent += 1
         if result.config is not None:
             self.stats.params_set += 1
             self._apply_config(result.config)
@@ -353,10 +384,9 @@ class Companion:
         self.config = config
         self.vehicle.config = config
         self.hold.set_config(config)
-        if self.params is not None:
-            for value in self.params.set_config(config):
-                if announce:
-                    self._send(value)
+        for value in self.params.set_config(config):
+            if announce:
+                self._send(value)
 
     def _persist(self, changed: dict) -> None:
         if self.config_path is None:
@@ -568,14 +598,15 @@ class Companion:
             self.stats.silent_updates += 1
             return
         s = self.config.sensor
-        self._send(m.DistanceSensor(
+        self._last_reading = m.DistanceSensor(
             time_boot_ms=self.time_boot_ms(), min_distance_cm=reading.min_distance_cm,
             max_distance_cm=reading.max_distance_cm,
             current_distance_cm=reading.current_distance_cm, type=s.type, id=s.id,
             orientation=s.orientation, covariance_cm2=reading.covariance_cm2,
             horizontal_fov_rad=math.radians(s.horizontal_fov_deg),
             vertical_fov_rad=math.radians(s.vertical_fov_deg),
-            signal_quality=reading.signal_quality))
+            signal_quality=reading.signal_quality)
+        self._send(self._last_reading)
         if reading.keepalive:
             self.stats.keepalives_sent += 1
         else:

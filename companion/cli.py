@@ -141,7 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="TABLE", help="free-field table (.npz)")
     p.add_argument("--audio", metavar="SOURCE", help="mic, mic:DEVICE, wav:PATH or stdin")
     p.add_argument("--sample-rate", type=int, metavar="HZ", help="audio sample rate (default 44100)")
-    p.add_argument("--system-id", type=int, help="vehicle system id (default: learn it)")
+    p.add_argument("--system-id", type=int,
+                   help="the vehicle's MAVLink system id: spoken from start-up, and only "
+                        "that autopilot is followed (default: 1 until an autopilot is heard, "
+                        "then the autopilot's)")
     p.add_argument("--orientation", type=int, help="DISTANCE_SENSOR orientation (0 forward, 25 down)")
     p.add_argument("--method", choices=("default", "paper"))
     p.add_argument("--log-file", metavar="FILE", help="also log to this rotating file")

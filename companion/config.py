@@ -28,8 +28,22 @@ TEMPERATURE_SOURCES = ("fixed", "scaled_pressure")
 
 @dataclass(frozen=True)
 class IdentityConfig:
-    system_id: int = 0            # 0: learn it from the first autopilot heartbeat
+    """Who the companion is on the MAVLink network.
+
+    It speaks from start-up (heartbeats, parameters and commands answered) with
+    ``system_id``; with ``follow_autopilot`` it takes the system id of the first
+    autopilot it hears (the vehicle's: a component shares its vehicle's id), else it
+    keeps ``system_id`` and only an autopilot of that id is its vehicle.
+    """
+
+    system_id: int = 1            # ours until an autopilot is heard (0, in older files: 1)
+    follow_autopilot: bool = True  # then the first autopilot's id
     component_id: int = 191       # MAV_COMP_ID_ONBOARD_COMPUTER
+
+    @property
+    def start_system_id(self) -> int:
+        """The system id the companion speaks with before it hears an autopilot."""
+        return self.system_id or 1
 
 
 @dataclass(frozen=True)

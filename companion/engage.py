@@ -131,14 +131,14 @@ class WallHoldSupervisor:
         if self.engaged:
             self.controller.set_distance(target)
             return CommandReply(m.MAV_RESULT_ACCEPTED, f"wall-hold set distance {target:.2f} m")
-        if not vehicle.in_offboard_control() and self._is_px4(vehicle) and vehicle.armed \
-                and measurement_fresh:
+        px4_waiting = not vehicle.in_offboard_control() and vehicle.is_px4 and vehicle.armed
+        if px4_waiting and measurement_fresh:
             # PX4: a standing request; setpoints stream so that OFFBOARD can be selected.
             self.controller.set_distance(target)
             self.requested = True
             return CommandReply(m.MAV_RESULT_ACCEPTED,
                                 f"hold ready at {target:.2f} m: select OFFBOARD")
-        if not vehicle.in_offboard_control():
+        if not vehicle.in_offboard_control() and not px4_waiting:
             return CommandReply(m.MAV_RESULT_TEMPORARILY_REJECTED,
                                 f"hold refused: not armed in {self._mode_wanted(vehicle)}",
                                 True)
@@ -152,7 +152,7 @@ class WallHoldSupervisor:
 
     @classmethod
     def _mode_wanted(cls, vehicle) -> str:
-        return "OFFBOARD" if cls._is_px4(vehicle) else "GUIDED"
+        return "OFFBOARD" if vehicle.is_px4 else "GUIDED"
 
     # ------------------------------------------------------------------ loop
     def step(self, now_s: float, vehicle, measurement: Measurement | None,
@@ -198,16 +198,11 @@ class WallHoldSupervisor:
             self._next_setpoint_s = now_s + period
         return True
 
-    @staticmethod
-    def _is_px4(vehicle) -> bool:
-        from mavlink_bridge import messages as m
-        return vehicle.autopilot_type == m.MAV_AUTOPILOT_PX4
-
     def _pre_stream(self, now_s: float, vehicle) -> bool:
         """PX4 enters OFFBOARD only while setpoints already stream: while wall-hold is
         asked for on an armed PX4 vehicle in another mode, zero-velocity setpoints go out
         (PX4 ignores them outside OFFBOARD) so that the pilot can select OFFBOARD."""
-        return (self.requested and self._is_px4(vehicle) and vehicle.armed
+        return (self.requested and vehicle.is_px4 and vehicle.armed
                 and vehicle.autopilot_known(now_s) and not vehicle.in_offboard_control())
 
     def velocity_toward(self, now_s: float, vehicle) -> float | None:

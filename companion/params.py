@@ -15,13 +15,20 @@ expect from a component of an ArduPilot vehicle:
   STATUSTEXT), so the ground station stops retrying and shows the value really in use.
   ArduPilot silently drops NaN/inf; here they get the same refusal reply, which a
   ground station handles the same way and which tells the user why.
-* Values use C-cast encoding (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST``, as
-  ArduPilot): an ``INT32`` parameter's value is the integer converted to a float
-  (``25`` -> ``25.0``), not its bits; ``param_type`` only tells the ground station to
-  show it as an integer. The ``param_type`` of an incoming ``PARAM_SET`` is ignored
-  (ArduPilot does the same: the table knows each parameter's type). A set of an
-  integer parameter with a non-integral value is refused, which also refuses the
-  tiny denormal floats a byte-wise (PX4-style) encoder would send.
+* Integer values are encoded as the vehicle's ground station expects them. On an
+  ArduPilot vehicle (and before any autopilot is heard) C-cast encoding
+  (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST``): an ``INT32`` parameter's value is
+  the integer converted to a float (``25`` -> ``25.0``). On a PX4 vehicle bytewise
+  encoding (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE``, what QGroundControl
+  uses with PX4): the float's four bytes are the int32's (``25`` -> 3.5e-44). The
+  ``param_type`` of an incoming ``PARAM_SET`` is ignored (ArduPilot does the same: the
+  table knows each parameter's type). With C-cast, a set of an integer parameter with
+  a non-integral value is refused, which also refuses the tiny denormal floats a
+  bytewise encoder would send by mistake.
+* The whole table is also a file, ``@PARAM/param.pck`` in ArduPilot's packed format
+  (:meth:`ParameterServer.param_file`), for MAVLink FTP (:mod:`mavlink_bridge.ftp`):
+  MAVProxy's ``param fetch`` reads it in one go instead of waiting for its FTP request
+  to time out.
 
 Every accepted value goes through :func:`companion.config.merge`, so every rule of
 :func:`companion.config.validate` and :class:`~companion.wallhold.WallHoldConfig`
@@ -35,6 +42,7 @@ import logging
 import math
 import os
 import stat
+import struct
 import tempfile
 import tomllib
 from dataclasses import dataclass, field
@@ -184,10 +192,21 @@ class ParameterServer:
         The companion's own component id (191).
     """
 
-    def __init__(self, config: CompanionConfig, *, system_id: int, component_id: int):
+    def __init__(self, config: CompanionConfig, *, system_id: int, component_id: int,
+                 bytewise: bool = False):
         self._config = config
         self._system_id = int(system_id)
         self._component_id = int(component_id)
+        self._bytewise = bool(bytewise)
+
+    @property
+    def bytewise(self) -> bool:
+        """Integer values are sent and read bytewise (PX4), not C-cast (ArduPilot)."""
+        return self._bytewise
+
+    def set_bytewise(self, bytewise: bool) -> None:
+        """Encode integers bytewise (a PX4 vehicle) or C-cast (ArduPilot) from now on."""
+        self._bytewise = bool(bytewise)
 
     @property
     def config(self) -> CompanionConfig:
@@ -273,7 +292,13 @@ class ParameterServer:
         return getattr(getattr(self._config, spec.section), spec.key)
 
     def _wire_value(self, spec: ParamSpec) -> float:
-        return mm.float32(float(self._current(spec)))
+        return self._encode(spec, self._current(spec))
+
+    def _encode(self, spec: ParamSpec, value) -> float:
+        """``PARAM_VALUE.param_value`` of ``value`` (float32 precision)."""
+        if spec.param_type == _INT32 and self._bytewise:
+            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return mm.float32(float(value))
 
     def _value(self, index: int) -> mm.ParamValue:
         spec = PARAMETERS[index]
@@ -286,16 +311,20 @@ class ParameterServer:
             return ParamResult()
         spec = PARAMETERS[index]
         value = float(message.param_value)
-        if not math.isfinite(value):
+        if spec.param_type == _INT32 and self._bytewise:
+            # The float's bits are the integer (NaN bit patterns included).
+            new = struct.unpack("<i", struct.pack("<f", value))[0]
+            value = float(new)
+        elif not math.isfinite(value):
             return self._refuse(index, value, "not a finite number")
-        if spec.param_type == _INT32:
+        elif spec.param_type == _INT32:
             if not value.is_integer():
                 return self._refuse(index, value, f"{spec.config_key} must be a whole number")
             new = int(value)
         else:
             new = short_float(value)
         # Compare as the wire does: a float32 round trip of the current value is no change.
-        if mm.float32(float(new)) == self._wire_value(spec):
+        if self._encode(spec, new) == self._wire_value(spec):
             return ParamResult(replies=(self._value(index),))
         try:
             config = merge(self._config, {spec.section: {spec.key: new}})
@@ -304,6 +333,51 @@ class ParameterServer:
         self._config = config
         return ParamResult(replies=(self._value(index),), config=config,
                            changed={spec.section: {spec.key: new}})
+
+    def param_file(self, with_defaults: bool = False) -> bytes:
+        """Every parameter in ArduPilot's packed format (``@PARAM/param.pck``).
+
+        The format of ArduPilot's ``AP_Filesystem_Param`` (what MAVProxy's and QGC's
+        FTP parameter download decode): a header ``<HHH`` (magic 0x671b, or 0x671c
+        with defaults; the count in the file; the total count), then per parameter in
+        name order one byte ``type | flags << 4`` (type 3 int32, 4 float; flag 1: a
+        default follows), one byte ``common | (len(suffix) - 1) << 4`` (``common``
+        leading characters shared with the previous name, at most 15), the suffix, the
+        little-endian value and, with defaults, the default when it differs.
+        Values are the configuration's own (integers as integers, whatever the
+        parameter protocol's encoding).
+
+        Parameters
+        ----------
+        with_defaults : bool
+            Also give each parameter's default (``?withdefaults=1``).
+
+        Returns
+        -------
+        bytes
+        """
+        defaults = CompanionConfig()
+        out = bytearray(struct.pack("<HHH", 0x671C if with_defaults else 0x671B,
+                                    len(PARAMETERS), len(PARAMETERS)))
+        previous = b""
+        for spec in sorted(PARAMETERS, key=lambda p: p.param_id):
+            name = spec.param_id.encode("ascii")
+            common = 0
+            while common < min(len(name) - 1, len(previous), 15) and \
+                    name[common] == previous[common]:
+                common += 1
+            suffix = name[common:]
+            ptype, fmt = (3, "<i") if spec.param_type == _INT32 else (4, "<f")
+            value = self._current(spec)
+            default = getattr(getattr(defaults, spec.section), spec.key)
+            has_default = with_defaults and default != value
+            out += bytes([ptype | (0x10 if has_default else 0),
+                          common | ((len(suffix) - 1) << 4)]) + suffix
+            out += struct.pack(fmt, value)
+            if has_default:
+                out += struct.pack(fmt, default)
+            previous = name
+        return bytes(out)
 
     def _refuse(self, index: int, value: float, reason: str) -> ParamResult:
         spec = PARAMETERS[index]

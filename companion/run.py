@@ -19,7 +19,9 @@ def _cli_overrides(args) -> dict:
     o = {
         "link": {"url": args.link, "baud": args.baud},
         "audio": {"source": args.audio, "sample_rate_hz": args.sample_rate},
-        "identity": {"system_id": args.system_id},
+        # An explicit id is the vehicle's: speak with it and follow only its autopilot.
+        "identity": ({"system_id": args.system_id, "follow_autopilot": False}
+                     if args.system_id is not None else {}),
         "sensor": {"orientation": args.orientation},
         "estimation": {"calibration": args.calibration, "method": args.method},
         "logging": {"file": args.log_file},
@@ -107,7 +109,7 @@ def cmd_run(args) -> int:
         # whatever was opened is closed again when the start fails (a microphone
         # stream, the link's socket and I/O thread).
         table.check_audio(audio.sample_rate_hz)
-        link = open_link(config.link.url, source_system=config.identity.system_id or 1,
+        link = open_link(config.link.url, source_system=config.identity.start_system_id,
                          source_component=config.identity.component_id, baud=config.link.baud,
                          signing=signing_config(config.security))
         if getattr(args, "record", None):
@@ -135,9 +137,10 @@ def cmd_run(args) -> int:
     finally:
         stats, link_stats = companion.stats, link.stats
         log.info("%d updates: %d readings, %d keep-alives, %d silent; %d heartbeats; "
-                 "link: %d messages in, %d bad frames", stats.updates, stats.readings_sent,
-                 stats.keepalives_sent, stats.silent_updates, stats.heartbeats_sent,
-                 link_stats.received, link_stats.bad_frames)
+                 "link: %d messages in, %d of unknown types skipped, %d bad frames",
+                 stats.updates, stats.readings_sent, stats.keepalives_sent, stats.silent_updates,
+                 stats.heartbeats_sent, link_stats.received, link_stats.unknown_messages,
+                 link_stats.bad_frames)
         link.close()
         if companion.audio is not None:
             companion.audio.close()

@@ -58,7 +58,10 @@ class VehicleState:
 
     def __init__(self, config: CompanionConfig):
         self.config = config
-        self.system_id: int | None = config.identity.system_id or None
+        #: The vehicle's system id: None until its autopilot is heard when the companion
+        #: follows the autopilot (``identity.follow_autopilot``), else the configured one.
+        self.system_id: int | None = (None if config.identity.follow_autopilot
+                                      else config.identity.start_system_id)
         self.component_id: int | None = None
         self.armed = False
         self.custom_mode: int | None = None
@@ -83,6 +86,19 @@ class VehicleState:
         self._seen_s: dict[int, float] = {}
 
     # ------------------------------------------------------------------ queries
+    @property
+    def own_system_id(self) -> int:
+        """The system id the companion speaks with: the vehicle's once it is known,
+        else the configured one."""
+        return self.system_id if self.system_id is not None else \
+            self.config.identity.start_system_id
+
+    @property
+    def is_px4(self) -> bool:
+        """The autopilot's heartbeat says PX4 (its conventions differ from ArduPilot's:
+        OFFBOARD, bytewise parameter encoding)."""
+        return self.autopilot_type == MAV_AUTOPILOT_PX4
+
     def autopilot_known(self, now_s: float) -> bool:
         return (self._last_heartbeat_s is not None
                 and now_s - self._last_heartbeat_s <= self.config.link.autopilot_timeout_s)

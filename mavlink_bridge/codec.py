@@ -15,8 +15,10 @@ decoded.
   payloads). It resynchronises like the MAVLink C library does (after a bad frame it
   searches for the next start byte one byte further on, so a corrupted frame never
   swallows the valid frame behind it) and counts, instead of raising, every run of
-  bytes that is not a frame: junk between frames, bad CRC, impossible header, unknown
-  message id (its CRC cannot be checked), a frame cut short at the end of a datagram.
+  bytes that is not a frame: junk between frames, bad CRC, impossible header, a frame
+  cut short at the end of a datagram. A frame of a message id the dialect does not
+  define (PX4's ``EVENT``, ...) is counted apart, in ``unknown_messages``, when its
+  checksum fits some CRC extra.
 * ``ESC_STATUS`` (291) is ``<wip/>`` in ``common.xml`` and therefore absent from
   pymavlink's generated dialects; :func:`dialect` adds it to the dialect's message
   map (only when it is missing) so that it encodes and decodes like the others.
@@ -63,7 +65,8 @@ def dialect():
     Returns
     -------
     module
-        ``pymavlink.dialects.v20.ardupilotmega`` with ``ESC_STATUS`` registered.
+        ``pymavlink.dialects.v20.ardupilotmega`` with ``ESC_STATUS`` and
+        ``PROTOCOL_VERSION`` registered.
 
     Raises
     ------
@@ -79,52 +82,75 @@ def dialect():
                 from pymavlink.dialects.v20 import ardupilotmega as d
             except ImportError as exc:
                 raise LinkError("pymavlink is not installed (pip install pymavlink)") from exc
-            if mm.MSG_ID_ESC_STATUS not in d.mavlink_map:
-                d.mavlink_map[mm.MSG_ID_ESC_STATUS] = _esc_status_class(d)
+            for msg_id, name, fields, crc_extra in _WIP_MESSAGES:
+                if msg_id not in d.mavlink_map:
+                    d.mavlink_map[msg_id] = _wip_class(d, msg_id, name, fields, crc_extra)
             _name_to_class.update({cls.msgname: cls for cls in d.mavlink_map.values()})
             _dialect = d
     return _dialect
 
 
-def _esc_status_class(d):
-    """``ESC_STATUS`` as pymavlink would generate it from ``common.xml`` (wire order
-    time_usec, rpm[4], voltage[4], current[4], index; CRC extra 10)."""
+def _wip_class(d, msg_id: int, name: str, fields: list, crc_extra: int):
+    """A pymavlink message class for a ``<wip/>`` message of ``common.xml``, as
+    pymavlink would generate it.
 
-    class MAVLink_esc_status_message(d.MAVLink_message):
-        id = mm.MSG_ID_ESC_STATUS
-        msgname = "ESC_STATUS"
-        fieldnames = ["index", "time_usec", "rpm", "voltage", "current"]
-        ordered_fieldnames = ["time_usec", "rpm", "voltage", "current", "index"]
-        fieldtypes = ["uint8_t", "uint64_t", "int32_t", "float", "float"]
-        fielddisplays_by_name: dict = {}
-        fieldenums_by_name: dict = {}
-        fieldunits_by_name = {"time_usec": "us", "rpm": "rpm", "voltage": "V", "current": "A"}
-        native_format = bytearray(b"<QiffB")
-        orders = [4, 0, 1, 2, 3]
-        lengths = [1, 4, 4, 4, 1]
-        array_lengths = [0, 4, 4, 4, 0]
-        crc_extra = 10
-        unpacker = struct.Struct("<Q4i4f4fB")
-        instance_field = None
-        instance_offset = -1
+    Parameters
+    ----------
+    d : module
+        The dialect.
+    msg_id, name, crc_extra : int, str, int
+        As in the XML (CRC extra as pymavlink's generator computes it).
+    fields : list of (name, C type, array length)
+        In XML order; the wire order is the generator's (largest type first, stable).
+    """
+    sizes = {"uint64_t": 8, "int64_t": 8, "double": 8, "uint32_t": 4, "int32_t": 4,
+             "float": 4, "uint16_t": 2, "int16_t": 2, "uint8_t": 1, "int8_t": 1}
+    codes = {"uint64_t": "Q", "int64_t": "q", "double": "d", "uint32_t": "I", "int32_t": "i",
+             "float": "f", "uint16_t": "H", "int16_t": "h", "uint8_t": "B", "int8_t": "b"}
+    names = [f[0] for f in fields]
+    wire = sorted(range(len(fields)), key=lambda i: -sizes[fields[i][1]])
+    fmt = "<" + "".join(f"{fields[i][2] or ''}{codes[fields[i][1]]}" for i in wire)
+    unpacker = struct.Struct(fmt)
 
-        def __init__(self, index, time_usec, rpm, voltage, current):
-            d.MAVLink_message.__init__(self, mm.MSG_ID_ESC_STATUS, "ESC_STATUS")
-            self._fieldnames = self.fieldnames
-            self._instance_field = None
-            self._instance_offset = -1
-            self.index = index
-            self.time_usec = time_usec
-            self.rpm = rpm
-            self.voltage = voltage
-            self.current = current
+    def __init__(self, *values):
+        d.MAVLink_message.__init__(self, msg_id, name)
+        self._fieldnames = names
+        self._instance_field = None
+        self._instance_offset = -1
+        for field_name, value in zip(names, values):
+            setattr(self, field_name, value)
 
-        def pack(self, mav, force_mavlink1=False):
-            payload = self.unpacker.pack(self.time_usec, *self.rpm, *self.voltage, *self.current,
-                                         self.index)
-            return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+    def pack(self, mav, force_mavlink1=False):
+        flat = []
+        for i in wire:
+            value = getattr(self, names[i])
+            flat.extend(value if fields[i][2] else [value])
+        return self._pack(mav, crc_extra, unpacker.pack(*flat), force_mavlink1=force_mavlink1)
 
-    return MAVLink_esc_status_message
+    attrs = dict(
+        id=msg_id, msgname=name, fieldnames=names,
+        ordered_fieldnames=[names[i] for i in wire],
+        fieldtypes=[f[1] for f in fields], fielddisplays_by_name={}, fieldenums_by_name={},
+        fieldunits_by_name={},
+        native_format=bytearray(("<" + "".join(codes[fields[i][1]] for i in wire)).encode()),
+        # As generated: orders by XML position, lengths and array lengths by wire position.
+        orders=[wire.index(i) for i in range(len(fields))],
+        lengths=[fields[i][2] or 1 for i in wire], array_lengths=[fields[i][2] for i in wire],
+        crc_extra=crc_extra, unpacker=unpacker, instance_field=None, instance_offset=-1,
+        __init__=__init__, pack=pack)
+    return type(f"MAVLink_{name.lower()}_message", (d.MAVLink_message,), attrs)
+
+
+#: ``<wip/>`` messages of ``common.xml`` that pymavlink's dialects leave out:
+#: (id, name, fields in XML order, CRC extra).
+_WIP_MESSAGES = (
+    (mm.MSG_ID_ESC_STATUS, "ESC_STATUS",
+     [("index", "uint8_t", 0), ("time_usec", "uint64_t", 0), ("rpm", "int32_t", 4),
+      ("voltage", "float", 4), ("current", "float", 4)], 10),
+    (mm.MSG_ID_PROTOCOL_VERSION, "PROTOCOL_VERSION",
+     [("version", "uint16_t", 0), ("min_version", "uint16_t", 0), ("max_version", "uint16_t", 0),
+      ("spec_version_hash", "uint8_t", 8), ("library_version_hash", "uint8_t", 8)], 217),
+)
 
 
 # ------------------------------------------------------------------ conversion: out
@@ -187,6 +213,22 @@ def to_pymavlink(message):
         if isinstance(m, mm.CommandLong):
             return d.MAVLink_command_long_message(m.target_system, m.target_component, m.command,
                                                   m.confirmation, *m.params)
+        if isinstance(m, mm.CommandInt):
+            return d.MAVLink_command_int_message(m.target_system, m.target_component, m.frame,
+                                                 m.command, m.current, m.autocontinue, *m.params,
+                                                 m.x, m.y, m.z)
+        if isinstance(m, mm.ProtocolVersion):
+            return d.mavlink_map[mm.MSG_ID_PROTOCOL_VERSION](
+                m.version, m.min_version, m.max_version, list(m.spec_version_hash),
+                list(m.library_version_hash))
+        if isinstance(m, mm.AutopilotVersion):
+            return d.MAVLink_autopilot_version_message(
+                m.capabilities, m.flight_sw_version, m.middleware_sw_version, m.os_sw_version,
+                m.board_version, [0] * 8, [0] * 8, [0] * 8, m.vendor_id, m.product_id, m.uid,
+                [0] * 18)
+        if isinstance(m, mm.FileTransferProtocol):
+            return d.MAVLink_file_transfer_protocol_message(
+                m.target_network, m.target_system, m.target_component, list(m.payload))
         if isinstance(m, mm.CommandAck):
             return d.MAVLink_command_ack_message(m.command, m.result, m.progress, m.result_param2,
                                                  m.target_system, m.target_component)
@@ -242,7 +284,10 @@ def _other_to_pymavlink(d, m: mm.Other):
     if unknown:
         raise LinkError(f"cannot send Other({m.name!r}): unknown fields {sorted(unknown)}")
     values = []
-    for name, ftype, length in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths):
+    # array_lengths follow the wire order, fieldnames and fieldtypes the XML order.
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+    for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
+        length = lengths[name]
         value = m.fields.get(name, 0 if length == 0 or ftype == "char" else [0] * length)
         if ftype == "char":
             value = _text(value if value != 0 else "", max(length, 1), name)
@@ -303,6 +348,20 @@ def from_pymavlink(msg):
         return mm.CommandLong(msg.target_system, msg.target_component, msg.command, msg.confirmation,
                               (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                                msg.param7))
+    if i == mm.MSG_ID_COMMAND_INT:
+        return mm.CommandInt(msg.target_system, msg.target_component, msg.command, msg.frame,
+                             msg.current, msg.autocontinue,
+                             (msg.param1, msg.param2, msg.param3, msg.param4), msg.x, msg.y, msg.z)
+    if i == mm.MSG_ID_PROTOCOL_VERSION:
+        return mm.ProtocolVersion(msg.version, msg.min_version, msg.max_version,
+                                  tuple(msg.spec_version_hash), tuple(msg.library_version_hash))
+    if i == mm.MSG_ID_AUTOPILOT_VERSION:
+        return mm.AutopilotVersion(msg.capabilities, msg.flight_sw_version, msg.middleware_sw_version,
+                                   msg.os_sw_version, msg.board_version, msg.vendor_id,
+                                   msg.product_id, msg.uid)
+    if i == mm.MSG_ID_FILE_TRANSFER_PROTOCOL:
+        return mm.FileTransferProtocol(msg.target_network, msg.target_system, msg.target_component,
+                                       bytes(msg.payload))
     if i == mm.MSG_ID_COMMAND_ACK:
         return mm.CommandAck(msg.command, msg.result, msg.target_system, msg.target_component,
                              msg.progress, msg.result_param2)
@@ -433,6 +492,9 @@ class Framer:
     ----------
     bad_frames : int
         Runs of bytes that were not a valid frame (see the module docstring).
+    unknown_messages : int
+        Frames of message ids the dialect does not define whose checksum is right for
+        some CRC extra (see :func:`_crc_fits_some_message`): skipped whole, not decoded.
     bad_signatures : int
         CRC-valid frames dropped by the signature check: wrong signature (another key,
         altered bytes), a timestamp not newer than the last one of its stream (a
@@ -454,6 +516,7 @@ class Framer:
         self._quiet = 0
         self._drops_logged: set = set()
         self.bad_frames = 0
+        self.unknown_messages = 0
         self.bad_signatures = 0
         self.unsigned = 0
 
@@ -493,8 +556,9 @@ class Framer:
         out = []
         i = 0
         n = len(buf)
-        # Bytes before ``quiet`` are the signature block of a frame already counted in
-        # bad_signatures: searched again for a frame start, not counted as junk.
+        # Bytes before ``quiet`` belong to a frame already counted (the signature block
+        # of one in bad_signatures, an unknown message's in unknown_messages): searched
+        # again for a frame start, not counted as junk.
         quiet = self._quiet
         while i < n:
             match = _MAGIC_RE.search(buf, i)
@@ -525,6 +589,15 @@ class Framer:
                 continue
             frame = bytearray(buf[i:i + total])
             decoded = self._decode(frame)
+            if decoded is _UNKNOWN:
+                # A frame of a message this dialect does not define (PX4's EVENT, a newer
+                # common.xml): not ours to decode, and not a bad frame either. Its bytes
+                # are still searched (junk passes the CRC test 1 time in 256, and must
+                # not hide a real frame), but what is found in them is not counted.
+                self.unknown_messages += 1
+                quiet = max(quiet, i + total)
+                i += 1
+                continue
             if decoded is None:
                 self.bad_frames += i >= quiet
                 i += 1     # resynchronise on the next start byte, as the C library does
@@ -579,13 +652,41 @@ class Framer:
             log.debug("pymavlink failed to decode a frame", exc_info=True)
             return None
         if isinstance(pm, self._unknown):
-            return None
+            return _UNKNOWN if _crc_fits_some_message(frame) else None
         try:
             message = from_pymavlink(pm)
         except (TypeError, ValueError, AttributeError):
             log.debug("cannot convert %s", pm.get_type(), exc_info=True)
             return None
         return message, pm.get_srcSystem(), pm.get_srcComponent()
+
+
+#: :meth:`Framer._decode`'s answer for a well-formed frame of an unknown message id.
+_UNKNOWN = object()
+
+
+def _crc_fits_some_message(frame: bytearray) -> bool:
+    """Whether a frame of an unknown message id has a checksum that some CRC extra
+    (0-255) makes right.
+
+    The CRC extra of a message we do not know is unknown, so its checksum cannot be
+    checked; but junk whose checksum fits none of the 256 possible extras is no frame
+    (random bytes pass with probability 1/256, against 1 for a real frame). The
+    MAVLink C library counts every unknown id as a bad CRC; routers (mavlink-router)
+    pass them on: this is the middle way, so that PX4's messages that
+    ``ardupilotmega.xml`` lacks are counted apart from corruption.
+    """
+    header = _HEADER_V2 if frame[0] == _MAGIC_V2 else _HEADER_V1
+    end = header + frame[1]
+    crc = dialect().x25crc(frame[1:end]).crc
+    wanted = frame[end] | (frame[end + 1] << 8)
+    for extra in range(256):
+        # One more byte of X.25 (MCRF4XX), as x25crc.accumulate does.
+        tmp = (extra ^ crc) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        if ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF == wanted:
+            return True
+    return False
 
 
 # ------------------------------------------------------------------------- checks

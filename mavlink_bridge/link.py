@@ -109,6 +109,9 @@ class LinkStats:
         Messages decoded and queued for :meth:`Link.recv`.
     bad_frames : int
         Runs of received bytes that were not a valid frame (junk, bad CRC, truncated).
+    unknown_messages : int
+        Valid frames of messages the ``ardupilotmega`` dialect does not define (PX4's
+        ``EVENT``, ``CURRENT_EVENT_SEQUENCE``, ...): skipped, and not bad.
     reconnects : int
         Times a lost stream transport came back (TCP reconnected, new tcpin client
         after a loss, serial device reopened).
@@ -135,6 +138,7 @@ class LinkStats:
     receive_dropped: int = 0
     bad_signatures: int = 0
     unsigned: int = 0
+    unknown_messages: int = 0
 
 
 class _DropOldestQueue:
@@ -320,7 +324,8 @@ class Link:
                          reconnects=c["reconnects"], last_receive_s=last,
                          send_dropped=c["send_dropped"], receive_dropped=c["receive_dropped"],
                          bad_signatures=sum(f.bad_signatures for f in self._framers),
-                         unsigned=sum(f.unsigned for f in self._framers))
+                         unsigned=sum(f.unsigned for f in self._framers),
+                         unknown_messages=sum(f.unknown_messages for f in self._framers))
 
     @property
     def connected(self) -> bool:

@@ -40,10 +40,13 @@ MSG_ID_SCALED_PRESSURE = 29
 MSG_ID_ATTITUDE = 30
 MSG_ID_LOCAL_POSITION_NED = 32
 MSG_ID_SERVO_OUTPUT_RAW = 36
+MSG_ID_COMMAND_INT = 75
 MSG_ID_VFR_HUD = 74
 MSG_ID_COMMAND_LONG = 76
 MSG_ID_COMMAND_ACK = 77
 MSG_ID_SET_POSITION_TARGET_LOCAL_NED = 84
+MSG_ID_FILE_TRANSFER_PROTOCOL = 110
+MSG_ID_AUTOPILOT_VERSION = 148
 MSG_ID_DISTANCE_SENSOR = 132
 MSG_ID_MESSAGE_INTERVAL = 244
 MSG_ID_NAMED_VALUE_FLOAT = 251
@@ -52,6 +55,9 @@ MSG_ID_STATUSTEXT = 253
 #: it out, so :mod:`mavlink_bridge.codec` defines it (CRC extra 10, 57-byte payload).
 #: PX4 streams it; ArduPilot sends ``ESC_TELEMETRY_*`` instead (:class:`EscTelemetry`).
 MSG_ID_ESC_STATUS = 291
+#: ``PROTOCOL_VERSION`` is ``<wip/>`` in ``common.xml`` too (CRC extra 217, 22 bytes):
+#: the codec defines it like ``ESC_STATUS``.
+MSG_ID_PROTOCOL_VERSION = 300
 MSG_ID_ESC_TELEMETRY_1_TO_4 = 11030
 MSG_ID_ESC_TELEMETRY_5_TO_8 = 11031
 MSG_ID_ESC_TELEMETRY_9_TO_12 = 11032
@@ -116,7 +122,18 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_GET_MESSAGE_INTERVAL = 510
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_REQUEST_PROTOCOL_VERSION = 519
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_CMD_USER_1 = 31010
+MAV_CMD_USER_2 = 31011
+
+#: ``MAV_PROTOCOL_CAPABILITY`` bits (``AUTOPILOT_VERSION.capabilities``).
+MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT = 2
+MAV_PROTOCOL_CAPABILITY_COMMAND_INT = 8
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE = 16
+MAV_PROTOCOL_CAPABILITY_FTP = 32
+MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST = 131072
 
 MOTOR_TEST_THROTTLE_PERCENT = 0
 MOTOR_TEST_THROTTLE_PWM = 1
@@ -367,6 +384,100 @@ class CommandLong:
 
 
 @dataclass(frozen=True)
+class CommandInt:
+    """``COMMAND_INT`` (75): param1 ... param4, ``x`` and ``y`` (int32, e.g. degE7) and
+    ``z`` (float), with the ``frame`` of a position."""
+
+    MSG_ID: ClassVar[int] = MSG_ID_COMMAND_INT
+    target_system: int
+    target_component: int
+    command: int
+    frame: int = 0
+    current: int = 0
+    autocontinue: int = 0
+    params: tuple[float, ...] = (0.0,) * 4
+    x: int = 0
+    y: int = 0
+    z: float = 0.0
+
+    def __post_init__(self):
+        _set(self, "params", _tuple_of(self.params, 4, float, "params"))
+
+    @property
+    def all_params(self) -> tuple[float, ...]:
+        """The seven parameters as ``COMMAND_LONG`` numbers them (x, y, z as 5-7)."""
+        return (*self.params, float(self.x), float(self.y), float(self.z))
+
+
+@dataclass(frozen=True)
+class ProtocolVersion:
+    """``PROTOCOL_VERSION`` (300): the MAVLink versions a component speaks (200 = 2.0).
+
+    The hashes are the first 8 bytes of the git hashes of the message definitions and
+    of the library (all zero: not known, as the protocol allows).
+    """
+
+    MSG_ID: ClassVar[int] = MSG_ID_PROTOCOL_VERSION
+    version: int = 200
+    min_version: int = 100
+    max_version: int = 200
+    spec_version_hash: tuple[int, ...] = (0,) * 8
+    library_version_hash: tuple[int, ...] = (0,) * 8
+
+    def __post_init__(self):
+        _set(self, "spec_version_hash", _tuple_of(self.spec_version_hash, 8, int,
+                                                  "spec_version_hash"))
+        _set(self, "library_version_hash", _tuple_of(self.library_version_hash, 8, int,
+                                                     "library_version_hash"))
+
+
+@dataclass(frozen=True)
+class AutopilotVersion:
+    """``AUTOPILOT_VERSION`` (148): capabilities and software version of a component.
+
+    ``flight_sw_version`` is packed as MAVLink suggests: major << 24 | minor << 16 |
+    patch << 8 | type (255 = release).
+    """
+
+    MSG_ID: ClassVar[int] = MSG_ID_AUTOPILOT_VERSION
+    capabilities: int
+    flight_sw_version: int = 0
+    middleware_sw_version: int = 0
+    os_sw_version: int = 0
+    board_version: int = 0
+    vendor_id: int = 0
+    product_id: int = 0
+    uid: int = 0
+
+
+#: Payload bytes of ``FILE_TRANSFER_PROTOCOL`` (its 12-byte FTP header included).
+FTP_PAYLOAD_BYTES = 251
+
+
+@dataclass(frozen=True)
+class FileTransferProtocol:
+    """``FILE_TRANSFER_PROTOCOL`` (110): one MAVLink FTP request or reply.
+
+    ``payload`` is the FTP packet (header and data, :mod:`mavlink_bridge.ftp`), as
+    ``bytes`` of at most :data:`FTP_PAYLOAD_BYTES` (padded with zeros on the wire; a
+    decoded one is always that long).
+    """
+
+    MSG_ID: ClassVar[int] = MSG_ID_FILE_TRANSFER_PROTOCOL
+    target_network: int
+    target_system: int
+    target_component: int
+    payload: bytes
+
+    def __post_init__(self):
+        raw = bytes(self.payload)
+        if len(raw) > FTP_PAYLOAD_BYTES:
+            raise ValueError(f"FileTransferProtocol.payload has {len(raw)} bytes; MAVLink "
+                             f"carries at most {FTP_PAYLOAD_BYTES}")
+        _set(self, "payload", raw + bytes(FTP_PAYLOAD_BYTES - len(raw)))
+
+
+@dataclass(frozen=True)
 class CommandAck:
     """``COMMAND_ACK`` (77): ``result`` is ``MAV_RESULT``."""
 
@@ -552,15 +663,17 @@ class Other:
 
 
 Message = Union[Heartbeat, VfrHud, ServoOutputRaw, EscStatus, EscTelemetry, ScaledPressure,
-                DistanceSensor, CommandLong, CommandAck, StatusText, SystemTime, LocalPositionNed,
-                Attitude, SetPositionTargetLocalNed, SetMode, ParamValue, ParamSet,
-                ParamRequestRead, ParamRequestList, NamedValueFloat, Other]
+                DistanceSensor, CommandLong, CommandInt, CommandAck, StatusText, SystemTime,
+                LocalPositionNed, Attitude, SetPositionTargetLocalNed, SetMode, ParamValue,
+                ParamSet, ParamRequestRead, ParamRequestList, NamedValueFloat, ProtocolVersion,
+                AutopilotVersion, FileTransferProtocol, Other]
 
 #: Every modelled message class (``Other`` excluded).
 MESSAGE_CLASSES = (Heartbeat, VfrHud, ServoOutputRaw, EscStatus, EscTelemetry, ScaledPressure,
-                   DistanceSensor, CommandLong, CommandAck, StatusText, SystemTime,
+                   DistanceSensor, CommandLong, CommandInt, CommandAck, StatusText, SystemTime,
                    LocalPositionNed, Attitude, SetPositionTargetLocalNed, SetMode, ParamValue,
-                   ParamSet, ParamRequestRead, ParamRequestList, NamedValueFloat)
+                   ParamSet, ParamRequestRead, ParamRequestList, NamedValueFloat,
+                   ProtocolVersion, AutopilotVersion, FileTransferProtocol)
 
 
 @dataclass(frozen=True)

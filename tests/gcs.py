@@ -115,12 +115,16 @@ class GroundStation:
         ones included).
     signing_link_id : int
         The link id in the signatures this station sends.
+    heartbeats : bool
+        Send a ``HEARTBEAT`` every second (False: a silent peer, such as a router's
+        UDP server port, that only answers once it has been written to).
     """
 
     def __init__(self, url: str, *, system_id: int = DEFAULT_SYSTEM_ID,
                  component_id: int = DEFAULT_COMPONENT_ID, signing_key: bytes | None = None,
-                 signing_link_id: int = 1):
+                 signing_link_id: int = 1, heartbeats: bool = True):
         self.system_id = system_id
+        self.heartbeats = heartbeats
         self.component_id = component_id
         self._conn = mavutil.mavlink_connection(url, source_system=system_id,
                                                 source_component=component_id,
@@ -141,7 +145,7 @@ class GroundStation:
         fd = self._conn.port.fileno()
         while not self._halt.is_set():
             now = time.monotonic()
-            if now >= self._next_heartbeat_s:
+            if self.heartbeats and now >= self._next_heartbeat_s:
                 self._next_heartbeat_s = now + 1.0
                 self.send(lambda mav: mav.heartbeat_send(
                     mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
@@ -254,6 +258,18 @@ class GroundStation:
         frame = self.send(lambda mav: mav.command_long_encode(
             target_system, target_component, command, 0, *p))
         return self.wait_ack(command, t0, answer_from=answer_from, timeout_s=timeout_s), frame
+
+    def command_int(self, command: int, params, *, target_system: int | None = None,
+                    target_component: int = COMPANION_COMPONENT, frame: int = 0,
+                    timeout_s: float = 5.0) -> Ack | None:
+        """As :meth:`command`, as a ``COMMAND_INT`` (params 1-4, then x, y as int32, z)."""
+        target_system = self._target_system(target_system)
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        t0 = time.monotonic()
+        self.send(lambda mav: mav.command_int_encode(
+            target_system, target_component, frame, command, 0, 0, *p[:4], int(p[4]), int(p[5]),
+            p[6]))
+        return self.wait_ack(command, t0, timeout_s=timeout_s)
 
     def wait_ack(self, command: int, since_s: float, *, answer_from: int = COMPANION_COMPONENT,
                  timeout_s: float = 5.0) -> Ack | None:

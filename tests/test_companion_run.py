@@ -388,8 +388,10 @@ def fake_run(table_44k_path, wall_audio, tmp_path_factory):
     run.ap, run.intruder, run.comp = ap, intruder, comp
     try:
         run.t_start = time.monotonic()
-        # The companion has learned its autopilot: now another one shows up.
-        run.first_heartbeat = wait_for(lambda: ap.received(mm.Heartbeat), START_TIMEOUT_S)
+        # The companion has learned its autopilot (it speaks with its system id, 3, not
+        # the 1 it starts with): now another one shows up.
+        run.first_heartbeat = wait_for(lambda: [r for r in ap.received(mm.Heartbeat)
+                                                if r[2] == 3], START_TIMEOUT_S)
         intruder.start()
         run.t_intruder = time.monotonic()
         first = wait_for(lambda: [r for r in ap.received(mm.DistanceSensor) if in_range(r[1])],

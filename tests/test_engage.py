@@ -114,6 +114,19 @@ def test_px4_a_request_streams_zero_setpoints_until_offboard_is_selected():
     assert not sup.engaged and all(o.setpoint is None for t, o in outs)
 
 
+def test_px4_armed_without_a_wall_is_refused_for_the_wall_not_the_mode():
+    """PX4 armed in POSCTL is where a request is accepted (hold ready): when it is
+    refused there, the reason is the missing wall, not the mode."""
+    cfg = config()
+    vehicle = VehicleState(cfg)
+    sup = WallHoldSupervisor(cfg)
+    heartbeat(vehicle, 0.0, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
+    reply = user1(sup, vehicle, 0.0, 1, 0.4, fresh=False)
+    assert reply.result == m.MAV_RESULT_TEMPORARILY_REJECTED
+    assert reply.text == "hold refused: no wall measured", reply.text
+    assert not sup.requested and not sup.engaged
+
+
 def test_ardupilot_never_streams_before_guided():
     cfg = config(engage=True)
     vehicle = VehicleState(cfg)

@@ -560,7 +560,8 @@ def test_junk_on_the_companion_port_is_counted_and_changes_nothing(link_run):
     during = [t for t, _ in readings(run.ds, run.t_junk, run.t_junk_end + 0.5)]
     assert len(during) >= 20 * (run.t_junk_end + 0.5 - run.t_junk) and max(np.diff(during)) < 0.25
     # The final line counts the bad frames: at least one per junk datagram that reached it.
-    m = re.search(r"link: (\d+) messages in, (\d+) bad frames", run.stderr)
+    m = re.search(r"link: (\d+) messages in, \d+ of unknown types skipped, (\d+) bad frames",
+                  run.stderr)
     assert m, run.stderr[-500:]
     print(f"\njunk: {run.junk_datagrams} datagrams in {run.t_junk_end - run.t_junk:.2f} s; the "
           f"companion counted {m.group(2)} bad frames, {m.group(1)} messages")

@@ -102,12 +102,14 @@ class Run:
         sim.proc.stdout = None
         return sim, comp
 
-    def mavproxy(self, *args, console: bool = False) -> tuple[Proc, Path]:
+    def mavproxy(self, *args, console: bool = False,
+                 default_modules: str | None = "link,param,cmdlong,output") -> tuple[Proc, Path]:
         """MAVProxy with ``args``; ``console``: its command line on a stdin pipe (else
-        ``--daemon``). Returns the process and the file its stdout goes to."""
+        ``--daemon``); ``default_modules`` None: MAVProxy's own defaults (FTP among
+        them). Returns the process and the file its stdout goes to."""
         out = self.dir / f"mavproxy-{len(self.procs)}.stdout"
         argv = [sys.executable, "-m", "MAVProxy.mavproxy", "--no-state",
-                "--default-modules=link,param,cmdlong,output", *args]
+                *([f"--default-modules={default_modules}"] if default_modules else []), *args]
         if not console:
             argv.append("--daemon")
         with open(out, "wb") as f:
