@@ -64,7 +64,7 @@ def _read_plain_pcm16(path: Path):
                 return None
             n, channels, rate = w.getnframes(), w.getnchannels(), w.getframerate()
             raw = w.readframes(n)
-    except (wave.Error, EOFError, OSError, ValueError):
+    except Exception:      # noqa: BLE001 - any trouble: scipy reads it, or says why not
         return None
     if len(raw) != n * channels * 2:
         return None   # truncated: scipy reads what is there and says so
@@ -81,7 +81,9 @@ def _read_with_scipy(path: Path):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", wavfile.WavFileWarning)
             rate, data = wavfile.read(path)
-    except (ValueError, EOFError, OSError, IndexError, TypeError, MemoryError) as exc:
+    except Exception as exc:     # noqa: BLE001 - a damaged header makes scipy's parser
+        # raise anything (struct.error, ZeroDivisionError, RuntimeError, UnboundLocalError
+        # were all found by tests/test_file_fuzz.py): every one is a file it cannot read.
         raise InputFileError(f"{path}: not a readable WAV file ({_one_line(exc)})") from exc
     for w in caught:
         # A truncated file (a recording cut short) is read up to where it ends; say so.
