@@ -19,10 +19,15 @@ Fixtures
 ``wall_44k`` / ``wall_22k``
     A wall at :data:`WALL_M` at throttle 0.525 (between the 44.1 kHz table's rows) and
     at 0.50 (the 22.05 kHz table's only row), with their 16-bit WAVs.
+``real_wav``
+    The real motor recording of ``../shared/data`` (beside the checkout, as CI lays
+    it): a test that needs it skips without it on a developer's machine and fails in
+    CI (``CI`` set), where it must be there.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +51,18 @@ WALL_M = 0.25
 WALL_SECONDS = 3.0
 #: Seeds of the tests' simulations (the benchmark uses 1000-6999).
 SEED = 71000
+#: The real recording, found relative to the repository (``../shared`` beside it).
+REAL_WAV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "allMotors_70_mic1.wav"
+
+
+@pytest.fixture(scope="session")
+def real_wav() -> Path:
+    if not REAL_WAV.is_file():
+        message = f"the real recording {REAL_WAV} is missing (../shared beside the checkout)"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(message)
+        pytest.skip(message)
+    return REAL_WAV
 
 
 def simulate(fs_hz: int, seconds: float, duty, distance_m, seed: int, **kw) -> np.ndarray:

@@ -7,7 +7,6 @@ model: ripple period c / (2 d) and depth, blade-pass frequency, delays, levels.
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,7 +27,6 @@ from sim.acoustics import (
 from sim.real import add_reflection, load_real_recording
 
 FS_HZ = 44100
-REAL_WAV = Path("/work/shared/data/allMotors_70_mic1.wav")
 
 
 def _wall_amplitude_ratio(distance_m: float, geometry: Geometry = Geometry()) -> float:
@@ -290,10 +288,8 @@ def test_invalid_inputs_raise():
 
 
 @pytest.fixture(scope="module")
-def real_segment():
-    if not REAL_WAV.exists():
-        pytest.skip(f"{REAL_WAV} not available")
-    x, fs_hz = load_real_recording(REAL_WAV)
+def real_segment(real_wav):
+    x, fs_hz = load_real_recording(real_wav)
     assert fs_hz == 22050 and x.dtype == np.float64 and np.max(np.abs(x)) <= 1.0
     return x[5 * fs_hz:9 * fs_hz], fs_hz
 
