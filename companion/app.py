@@ -623,8 +623,11 @@ class Companion:
             0 (clean stop or end of audio).
         """
         start = self.clock()
-        log.info("running: audio %s Hz, link %s, %s method, %s",
+        ident = self.config.identity
+        log.info("running: audio %s Hz, link %s as %d/%d%s, %s method, %s",
                  getattr(self.audio, "sample_rate_hz", "?"), self.config.link.url,
+                 self.vehicle.own_system_id, ident.component_id,
+                 " (until an autopilot is heard)" if ident.follow_autopilot else "",
                  self.config.estimation.method, self.config.sensor)
         try:
             while not self._stop.is_set():
