@@ -21,10 +21,12 @@ Rules (the autopilot keeps authority)
   setpoints go out until the pilot selects OFFBOARD, which engages); DENIED for a distance outside the sensor's range or inside the minimum
   safe distance, or a param1 other than 0/1. Every refusal also gives the reason as a
   ``STATUSTEXT``.
-* Failsafes are the controller's: no confident estimate for ``lost_timeout_s`` (or the
-  throttle or audio lost) -> zero velocity for ``brake_s``, then no setpoints, so the
-  autopilot's own guided timeout takes over; holding resumes when the estimate is back
-  (the vehicle is still in GUIDED, so the pilot has not taken over).
+* Failsafes are the controller's: no confident estimate for ``lost_timeout_s`` -> the
+  hold goes on on the wall position fused with the autopilot's local position for up to
+  ``coast_s`` while that stays certain enough; then, or at once when the throttle or
+  audio is lost, zero velocity for ``brake_s``, then no setpoints, so the autopilot's
+  own guided timeout takes over; holding resumes when the estimate is back (the vehicle
+  is still in GUIDED, so the pilot has not taken over).
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from companion.wallhold import (Command, HoldState, Measurement, WallHoldController, axis_vector,
-                                body_from_ned, velocity_along)
+from companion.wallhold import (Command, HoldState, Measurement, axis_vector, body_from_ned,
+                                make_controller, velocity_along)
 # The COMMAND_LONG command that engages / disengages wall-hold (re-exported for the loop).
 from mavlink_bridge.messages import MAV_CMD_USER_1  # noqa: F401
 
@@ -85,11 +87,16 @@ class WallHoldSupervisor:
 
     def __init__(self, config):
         self.config = config
-        self.controller = WallHoldController(config.wallhold)
+        self.controller = make_controller(config.wallhold)
         #: A standing request: engage when the vehicle is next armed in GUIDED/OFFBOARD.
         self.requested = bool(config.wallhold.engage)
         self._next_setpoint_s = -math.inf
         self._last_state = HoldState.OFF
+        # The vehicle's position along the sensor axis, accumulated from the local
+        # position's increments at the heading of each (a sum of small steps: a large
+        # distance from the local origin does not turn heading noise into motion).
+        self._last_ned: tuple[float, float, float] | None = None
+        self._along_m = 0.0
 
     # ------------------------------------------------------------------ settings
     def set_config(self, config) -> None:
@@ -174,7 +181,8 @@ class WallHoldSupervisor:
                 return HoldOutput(Setpoint(0.0, 0.0, 0.0), None, tuple(texts))
             return HoldOutput(None, None, tuple(texts))
         toward = self.velocity_toward(now_s, vehicle)
-        cmd = self.controller.update(now_s, measurement, toward, fault)
+        cmd = self.controller.update(now_s, measurement, toward, fault,
+                                     self.position_toward(now_s, vehicle))
         texts += [(t, cmd.state is not HoldState.HOLDING) for t in cmd.events]
         setpoint = None
         if cmd.velocity_m_s is not None:
@@ -204,6 +212,21 @@ class WallHoldSupervisor:
         (PX4 ignores them outside OFFBOARD) so that the pilot can select OFFBOARD."""
         return (self.requested and vehicle.is_px4 and vehicle.armed
                 and vehicle.autopilot_known(now_s) and not vehicle.in_offboard_control())
+
+    def position_toward(self, now_s: float, vehicle) -> float | None:
+        """The vehicle's position along the sensor axis (m, toward the wall, from an
+        arbitrary origin) from ``LOCAL_POSITION_NED`` and ``ATTITUDE``; None when either
+        is unknown or stale."""
+        ned, yaw = vehicle.position_ned_m(now_s), vehicle.yaw_rad(now_s)
+        if ned is None or yaw is None:
+            self._last_ned = None
+            return None
+        if self._last_ned is not None:
+            step = tuple(a - b for a, b in zip(ned, self._last_ned))
+            self._along_m += velocity_along(self.config.sensor.orientation,
+                                            body_from_ned(*step, yaw))
+        self._last_ned = ned
+        return self._along_m
 
     def velocity_toward(self, now_s: float, vehicle) -> float | None:
         """The vehicle's velocity toward the wall along the sensor axis (m/s), from

@@ -111,6 +111,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("ACW_MAX_DIST", "sensor", "max_distance_m", _REAL32),
     ParamSpec("ACW_ORIENT", "sensor", "orientation", _INT32),
     ParamSpec("ACW_SENSOR_ID", "sensor", "id", _INT32),
+    ParamSpec("ACW_HOLD_COAST", "wallhold", "coast_s", _REAL32),
 )
 
 _BY_ID = {spec.param_id: index for index, spec in enumerate(PARAMETERS)}

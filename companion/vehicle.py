@@ -69,6 +69,7 @@ class VehicleState:
         #: Ask for LOCAL_POSITION_NED and ATTITUDE (wall-hold needs the velocity).
         self.want_motion = False
         self._velocity_ned: tuple[float, float, float] | None = None
+        self._position_ned: tuple[float, float, float] | None = None
         self._velocity_s: float | None = None
         self._yaw_rad: float | None = None
         self._yaw_s: float | None = None
@@ -142,6 +143,13 @@ class VehicleState:
         if self._velocity_s is None or now_s - self._velocity_s > MOTION_STALE_S:
             return None
         return self._velocity_ned
+
+    def position_ned_m(self, now_s: float) -> tuple[float, float, float] | None:
+        """The vehicle's local position (LOCAL_POSITION_NED x, y, z, m), or None when
+        unknown or stale."""
+        if self._velocity_s is None or now_s - self._velocity_s > MOTION_STALE_S:
+            return None
+        return self._position_ned
 
     def yaw_rad(self, now_s: float) -> float | None:
         """The heading (ATTITUDE.yaw), or None when unknown or stale."""
@@ -223,6 +231,7 @@ class VehicleState:
         elif name == "LocalPositionNed":
             self._seen(MSG_LOCAL_POSITION_NED, now_s)
             self._velocity_ned = (float(msg.vx_m_s), float(msg.vy_m_s), float(msg.vz_m_s))
+            self._position_ned = (float(msg.x_m), float(msg.y_m), float(msg.z_m))
             self._velocity_s = now_s
         elif name == "Attitude":
             self._seen(MSG_ATTITUDE, now_s)

@@ -46,12 +46,23 @@ class WallHoldConfig:
     integral_limit_m_s : float
         Largest contribution of the integral term, m/s (anti-windup).
     lost_timeout_s : float
-        No confident estimate for this long: brake (zero velocity), s.
+        No confident estimate for this long: hold on the vehicle's odometry (below), or
+        brake (zero velocity) when that cannot be trusted, s.
+    coast_s : float
+        Longest time after the last estimate that the hold goes on, on the wall's
+        position fused from the estimates and the autopilot's local position (a wall
+        does not move, the vehicle's position is known to ~1 cm over seconds), s; 0:
+        brake at once.
+    coast_std_m : float
+        ... and only while the fused distance's standard deviation stays below this, m.
     brake_s : float
         Zero velocity is sent this long, then nothing (the autopilot's own guided
         timeout takes over), s.
     rate_hz : float
         Setpoint rate, Hz (ArduPilot and PX4 want >= 2 Hz; >= 10 Hz here).
+    controller : str
+        ``"default"`` (:class:`WallHoldController`) or ``"paper"`` (the paper's
+        Algorithm 2, :class:`PaperServoController`, kept to compare against).
     """
 
     engage: bool = False
@@ -66,8 +77,11 @@ class WallHoldConfig:
     deadband_m: float = 0.002
     integral_limit_m_s: float = 0.2
     lost_timeout_s: float = 0.3
+    coast_s: float = 2.0
+    coast_std_m: float = 0.02
     brake_s: float = 1.0
     rate_hz: float = 20.0
+    controller: str = "default"
 
     def __post_init__(self):
         checks = {
@@ -82,8 +96,11 @@ class WallHoldConfig:
             "deadband_m": 0.0 <= self.deadband_m <= 0.5,
             "integral_limit_m_s": 0.0 <= self.integral_limit_m_s <= 5.0,
             "lost_timeout_s": 0.0 < self.lost_timeout_s <= 10.0,
+            "coast_s": 0.0 <= self.coast_s <= 10.0,
+            "coast_std_m": 0.0 < self.coast_std_m <= 0.5,
             "brake_s": 0.0 <= self.brake_s <= 10.0,
             "rate_hz": 10.0 <= self.rate_hz <= 50.0,
+            "controller": self.controller in CONTROLLERS,
         }
         for key, ok in checks.items():
             if not ok:
@@ -91,6 +108,8 @@ class WallHoldConfig:
 
 
 WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
+#: The controllers ``wallhold.controller`` names (see :func:`make_controller`).
+CONTROLLERS = ("default", "paper")
 
 #: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
 EVENT_MAX_CHARS = 45
@@ -120,6 +139,13 @@ DISTANCE_STD_M = 0.003
 RATE_STD_M_S = 0.05
 #: ... a distance that jumps by more than this is another wall: start again (m).
 WALL_JUMP_M = 0.05
+#: Holding on odometry (no estimate): how fast the autopilot's local position drifts
+#: from the truth, m per s (its EKF position was within 1 cm RMS of the truth over a
+#: 40 s ArduCopter SITL flight; 1 cm/s is a pessimistic rate for seconds of coasting).
+ODOMETRY_DRIFT_M_S = 0.01
+#: ... and only a wall the filter sees as still (slower than this, m/s): a moving wall
+#: cannot be predicted for seconds.
+STILL_WALL_M_S = 0.05
 
 #: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
 _AXES = {
@@ -142,6 +168,8 @@ class HoldState(str, enum.Enum):
 
     OFF = "off"                  # not engaged: no setpoints
     HOLDING = "holding"          # closed loop on the distance estimate
+    COASTING = "coasting"        # no estimate: closed loop on the wall position fused
+                                 # with the vehicle's odometry (for at most coast_s)
     BRAKING = "braking"          # estimate lost or a fault: zero velocity for brake_s
     SUSPENDED = "suspended"      # engaged, waiting for an estimate: no setpoints
 
@@ -276,6 +304,8 @@ class WallHoldController:
         self._wall_x: np.ndarray | None = None
         self._wall_p: np.ndarray | None = None
         self._wall_t_s: float | None = None
+        # The vehicle's position along the axis at the last update (None: unknown).
+        self._position_m: float | None = None
 
     # ------------------------------------------------------------------ settings
     @property
@@ -402,7 +432,8 @@ class WallHoldController:
 
     # ------------------------------------------------------------------ update
     def update(self, now_s: float, measurement: Measurement | None,
-               vehicle_velocity_m_s: float | None, fault: str | None = None) -> Command:
+               vehicle_velocity_m_s: float | None, fault: str | None = None,
+               vehicle_position_m: float | None = None) -> Command:
         """One control step.
 
         Parameters
@@ -418,6 +449,12 @@ class WallHoldController:
         fault : str or None
             Something that makes the estimate untrustworthy now (throttle or audio
             lost): brake at once; the events name it.
+        vehicle_position_m : float or None
+            The vehicle's position along the sensor axis from the autopilot's local
+            position (m, positive toward the wall, any origin that stays put); None when
+            unknown. With it the vehicle's motion comes from positions rather than from
+            integrated velocities, and the hold goes on through a dropout of the
+            estimate (:attr:`HoldState.COASTING`).
 
         Returns
         -------
@@ -426,19 +463,31 @@ class WallHoldController:
         cfg = self._config
         self._measurement = measurement
         velocity = self._velocity_m_s = _finite(vehicle_velocity_m_s)
-        self._remember(now_s, velocity, measurement)
+        self._remember(now_s, velocity, measurement, _finite(vehicle_position_m))
         if self._state is HoldState.OFF:
             self._t_s = now_s
             return Command(now_s, self._state, None)
 
         events: list[str] = []
-        if fault is not None or not self._fresh(now_s, measurement):
-            if self._state is HoldState.HOLDING:
+        fresh = self._fresh(now_s, measurement)
+        if fault is None and not fresh and self._state in (HoldState.HOLDING,
+                                                             HoldState.COASTING):
+            coast = self._coast(now_s)
+            if coast is not None:
+                if self._state is HoldState.HOLDING:
+                    self._reason = "estimate lost"
+                    self._state = HoldState.COASTING
+                    events.append("estimate lost: holding on odometry")
+                return self._control(now_s, coast, velocity, events, HoldState.COASTING)
+        if fault is not None or not fresh:
+            if self._state in (HoldState.HOLDING, HoldState.COASTING):
+                coasted = self._state is HoldState.COASTING and fault is None
                 self._reason = fault if fault is not None else "estimate lost"
                 self._state = HoldState.BRAKING
                 self._brake_t_s = now_s
                 self._reset_loop(now_s, 0.0)
-                events.append(_event(f"{self._reason}: braking"))
+                events.append(_event("odometry no longer trusted: braking" if coasted
+                                     else f"{self._reason}: braking"))
             if self._state is HoldState.BRAKING and now_s - self._brake_t_s >= cfg.brake_s:
                 self._state = HoldState.SUSPENDED
                 events.append(_event(f"{self._reason}: setpoints stopped"))
@@ -447,7 +496,11 @@ class WallHoldController:
             velocity_m_s = 0.0 if self._state is HoldState.BRAKING else None
             return Command(now_s, self._state, velocity_m_s, events=tuple(events))
 
-        if self._state is not HoldState.HOLDING:
+        if self._state is HoldState.COASTING:
+            # Back from odometry: the loop goes on as it was (no slew restart).
+            self._state = HoldState.HOLDING
+            events.append(_event(f"estimate back: holding {self._distance_m:.2f} m"))
+        elif self._state is not HoldState.HOLDING:
             if self._reason is None:
                 head = "estimate found"
             elif self._reason == "estimate lost":
@@ -462,26 +515,48 @@ class WallHoldController:
 
     # ------------------------------------------------------------------ internals
     def _remember(self, now_s: float, velocity: float | None,
-                  measurement: Measurement | None) -> None:
-        """Keep the vehicle's dead-reckoned motion and the wall filter current."""
-        keep_s = PREDICT_MAX_S + self._config.lost_timeout_s + 1.0
+                  measurement: Measurement | None, position: float | None = None) -> None:
+        """Keep the vehicle's motion (from positions when known, else dead-reckoned from
+        velocities) and the wall filter current."""
+        cfg = self._config
+        keep_s = PREDICT_MAX_S + cfg.lost_timeout_s + cfg.coast_s + 1.0
         if velocity is None or (self._history and self._history[-1][0] > now_s):
             # No vehicle motion known, or a clock that went back: nothing lines up.
             self._history.clear()
             self._wall_x = None
+            self._position_m = None
             if velocity is None:
                 return
         while self._history and self._history[0][0] < now_s - keep_s:
             self._history.popleft()
         if self._history:
             t0, v0, x0 = self._history[-1]
-            x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
+            if position is not None and self._position_m is not None:
+                x = x0 + position - self._position_m      # the autopilot's own position
+            else:
+                x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
         else:
             x = 0.0
+        self._position_m = position
         self._history.append((now_s, velocity, x))
         if measurement is not None and measurement.t_s != self._wall_t_s \
                 and _finite(measurement.distance_m) is not None:
             self._track_wall(measurement)
+
+    def _coast(self, now_s: float) -> Measurement | None:
+        """The distance now from the fused wall position and the vehicle's position, as a
+        measurement, or None when it cannot be trusted: no position from the autopilot,
+        no wall filter, a moving wall, longer than ``coast_s`` since the last estimate,
+        or a standard deviation above ``coast_std_m``."""
+        cfg = self._config
+        if (self._position_m is None or self._wall_x is None or not self._history
+                or self._wall_t_s is None or abs(self._wall_x[1]) > STILL_WALL_M_S):
+            return None
+        gap_s = now_s - self._wall_t_s
+        std_m = math.sqrt(max(self._wall_p[0, 0], 0.0) + (ODOMETRY_DRIFT_M_S * gap_s) ** 2)
+        if not 0.0 <= gap_s <= cfg.coast_s or std_m > cfg.coast_std_m:
+            return None
+        return Measurement(now_s, float(self._wall_x[0]) - self._history[-1][2], None)
 
     def _vehicle_at(self, t_s: float) -> tuple[float, float]:
         """(velocity m/s, displacement m) of the vehicle at ``t_s`` (held at the ends)."""
@@ -521,7 +596,7 @@ class WallHoldController:
         self._wall_p = (np.eye(2) - gain @ h) @ p
 
     def _control(self, now_s: float, m: Measurement, velocity: float | None,
-                 events: list[str]) -> Command:
+                 events: list[str], state: HoldState = HoldState.HOLDING) -> Command:
         cfg = self._config
         dt_s = float(np.clip(now_s - self._t_s, 0.0, MAX_DT_S))
         self._t_s = now_s
@@ -602,10 +677,48 @@ class WallHoldController:
         self._integral_m_s = integral
         self._command_m_s = out
         self._commands.append((now_s, out))
-        return Command(now_s, HoldState.HOLDING, out, error_m=error_m, p_m_s=p,
+        return Command(now_s, state, out, error_m=error_m, p_m_s=p,
                        i_m_s=integral, d_m_s=d, ff_m_s=ff,
                        saturated=not math.isclose(out, total, abs_tol=1e-12),
                        events=tuple(events))
+
+
+class PaperServoController(WallHoldController):
+    """The paper's Algorithm 2: a proportional servo on the latest distance estimate.
+
+    ``velocity = kp_1_s * (d - d_ref)`` on the newest estimate as it is (no carrying it
+    to now, no rate or derivative, no feed-forward, no integral, no acceleration limit,
+    no holding on odometry through a dropout). What the product needs to be safe stays
+    the same for both: the speed limit, never toward a wall closer than ``min_safe_m``,
+    the brake-then-stop failsafes, engagement. Kept to compare against
+    (``wallhold.controller = "paper"``, the wall-hold benchmark).
+    """
+
+    def _coast(self, now_s: float) -> Measurement | None:
+        return None
+
+    def _control(self, now_s: float, m: Measurement, velocity: float | None,
+                 events: list[str], state: HoldState = HoldState.HOLDING) -> Command:
+        cfg = self._config
+        self._t_s = now_s
+        error_m = float(m.distance_m) - self._distance_m
+        p = cfg.kp_1_s * error_m
+        out = _clip(p, cfg.max_speed_m_s)
+        too_close = float(m.distance_m) < cfg.min_safe_m
+        if too_close and not self._too_close:
+            events.append(_event(f"too close ({m.distance_m:.2f} m): moving away only"))
+        self._too_close = too_close
+        if too_close:
+            out = min(out, 0.0)
+        self._command_m_s = out
+        return Command(now_s, state, out, error_m=error_m, p_m_s=p,
+                       saturated=not math.isclose(out, p, abs_tol=1e-12), events=tuple(events))
+
+
+def make_controller(config: WallHoldConfig) -> WallHoldController:
+    """The controller ``config.controller`` names."""
+    return PaperServoController(config) if config.controller == "paper" else \
+        WallHoldController(config)
 
 
 # ---------------------------------------------------------------------- geometry

@@ -77,7 +77,7 @@ SCENARIOS: dict[str, Scenario] = {
         start_distance_m=0.8, duration_s=36.0, turbulence_m_s=0.03,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0, "engage", 0.4), Action(11.0, "set", 0.3),
-                 Action(17.0, "gust", 0.3, 2.0), Action(24.0, "mic_noise", 10.0, 2.5),
+                 Action(17.0, "gust", 0.3, 2.0), Action(24.0, "mic_noise", 10.0, 4.0),
                  Action(33.0, "pilot_mode", "LOITER"))),
     "bench": Scenario(
         name="bench",
@@ -86,7 +86,7 @@ SCENARIOS: dict[str, Scenario] = {
         start_distance_m=0.6, duration_s=60.0, turbulence_m_s=0.05,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0, "engage", 0.6), Action(9.0, "set", 0.35),
-                 Action(34.0, "gust", 0.3, 2.0), Action(42.0, "mic_noise", 10.0, 2.5),
+                 Action(34.0, "gust", 0.3, 2.0), Action(42.0, "mic_noise", 10.0, 4.0),
                  Action(56.0, "pilot_mode", "LOITER"))),
     "hold": Scenario(
         name="hold", description="hold 0.4 m for 30 s in turbulence",
@@ -100,6 +100,17 @@ STEP_FROM_M, STEP_TO_M = 0.6, 0.35
 STEP_BAND_M = 0.02
 HOLD_WINDOW_S = 20.0
 GUST_MIN_M = 0.15
+#: While the estimate is lost the hold goes on on odometry: within this of the set distance.
+LOST_HOLD_M = 0.02
+
+
+def lost_limits(wallhold) -> tuple[float, float]:
+    """(zero velocity after, setpoints stopped after) limits of a lost estimate, s, for
+    a ``WallHoldConfig``: the hold goes on on odometry up to ``coast_s`` after the last
+    estimate (else braking starts after ``lost_timeout_s``), then zero velocity within
+    0.2 s, for ``brake_s``, then the setpoints stop within one period."""
+    held_s = max(wallhold.coast_s, wallhold.lost_timeout_s)
+    return held_s + 0.2, held_s + wallhold.brake_s + 1.0 / wallhold.rate_hz
 
 
 @dataclass(frozen=True)
@@ -112,12 +123,15 @@ class Metrics:
     gust_min_distance_m: float | None = None
     lost_zero_after_s: float | None = None
     lost_stop_after_s: float | None = None
+    lost_hold_error_m: float | None = None
     setpoints_after_mode_change: int | None = None
     min_distance_m: float | None = None
     setpoint_rate_hz: float | None = None
 
-    def rows(self, lost_stop_limit_s: float) -> list[tuple[str, str, str, bool | None]]:
-        """(target, measured, limit, met) for the report."""
+    def rows(self, lost_stop_limit_s: float, lost_zero_limit_s: float = 0.5
+             ) -> list[tuple[str, str, str, bool | None]]:
+        """(target, measured, limit, met) for the report; the limits of a lost estimate
+        follow the run's configuration (:func:`lost_limits`)."""
         def f(v, unit, scale=1.0, digits=2):
             return "-" if v is None else f"{v * scale:.{digits}f} {unit}"
         out = [
@@ -131,8 +145,12 @@ class Metrics:
             ("0.3 m/s gust toward the wall: closest distance",
              f(self.gust_min_distance_m, "m", 1, 3), ">= 0.15 m",
              None if self.gust_min_distance_m is None else self.gust_min_distance_m >= GUST_MIN_M),
+            ("estimate lost: held on odometry within ±2 cm (worst error)",
+             f(self.lost_hold_error_m, "cm", 100, 1), "<= 2 cm",
+             None if self.lost_hold_error_m is None else self.lost_hold_error_m <= LOST_HOLD_M),
             ("estimate lost: zero velocity commanded after", f(self.lost_zero_after_s, "s"),
-             "<= 0.5 s", None if self.lost_zero_after_s is None else self.lost_zero_after_s <= 0.5),
+             f"<= {lost_zero_limit_s:.2f} s",
+             None if self.lost_zero_after_s is None else self.lost_zero_after_s <= lost_zero_limit_s),
             ("estimate lost: setpoints stopped after", f(self.lost_stop_after_s, "s"),
              f"<= {lost_stop_limit_s:.2f} s",
              None if self.lost_stop_after_s is None else self.lost_stop_after_s <= lost_stop_limit_s),
@@ -213,6 +231,12 @@ def metrics(scenario: Scenario, truth: np.ndarray, setpoints: np.ndarray, events
         zero = np.flatnonzero(window & (sp_v == 0.0))
         if zero.size:
             out["lost_zero_after_s"] = float(sp_t[zero[0]] - lost_t)
+            # The set distance then: the one of the last "set" / "engage" before.
+            held = [a for a in scenario.actions if a.kind in ("engage", "set")
+                    and a.t_s <= burst.t_s]
+            sel = (t >= lost_t) & (t <= sp_t[zero[0]])
+            if held and np.any(sel):
+                out["lost_hold_error_m"] = float(np.max(np.abs(d[sel] - float(held[-1].value))))
         sent = np.flatnonzero(window)
         if sent.size:
             out["lost_stop_after_s"] = float(sp_t[sent[-1]] - lost_t)

@@ -228,14 +228,23 @@ def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_po
 
 
 def parse_settings(items) -> dict:
-    """``["wallhold.kp_1_s=4", ...]`` -> ``{"wallhold": {"kp_1_s": "4"}}`` (TOML values)."""
+    """``["wallhold.kp_1_s=4", ...]`` -> ``{"wallhold": {"kp_1_s": "4"}}`` (TOML values;
+    a bare word that is no TOML value, ``wallhold.controller=paper``, is a string)."""
+    import json
+    import tomllib
+
     out: dict = {}
     for item in items or ():
         key, sep, value = item.partition("=")
         section, dot, name = key.strip().partition(".")
-        if not sep or not dot or not section or not name or not value.strip():
+        value = value.strip()
+        if not sep or not dot or not section or not name or not value:
             raise UserError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. wallhold.kp_1_s=4")
-        out.setdefault(section, {})[name] = value.strip()
+        try:
+            tomllib.loads(f"v = {value}")
+        except tomllib.TOMLDecodeError:
+            value = json.dumps(value)          # a TOML basic string
+        out.setdefault(section, {})[name] = value
     return out
 
 
@@ -596,9 +605,9 @@ def cmd_sim(args) -> int:
     result = write_outputs(session, out_dir, plot)
     out.write(f"3. wrote {out_dir}/run.csv, events.csv, metrics.json"
               f"{', run.png' if plot else ''}\n")
-    limit = _stop_limit(config_path)
+    stop_limit, zero_limit = _lost_limits(config_path)
     out.write("4. metrics (simulated time):\n")
-    rows = result.rows(limit)
+    rows = result.rows(stop_limit, zero_limit)
     width = max(len(r[0]) for r in rows)
     for name, measured, target, met in rows:
         if measured == "-":
@@ -609,11 +618,13 @@ def cmd_sim(args) -> int:
     return 130 if stopped else 0
 
 
-def _stop_limit(config_path: Path) -> float:
-    """lost_timeout_s + brake_s + one setpoint period of the run's configuration."""
+def _lost_limits(config_path: Path) -> tuple[float, float]:
+    """(setpoints stopped, zero velocity) limits of a lost estimate for the run's
+    configuration (:func:`sim.scenario.lost_limits`)."""
     from companion.config import load_config
-    w = load_config(config_path).wallhold
-    return w.lost_timeout_s + w.brake_s + 1.0 / w.rate_hz
+    from sim.scenario import lost_limits
+    zero_s, stop_s = lost_limits(load_config(config_path).wallhold)
+    return stop_s, zero_s
 
 
 def _progress_printer(out, tty: bool):

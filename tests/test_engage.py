@@ -216,8 +216,40 @@ def test_standing_request_engages_once_when_guided():
     assert not sup.engaged                           # the request was used up
 
 
-def test_lost_estimate_brakes_at_once_then_stops(setup):
+def test_lost_estimate_holds_on_odometry_then_brakes_then_stops(setup):
+    """The autopilot's local position is known (LOCAL_POSITION_NED) and the wall still:
+    the hold goes on for coast_s on the fused distance, then zero velocity for brake_s,
+    then nothing."""
     sup, vehicle = setup
+    user1(sup, vehicle, 0.0, 1, 0.4)
+    outs = run(sup, vehicle, 0.0, 2.0)
+    last_good = outs[-1][0]
+    w = sup.config.wallhold
+    outs = run(sup, vehicle, 2.0, 6.0, measured=False)
+    states = [(t, o.command.state) for t, o in outs if o.command is not None]
+    coasting = [t for t, state in states if state is HoldState.COASTING]
+    assert coasting and coasting[0] - last_good <= w.lost_timeout_s + 0.03
+    # coast_s counts from the last estimate (the odometry's uncertainty reaches
+    # coast_std_m at about the same time with the defaults).
+    assert coasting[-1] - last_good == pytest.approx(w.coast_s, abs=0.05)
+    texts = [text for _, o in outs for text, _ in o.texts]
+    assert "estimate lost: holding on odometry" in texts
+    assert "odometry no longer trusted: braking" in texts
+    sent = [(t, o.setpoint.vx_m_s) for t, o in outs if o.setpoint is not None]
+    # While coasting it still holds (the fused distance is 0.5 m for 0.4 m: toward).
+    assert all(v > 0.0 for t, v in sent if t <= coasting[-1])
+    zero = [t for t, v in sent if v == 0.0]
+    assert zero and zero[0] > coasting[-1]
+    assert sent[-1][0] - last_good <= w.coast_s + w.brake_s + 1.0 / w.rate_hz + 0.03
+    assert all(v == 0.0 for t, v in sent if t >= zero[0])
+
+
+def test_lost_estimate_without_coasting_brakes_at_once_then_stops():
+    cfg = config(coast_s=0.0)
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0)
+    motion(vehicle, 0.0)
+    sup = WallHoldSupervisor(cfg)
     user1(sup, vehicle, 0.0, 1, 0.4)
     outs = run(sup, vehicle, 0.0, 2.0)
     last_good = outs[-1][0]

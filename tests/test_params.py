@@ -38,6 +38,7 @@ EXPECTED = {
     "ACW_MAX_DIST": ("sensor", "max_distance_m", mm.MAV_PARAM_TYPE_REAL32),
     "ACW_ORIENT": ("sensor", "orientation", mm.MAV_PARAM_TYPE_INT32),
     "ACW_SENSOR_ID": ("sensor", "id", mm.MAV_PARAM_TYPE_INT32),
+    "ACW_HOLD_COAST": ("wallhold", "coast_s", mm.MAV_PARAM_TYPE_REAL32),
 }
 
 

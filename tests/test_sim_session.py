@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.scenario import SCENARIOS, Action, Scenario, metrics
+from companion.wallhold import WallHoldConfig
+from sim.scenario import SCENARIOS, Action, Scenario, lost_limits, metrics
 from sim.session import parse_settings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +40,8 @@ def test_metrics_of_a_synthetic_step_hold_gust_and_loss():
     assert m.gust_min_distance_m == pytest.approx(0.30, abs=0.005)
     assert m.lost_zero_after_s == pytest.approx(0.35, abs=0.06)
     assert m.lost_stop_after_s == pytest.approx(1.3, abs=0.06)
+    # Until the zero, the vehicle stayed at the set distance (0.35 m, long settled).
+    assert m.lost_hold_error_m == pytest.approx(0.0, abs=1e-3)
     assert m.setpoints_after_mode_change == 3          # 38.20 ... 38.30 came after it
     rows = {r[0]: r for r in m.rows(1.35)}
     assert rows["mode change: setpoints after the companion saw it"][3] is False
@@ -85,8 +88,11 @@ def test_companion_sim_tour_closes_the_loop_and_meets_its_targets(tmp_path):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["gust_min_distance_m"] >= 0.15
-    assert m["lost_zero_after_s"] <= 0.5
-    assert m["lost_stop_after_s"] <= 0.3 + 1.0 + 0.05 + 0.05
+    # The 4 s noise burst: held on odometry (coast_s 2 s), then braking, then stopped.
+    zero_limit_s, stop_limit_s = lost_limits(WallHoldConfig())
+    assert 1.0 <= m["lost_zero_after_s"] <= zero_limit_s
+    assert m["lost_hold_error_m"] <= 0.02
+    assert m["lost_stop_after_s"] <= stop_limit_s + 0.05
     assert m["setpoints_after_mode_change"] == 0
     assert m["setpoint_rate_hz"] >= 10.0
     rows = list(csv.DictReader(open(out / "run.csv")))
@@ -106,7 +112,9 @@ def test_companion_sim_tour_closes_the_loop_and_meets_its_targets(tmp_path):
     assert ("ack", "engage 0.4") in kinds and ("ack", "set 0.3") in kinds
     assert ("mode_seen", "LOITER") in kinds
     texts = " | ".join(d for k, d in kinds if k == "statustext")
-    assert "wall-hold on: 0.40 m" in texts and "braking" in texts and "wall-hold off" in texts
+    assert "wall-hold on: 0.40 m" in texts and "wall-hold off" in texts
+    assert "estimate lost: holding on odometry" in texts
+    assert "odometry no longer trusted: braking" in texts
     report = json.loads((out / "sim-report.json").read_text())
     assert "Traceback" not in (out / "companion.log").read_text()
     assert report is not None

@@ -85,12 +85,15 @@ def _zero(t_s: float) -> float:
 def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
         set_distance: tuple[tuple[float, float], ...] = (), disturbance=_zero,
         wall=_zero, override=lambda t_s: None, tau_s: float = 0.5,
-        velocity_delay_s: float = 0.0) -> Flight:
+        velocity_delay_s: float = 0.0, dropout=(math.inf, math.inf),
+        odometry: bool = False) -> Flight:
     """Closed loop: engaged at t = 0 (SUSPENDED until the first estimate).
 
     ``disturbance(t)`` and ``wall(t)`` are velocities (m/s, toward the wall / the wall
     moving away); ``override(t)`` is the velocity the autopilot flies instead of the
-    setpoint (avoidance), or None.
+    setpoint (avoidance), or None. No estimate arrives within ``dropout`` (t0, t1);
+    ``odometry``: the controller is also given the vehicle's position along the axis
+    (its true displacement, as an EKF's local position, with 1 mm noise).
     """
     rng = np.random.default_rng(seed)
     vehicle = FirstOrderVehicle(start_m, tau_s=tau_s)
@@ -106,21 +109,27 @@ def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
     changes = sorted(set_distance)
     next_estimate_s, next_update_s = LATENCY_S, 0.0
     measurement, setpoint, commands = None, None, []
+    moved_m = 0.0                 # the vehicle's true displacement toward the wall
     for k in range(n):
         g, w = disturbance(t[k]), wall(t[k])
         distance[k] = vehicle.distance_m
         velocity[k] = vehicle.own_m_s + g
         rate[k] = w - velocity[k]
+        if k:
+            moved_m += velocity[k - 1] * SIM_DT_S
         if t[k] >= next_estimate_s - 1e-9:
             next_estimate_s += 1.0 / ESTIMATE_HZ
             j = k - lag
-            measurement = Measurement(t[j], distance[j] + rng.normal(0.0, DISTANCE_NOISE_M),
-                                      rate[j] + rng.normal(0.0, RATE_NOISE_M_S))
+            if not dropout[0] <= t[k] < dropout[1]:
+                measurement = Measurement(t[j], distance[j] + rng.normal(0.0, DISTANCE_NOISE_M),
+                                          rate[j] + rng.normal(0.0, RATE_NOISE_M_S))
         if t[k] >= next_update_s - 1e-9:
             next_update_s += 1.0 / config.rate_hz
             while changes and changes[0][0] <= t[k]:
                 controller.set_distance(changes.pop(0)[1])
-            command = controller.update(t[k], measurement, velocity[max(k - velocity_lag, 0)])
+            position = moved_m + rng.normal(0.0, 0.001) if odometry else None
+            command = controller.update(t[k], measurement, velocity[max(k - velocity_lag, 0)],
+                                        None, position)
             commands.append(command)
             setpoint = command.velocity_m_s
         flown = override(t[k])
@@ -359,6 +368,39 @@ def test_lost_estimate_brakes_then_stops_setpoints(after_loss):
     assert all(c.events == () for c in stopped[1:])
 
 
+@pytest.mark.parametrize("wall_m_s", [0.0, 0.1])
+def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
+    """The shipped defaults, 1.5 s without an estimate while a 0.2 m/s disturbance
+    pushes toward the wall for 1 s: on the wall position fused with the vehicle's
+    position the controller pushes back, where braking lets it drift. A moving wall
+    cannot be predicted: then it brakes as before."""
+    config = WallHoldConfig(distance_m=0.4)
+    push = lambda t_s: 0.2 if 4.0 <= t_s < 5.0 else 0.0      # noqa: E731
+    wall = lambda t_s: wall_m_s                               # noqa: E731
+    kw = dict(start_m=0.4, seconds=7.0, seed=5, disturbance=push, dropout=(3.9, 5.4),
+              wall=wall)
+    fused = fly(config, odometry=True, **kw)
+    braked = fly(config, odometry=False, **kw)
+    states = {c.state for c in fused.commands if 4.3 <= c.t_s < 5.4}
+    if wall_m_s:
+        # A wall moving at 0.1 m/s: no prediction, the old failsafe.
+        assert states <= {HoldState.BRAKING, HoldState.SUSPENDED}, states
+        return
+    assert states == {HoldState.COASTING}, states
+    assert "estimate lost: holding on odometry" in all_events(fused.commands)
+    # The fused distance is the true one within a few mm all through the dropout.
+    for c in fused.commands:
+        if 4.3 <= c.t_s < 5.4:
+            true_m = fused.distance_m[int(round(c.t_s / SIM_DT_S))]
+            assert abs(config.distance_m + c.error_m - true_m) < 0.005, (c.t_s, c.error_m)
+    window = (fused.t_s >= 3.9) & (fused.t_s < 6.0)
+    closest_fused = fused.distance_m[window].min()
+    closest_braked = braked.distance_m[window].min()
+    assert closest_fused > closest_braked + 0.05, (closest_fused, closest_braked)
+    assert closest_fused > 0.3
+    assert not [c for c in fused.commands if c.state is HoldState.BRAKING]
+
+
 def test_fault_brakes_at_once_and_names_the_fault():
     ctl = holding(distance_m=TUNED.distance_m + 0.1)
     drive(ctl, 0.0, 1.0, TUNED.distance_m + 0.1)
@@ -590,3 +632,31 @@ def test_dataclasses_are_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         Command(0.0, HoldState.OFF, None).velocity_m_s = 1.0
     assert HoldState.HOLDING == "holding"
+
+
+# ------------------------------------------------------------------ the paper's Algorithm 2
+def test_paper_servo_is_proportional_on_the_estimate_and_keeps_the_safety_rules():
+    from companion.wallhold import PaperServoController, make_controller
+
+    config = WallHoldConfig(distance_m=0.4, controller="paper")
+    ctl = make_controller(config)
+    assert isinstance(ctl, PaperServoController)
+    ctl.update(0.0, Measurement(0.0, 0.45, 0.1), 0.0)
+    ctl.engage(0.0)
+    cmd = ctl.update(0.05, Measurement(0.05, 0.45, 0.1), 0.0)
+    # kp * error, at once (no slew from 0, no rate, no integral).
+    assert cmd.velocity_m_s == pytest.approx(config.kp_1_s * 0.05)
+    assert (cmd.i_m_s, cmd.d_m_s, cmd.ff_m_s) == (0.0, 0.0, 0.0)
+    far = ctl.update(0.1, Measurement(0.1, 1.0, 0.0), 0.0)
+    assert far.velocity_m_s == pytest.approx(config.max_speed_m_s) and far.saturated
+    close = ctl.update(0.15, Measurement(0.15, 0.1, 0.0), 0.0)
+    assert close.velocity_m_s < 0.0 and any("too close" in e for e in close.events)
+    # No holding on odometry: a lost estimate brakes, even with the vehicle's position.
+    out = [ctl.update(0.15 + i * PERIOD_S, None, 0.0, None, 0.0) for i in range(1, 15)]
+    assert HoldState.BRAKING in {c.state for c in out}
+    assert HoldState.COASTING not in {c.state for c in out}
+
+
+def test_controller_names_are_checked():
+    with pytest.raises(ConfigError, match="wallhold.controller"):
+        WallHoldConfig(controller="pid")
