@@ -1,4 +1,9 @@
-"""Command line: ``companion calibrate``, ``companion estimate``, ``companion demo``.
+"""Command line: ``companion calibrate``, ``estimate``, ``run``, ``replay``, ``demo``,
+``sim``, ``sim-autopilot``.
+
+The one module of the product that knows the simulator: ``demo``, ``sim`` and
+``sim-autopilot`` import :mod:`sim` when they run (the dependency arrows are
+simulator -> product -> bridge; nothing else in ``companion`` imports ``sim``).
 
 User errors (bad files, options, tables) print one line ``companion: error: ...`` on
 stderr and exit with status 2; nothing is overwritten. ``--debug`` shows tracebacks.
@@ -217,7 +222,7 @@ def main(argv=None) -> int:
         if args.command == "estimate":
             return cmd_estimate(args)
         if args.command == "demo":
-            from companion.demo import run_demo
+            from sim.demo import run_demo
             return run_demo(args)
         if args.command == "run":
             from companion.run import cmd_run

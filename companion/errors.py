@@ -8,15 +8,10 @@ with status 2, without a traceback. Foreign exceptions are re-raised from ours w
 
 from __future__ import annotations
 
-
-class CompanionError(Exception):
-    """Base class of every error raised on purpose by this project."""
-
-
-class UserError(CompanionError):
-    """An error caused by input the user controls; reported in one line, exit code 2."""
-
-    exit_code = 2
+# The base classes and the link's errors live in the lowest layer, the MAVLink bridge
+# (it must not import the product): the same classes, one hierarchy.
+from mavlink_bridge.errors import (LinkClosedError, LinkError, LinkOpenError,  # noqa: F401
+                                   ProjectError as CompanionError, SigningKeyError, UserError)
 
 
 class InputFileError(UserError):
@@ -41,18 +36,6 @@ class ConfigError(UserError):
 
 class CalibrationError(UserError):
     """Free-field recordings cannot be turned into a table."""
-
-
-class LinkError(CompanionError):
-    """A MAVLink link failed: it cannot be opened, or it is used after ``close()``."""
-
-
-class LinkOpenError(LinkError, UserError):
-    """A link URL is malformed or its transport cannot be opened (one line, exit code 2)."""
-
-
-class LinkClosedError(LinkError):
-    """``send``/``recv`` on a link that has been closed."""
 
 
 class AudioError(CompanionError):

@@ -45,7 +45,7 @@ def _file_logging(config) -> None:
 
 def signing_config(security):
     """The link's :class:`~mavlink_bridge.SigningConfig` from ``[security]``, or None."""
-    from companion.errors import ConfigError
+    from companion.errors import ConfigError, SigningKeyError
     from mavlink_bridge import SigningConfig, key_from_hex, key_from_passphrase
 
     if not (security.signing_passphrase or security.signing_key_hex):
@@ -57,7 +57,7 @@ def signing_config(security):
         # the companion refuses unsigned commands and parameter writes itself.
         config = SigningConfig(key=key, link_id=security.signing_link_id, sign_outgoing=True,
                                accept_unsigned=True)
-    except ConfigError as exc:
+    except SigningKeyError as exc:
         raise ConfigError(f"security: {exc}") from None
     log.info("MAVLink 2 signing on (key %s, link id %d)", config.fingerprint, config.link_id)
     return config

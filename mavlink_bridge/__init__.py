@@ -15,7 +15,7 @@ dataclasses of :mod:`mavlink_bridge.messages`.
 See :mod:`mavlink_bridge.link` for the URL forms, threads, queues and reconnection.
 """
 
-from companion.errors import LinkClosedError, LinkError, LinkOpenError
+from mavlink_bridge.errors import LinkClosedError, LinkError, LinkOpenError
 from mavlink_bridge.link import Link, LinkStats, open_link
 from mavlink_bridge import messages
 from mavlink_bridge.signing import SigningConfig, key_from_hex, key_from_passphrase

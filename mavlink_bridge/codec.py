@@ -40,7 +40,7 @@ import re
 import struct
 import threading
 
-from companion.errors import LinkError
+from mavlink_bridge.errors import LinkError
 from mavlink_bridge import messages as mm
 from mavlink_bridge.signing import SignatureCheck, signing_state
 

@@ -69,7 +69,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from companion.errors import LinkClosedError, LinkError, LinkOpenError
+from mavlink_bridge.errors import LinkClosedError, LinkError, LinkOpenError
 from mavlink_bridge.messages import Received
 
 log = logging.getLogger(__name__)

@@ -11,7 +11,7 @@ natural one (``DISTANCE_SENSOR`` distances in cm, as ArduPilot and PX4 document 
 
 Wire precision: MAVLink ``float`` fields are IEEE single precision, so a value comes
 back as ``float(numpy.float32(value))``; integer fields must fit their MAVLink type
-(encoding raises :class:`~companion.errors.LinkError` otherwise). Sequences are
+(encoding raises :class:`~mavlink_bridge.errors.LinkError` otherwise). Sequences are
 normalised to tuples of the message's fixed array length (shorter ones are padded
 with zeros), so a message compares equal to its decoded copy.
 

@@ -39,7 +39,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from companion.errors import ConfigError
+from mavlink_bridge.errors import SigningKeyError
 
 log = logging.getLogger(__name__)
 
@@ -84,13 +84,13 @@ def key_from_passphrase(text: str) -> bytes:
 
     Raises
     ------
-    ConfigError
+    SigningKeyError
         Not a string, or empty.
     """
     if not isinstance(text, str):
-        raise ConfigError(f"signing passphrase must be text, got {type(text).__name__}")
+        raise SigningKeyError(f"signing passphrase must be text, got {type(text).__name__}")
     if not text:
-        raise ConfigError("signing passphrase is empty")
+        raise SigningKeyError("signing passphrase is empty")
     return hashlib.sha256(text.encode("utf-8")).digest()
 
 
@@ -99,19 +99,19 @@ def key_from_hex(text: str) -> bytes:
 
     Raises
     ------
-    ConfigError
+    SigningKeyError
         Not 64 hexadecimal digits. The message never repeats the text (it is a secret).
     """
     if not isinstance(text, str):
-        raise ConfigError(f"signing key must be text (64 hex digits), got {type(text).__name__}")
+        raise SigningKeyError(f"signing key must be text (64 hex digits), got {type(text).__name__}")
     digits = "".join(text.split()).replace(":", "")
     if len(digits) != 2 * KEY_BYTES:
-        raise ConfigError(f"signing key must be {2 * KEY_BYTES} hex digits ({KEY_BYTES} bytes), "
+        raise SigningKeyError(f"signing key must be {2 * KEY_BYTES} hex digits ({KEY_BYTES} bytes), "
                           f"got {len(digits)} characters")
     try:
         return bytes.fromhex(digits)
     except ValueError:
-        raise ConfigError(f"signing key must be {2 * KEY_BYTES} hex digits: it contains "
+        raise SigningKeyError(f"signing key must be {2 * KEY_BYTES} hex digits: it contains "
                           "characters other than 0-9 and a-f") from None
 
 
@@ -140,7 +140,7 @@ class SigningConfig:
 
     Raises
     ------
-    ConfigError
+    SigningKeyError
         A key that is not 32 bytes or is all zeros (ArduPilot treats an all-zero key
         as "signing disabled"), a link id out of range, a flag that is not a bool.
     """
@@ -156,17 +156,17 @@ class SigningConfig:
             key = bytes(key)
             object.__setattr__(self, "key", key)
         if not isinstance(key, bytes):
-            raise ConfigError(f"signing key must be {KEY_BYTES} bytes, got {type(key).__name__}")
+            raise SigningKeyError(f"signing key must be {KEY_BYTES} bytes, got {type(key).__name__}")
         if len(key) != KEY_BYTES:
-            raise ConfigError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
+            raise SigningKeyError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
         if not any(key):
-            raise ConfigError("signing key is all zeros (ArduPilot treats that as signing disabled)")
+            raise SigningKeyError("signing key is all zeros (ArduPilot treats that as signing disabled)")
         if isinstance(self.link_id, bool) or not isinstance(self.link_id, int) \
                 or not 0 <= self.link_id <= 255:
-            raise ConfigError(f"signing link_id = {self.link_id!r}: expected an integer 0-255")
+            raise SigningKeyError(f"signing link_id = {self.link_id!r}: expected an integer 0-255")
         for name in ("sign_outgoing", "accept_unsigned"):
             if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"signing {name} = {getattr(self, name)!r}: expected true or false")
+                raise SigningKeyError(f"signing {name} = {getattr(self, name)!r}: expected true or false")
 
     @property
     def fingerprint(self) -> str:

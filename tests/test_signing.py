@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from companion.errors import ConfigError
+from mavlink_bridge.errors import SigningKeyError
 from mavlink_bridge import (Heartbeat, SigningConfig, StatusText, key_from_hex, key_from_passphrase,
                             open_link)
 from mavlink_bridge import messages as mm
@@ -304,7 +304,7 @@ def test_key_from_hex():
     (lambda: SigningConfig(KEY, accept_unsigned="no"), "accept_unsigned = 'no'"),
 ])
 def test_bad_signing_settings_are_one_line_config_errors(make, match):
-    with pytest.raises(ConfigError, match=match) as info:
+    with pytest.raises(SigningKeyError, match=match) as info:
         make()
     text = str(info.value)
     assert "\n" not in text and "zz" * 4 not in text and KEY.hex()[:8] not in text
