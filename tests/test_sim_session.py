@@ -79,7 +79,10 @@ def run_sim(tmp_path, *args, timeout_s=240):
 
 
 @pytest.mark.slow
-def test_companion_sim_tour_closes_the_loop_and_meets_its_targets(tmp_path):
+def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_change(tmp_path):
+    """The tour between real processes over UDP: its targets (the gust, the lost estimate
+    held on odometry, the mode change, the setpoint rate; the tour has no 0.6 -> 0.35 m
+    step, the bench scenario scores that), the files, and the hold at 0.3 m."""
     proc, out = run_sim(tmp_path, "--scenario", "tour", "--speed", "2")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
@@ -117,7 +120,9 @@ def test_companion_sim_tour_closes_the_loop_and_meets_its_targets(tmp_path):
     assert "odometry no longer trusted: braking" in texts
     report = json.loads((out / "sim-report.json").read_text())
     assert "Traceback" not in (out / "companion.log").read_text()
-    assert report is not None
+    # The autopilot's side: readings arrived (PRX1) and the setpoints were flown in GUIDED.
+    assert report["distance_sensor"]["in_range"] > 500, report["distance_sensor"]
+    assert report["guided_velocity_targets"] > 200, report["setpoints"]
     assert "metrics (simulated time)" in proc.stdout and "MISSED" not in proc.stdout
 
 
