@@ -28,6 +28,7 @@ Fixtures
 from __future__ import annotations
 
 import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -153,6 +154,14 @@ def stop_process(proc, timeout_s: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout_s)
+
+
+def free_udp_port() -> int:
+    """An ephemeral UDP port on 127.0.0.1 that was free a moment ago (it also serves
+    for TCP: the tests bind each on 127.0.0.1 right away)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def wait_for(predicate, timeout_s: float, poll_s: float = 0.02):

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import stop_process, wait_for
+from conftest import free_udp_port, stop_process, wait_for  # noqa: F401 (re-exported)
 
 from mavlink_bridge import messages as mm
 from mavlink_bridge import open_link
@@ -51,11 +51,6 @@ SEED = 93000
 
 # ------------------------------------------------------------------------ helpers
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import free_udp_port
 from mavlink_bridge import messages as mm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,12 +42,6 @@ SECONDS = 3.0
 #: The whole calibration: 3 x (2 s settle + 3 s) plus start-up and the table.
 RUN_TIMEOUT_S = 60.0
 
-
-def free_udp_port() -> int:
-    """An ephemeral port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _env() -> dict:

@@ -21,7 +21,6 @@ import json
 import math
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import textwrap
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import FS_HZ, stop_process
+from conftest import FS_HZ, free_udp_port, stop_process
 
 from companion.app import Companion, Recorder
 from companion.audio import ArraySource
@@ -572,12 +571,6 @@ def test_a_disk_error_stops_the_recording_with_one_error_not_the_companion(
 
 
 # ------------------------------------------------------------------ end to end
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_run_record_then_replay_end_to_end(table_44k_path, tmp_path):
