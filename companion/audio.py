@@ -262,21 +262,36 @@ class ArraySource(BaseAudioSource):
         Injected time (s) and wait; tests pass a fake pair.
     name : str
         For messages and ``status.detail``.
+    buffer_frames : int, optional
+        With ``realtime``, behave like a device with a buffer of this many frames:
+        frames that became due and were not read before ``buffer_frames`` newer ones
+        arrived are lost, in whole blocks of ``block_frames`` (the oldest first), each
+        counted in ``status.overflows``. None (default): nothing is ever lost, a late
+        consumer gets the backlog.
+    block_frames : int
+        The driver's block size for ``buffer_frames``.
     """
 
     def __init__(self, samples, sample_rate_hz: float, *, realtime: bool = False,
                  clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep, name: str = "array"):
+                 sleep: Callable[[float], None] = time.sleep, name: str = "array",
+                 buffer_frames: int | None = None, block_frames: int = 1024):
         x = np.asarray(samples, dtype=np.float32)
         if x.ndim != 1:
             raise ValueError(f"samples must be 1-D (mono), got shape {x.shape}")
         if not (sample_rate_hz > 0 and math.isfinite(sample_rate_hz)):
             raise ValueError(f"sample_rate_hz must be > 0, got {sample_rate_hz}")
+        if buffer_frames is not None and not (realtime and buffer_frames >= block_frames >= 1):
+            raise ValueError("buffer_frames needs realtime and buffer_frames >= block_frames >= 1")
         self._x = x
         self.sample_rate_hz = float(sample_rate_hz)
         self.name = name
         self._pos = 0
         self._pacer = _Pacer(sample_rate_hz, clock, sleep) if realtime else None
+        self._buffer_frames = buffer_frames
+        self._block_frames = int(block_frames)
+        self._overflows = 0
+        self._details: dict[bool, str] = {}
 
     @property
     def n_frames(self) -> int:
@@ -287,6 +302,11 @@ class ArraySource(BaseAudioSource):
         remaining = self._x.size - self._pos
         if remaining <= 0:
             raise EndOfAudio(f"{self.name}: end of audio after {self._x.size} frames")
+        if self._buffer_frames is not None:
+            self._drop_overrun()
+            remaining = self._x.size - self._pos
+            if remaining <= 0:
+                raise EndOfAudio(f"{self.name}: end of audio after {self._x.size} frames")
         want = min(n_frames, remaining)
         if self._pacer is not None:
             want = self._pacer.frames_due(self._pos, want, timeout_s)
@@ -294,12 +314,27 @@ class ArraySource(BaseAudioSource):
         self._pos += want
         return out
 
+    def _drop_overrun(self) -> None:
+        """Lose what a device's full buffer would have overwritten by now."""
+        pacer = self._pacer
+        if pacer._t0 is None:
+            return          # time starts at the first read
+        due = math.floor((pacer.clock() - pacer._t0) * pacer.rate_hz + 1e-6)
+        excess = min(due, self._x.size) - self._pos - self._buffer_frames
+        if excess > 0:
+            blocks = -(-excess // self._block_frames)
+            self._pos = min(self._pos + blocks * self._block_frames, self._x.size)
+            self._overflows += blocks
+            log.debug("%s: consumer late, %d block(s) dropped", self.name, blocks)
+
     def _status_fields(self):
+        # The loop asks for the status after every read: the text is made once.
         at_end = self._pos >= self._x.size
-        detail = f"{self.name}, {self.sample_rate_hz:g} Hz"
-        if at_end:
-            detail += ", at its end"
-        return 0, 0, not at_end, detail
+        detail = self._details.get(at_end)
+        if detail is None:
+            detail = f"{self.name}, {self.sample_rate_hz:g} Hz" + (", at its end" if at_end else "")
+            self._details[at_end] = detail
+        return self._overflows, 0, not at_end, detail
 
 
 class WavFileSource(ArraySource):

@@ -197,6 +197,11 @@ class RippleAnalyser:
     ``analyse`` returns ``z`` on the quefrency grid ``q_j = j / (n_fft_q * df)`` for
     ``j`` in ``[j_min, j_max]``, the cells of walls between ``min_distance_m`` and
     ``max_distance_m``.
+
+    With every bin valid (no tonal mask, the default) the weights are all one: the
+    weighted design matrix, its normal matrix and the taper's norms are then the same
+    in every update and are computed once (``_all_valid``). The products they replace
+    are exact (a weight of one changes no bit), so the results are the same.
     """
 
     def __init__(self, freqs_hz: np.ndarray, config: EstimatorConfig):
@@ -222,6 +227,25 @@ class RippleAnalyser:
         self.rms_bandwidth_hz = float(np.sqrt(np.sum(w2 * (self.freqs_hz - fbar) ** 2) / np.sum(w2)))
         self._dft = None
         self._bin_index = np.arange(m, dtype=float)
+        #: The all-valid mask (read-only); :meth:`analyse` recognises it without a test.
+        self.all_valid = np.ones(m, dtype=bool)
+        self.all_valid.setflags(write=False)
+        # What the all-valid weights make of the fit and of the normalisation, computed
+        # exactly as analyse() and analyse_moving() compute them for any mask.
+        w = self.all_valid.astype(float)
+        vw = self.vander * w[:, None]
+        self._vw_t_1 = vw.T
+        self._gram_1 = vw.T @ self.vander
+        self._n_valid_1 = max(float(w.sum()), 1.0)
+        u = self.taper * w
+        self._uu_1 = float(u @ u)
+        self._wv32_1 = self.all_valid.astype(np.float32)
+        self._n_valid32_1 = max(float(self._wv32_1.sum()), 1.0)
+        self._u32_1 = self.taper * self._wv32_1
+        self._uu32_1 = float(self._u32_1 @ self._u32_1)
+        self._wv32_pairs = np.repeat(self._wv32_1, 2)
+        self._twiddles: dict[tuple[int, int], np.ndarray] = {}
+        self._rows32 = None
 
     @property
     def n_cells(self) -> int:
@@ -241,10 +265,17 @@ class RippleAnalyser:
         self.j_max = int(math.ceil(q_hi / self.dq_s))
         self.c_m_s = c_m_s
         self.geometry = geo
+        # Phase per Hz and per m/s of path rate (the first product of analyse_moving's
+        # theta, which depends on nothing else).
+        self._theta_per_rate = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :]
+        self._theta_per_rate32 = self._theta_per_rate.astype(np.float32)
 
     def set_speed_of_sound(self, c_m_s: float) -> None:
         """Use another speed of sound from now on (the air temperature changed)."""
         self._set_range(float(c_m_s))
+
+    def _is_all_valid(self, valid: np.ndarray) -> bool:
+        return valid is self.all_valid or bool(valid.all())
 
     def analyse(self, diff_db: np.ndarray, valid: np.ndarray, return_trend: bool = False,
                 spectrum: bool = True):
@@ -265,26 +296,38 @@ class RippleAnalyser:
         -------
         ndarray, shape (j_max - j_min + 1,), or None
         """
-        w = valid.astype(float)
-        vw = self.vander * w[:, None]
-        # Normal equations of the weighted fit (a few unknowns, well conditioned:
-        # Legendre polynomials on [-1, 1]); cheaper than a general least squares.
-        coef = np.linalg.solve(vw.T @ self.vander, vw.T @ diff_db)
-        trend = self.vander @ coef
-        if not spectrum:
-            return (None, trend) if return_trend else None
-        resid = (diff_db - trend) * w
-        n_valid = max(float(w.sum()), 1.0)
-        var = float(resid @ resid) / n_valid
-        u = self.taper * w
-        spec = np.fft.rfft(u * resid, n=self.n_fft_q)[self.j_min:self.j_max + 1]
+        if self._is_all_valid(valid):
+            # Weights of one: the same fit as below without the products by one.
+            coef = _solve(self._gram_1, self._vw_t_1 @ diff_db)
+            trend = self.vander @ coef
+            if not spectrum:
+                return (None, trend) if return_trend else None
+            resid = diff_db - trend
+            var = float(resid @ resid) / self._n_valid_1
+            spec = np.fft.rfft(self.taper * resid, n=self.n_fft_q)[self.j_min:self.j_max + 1]
+            uu = self._uu_1
+        else:
+            w = valid.astype(float)
+            vw = self.vander * w[:, None]
+            # Normal equations of the weighted fit (a few unknowns, well conditioned:
+            # Legendre polynomials on [-1, 1]); cheaper than a general least squares.
+            coef = _solve(vw.T @ self.vander, vw.T @ diff_db)
+            trend = self.vander @ coef
+            if not spectrum:
+                return (None, trend) if return_trend else None
+            resid = (diff_db - trend) * w
+            n_valid = max(float(w.sum()), 1.0)
+            var = float(resid @ resid) / n_valid
+            u = self.taper * w
+            spec = np.fft.rfft(u * resid, n=self.n_fft_q)[self.j_min:self.j_max + 1]
+            uu = float(u @ u)
         power = spec.real ** 2 + spec.imag ** 2
-        z = power / max(var * float(u @ u), 1e-300)
+        z = power / max(var * uu, 1e-300)
         return (z, trend) if return_trend else z
 
     def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
                        valid: np.ndarray, path_rates_m_s: np.ndarray, lo: int = 0,
-                       hi: int | None = None) -> np.ndarray:
+                       hi: int | None = None, order=None) -> np.ndarray:
         """Ripple power of a moving wall, each segment's ripple moved to the newest time.
 
         A wall moving at ``v`` changes the reflection's extra path at
@@ -298,7 +341,7 @@ class RippleAnalyser:
 
         Parameters
         ----------
-        ratios : ndarray, shape (K, M)
+        ratios : ndarray, shape (K, M) or (R, M) with ``order``
             Per-segment ``measured / reference`` power on the band bins, oldest first,
             segments evenly spaced in time.
         ages_s : ndarray, shape (K,)
@@ -310,39 +353,94 @@ class RippleAnalyser:
             Hypotheses for the rate of change of the extra path, m/s.
         lo, hi : int
             Range of cells (indices into the searched cells) to evaluate.
+        order : sequence of int, optional
+            The rows of ``ratios`` to use, oldest first (``K`` of them): a ring of
+            segments is passed as it is stored, without a reordered copy.
 
         Returns
         -------
         ndarray, shape (V, hi - lo)
         """
         hi = self.n_cells if hi is None else hi
-        k = ratios.shape[0]
+        if order is None:
+            order = range(ratios.shape[0])
+        elif len(order) < ratios.shape[0]:
+            # A short window of a long ring: convert only the rows it uses.
+            ratios = ratios[np.asarray(order)]
+            order = range(ratios.shape[0])
+        k = len(order)
         rates = np.atleast_1d(np.asarray(path_rates_m_s, dtype=float))[:, None]
         step_s = float(ages_s[0] - ages_s[1]) if k > 1 else 0.0
-        theta = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :] * rates      # (V, M)
         # Single precision throughout: the sums only rank peaks, and complex64 halves
-        # the cost of the Horner loop, the largest part of an update.
-        w = np.exp(1j * step_s * theta).astype(np.complex64)
-        rows = (ratios * 10.0 ** (-trend_db / 10.0) - 1.0).astype(np.float32)
-        acc = np.empty(w.shape, dtype=np.complex64)
-        acc[:] = rows[0]
-        for row in rows[1:]:       # Horner: sum_j row_j * w**(age index of j)
+        # the cost of the Horner loop, the largest part of an update. The phase factors
+        # too are made in single precision (cos/sin of float32 are vectorised, the
+        # complex exponential of complex128 is several times slower).
+        w = _cis32(self._theta_per_rate32 * (step_s * rates).astype(np.float32))   # (V, M)
+        # (ratio * 10 ** (-trend / 10) - 1) as float32, into one reused buffer (in
+        # float32 when the ratios are).
+        if self._rows32 is None or self._rows32.shape != ratios.shape:
+            self._rows32 = np.empty(ratios.shape, dtype=np.float32)
+        rows = self._rows32
+        detrend = 10.0 ** (-trend_db / 10.0)
+        if ratios.dtype == np.float32:
+            np.multiply(ratios, detrend.astype(np.float32), out=rows)
+            rows -= 1.0
+        else:
+            np.subtract(ratios * detrend, 1.0, out=rows)
+        acc = np.zeros(w.shape, dtype=np.complex64)
+        acc_re = acc.real
+        first, *rest = order
+        acc_re[:] = rows[first]
+        for j in rest:       # Horner: sum_j row_j * w**(age index of j)
             acc *= w
-            acc += row
-        wv = valid.astype(np.float32)
-        n_valid = max(float(wv.sum()), 1.0)
-        var = ((acc.real ** 2 + acc.imag ** 2) @ wv).astype(float) / (n_valid * k * k)
-        u = self.taper * wv
+            # The rows are real: added to the real parts in place (adding them to the
+            # complex array would convert each to complex first).
+            acc_re += rows[j]
+        if self._is_all_valid(valid):
+            wv, n_valid, uu = self._wv32_1, self._n_valid32_1, self._uu32_1
+            u_k = None
+        else:
+            wv = valid.astype(np.float32)
+            n_valid = max(float(wv.sum()), 1.0)
+            u = self.taper * wv
+            uu = float(u @ u)
+            u_k = u / k
+        # |acc|^2 weighted: the interleaved real and imaginary parts squared, each pair
+        # weighted by its bin's weight.
+        parts = acc.view(np.float32)
+        pair_w = self._wv32_pairs if u_k is None else np.repeat(wv, 2)
+        var = ((parts * parts) @ pair_w).astype(float) / (n_valid * k * k)
         # Only the gate's cells are needed: a DFT over them (a matrix product with
-        # precomputed twiddles) is much cheaper than an FFT over all. The phase that
-        # moves the newest segment to the update time and the twiddle of the first
-        # cell are one exponential.
+        # precomputed twiddles) is much cheaper than an FFT over all. The newest
+        # segment is moved to the update time by the phase of its age (the step
+        # between segments when it is half a segment old, as in a window of
+        # half-overlapping segments); the twiddle of the first cell and the taper are
+        # one factor that depends on the gate's position only.
         j0 = self.j_min + lo
         n = hi - lo
-        phase = ages_s[-1] * theta - (2.0 * np.pi * j0 / self.n_fft_q) * self._bin_index
-        x = acc * (np.exp(1j * phase) * (u / k)).astype(np.complex64)
+        newest = w if math.isclose(ages_s[-1], step_s, rel_tol=1e-9) \
+            else _cis32(self._theta_per_rate * rates * ages_s[-1])
+        x = acc * newest
+        x *= self._first_cell_taper(j0, k, u_k)
         spec = (self._dft_matrix(n) @ x.T).T.astype(complex)
-        return (spec.real ** 2 + spec.imag ** 2) / np.maximum(var * float(u @ u), 1e-300)[:, None]
+        return (spec.real ** 2 + spec.imag ** 2) / np.maximum(var * uu, 1e-300)[:, None]
+
+    def _first_cell_taper(self, j0: int, k: int, u_k: np.ndarray | None) -> np.ndarray:
+        """``exp(-2 pi i j0 m / n_fft_q) * taper_m / k`` as complex64, shape (M,);
+        kept for the all-valid taper (``u_k`` None), where a gate stays put for many
+        updates."""
+        if u_k is not None:
+            return (np.exp((-2j * np.pi * j0 / self.n_fft_q) * self._bin_index) * u_k
+                    ).astype(np.complex64)
+        key = (j0, k)
+        out = self._twiddles.get(key)
+        if out is None:
+            if len(self._twiddles) >= 256:
+                self._twiddles.clear()
+            out = self._twiddles[key] = (
+                np.exp((-2j * np.pi * j0 / self.n_fft_q) * self._bin_index)
+                * (self._u32_1 / k)).astype(np.complex64)
+        return out
 
     def _dft_matrix(self, n: int) -> np.ndarray:
         """Twiddles ``exp(-2 pi i j k / n_fft_q)``, shape (n, M), rows contiguous."""
@@ -366,21 +464,22 @@ class RippleAnalyser:
         seg = z[lo:hi]
         if seg.size == 0:
             return None
-        k = lo + int(np.argmax(seg))
-        zk = float(z[k])
-        delta = 0.0
-        if 0 < k < z.size - 1 and z[k - 1] > 0 and z[k + 1] > 0:
-            a, b, c = np.log(z[k - 1]), np.log(zk), np.log(z[k + 1])
-            den = a - 2 * b + c
-            if den < 0:
-                delta = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
-                zk = float(np.exp(b - 0.25 * (a - c) * delta))
+        k = lo + int(seg.argmax())
+        delta, zk = _refine(z, k)
         return (self.j_min + k + delta) * self.dq_s, zk
 
     def peak_in(self, z_part: np.ndarray, lo: int):
         """:meth:`peak` of cells ``lo:lo + len(z_part)`` given only those cells."""
         delay_s, zk = self.peak(z_part)
         return delay_s + lo * self.dq_s, zk
+
+    def peaks_in(self, z_parts: np.ndarray, lo: int) -> list:
+        """:meth:`peak_in` of each row of ``z_parts`` (shape (V, n)), one argmax for all."""
+        out = []
+        for row, k in zip(z_parts, z_parts.argmax(axis=1).tolist()):
+            delta, zk = _refine(row, k)
+            out.append(((self.j_min + k + delta) * self.dq_s + lo * self.dq_s, zk))
+        return out
 
     def cell_of_distance(self, distance_m: float) -> float:
         """Index into ``z`` (fractional) of a wall distance."""
@@ -389,6 +488,8 @@ class RippleAnalyser:
 
     def distance_of_delay(self, delay_s):
         """Wall distance (m) of a delay (s); scalars or arrays."""
+        if isinstance(delay_s, float):
+            return distance_from_path_difference_m(self.c_m_s * delay_s, *self.geometry)
         out = distance_from_path_difference_m(self.c_m_s * np.asarray(delay_s), *self.geometry)
         return float(out) if np.ndim(out) == 0 else out
 
@@ -398,23 +499,76 @@ class RippleAnalyser:
         return float(self.c_m_s * sigma_tau * distance_per_path_m(distance_m, *self.geometry))
 
 
+def _refine(z: np.ndarray, k: int):
+    """Gaussian interpolation of the peak at cell ``k`` of ``z``: ``(offset, height)``,
+    the peak at cell ``k + offset`` (Python floats: ``math.log``/``exp`` give the same
+    bits as numpy's on scalars, at a fraction of the call's cost)."""
+    zk = float(z[k])
+    delta = 0.0
+    if 0 < k < z.size - 1:
+        z_lo, z_hi = float(z[k - 1]), float(z[k + 1])
+        if z_lo > 0 and z_hi > 0:
+            a, b, c = math.log(z_lo), math.log(zk), math.log(z_hi)
+            den = a - 2 * b + c
+            if den < 0:
+                delta = min(max(0.5 * (a - c) / den, -0.5), 0.5)
+                zk = math.exp(b - 0.25 * (a - c) * delta)
+    return delta, zk
+
+
+def _cis32(phase: np.ndarray) -> np.ndarray:
+    """``exp(1j * phase)`` as complex64, from float32 cos and sin (vectorised; the
+    phase error of float32 arguments, 1e-7 of the phase, is far below what ranks peaks)."""
+    out = np.empty(phase.shape, dtype=np.complex64)
+    p32 = phase.astype(np.float32)
+    np.cos(p32, out=out.real)
+    np.sin(p32, out=out.imag)
+    return out
+
+
+try:
+    # The gufunc behind np.linalg.solve, without its per-call checks and error-state
+    # context (a tenth of a small update). The normal matrices here are positive
+    # definite: never singular.
+    from numpy.linalg import _umath_linalg
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return _umath_linalg.solve1(a, b, signature="dd->d")
+except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+    _solve = np.linalg.solve
+
+
 # --------------------------------------------------------------------------- streaming base
 class StreamingEstimator:
     """Common streaming machinery: segments of ``nfft`` at a hop of ``nfft / 2``.
 
-    Subclasses implement ``_update(t_s, psd, duty)`` for each new segment.
+    Subclasses implement ``_update(t_s, psd, duty)`` for each new segment (or override
+    ``_segment(t_s, seg, duty)`` to skip the spectrum of a segment they will not use).
     """
 
     nfft: int
+
+    #: Samples the input buffer holds beyond one segment before it is compacted: a few
+    #: hops, so that moving the unconsumed samples to its front is rare.
+    _BUFFER_SEGMENTS = 8
 
     def __init__(self, sample_rate_hz: float, nfft: int, t0_s: float = 0.0):
         self.sample_rate_hz = float(sample_rate_hz)
         self.psd = SegmentPSD(nfft, sample_rate_hz)
         self.nfft = nfft
         self.hop = nfft // 2
-        self._buf = np.zeros(0)
-        self._duty = np.zeros(0)
-        self._n_consumed = 0       # samples dropped from the front of _buf so far
+        # Samples and per-sample throttle not consumed yet are buf[_start:_end]: one
+        # preallocated buffer instead of a concatenation per block and a slice per
+        # segment (allocations are most of the cost of a small update).
+        cap = nfft * self._BUFFER_SEGMENTS
+        self._buf = np.zeros(cap)
+        self._duty = np.zeros(cap)
+        self._start = self._end = 0
+        # The throttle of each block as given: [first sample (absolute), value or
+        # None for a per-sample array], oldest first, so that a segment inside one
+        # constant throttle needs no per-sample comparison.
+        self._duty_blocks: list[list] = []
+        self._n_consumed = 0       # samples dropped from the front of the buffer so far
         self.t0_s = float(t0_s)
 
     def process(self, samples: np.ndarray, duty) -> list[Estimate]:
@@ -431,26 +585,75 @@ class StreamingEstimator:
         -------
         list of Estimate
         """
-        samples = np.asarray(samples, dtype=np.float64).reshape(-1)
-        if np.ndim(duty) == 0:
-            duty = np.full(samples.shape, float(duty))
+        samples = np.asarray(samples).reshape(-1)
+        if samples.dtype != np.float32 and samples.dtype != np.float64:
+            samples = samples.astype(np.float64)
+        scalar = np.ndim(duty) == 0
+        if scalar:
+            duty = float(duty)
         else:
             duty = np.broadcast_to(np.asarray(duty, dtype=np.float64), samples.shape)
-        self._buf = np.concatenate([self._buf, samples]) if self._buf.size else samples
-        self._duty = np.concatenate([self._duty, duty]) if self._duty.size else duty
         out = []
-        while self._buf.size >= self.nfft:
-            seg = self._buf[:self.nfft]
-            d = self._duty[:self.nfft]
-            # The mean of a constant is not always that constant in floating point.
-            seg_duty = float(d[0]) if np.all(d == d[0]) else float(np.mean(d))
-            t_s = self.t0_s + (self._n_consumed + self.nfft) / self.sample_rate_hz
-            problem = segment_problem(seg)
-            out.append(self._update(t_s, problem if problem else self.psd(seg), seg_duty))
-            self._buf = self._buf[self.hop:]
-            self._duty = self._duty[self.hop:]
-            self._n_consumed += self.hop
+        n = samples.size
+        pos = 0
+        while pos < n:
+            take = self._room(n - pos)
+            end = self._end + take
+            # Assignment converts float32 to float64 exactly, without a temporary.
+            self._buf[self._end:end] = samples[pos:pos + take]
+            self._duty[self._end:end] = duty if scalar else duty[pos:pos + take]
+            self._note_duty(self._n_consumed + self._end - self._start,
+                            duty if scalar else None)
+            self._end = end
+            pos += take
+            self._run_segments(out)
         return out
+
+    def _room(self, wanted: int) -> int:
+        """Make room at the end of the buffer; return how many samples fit (<= wanted)."""
+        cap = self._buf.size
+        if self._end == cap or (self._end + wanted > cap and self._start > 0):
+            n = self._end - self._start
+            self._buf[:n] = self._buf[self._start:self._end]
+            self._duty[:n] = self._duty[self._start:self._end]
+            self._start, self._end = 0, n
+        return min(wanted, cap - self._end)
+
+    def _note_duty(self, first_sample: int, value) -> None:
+        blocks = self._duty_blocks
+        if blocks and value is not None and blocks[-1][1] is not None and value == blocks[-1][1]:
+            return       # the same throttle goes on
+        blocks.append([first_sample, value])
+
+    def _segment_duty(self, seg_duty: np.ndarray) -> float:
+        """The throttle of the segment starting at the buffer's start."""
+        blocks = self._duty_blocks
+        first, last = self._n_consumed, self._n_consumed + self.nfft
+        # Blocks that ended before this segment are no longer needed.
+        while len(blocks) > 1 and blocks[1][0] <= first:
+            blocks.pop(0)
+        if blocks[0][1] is not None and (len(blocks) == 1 or blocks[1][0] >= last):
+            # One constant throttle (its first sample's value: what the per-sample
+            # comparison below would return).
+            return float(seg_duty[0])
+        # The mean of a constant is not always that constant in floating point.
+        return float(seg_duty[0]) if np.all(seg_duty == seg_duty[0]) else float(np.mean(seg_duty))
+
+    def _run_segments(self, out: list) -> None:
+        nfft, hop = self.nfft, self.hop
+        while self._end - self._start >= nfft:
+            s = self._start
+            seg = self._buf[s:s + nfft]
+            seg_duty = self._segment_duty(self._duty[s:s + nfft])
+            t_s = self.t0_s + (self._n_consumed + nfft) / self.sample_rate_hz
+            out.append(self._segment(t_s, seg, seg_duty))
+            self._start += hop
+            self._n_consumed += hop
+
+    def _segment(self, t_s: float, seg: np.ndarray, duty: float) -> Estimate:
+        """One new segment (a view into the input buffer, valid during this call)."""
+        problem = segment_problem(seg)
+        return self._update(t_s, problem if problem else self.psd(seg), duty)
 
     def _update(self, t_s, psd, duty) -> Estimate:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -461,27 +664,81 @@ class StreamingEstimator:
 
 
 class _Window:
-    """Ring of the last ``n`` per-segment arrays with a running validity count."""
+    """Ring of the last ``n`` per-segment arrays with a running validity count.
 
-    def __init__(self, n: int, width: int):
-        self.rows = np.zeros((n, width))
+    Parameters
+    ----------
+    n, width : int
+        Rows and their length.
+    dtype : numpy dtype
+        Of the rows.
+    running : bool
+        Keep :meth:`sum` up to date as rows come and go (two row operations per push)
+        instead of summing all rows when asked, and sum them afresh once per ``n``
+        changed rows so that rounding does not accumulate. The sum then differs from
+        ``rows.sum(axis=0)`` by rounding only; reading the whole ring in every update
+        costs more than the rest of a small update when the caches are cold.
+
+    ``version`` changes whenever a row's content changes, so that what is made from
+    the sum (its dB) need not be made again while no row changed (the reference
+    spectra at a steady throttle).
+    """
+
+    def __init__(self, n: int, width: int, dtype=np.float64, running: bool = False):
+        self.rows = np.zeros((n, width), dtype=dtype)
         self.ok = np.zeros(n, dtype=bool)
         self.i = 0
+        self.version = 0
+        self._n_ok = 0
+        self._keys: list = [None] * n
+        self._running = running
+        self._sum = np.zeros(width, dtype=dtype) if running else None
+        self._sum_version = 0 if running else -1
+        self._changes = 0
 
-    def push(self, row) -> None:
+    def push(self, row, key=None) -> None:
+        """Append ``row`` (None: a segment without one). Rows pushed with the same
+        ``key`` (not None) must be equal: a slot that holds that key is not rewritten."""
+        i = self.i
         if row is None:
-            self.ok[self.i] = False
+            if self.ok[i]:
+                self.ok[i] = False
+                self._n_ok -= 1
         else:
-            self.rows[self.i] = row
-            self.ok[self.i] = True
-        self.i = (self.i + 1) % self.rows.shape[0]
+            if key is None or self._keys[i] != key:
+                if self._running:
+                    self._sum -= self.rows[i]
+                    self._sum += row
+                self.rows[i] = row
+                self._keys[i] = key
+                self._changed()
+            self._set_ok(i)
+        self.i = (i + 1) % self.rows.shape[0]
+
+    def _changed(self) -> None:
+        self.version += 1
+        if self._running:
+            self._changes += 1
+            if self._changes >= self.rows.shape[0]:
+                self._changes = 0
+                self._sum = self.rows.sum(axis=0)
+            self._sum_version = self.version
+
+    def _set_ok(self, i: int) -> None:
+        if not self.ok[i]:
+            self.ok[i] = True
+            self._n_ok += 1
 
     @property
     def full(self) -> bool:
-        return bool(self.ok.all())
+        return self._n_ok == self.rows.shape[0]
 
     def sum(self) -> np.ndarray:
-        return self.rows.sum(axis=0)
+        """Sum of the rows (all slots, oldest rows included); do not modify it."""
+        if self._sum_version != self.version:
+            self._sum = self.rows.sum(axis=0)
+            self._sum_version = self.version
+        return self._sum
 
 
 def segments_in_window(window_s: float, sample_rate_hz: float, nfft: int) -> int:
@@ -533,10 +790,14 @@ def segment_problem(seg: np.ndarray) -> str | None:
     either would look like anything but the free-field spectrum: such segments never
     enter an average, and no window that overlaps them gives a distance.
     """
-    if not np.all(np.isfinite(seg)):
-        return "audio not finite (NaN/inf)"
-    if np.count_nonzero(np.abs(seg) >= CLIP_LEVEL) > 0.01 * seg.size:
-        return "audio clipped"
+    lo, hi = float(seg.min()), float(seg.max())
+    # Both inside the rails: every sample is finite (NaN propagates into min/max) and
+    # none is clipped, without the per-sample tests below.
+    if not (-CLIP_LEVEL < lo and hi < CLIP_LEVEL):
+        if not np.all(np.isfinite(seg)):
+            return "audio not finite (NaN/inf)"
+        if np.count_nonzero(np.abs(seg) >= CLIP_LEVEL) > 0.01 * seg.size:
+            return "audio clipped"
     # A run of SILENCE_RUN_SAMPLES equal samples needs that many equal neighbours:
     # count them first (cheap), look for the run only when there are enough.
     if np.count_nonzero(seg[1:] == seg[:-1]) >= SILENCE_RUN_SAMPLES - 1 \
@@ -548,7 +809,12 @@ def segment_problem(seg: np.ndarray) -> str | None:
 def _nan_reason(psd, duty, table, tolerance):
     if isinstance(psd, str):
         return psd
-    if not np.isfinite(duty):
+    return _duty_reason(duty, table, tolerance)
+
+
+def _duty_reason(duty, table, tolerance):
+    """Why a segment's throttle cannot be used, or None."""
+    if not math.isfinite(duty):
         return "throttle unknown"
     if not table.covers(duty, tolerance):
         return (f"throttle {duty:.3f} outside the table's "
@@ -580,15 +846,23 @@ class DefaultEstimator(StreamingEstimator):
         self._hi = min(table.freqs_hz.size, band[-1] + 13)
         self.n_segments = segments_in_window(config.window_s, self.sample_rate_hz, self.nfft)
         width = self._hi - self._lo
-        self._meas = _Window(self.n_segments, width)
-        self._ref = _Window(self.n_segments, width)
+        # Running sums: the measured rows change in every update, the reference rows
+        # with the throttle (in flight, all the time).
+        self._meas = _Window(self.n_segments, width, running=True)
+        self._ref = _Window(self.n_segments, width, running=True)
+        self._psd_row = np.empty(width)
         self._ref_cache = (None, None)
+        self._ref_db_cache = (-1, None)
         self._mask_cache = (None, None)
-        self._duty_ring = np.full(self.n_segments, np.nan)
+        # Throttle of each segment in the window (a list: its range is all the window
+        # needs, and min/max of a few floats are cheaper without numpy).
+        self._duty_ring = [math.nan] * self.n_segments
         self._duty_i = 0
         #: Each segment's level against the reference over the band, dB (NaN: none).
         self._level_ring = np.full(self.n_segments, np.nan)
-        self._ratio = _Window(self.n_segments, band.size)
+        # Single precision, as the motion search uses them (half the memory to read).
+        self._ratio = _Window(self.n_segments, band.size, dtype=np.float32)
+        self._ratio_row = np.empty(band.size)
         self._band_in = slice(band[0] - self._lo, band[0] - self._lo + band.size)
         hop_s = self.hop / self.sample_rate_hz
         # Ages of the segment centres at the update time, oldest first.
@@ -613,6 +887,8 @@ class DefaultEstimator(StreamingEstimator):
             self._n_fast * self.hop / self.sample_rate_hz)
         self._thr_fast = table.z_threshold(fast_s) + (thr - table.z_threshold(config.window_s))
         self._rate_hint_m_s: float | None = None
+        # The ring's rows of the newest n segments, oldest first, for each ring position.
+        self._orders: dict[tuple[int, int], list[int]] = {}
 
     def set_rate_hint(self, rate_m_s: float | None) -> None:
         """The rate of change of the distance to expect (m/s), or None.
@@ -641,7 +917,7 @@ class DefaultEstimator(StreamingEstimator):
 
     def _table_lines(self) -> np.ndarray:
         """Expected line bins over the window's throttle range (band bins)."""
-        lo, hi = float(np.min(self._duty_ring)), float(np.max(self._duty_ring))
+        lo, hi = min(self._duty_ring), max(self._duty_ring)
         key = (round(lo, 4), round(hi, 4))
         if self._mask_cache[0] != key:
             mask = self.table.tonal_mask_at(lo)
@@ -651,27 +927,51 @@ class DefaultEstimator(StreamingEstimator):
         return self._mask_cache[1]
 
     def spectra(self):
-        """Current ``(measured_db, reference_db, valid)`` on the band bins (for plots)."""
+        """Current ``(measured_db, reference_db, valid)`` on the band bins (for plots).
+
+        Do not modify the arrays: the reference and the mask are kept while the
+        window's throttles do not change.
+        """
         meas_db = power_db(self._meas.sum())
-        ref_db = power_db(self._ref.sum())
-        off = self._band[0] - self._lo
-        sl = slice(off, off + self._band.size)
+        version, ref_db = self._ref_db_cache
+        if version != self._ref.version or ref_db is None:
+            # The same reference rows (a steady throttle): the same sum and dB.
+            ref_db = power_db(self._ref.sum())
+            self._ref_db_cache = (self._ref.version, ref_db)
+        sl = self._band_in
         if not self.config.mask_tonal_lines:
-            return meas_db[sl], ref_db[sl], np.ones(self._band.size, dtype=bool)
+            return meas_db[sl], ref_db[sl], self.analyser.all_valid
         lines = tonal_mask(meas_db, self.config.tonal_prominence_db)[sl] | self._table_lines()
         return meas_db[sl], ref_db[sl], ~lines
+
+    def _segment(self, t_s, seg, duty) -> Estimate:
+        reason = segment_problem(seg) or _duty_reason(duty, self.table, self.config.duty_tolerance)
+        if reason is None:
+            # Only the bins the window keeps; a segment that is not used (bad audio,
+            # no throttle) needs no spectrum at all.
+            self._meas.push(self.psd.into(seg, self._lo, self._hi, self._psd_row))
+        return self._pushed(t_s, reason, duty)
 
     def _update(self, t_s, psd, duty) -> Estimate:
         reason = _nan_reason(psd, duty, self.table, self.config.duty_tolerance)
         if reason is None:
-            meas = psd[self._lo:self._hi]
+            self._meas.push(psd[self._lo:self._hi])
+        return self._pushed(t_s, reason, duty)
+
+    def _pushed(self, t_s, reason, duty) -> Estimate:
+        """The update after the segment's spectrum went into the window (``reason``
+        None) or did not (then nothing was pushed yet)."""
+        if reason is None:
+            meas = self._meas.rows[self._meas.i - 1]
             ref = self._reference(duty)
-            self._meas.push(meas)
-            self._ref.push(ref)
-            ratio = meas[self._band_in] / ref[self._band_in]
+            # The reference only changes with the throttle: an unchanged slot is kept.
+            self._ref.push(ref, key=duty)
+            ratio = np.divide(meas[self._band_in], ref[self._band_in], out=self._ratio_row)
             self._ratio.push(ratio)
             self._duty_ring[self._duty_i] = duty
-            self._level_ring[self._duty_i] = 10.0 * math.log10(max(float(np.mean(ratio)), 1e-30))
+            # np.mean's pairwise sum, without its wrapper.
+            self._level_ring[self._duty_i] = 10.0 * math.log10(
+                max(float(np.add.reduce(ratio)) / ratio.size, 1e-30))
             self._duty_i = (self._duty_i + 1) % self.n_segments
         else:
             self._meas.push(None)
@@ -679,7 +979,8 @@ class DefaultEstimator(StreamingEstimator):
             self._ratio.push(None)
         if reason is None and not self._meas.full:
             reason = "filling window"
-        if reason is None and np.ptp(self._duty_ring) > self.config.max_duty_change:
+        if reason is None and max(self._duty_ring) - min(self._duty_ring) \
+                > self.config.max_duty_change:
             # A sweep (spin-up, a punch-out) moves the lines faster than the throttle
             # messages and the window can follow: the reference no longer fits.
             reason = "throttle changing fast"
@@ -690,15 +991,16 @@ class DefaultEstimator(StreamingEstimator):
             # lasts the reference does not describe what is heard. A wall's reflection
             # moves the band's level by a dB or so at most.
             level = self._level_ring
-            if np.ptp(level) > self.config.max_level_change_db:
+            if float(level.max()) - float(level.min()) > self.config.max_level_change_db:
                 reason = "sound level changing fast"
-            elif abs(float(np.mean(level))) > self.config.max_level_offset_db:
+            elif abs(float(np.add.reduce(level)) / level.size) > self.config.max_level_offset_db:
                 reason = "sound level off the table"
         if reason is not None:
             self.tracker.update(t_s, None, None, self.lag_s)
             return Estimate(t_s, None, 0, reason=reason)
         meas_db, ref_db, valid = self.spectra()
-        if np.ptp(meas_db) < 1e-9 or not np.any(valid):
+        if float(meas_db.max()) - float(meas_db.min()) < 1e-9 or not (
+                valid is self.analyser.all_valid or valid.any()):
             self.tracker.update(t_s, None, None, self.lag_s)
             return Estimate(t_s, None, 0, reason="silent audio")
         v = self.tracker.velocity_m_s
@@ -730,11 +1032,15 @@ class DefaultEstimator(StreamingEstimator):
                   hi: int) -> np.ndarray:
         """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
         lined up for walls moving at ``speeds_m_s``."""
-        order = (np.arange(self.n_segments - n_segments, self.n_segments) + self._ratio.i) \
-            % self.n_segments
+        key = (n_segments, self._ratio.i)
+        order = self._orders.get(key)
+        if order is None:
+            n = self.n_segments
+            order = self._orders[key] = [(j + self._ratio.i) % n for j in range(n - n_segments, n)]
         per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
-        return self.analyser.analyse_moving(self._ratio.rows[order], self._ages_s[-n_segments:],
-                                            trend, valid, np.asarray(speeds_m_s) * per_m, lo, hi)
+        return self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
+                                            trend, valid, np.asarray(speeds_m_s) * per_m, lo,
+                                            hi, order=order)
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
                 plain: bool = False) -> Estimate:
@@ -784,23 +1090,25 @@ class DefaultEstimator(StreamingEstimator):
                 base = self._thr_fast if fast else thr
                 thr_gate = max(base - math.log(n_cells / (hi - lo)) + math.log(len(speeds)),
                                0.5 * base)
-                peaks = [an.peak_in(row, lo) for row in zv]
-                heights = np.array([p[1] for p in peaks])
-                i = int(np.argmax(heights))
+                peaks = an.peaks_in(zv, lo)
+                heights = [p[1] for p in peaks]
+                # The first of the highest, as np.argmax (Python floats from here on:
+                # the same operations without a numpy call each).
+                i = max(range(len(heights)), key=heights.__getitem__)
                 if heights[i] >= thr_gate:
+                    sp = speeds.tolist()
                     dv = 0.0
-                    if 0 < i < len(speeds) - 1 and math.isclose(
-                            speeds[i + 1] - speeds[i], step) and math.isclose(
-                            speeds[i] - speeds[i - 1], step):
-                        a, b, c = np.log(heights[i - 1:i + 2])
+                    if 0 < i < len(sp) - 1 and math.isclose(
+                            sp[i + 1] - sp[i], step) and math.isclose(sp[i] - sp[i - 1], step):
+                        a, b, c = (math.log(h) for h in heights[i - 1:i + 2])
                         den = a - 2 * b + c
                         if den < 0:
-                            dv = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
-                    velocity = None if plain else float(speeds[i] + dv * step)
+                            dv = min(max(0.5 * (a - c) / den, -0.5), 0.5)
+                    velocity = None if plain else float(sp[i] + dv * step)
                     det = self._detection(peaks[i], thr_gate)
                     # Back to the measurement model z = d - v_true * lag: the
                     # compensated peak is the wall now, given the speed used.
-                    gated = Detection(det.distance_m - speeds[i] * self.lag_s, det.std_m,
+                    gated = Detection(det.distance_m - sp[i] * self.lag_s, det.std_m,
                                       det.z, det.threshold_z)
         if best[1] >= thr:
             det = self._detection(best, thr)

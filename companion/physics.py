@@ -56,6 +56,9 @@ def path_difference_m(distance_m, source_axial_m: float = 0.15, source_lateral_m
         Path difference in metres (``2 * distance_m`` when ``source_lateral_m == 0``).
     """
     s, h = source_axial_m, source_lateral_m
+    if h == 0.0 and type(distance_m) is float:
+        # The estimator's scalar case, in plain floats (hypot(x, 0) is |x| exactly).
+        return abs(s + 2.0 * distance_m) - math.hypot(s, h)
     return np.hypot(s + 2.0 * np.asarray(distance_m, dtype=float), h) - math.hypot(s, h)
 
 
@@ -74,6 +77,10 @@ def distance_from_path_difference_m(delta_m, source_axial_m: float = 0.15,
         Microphone-to-wall distance in metres.
     """
     s, h = source_axial_m, source_lateral_m
+    if type(delta_m) is float:
+        # The estimator's scalar case, in plain floats (the same operations).
+        a = delta_m + math.hypot(s, h)
+        return (math.sqrt(max(a * a - h * h, 0.0)) - s) / 2.0
     a = np.asarray(delta_m, dtype=float) + math.hypot(s, h)
     return (np.sqrt(np.maximum(a * a - h * h, 0.0)) - s) / 2.0
 
@@ -81,5 +88,8 @@ def distance_from_path_difference_m(delta_m, source_axial_m: float = 0.15,
 def distance_per_path_m(distance_m, source_axial_m: float = 0.15, source_lateral_m: float = 0.0):
     """Derivative ``d d0 / d delta`` (dimensionless), to turn a delay error into metres."""
     s, h = source_axial_m, source_lateral_m
+    if h == 0.0 and type(distance_m) is float:
+        u = s + 2.0 * distance_m
+        return abs(u) / (2.0 * u)
     u = s + 2.0 * np.asarray(distance_m, dtype=float)
     return np.hypot(u, h) / (2.0 * u)

@@ -50,6 +50,7 @@ class SegmentPSD:
             scale[-1] /= 2.0
         self._scale = scale
         self.freqs_hz = np.fft.rfftfreq(self.nfft, 1.0 / self.sample_rate_hz)
+        self._windowed = self._square = None      # buffers of into(), made on first use
 
     @property
     def n_bins(self) -> int:
@@ -70,6 +71,35 @@ class SegmentPSD:
         """
         spec = np.fft.rfft(segments * self.window, axis=-1)
         return (spec.real ** 2 + spec.imag ** 2) * self._scale
+
+    def into(self, segment: np.ndarray, lo: int, hi: int, out: np.ndarray) -> np.ndarray:
+        """Bins ``lo:hi`` of the PSD of one segment, written into ``out``.
+
+        The same values as ``self(segment)[lo:hi]`` (the same operations, bin by bin),
+        through preallocated buffers: a streaming estimator calls this for every
+        segment, and temporaries are a good part of that cost.
+
+        Parameters
+        ----------
+        segment : ndarray, shape (nfft,)
+        lo, hi : int
+            Bins wanted.
+        out : ndarray, shape (hi - lo,), float64
+
+        Returns
+        -------
+        ndarray
+            ``out``.
+        """
+        if self._windowed is None:
+            self._windowed = np.empty(self.nfft)
+            self._square = np.empty(self.n_bins)
+        spec = np.fft.rfft(np.multiply(segment, self.window, out=self._windowed))[lo:hi]
+        np.square(spec.real, out=out)
+        tmp = np.square(spec.imag, out=self._square[:hi - lo])
+        out += tmp
+        out *= self._scale[lo:hi]
+        return out
 
     def frames(self, x: np.ndarray) -> np.ndarray:
         """PSD of every full segment of ``x`` at a hop of ``nfft // 2``.

@@ -15,6 +15,7 @@ more).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -45,15 +46,22 @@ class TrackerConfig:
 
 
 class WallTracker:
-    """Kalman tracker over one wall distance. See the module docstring."""
+    """Kalman tracker over one wall distance. See the module docstring.
+
+    The state is two numbers and its covariance four: the filter is written out in
+    Python floats (2x2 products and an analytic inverse). Through numpy each of these
+    tiny products costs a few microseconds of call overhead, and the tracker ran at
+    a tenth of an estimator update.
+    """
 
     def __init__(self, config: TrackerConfig = TrackerConfig()):
         self.config = config
-        self._x = None            # state [d, v] of the confirmed track
-        self._p = None
+        self._x = None            # state (d, v) of the confirmed track
+        self._p = None            # its covariance (p00, p01, p10, p11)
         self._t = None
         self._last_hit_t = None
         self._recent = deque(maxlen=config.confirm_window)   # tentative detections (t, d) or None
+        self._prediction = None   # (t_s, x, p, result): gate() and update() of one update
 
     @property
     def confirmed(self) -> bool:
@@ -65,27 +73,37 @@ class WallTracker:
 
     def reset(self) -> None:
         self._x = self._p = self._t = self._last_hit_t = None
+        self._prediction = None
         self._recent.clear()
 
     # -------------------------------------------------------------- Kalman steps
     def _predicted(self, t_s: float):
+        cached = self._prediction
+        if cached is not None and cached[0] == t_s and cached[1] is self._x \
+                and cached[2] is self._p and cached[3] == self._t:
+            return cached[4]
         dt = max(0.0, t_s - self._t)
-        f = np.array([[1.0, dt], [0.0, 1.0]])
-        q = self.config.accel_std_m_s2 ** 2 * np.array(
-            [[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
-        return f @ self._x, f @ self._p @ f.T + q
+        d, v = self._x
+        p00, p01, p10, p11 = self._p
+        a2 = self.config.accel_std_m_s2 ** 2
+        q00, q01, q11 = a2 * (dt ** 4 / 4), a2 * (dt ** 3 / 2), a2 * dt ** 2
+        # F P F' + Q with F = [[1, dt], [0, 1]].
+        f00, f01 = p00 + dt * p10, p01 + dt * p11
+        out = ((d + dt * v, v), (f00 + f01 * dt + q00, f01 + q01, p10 + p11 * dt + q01, p11 + q11))
+        self._prediction = (t_s, self._x, self._p, self._t, out)
+        return out
 
     def gate(self, t_s: float, lag_s: float, measurement_std_m: float):
         """Where the next measurement should fall: ``(centre_m, half_width_m)`` or None."""
         if self._x is None:
             return None
-        x, p = self._predicted(t_s)
-        h = np.array([1.0, -lag_s])
-        s = float(h @ p @ h) + measurement_std_m ** 2
+        (d, v), (p00, p01, p10, p11) = self._predicted(t_s)
+        # h P h' + r with h = [1, -lag]
+        s = (p00 - lag_s * p10) - (p01 - lag_s * p11) * lag_s + measurement_std_m ** 2
         # Capped: a track that needs a wider gate than gate_max_m has lost its wall.
-        half = min(max(self.config.gate_min_m, self.config.gate_sigmas * np.sqrt(s)),
+        half = min(max(self.config.gate_min_m, self.config.gate_sigmas * math.sqrt(s)),
                    self.config.gate_max_m)
-        return float(h @ x), half
+        return d - lag_s * v, half
 
     # -------------------------------------------------------------- update
     def update(self, t_s: float, gated: Detection | None, other: Detection | None,
@@ -116,19 +134,15 @@ class WallTracker:
             x, p = self._predicted(t_s)
             self._x, self._p, self._t = x, p, t_s
             if gated is not None:
-                h = np.array([[1.0, -lag_s]])
-                zm = np.array([gated.distance_m])
-                r = [(self.config.measurement_inflation * max(gated.std_m, 2e-4)) ** 2]
-                if velocity_m_s is not None:
-                    h = np.vstack([h, [0.0, 1.0]])
-                    zm = np.append(zm, velocity_m_s)
-                    r.append(velocity_std_m_s ** 2)
-                s = h @ p @ h.T + np.diag(r)
-                k = p @ h.T @ np.linalg.inv(s)
-                self._x = x + k @ (zm - h @ x)
-                self._p = (np.eye(2) - k @ h) @ p
+                r_d = (self.config.measurement_inflation * max(gated.std_m, 2e-4)) ** 2
+                if velocity_m_s is None:
+                    self._x, self._p = _update_distance(x, p, lag_s, float(gated.distance_m), r_d)
+                else:
+                    self._x, self._p = _update_distance_velocity(
+                        x, p, lag_s, float(gated.distance_m), r_d, float(velocity_m_s),
+                        velocity_std_m_s ** 2)
                 self._last_hit_t = t_s
-                out = (float(self._x[0]), float(max(np.sqrt(self._p[0, 0]), gated.std_m)))
+                out = (self._x[0], max(math.sqrt(self._p[0]), gated.std_m))
             elif t_s - self._last_hit_t > self.config.coast_s:
                 self._x = self._p = self._t = None
         self._tentative(t_s, other, lag_s)
@@ -153,8 +167,53 @@ class WallTracker:
             ds = np.array([r[1] for r in consistent])
             v = float(np.polyfit(ts, ds, 1)[0]) if np.ptp(ts) > 0 else 0.0
             v = float(np.clip(v, -self.config.max_speed_m_s, self.config.max_speed_m_s))
-            self._x = np.array([newest[1] + lag_s * v, v])
-            self._p = np.diag([max(newest[2], 1e-3) ** 2 * 4, 0.3 ** 2])
+            self._x = (float(newest[1]) + lag_s * v, v)
+            var_d = max(newest[2], 1e-3) ** 2 * 4
+            self._p = (float(var_d), 0.0, 0.0, 0.3 ** 2)
             self._t = t_s
             self._last_hit_t = t_s
             self._recent.clear()
+
+
+def _update_distance(x, p, lag_s: float, z_m: float, r_m2: float):
+    """Kalman update of ``(x, p)`` with a distance measured at the window's centroid,
+    ``z = d - lag * v`` (variance ``r_m2``)."""
+    d, v = x
+    p00, p01, p10, p11 = p
+    # P h' and h P h' + r with h = [1, -lag]
+    ph0, ph1 = p00 - p01 * lag_s, p10 - p11 * lag_s
+    s = ph0 - ph1 * lag_s + r_m2
+    k0, k1 = ph0 / s, ph1 / s
+    innovation = z_m - (d - lag_s * v)
+    # (I - K h) P
+    a00, a01, a10, a11 = 1.0 - k0, k0 * lag_s, -k1, 1.0 + k1 * lag_s
+    return ((d + k0 * innovation, v + k1 * innovation),
+            (a00 * p00 + a01 * p10, a00 * p01 + a01 * p11,
+             a10 * p00 + a11 * p10, a10 * p01 + a11 * p11))
+
+
+def _update_distance_velocity(x, p, lag_s: float, z_m: float, r_m2: float, v_m_s: float,
+                              r_v2: float):
+    """Kalman update with a distance (as in :func:`_update_distance`) and a speed
+    measured together, ``H = [[1, -lag], [0, 1]]``, ``R = diag(r_m2, r_v2)``."""
+    d, v = x
+    p00, p01, p10, p11 = p
+    # B = P H' (columns: P h1', P h2'), S = H P H' + R
+    b00, b01 = p00 - p01 * lag_s, p01
+    b10, b11 = p10 - p11 * lag_s, p11
+    s00 = b00 - b10 * lag_s + r_m2
+    s01 = b01 - b11 * lag_s
+    s10 = b10
+    s11 = b11 + r_v2
+    det = s00 * s11 - s01 * s10
+    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+    # K = B S^-1
+    k00, k01 = b00 * i00 + b01 * i10, b00 * i01 + b01 * i11
+    k10, k11 = b10 * i00 + b11 * i10, b10 * i01 + b11 * i11
+    e0, e1 = z_m - (d - lag_s * v), v_m_s - v
+    # (I - K H) P, K H = [[k00, -k00 lag + k01], [k10, -k10 lag + k11]]
+    a00, a01 = 1.0 - k00, k00 * lag_s - k01
+    a10, a11 = -k10, 1.0 + k10 * lag_s - k11
+    return ((d + k00 * e0 + k01 * e1, v + k10 * e0 + k11 * e1),
+            (a00 * p00 + a01 * p10, a00 * p01 + a01 * p11,
+             a10 * p00 + a11 * p10, a10 * p01 + a11 * p11))

@@ -108,6 +108,29 @@ def test_wav_paced_timeout_returns_the_frames_due(wav_1s):
     np.testing.assert_array_equal(np.concatenate([first, late, rest]), x)
 
 
+def test_array_with_a_device_buffer_drops_whole_blocks_when_the_consumer_is_late():
+    """``buffer_frames``: a consumer that keeps up loses nothing; one that falls more
+    than the buffer behind loses the oldest whole blocks, counted as overflows, and
+    then reads on from the oldest frame still held."""
+    fs, block = 1000, 100
+    x = np.arange(5000, dtype=np.float32)
+    fake = FakeClock()
+    src = ArraySource(x, fs, realtime=True, clock=fake.clock, sleep=fake.sleep,
+                      buffer_frames=4 * block, block_frames=block)
+    got = [src.read(block) for _ in range(10)]            # keeping up: 1 s, nothing lost
+    assert src.status.overflows == 0
+    np.testing.assert_array_equal(np.concatenate(got), x[:1000])
+    fake.t_s += 0.65              # 650 frames more are due; the buffer holds 400
+    late = src.read(block, timeout_s=0)
+    assert src.status.overflows == 3                      # 250 too many: 3 whole blocks
+    np.testing.assert_array_equal(late, x[1300:1400])     # the oldest frame still held
+    rest = read_all(src, [block])
+    assert src.status.overflows == 3
+    np.testing.assert_array_equal(rest, x[1400:])
+    with pytest.raises(ValueError):
+        ArraySource(x, fs, realtime=False, buffer_frames=400)
+
+
 def test_wav_unpaced_reads_across_blocks_return_exactly_the_file(wav_1s):
     path, x = wav_1s
     fake = FakeClock()

@@ -228,3 +228,83 @@ def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
             t, d = np.array(got).T
             assert np.max(np.abs(d - traj(t))) < 0.01
     assert found[False] < 0.2 and found[True] > 0.5
+
+
+# --------------------------------------------------------------------------- streaming machinery
+def _fields(estimates):
+    return [(e.t_s, e.distance_m, e.quality, e.std_m, e.reason, e.z, e.velocity_m_s)
+            for e in estimates]
+
+
+def test_block_sizes_and_throttle_forms_do_not_change_the_estimates(table):
+    """One whole recording, blocks of uneven sizes (across segment boundaries), and a
+    per-sample throttle array of the same constant give the same estimates."""
+    x = rec(2.0, BETWEEN, 0.3, 21)
+    whole = make_estimator("default", table).process(x, BETWEEN)
+    est = make_estimator("default", table)
+    blocks, i, sizes = [], 0, [1, 700, 1024, 3000, 2047, 64]
+    while i < x.size:
+        n = sizes[len(blocks) % len(sizes)]
+        blocks += est.process(x[i:i + n].astype(np.float32), BETWEEN)
+        i += n
+    per_sample = make_estimator("default", table).process(x, np.full(x.size, BETWEEN))
+    assert len(whole) == 1 + (x.size - 2048) // 1024
+    assert _fields(blocks) == _fields(whole) == _fields(per_sample)
+    assert sum(e.distance_m is not None for e in whole) > 40
+
+
+def test_a_segment_across_two_throttles_gets_their_sample_mean(table):
+    """Each segment's throttle is the mean of its samples' (as before the buffer was
+    preallocated): a step between blocks gives the segments that straddle it a mix."""
+    est = make_estimator("default", table)
+    seen = []
+    est._pushed = lambda t_s, reason, duty: seen.append(duty)      # record, skip the rest
+    x = rec(0.5, 0.5, None, 22)
+    for k, i in enumerate(range(0, 8192, 1024)):
+        est.process(x[i:i + 1024], 0.45 if k < 4 else 0.55)
+    want = []
+    for s in range(0, 8192 - 2048 + 1, 1024):
+        d = np.where(np.arange(s, s + 2048) < 4096, 0.45, 0.55)
+        # A constant segment keeps its value exactly (a mean of constants may not).
+        want.append(float(d[0]) if np.all(d == d[0]) else float(np.mean(d)))
+    assert seen == want and seen[3] not in (0.45, 0.55) and seen[4] == 0.55
+
+
+def test_segment_psd_into_is_the_psd_bins():
+    psd = SegmentPSD(2048, FS)
+    seg = np.random.default_rng(3).normal(size=2048)
+    out = np.empty(900)
+    np.testing.assert_array_equal(psd.into(seg, 10, 910, out), psd(seg)[10:910])
+
+
+def test_running_window_sum_stays_the_sum_of_its_rows():
+    from companion.estimator import _Window
+
+    rng = np.random.default_rng(4)
+    w = _Window(5, 7, running=True)
+    for k in range(23):
+        if k % 6 == 5:
+            w.push(None)
+        else:
+            w.push(rng.lognormal(size=7) * 10.0 ** rng.uniform(-3, 3))
+        np.testing.assert_allclose(w.sum(), w.rows.sum(axis=0), rtol=1e-12)
+    same = _Window(3, 4, running=True)
+    row = np.arange(4.0)
+    for _ in range(7):
+        same.push(row, key=0.5)      # the same key: the slot is kept, not rewritten
+    assert same.full and same.version == 3
+    np.testing.assert_array_equal(same.sum(), 3 * row)
+
+
+def test_scalar_geometry_matches_the_array_form():
+    from companion.physics import (distance_from_path_difference_m, distance_per_path_m,
+                                   path_difference_m)
+
+    for h in (0.0, 0.05):
+        for d in (0.03, 0.31, 1.7):
+            assert path_difference_m(d, 0.15, h) == float(path_difference_m(np.array(d), 0.15, h))
+            assert distance_per_path_m(d, 0.15, h) == float(
+                distance_per_path_m(np.array(d), 0.15, h))
+            q = 2 * d + 0.001
+            assert distance_from_path_difference_m(q, 0.15, h) == float(
+                distance_from_path_difference_m(np.array(q), 0.15, h))
