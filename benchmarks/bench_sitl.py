@@ -63,7 +63,9 @@ START_M = 0.60
 HOLD_M = 0.35
 TAKEOFF_M = 1.5
 TABLE_DUTIES = tuple(round(0.30 + 0.05 * i, 2) for i in range(9))      # 0.30 ... 0.70
-SERIAL0_PORT, SERIAL1_PORT = 5760, 5762
+#: SITL instance (``-I N``): its TCP ports are 5760 + 10 N (SERIAL0), 5762 + 10 N (SERIAL1).
+INSTANCE = int(os.environ.get("ARDUCOPTER_INSTANCE", "1"))
+SERIAL0_PORT, SERIAL1_PORT = 5760 + 10 * INSTANCE, 5762 + 10 * INSTANCE
 MSG_INTERVALS_US = {mm.MSG_ID_LOCAL_POSITION_NED: 20_000, mm.MSG_ID_ATTITUDE: 50_000,
                     mm.MSG_ID_SERVO_OUTPUT_RAW: 20_000, mm.MSG_ID_VFR_HUD: 100_000}
 COPTER_GUIDED, COPTER_LOITER = 4, 5
@@ -126,9 +128,16 @@ class GroundStation(threading.Thread):
         s = self.state
         while not self._halt.is_set():
             rx = self.link.recv(timeout_s=0.1)
-            if rx is None or rx.system_id != 1 or rx.component_id != 1:
+            if rx is None or rx.system_id != 1:
                 continue
             msg, now = rx.message, time.monotonic()
+            if isinstance(msg, mm.CommandAck):
+                # From the autopilot or, routed by it, from the companion (191).
+                with s.lock:
+                    s.acks.append((now, msg.command, msg.result))
+                continue
+            if rx.component_id != 1:
+                continue
             with s.lock:
                 if isinstance(msg, mm.LocalPositionNed):
                     s.north.append((now, msg.x_m, msg.vx_m_s, msg.z_m))
@@ -142,8 +151,6 @@ class GroundStation(threading.Thread):
                     s.mode, s.armed = msg.custom_mode, msg.armed
                 elif isinstance(msg, mm.StatusText):
                     s.texts.append((now, msg.text))
-                elif isinstance(msg, mm.CommandAck):
-                    s.acks.append((now, msg.command, msg.result))
 
     def send(self, message) -> None:
         self.link.send(message)
@@ -284,6 +291,18 @@ def calibrate(path: Path, seed: int) -> None:
                  for i, d in enumerate(TABLE_DUTIES)}, FS_HZ).save(path)
 
 
+def arm(gcs: GroundStation, state: State, timeout_s: float = 150.0) -> None:
+    """GUIDED and arm, retried every 2 s until the EKF lets it (~45 s after start)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        gcs.command(mm.MAV_CMD_DO_SET_MODE, (1, COPTER_GUIDED))
+        if gcs.command(mm.MAV_CMD_COMPONENT_ARM_DISARM, (1,)) == mm.MAV_RESULT_ACCEPTED:
+            return
+        time.sleep(2.0)
+    raise RuntimeError(f"SITL did not arm in {timeout_s:g} s: "
+                       + " | ".join(t for _, t in state.texts[-6:]))
+
+
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -294,14 +313,17 @@ def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
     return None
 
 
-def fly(binary: str, defaults: str, workdir: Path, seed: int) -> dict:
+def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict) -> dict:
     table = workdir / "table.npz"
     calibrate(table, seed)
     config = workdir / "companion.toml"
-    config.write_text('[throttle]\nsource = "servo_output_raw"\n'
-                      '[logging]\nnamed_values = true\n')
+    sections = {"throttle": {"source": '"servo_output_raw"'}, "logging": {"named_values": "true"}}
+    for section, values in settings.items():
+        sections.setdefault(section, {}).update(values)
+    config.write_text("".join(f"[{name}]\n" + "".join(f"{k} = {v}\n" for k, v in values.items())
+                              for name, values in sections.items()))
     sitl_log = open(workdir / "sitl.log", "wb")
-    sitl = subprocess.Popen([binary, "--model", "+", "--speedup", "1", "-I0",
+    sitl = subprocess.Popen([binary, "--model", "+", "--speedup", "1", f"-I{INSTANCE}",
                              "--home", "51.0,0.0,0,0", "--defaults", defaults],
                             cwd=workdir, stdout=sitl_log, stderr=subprocess.STDOUT)
     state = State()
@@ -330,20 +352,14 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int) -> dict:
         for msg_id, interval in MSG_INTERVALS_US.items():
             gcs.send(mm.CommandLong(1, 1, mm.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                     (float(msg_id), float(interval))))
-        if not wait_until(lambda: state.north, 20.0):
-            raise RuntimeError("no LOCAL_POSITION_NED from SITL")
+        # LOCAL_POSITION_NED comes once the EKF has an origin (GPS lock): ~30-40 s.
+        if not wait_until(lambda: state.north, 120.0, poll_s=0.5):
+            raise RuntimeError("no LOCAL_POSITION_NED from SITL in 120 s: "
+                               + " | ".join(t for _, t in state.texts[-6:]))
         wall["north"] = state.north[-1][1] + START_M
         log(f"wall placed {START_M} m north; waiting for the EKF to arm")
         t_start = time.monotonic()
-        armed = False
-        while time.monotonic() - t_start < 120.0 and not armed:
-            gcs.command(mm.MAV_CMD_DO_SET_MODE, (1, COPTER_GUIDED))
-            armed = gcs.command(mm.MAV_CMD_COMPONENT_ARM_DISARM, (1,)) == mm.MAV_RESULT_ACCEPTED
-            if not armed:
-                time.sleep(2.0)
-        if not armed:
-            raise RuntimeError("SITL did not arm in 120 s: " +
-                               " | ".join(t for _, t in state.texts[-5:]))
+        arm(gcs, state)
         log(f"armed after {time.monotonic() - t_start:.0f} s; taking off")
         gcs.command(22, (0, 0, 0, 0, 0, 0, TAKEOFF_M))          # MAV_CMD_NAV_TAKEOFF
         if not wait_until(lambda: state.north and -state.north[-1][3] > TAKEOFF_M - 0.1, 20.0):
@@ -354,15 +370,19 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int) -> dict:
                                       <= m.max_distance_cm and t > t_start], 20.0)
         t_first = t_first[0] if t_first else math.nan
         yaw0 = state.yaw[-1][1]
-        t_engage = None
+        t_engage, results = None, []
         for _ in range(40):
-            if gcs.command(mm.MAV_CMD_USER_1, (1, HOLD_M), target_component=191) == \
-                    mm.MAV_RESULT_ACCEPTED:
+            result = gcs.command(mm.MAV_CMD_USER_1, (1, HOLD_M), target_component=191)
+            results.append(result)
+            if result == mm.MAV_RESULT_ACCEPTED:
                 t_engage = time.monotonic()
                 break
             time.sleep(0.5)
         if t_engage is None:
-            raise RuntimeError("wall-hold was not accepted")
+            readings = [m.current_distance_cm for _, m in router.sent(mm.DistanceSensor)][-5:]
+            raise RuntimeError(f"wall-hold was not accepted (results {sorted(set(results), key=str)}, "
+                               f"last readings {readings} cm, companion texts "
+                               f"{[m.text for _, m in router.sent(mm.StatusText)][-4:]})")
         log("wall-hold on; settling and holding")
         time.sleep(10.0)
         t_gust = time.monotonic()
@@ -390,6 +410,12 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int) -> dict:
     # --------------------------------------------------------------- scoring
     rows = np.array(state.north)
     t, d = rows[:, 0], wall["north"] - rows[:, 1]
+    est = [(s_, m.value) for s_, m in router.sent(mm.NamedValueFloat) if m.name == "ACW_DIST"]
+    sp = [(s_, m.vx_m_s) for s_, m in router.sent(mm.SetPositionTargetLocalNed)]
+    with open(workdir / "run.csv", "w") as f:
+        f.write("t_s,kind,value\n")
+        for kind, series in (("true_m", zip(t, d)), ("estimate_m", est), ("setpoint_m_s", sp)):
+            f.writelines(f"{a - t_start:.3f},{kind},{b:.4f}\n" for a, b in series)
     out = {"first_estimate_after_takeoff_s": float(t_first - t_start)}
     sel = (t >= t_engage) & (t <= t_gust)
     outside = np.flatnonzero(np.abs(d[sel] - HOLD_M) > 0.02)
@@ -417,15 +443,20 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int) -> dict:
 # ------------------------------------------------------------------ the wind response
 WIND_M_S = 3.0
 WIND_S = 3.0
+#: The velocity step measured with it: STEP_M_S toward the wall for STEP_S.
+STEP_M_S = 0.3
+STEP_S = 2.0
 #: Displacement read-outs of the wind step, s after the wind came on.
 WIND_AT_S = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+#: Velocity read-outs of the velocity step, s after the setpoint changed.
+STEP_AT_S = (0.25, 0.5, 1.0, 1.5, 2.0, 2.25, 2.5, 3.0, 4.0)
 
 
 def wind_step_sitl(binary: str, defaults: str, workdir: Path) -> tuple[np.ndarray, np.ndarray]:
     """ArduCopter's GUIDED answer to a wind step with zero velocity commanded (what the
     companion sends while braking): (t s after the wind came on, displacement north m)."""
     sitl_log = open(workdir / "sitl.log", "wb")
-    sitl = subprocess.Popen([binary, "--model", "+", "--speedup", "1", "-I0",
+    sitl = subprocess.Popen([binary, "--model", "+", "--speedup", "1", f"-I{INSTANCE}",
                              "--home", "51.0,0.0,0,0", "--defaults", defaults],
                             cwd=workdir, stdout=sitl_log, stderr=subprocess.STDOUT)
     state = State()
@@ -438,27 +469,37 @@ def wind_step_sitl(binary: str, defaults: str, workdir: Path) -> tuple[np.ndarra
         for msg_id, interval in MSG_INTERVALS_US.items():
             gcs.send(mm.CommandLong(1, 1, mm.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                     (float(msg_id), float(interval))))
-        t_start, armed = time.monotonic(), False
-        while time.monotonic() - t_start < 120.0 and not armed:
-            gcs.command(mm.MAV_CMD_DO_SET_MODE, (1, COPTER_GUIDED))
-            armed = gcs.command(mm.MAV_CMD_COMPONENT_ARM_DISARM, (1,)) == mm.MAV_RESULT_ACCEPTED
-            if not armed:
-                time.sleep(2.0)
-        if not armed:
-            raise RuntimeError("SITL did not arm in 120 s")
+        stop, flying = threading.Event(), threading.Event()
+        command = {"v": 0.0}
+
+        def stream():
+            # PRX1 (MAVLink proximity) needs a sensor, or "No Data" blocks arming: send
+            # the companion's keep-alive (out of range: nothing there); in flight, zero
+            # velocity setpoints as the companion's brake does.
+            while not stop.is_set():
+                gcs.send(mm.DistanceSensor(int(time.monotonic() * 1000) & 0xFFFFFFFF, 5, 150,
+                                           151, 1, 0, 0, 0, signal_quality=1))
+                if flying.is_set():
+                    gcs.send(mm.SetPositionTargetLocalNed(0, 1, 1, mm.MAV_FRAME_BODY_NED,
+                                                          0x05C7, vx_m_s=command["v"]))
+                stop.wait(0.05)
+
+        streamer = threading.Thread(target=stream, daemon=True)
+        streamer.start()
+        arm(gcs, state)
         gcs.command(22, (0, 0, 0, 0, 0, 0, TAKEOFF_M))
         if not wait_until(lambda: state.north and -state.north[-1][3] > TAKEOFF_M - 0.1, 20.0):
             raise RuntimeError("the take-off did not reach 1.4 m")
-        stop = threading.Event()
-
-        def zero_velocity():
-            while not stop.is_set():
-                gcs.send(mm.SetPositionTargetLocalNed(0, 1, 1, mm.MAV_FRAME_BODY_NED, 0x05C7))
-                stop.wait(0.05)
-
-        streamer = threading.Thread(target=zero_velocity, daemon=True)
-        streamer.start()
         time.sleep(5.0)
+        # A velocity step: STEP_M_S toward the wall for STEP_S, then zero.
+        flying.set()
+        time.sleep(2.0)
+        t_step = time.monotonic()
+        command["v"] = STEP_M_S
+        time.sleep(STEP_S)
+        command["v"] = 0.0
+        time.sleep(4.0)
+        velocity = np.array([(t - t_step, vn) for t, _, vn, _ in state.north if t >= t_step])
         t0 = time.monotonic()
         x0 = state.north[-1][1]
         gcs.set_param("SIM_WIND_DIR", 180.0)
@@ -477,7 +518,21 @@ def wind_step_sitl(binary: str, defaults: str, workdir: Path) -> tuple[np.ndarra
             sitl.kill()
         sitl_log.close()
     rows = np.array([(t - t0, n - x0) for t, n, _, _ in state.north if t >= t0])
-    return rows[:, 0], rows[:, 1]
+    return (rows[:, 0], rows[:, 1]), (velocity[:, 0], velocity[:, 1])
+
+
+def velocity_step_sim(params=None) -> tuple[np.ndarray, np.ndarray]:
+    """``sim.dynamics``' velocity for the same velocity step (STEP_M_S for STEP_S)."""
+    from sim.dynamics import DynamicsParams, MultirotorDynamics
+
+    dyn = MultirotorDynamics(params or DynamicsParams())
+    dyn.set_flying(0.0, True)
+    dyn.set_target_velocity(0.0, 0.0, 0.0)
+    dyn.set_target_velocity(1.0, STEP_M_S, 0.0)
+    dyn.set_target_velocity(1.0 + STEP_S, 0.0, 0.0)
+    t = np.arange(0.0, 1.0 + STEP_S + 4.0, 0.02)
+    v = np.array([dyn.step(ti).velocity_m_s[0] for ti in t])
+    return t - 1.0, v
 
 
 def wind_step_sim(params=None) -> tuple[np.ndarray, np.ndarray]:
@@ -493,6 +548,41 @@ def wind_step_sim(params=None) -> tuple[np.ndarray, np.ndarray]:
     t = np.arange(0.0, 1.0 + max(WIND_AT_S) + 0.5, 0.02)
     x = np.array([dyn.step(ti).position_m[0] for ti in t])
     return t - 1.0, x - x[np.searchsorted(t, 1.0)]
+
+
+def fit_sim_to(wind, velocity):
+    """The ``sim.dynamics`` drag, velocity-loop gains and acceleration limit whose wind
+    step and velocity step are both closest (least squares, displacement in m and
+    velocity in m/s weighted alike) to the measured ones; mass and the rest stay.
+    The velocity step is needed: the wind alone cannot tell a weak loop with little
+    drag from a stiff one with much."""
+    from scipy.optimize import minimize
+    from sim.dynamics import DynamicsParams
+
+    base = DynamicsParams()
+    (tw, xw), (tv, vv) = wind, velocity
+    kw = (tw >= 0.0) & (tw <= max(WIND_AT_S))
+    kv = (tv >= 0.0) & (tv <= STEP_S + 4.0)
+
+    names = ("drag_n_per_m_s", "velocity_tau_s", "velocity_i_1_s2", "accel_max_m_s2",
+             "position_p_1_s", "response_lag_s")
+
+    def params(v):
+        return DynamicsParams(**{**base.__dict__,
+                                 **{n: float(x) for n, x in zip(names, np.exp(v))}})
+
+    def cost(v):
+        p = params(v)
+        t, x = wind_step_sim(p)
+        wind_err = np.mean((np.interp(tw[kw], t, x) - xw[kw]) ** 2)
+        t, u = velocity_step_sim(p)
+        return float(wind_err + np.mean((np.interp(tv[kv], t, u) - vv[kv]) ** 2))
+
+    # ArduCopter's own gains as the start (PSC_VELXY_P 2, _I 1, PSC_POSXY_P 1).
+    start = np.log([base.drag_n_per_m_s, 0.5, 1.0, base.accel_max_m_s2, 1.0, 0.2])
+    best = minimize(cost, start, method="Nelder-Mead",
+                    options={"xatol": 1e-3, "fatol": 1e-8, "maxiter": 1500})
+    return params(best.x), math.sqrt(best.fun)
 
 
 def wind_table(curves: dict) -> str:
@@ -526,6 +616,11 @@ TARGETS = [
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a setting of the companion's configuration (as companion sim --set)")
+    ap.add_argument("--keep", metavar="DIR",
+                    help="keep each run's logs and run.csv (true distance, estimates, "
+                         "setpoints) in DIR/runN")
     ap.add_argument("--wind-step", action="store_true",
                     help="measure ArduCopter's answer to a 3 m/s wind step with zero velocity "
                          "commanded, beside the simulator's (benchmarks/results/sitl-wind.md)")
@@ -533,6 +628,9 @@ def main() -> int:
     if args.wind_step and not os.environ.get("ARDUCOPTER_BIN"):
         print("bench_sitl: the simulator's wind step only (no ARDUCOPTER_BIN):")
         print(wind_table({"sim.dynamics": wind_step_sim()}))
+        t, v = velocity_step_sim()
+        print("velocity step:", " ".join(f"{a:g} s: {float(np.interp(a, t, v)):.3f}"
+                                           for a in STEP_AT_S))
         return 0
     binary = os.environ.get("ARDUCOPTER_BIN")
     if not binary:
@@ -545,20 +643,49 @@ def main() -> int:
         return 2
     if args.wind_step:
         with tempfile.TemporaryDirectory(prefix="acw-sitl-") as tmp:
-            curves = {"ArduCopter SITL": wind_step_sitl(binary, defaults, Path(tmp)),
-                      "sim.dynamics": wind_step_sim()}
+            measured, velocity = wind_step_sitl(binary, defaults, Path(tmp))
+        fitted, rms_m = fit_sim_to(measured, velocity)
+        curves = {"ArduCopter SITL": measured, "sim.dynamics (its defaults)": wind_step_sim(),
+                  "sim.dynamics fitted to SITL": wind_step_sim(fitted)}
+        resultfile.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+        np.savetxt(resultfile.RESULTS_DIR / "sitl-wind.csv", np.column_stack(measured),
+                   delimiter=",", header="t_s,north_displacement_m", comments="", fmt="%.4f")
+        np.savetxt(resultfile.RESULTS_DIR / "sitl-velocity-step.csv", np.column_stack(velocity),
+                   delimiter=",", header="t_s,north_velocity_m_s", comments="", fmt="%.4f")
+        steps = {"ArduCopter SITL": velocity, "sim.dynamics (its defaults)": velocity_step_sim(),
+                 "sim.dynamics fitted to SITL": velocity_step_sim(fitted)}
+        step_rows = ["| velocity step | " + " | ".join(f"{a:g} s" for a in STEP_AT_S) + " |",
+                     "|---|" + "---|" * len(STEP_AT_S)]
+        for name, (t, v) in steps.items():
+            step_rows.append(f"| {name} | " + " | ".join(
+                f"{float(np.interp(a, t, v)):.3f} m/s" for a in STEP_AT_S) + " |")
         body = (f"North displacement after a {WIND_M_S:g} m/s wind toward the wall for "
-                f"{WIND_S:g} s, zero velocity commanded in GUIDED (body frame, 20 Hz).\n\n"
-                + wind_table(curves))
+                f"{WIND_S:g} s, zero velocity commanded in GUIDED (body frame, 20 Hz); the "
+                f"measured curve is in `sitl-wind.csv`.\n\n" + wind_table(curves)
+                + f"\n\nVelocity after a {STEP_M_S:g} m/s setpoint toward the wall for "
+                f"{STEP_S:g} s, then zero (`sitl-velocity-step.csv`):\n\n"
+                + "\n".join(step_rows)
+                + f"\n\nFitted to both (least squares, RMS "
+                f"{rms_m * 100:.1f} cm): `drag_n_per_m_s = {fitted.drag_n_per_m_s:.3f}`, "
+                f"`velocity_tau_s = {fitted.velocity_tau_s:.3f}`, "
+                f"`velocity_i_1_s2 = {fitted.velocity_i_1_s2:.3f}`, "
+                f"`accel_max_m_s2 = {fitted.accel_max_m_s2:.3f}`, "
+                f"`position_p_1_s = {fitted.position_p_1_s:.3f}`, "
+                f"`response_lag_s = {fitted.response_lag_s:.3f}` (mass {fitted.mass_kg:g} kg "
+                f"kept; the residual mixes m and m/s).")
         path = resultfile.write("sitl-wind", "Wind step: ArduCopter SITL and the simulator",
                                 body, "python benchmarks/bench_sitl.py --wind-step")
         print(path.read_text())
         return 0
+    from sim.session import parse_settings
+    settings = parse_settings(args.set)
     results, t0 = [], time.perf_counter()
     for seed in range(1, args.runs + 1):
         with tempfile.TemporaryDirectory(prefix="acw-sitl-") as tmp:
+            workdir = Path(args.keep) / f"run{seed}" if args.keep else Path(tmp)
+            workdir.mkdir(parents=True, exist_ok=True)
             try:
-                results.append(fly(binary, defaults, Path(tmp), seed))
+                results.append(fly(binary, defaults, workdir, seed, settings))
             except RuntimeError as exc:
                 print(f"bench_sitl: run {seed} failed: {exc}", file=sys.stderr)
                 return 1
@@ -575,7 +702,8 @@ def main() -> int:
                      + f" {unit} | {worst * scale:.{digits}f} {unit} | {met} |")
     body = (f"{args.runs} flights of ArduCopter SITL (`{Path(binary).name}`, defaults "
             f"`{defaults}`), the companion on SERIAL1 through a UDP router, a virtual wall "
-            f"{START_M} m ahead, hold {HOLD_M} m; {time.perf_counter() - t0:.0f} s in all. "
+            f"{START_M} m ahead, hold {HOLD_M} m; settings {args.set or 'the defaults'}; "
+            f"{time.perf_counter() - t0:.0f} s in all. "
             "Distances from the EKF's local position (the audio follows it).\n\n"
             + "\n".join(lines))
     path = resultfile.write("sitl-arducopter", "Wall-hold on ArduCopter SITL", body,

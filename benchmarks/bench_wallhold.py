@@ -5,7 +5,7 @@ the default controller beside the paper's Algorithm 2.
 
 Each run is ``companion sim --scenario bench --seed N`` (simulated ArduCopter and
 companion as separate processes over UDP; 60 s of simulated flight: a step 0.6 ->
-0.35 m, 20 s of hold in turbulence, a 0.3 m/s gust, a 4 s noise burst at the
+0.35 m, 20 s of hold in turbulence, a 3 m/s wind for 3 s, a 4 s noise burst at the
 microphone that loses the estimate, a mode change), once per controller
 (``--set wallhold.controller=NAME``). Writes ``benchmarks/results/wallhold.md``
 (per target and controller: every run's figure, the worst one, met or not) and prints
@@ -41,7 +41,7 @@ def targets() -> list:
         ("step_overshoot_m", "step overshoot", 100.0, "cm", True, 0.03, "<= 3 cm"),
         ("hold_rms_m", "hold: RMS distance error over 20 s in turbulence", 100.0, "cm", True,
          0.01, "<= 1 cm"),
-        ("gust_min_distance_m", "0.3 m/s gust toward the wall: closest distance", 1.0, "m",
+        ("gust_min_distance_m", "3 m/s wind toward the wall for 3 s: closest distance", 1.0, "m",
          False, 0.15, ">= 0.15 m"),
         ("lost_hold_error_m", "estimate lost: worst error while held on odometry", 100.0, "cm",
          True, LOST_HOLD_M, f"<= {LOST_HOLD_M * 100:g} cm"),

@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 HEARTBEAT_PERIOD_S = 1.0
 #: No audio frames for this long: the source has stalled.
 AUDIO_STALL_S = 1.0
+#: Longest wait for an audio block in one step (real seconds).
+AUDIO_WAIT_S = 0.1
 #: How often a lost audio source is reopened, s.
 AUDIO_RETRY_S = 1.0
 #: Audio overflows are reported at most this often, s.
@@ -447,7 +449,7 @@ class Companion:
                     time.sleep(0.05)
                 return np.zeros(0, dtype=np.float32)
         try:
-            block = self.audio.read(self.estimator.hop, timeout_s=0.1)
+            block = self.audio.read(self.estimator.hop, timeout_s=self._audio_wait_s(now_s))
         except EndOfAudio:
             raise
         except AudioLostError as exc:
@@ -467,6 +469,16 @@ class Companion:
             self.status_text("audio stalled: no samples", _warning())
         self._report_overflows(now_s)
         return block
+
+    def _audio_wait_s(self, now_s: float) -> float:
+        """How long to wait for audio (real seconds): AUDIO_WAIT_S, or less when a
+        wall-hold setpoint falls due sooner (a late or bursty audio source must not
+        thin out the setpoints: ArduCopter SITL got 14 instead of 20 Hz)."""
+        due = self.hold.next_setpoint_s(now_s, self.vehicle)
+        if due is None:
+            return AUDIO_WAIT_S
+        scale = getattr(self.clock, "scale", 1.0)
+        return min(max((due - now_s) / scale, 0.0), AUDIO_WAIT_S)
 
     def _report_overflows(self, now_s: float) -> None:
         """One STATUSTEXT per ``OVERFLOW_REPORT_S`` at most, with the count since the

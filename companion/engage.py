@@ -194,6 +194,14 @@ class WallHoldSupervisor:
         self._last_state = cmd.state
         return HoldOutput(setpoint, cmd, tuple(texts))
 
+    def next_setpoint_s(self, now_s: float, vehicle) -> float | None:
+        """When the next setpoint is due (s, the loop's clock), or None when none will
+        be sent: the loop waits for audio no longer than that, so that setpoints keep
+        their rate when audio blocks come late or in bursts."""
+        if not (self.engaged or self._pre_stream(now_s, vehicle)):
+            return None
+        return self._next_setpoint_s
+
     def _due(self, now_s: float, at_once: bool) -> bool:
         """Is a setpoint due now (``rate_hz``), or ``at_once``? Advances the schedule."""
         if not (at_once or now_s >= self._next_setpoint_s):

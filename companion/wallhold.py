@@ -68,9 +68,12 @@ class WallHoldConfig:
     engage: bool = False
     distance_m: float = 0.5
     min_safe_m: float = 0.2
-    kp_1_s: float = 4.0
+    # Tuned on ArduCopter 4.7 SITL (benchmarks/bench_sitl.py): kp 4 / kd 1 oscillated
+    # there at +-15 cm (its velocity loop lags ~0.3 s); kp 1.5 / kd 0.3 settles in
+    # 1.5 s and holds within 0.6 cm RMS.
+    kp_1_s: float = 1.5
     ki_1_s2: float = 0.5
-    kd: float = 1.0
+    kd: float = 0.3
     ff: float = 1.0
     max_speed_m_s: float = 0.3
     max_accel_m_s2: float = 1.0

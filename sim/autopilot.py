@@ -51,12 +51,13 @@ Vehicle
       here. Send yaw rate 0 (``0x05C7``) to hold the heading.
     * Motion (:mod:`sim.dynamics`, the local NED x and y axes, fixed 5 ms steps of
       simulated time): a point mass (``--mass-kg``, 1.2) with linear drag on the
-      air-relative velocity (``--drag`` N per m/s, 0.4) under an ArduPilot-like velocity
-      controller: the target is shaped to change at most ``--accel-max`` (2.5 m/s²,
-      like ``WPNAV_ACCEL``) per second, then a PI loop (P = 1/0.5 s, I = 0.5 /s², drag
-      feed-forward) commands an acceleration clipped to ``--accel-max``; a step of the
-      target gives a roughly first-order response with a 0.5 s time constant (the
-      integrator overshoots by < 10 %). Wind: Ornstein-Uhlenbeck turbulence
+      air-relative velocity (``--drag`` N per m/s, 0.24) under an ArduPilot-like velocity
+      controller: the target is shaped to change at most ``--accel-max`` (0.74 m/s²)
+      per second and integrated into a target position; a position loop (P 0.44 /s) adds
+      to the velocity demand and a PI loop (P = 1/0.49 s, I = 0.89 /s², drag
+      feed-forward) commands an acceleration clipped to ``--accel-max``. These values are
+      fitted to ArduCopter 4.7 SITL's answer to a 3 m/s wind step and a 0.3 m/s velocity
+      step (``ARDUCOPTER_VELOCITY_LOOP``, benchmarks/results/sitl-wind.md). Wind: Ornstein-Uhlenbeck turbulence
       (``--turbulence-m-s`` standard deviation per axis, 1 s correlation) plus
       ``--gust T:SPEED:DURATION`` gusts along +x (toward the wall, raised-cosine edges
       of 0.3 s). On the ground (disarmed) nothing moves. ``LOCAL_POSITION_NED`` is the
@@ -205,6 +206,18 @@ STREAM_NAMES = {
 # ------------------------------------------------------------------------- config
 
 
+#: ArduCopter 4.7 SITL's GUIDED answer, fitted (``python benchmarks/bench_sitl.py
+#: --wind-step``, benchmarks/results/sitl-wind.md): a 3 m/s wind step with zero velocity
+#: commanded pushes it 27 cm in 2.8 s and its integrator then overshoots 22 cm back; a
+#: 0.3 m/s velocity step reaches 0.28 m/s after ~1.5 s. These values reproduce both
+#: within a few cm (the former defaults, drag 0.4, accel 2.5, no position loop, drifted
+#: 97 cm in that wind: the simulated vehicle was far from the real one).
+ARDUCOPTER_DRAG_N_PER_M_S = 0.24
+ARDUCOPTER_ACCEL_MAX_M_S2 = 0.74
+ARDUCOPTER_VELOCITY_LOOP = {"velocity_tau_s": 0.49, "velocity_i_1_s2": 0.89,
+                            "position_p_1_s": 0.44}
+
+
 @dataclass(frozen=True)
 class AutopilotConfig:
     """Settings of the simulated autopilot (the CLI options, units in the names).
@@ -285,8 +298,8 @@ class AutopilotConfig:
     arm_at_start: bool = False
     prx_arming_check: bool = False
     mass_kg: float = 1.2
-    drag_n_per_m_s: float = 0.4
-    accel_max_m_s2: float = 2.5
+    drag_n_per_m_s: float = ARDUCOPTER_DRAG_N_PER_M_S
+    accel_max_m_s2: float = ARDUCOPTER_ACCEL_MAX_M_S2
     turbulence_m_s: float = 0.0
     gusts: tuple[tuple[float, float, float], ...] = ()
     mic_noise: tuple[tuple[float, float, float], ...] = ()
@@ -403,6 +416,7 @@ class Vehicle:
             ((0.0, config.wall_m),) if config.wall_m is not None else None
         params = DynamicsParams(mass_kg=config.mass_kg, drag_n_per_m_s=config.drag_n_per_m_s,
                                 accel_max_m_s2=config.accel_max_m_s2, turbulence_m_s=config.turbulence_m_s,
+                                **ARDUCOPTER_VELOCITY_LOOP,
                                 gusts=tuple(Gust(*g) for g in config.gusts), rpm_exponent=rpm_exponent)
         self.dynamics = MultirotorDynamics(params, seed=config.seed + 11, wall_profile=wall,
                                            min_wall_gap_m=COLLISION_DISTANCE_M)
@@ -1508,9 +1522,9 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     dyn = p.add_argument_group("vehicle dynamics and scenario events (simulated seconds)")
     dyn.add_argument("--mass-kg", type=float, default=1.2, metavar="KG",
                      help="vehicle mass (default %(default)s)")
-    dyn.add_argument("--drag", type=float, default=0.4, metavar="N_PER_M_S",
+    dyn.add_argument("--drag", type=float, default=ARDUCOPTER_DRAG_N_PER_M_S, metavar="N_PER_M_S",
                      help="linear drag on the air-relative velocity, N per m/s (default %(default)s)")
-    dyn.add_argument("--accel-max", type=float, default=2.5, metavar="M_S2",
+    dyn.add_argument("--accel-max", type=float, default=ARDUCOPTER_ACCEL_MAX_M_S2, metavar="M_S2",
                      help="acceleration limit of the velocity controller, like WPNAV_ACCEL "
                           "(default %(default)s)")
     dyn.add_argument("--turbulence-m-s", type=float, default=0.0, metavar="STD",

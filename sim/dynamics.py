@@ -248,6 +248,14 @@ class DynamicsParams:
         Time constant of the velocity loop (its P gain is ``1 / velocity_tau_s``), s.
     velocity_i_1_s2 : float
         I gain of the velocity loop, (m/s²) per (m/s·s).
+    position_p_1_s : float
+        P gain of a position loop around it, 1/s (0: none). ArduCopter's GUIDED velocity
+        control integrates the (shaped) target velocity into a target position and adds
+        ``position_p_1_s * (target position - position)`` to the velocity demand
+        (``PSC_POSXY_P``): a push by the wind is undone, not only stopped.
+    response_lag_s : float
+        Time constant of the acceleration the vehicle gets after the one the loop asks
+        for (tilting takes time), s (0: at once).
     turbulence_m_s : float
         Standard deviation of the turbulence per horizontal axis, m/s.
     turbulence_correlation_s : float
@@ -267,6 +275,8 @@ class DynamicsParams:
     accel_max_m_s2: float = 2.5
     velocity_tau_s: float = 0.5
     velocity_i_1_s2: float = 0.5
+    position_p_1_s: float = 0.0
+    response_lag_s: float = 0.0
     turbulence_m_s: float = 0.0
     turbulence_correlation_s: float = 1.0
     gusts: tuple = ()
@@ -281,6 +291,8 @@ class DynamicsParams:
             "accel_max_m_s2": self.accel_max_m_s2 > 0.0,
             "velocity_tau_s": self.velocity_tau_s > 0.0,
             "velocity_i_1_s2": self.velocity_i_1_s2 >= 0.0,
+            "position_p_1_s": self.position_p_1_s >= 0.0,
+            "response_lag_s": self.response_lag_s >= 0.0,
             "turbulence_m_s": self.turbulence_m_s >= 0.0,
             "turbulence_correlation_s": self.turbulence_correlation_s > 0.0,
             "rpm_exponent": self.rpm_exponent > 0.0,
@@ -386,6 +398,8 @@ class MultirotorDynamics:
         self._shaped = [0.0, 0.0]
         self._integ = [0.0, 0.0]
         self._accel = [0.0, 0.0]
+        self._applied = [0.0, 0.0]          # the acceleration the vehicle has (lagged)
+        self._pos_target: list | None = None  # the position loop's target (None: at rest)
         self._factor = 1.0
         self._target = (0.0, 0.0)
         self._flying = False
@@ -512,6 +526,9 @@ class MultirotorDynamics:
         sx, sy = self._shaped
         ix, iy = self._integ
         ax, ay = self._accel
+        bx, by = self._applied
+        kpos = p.position_p_1_s
+        lag = min(dt / p.response_lag_s, 1.0) if p.response_lag_s > 0.0 else 1.0
         factor = self._factor
         turbulent = p.turbulence_m_s > 0.0
         while self._k_step < n_target:
@@ -531,7 +548,15 @@ class MultirotorDynamics:
                 if dv > a_max * dt:
                     dx, dy = dx * a_max * dt / dv, dy * a_max * dt / dv
                 sx, sy = sx + dx, sy + dy
-                ex, ey = sx - vx, sy - vy
+                if kpos > 0.0:
+                    if self._pos_target is None:
+                        self._pos_target = [x, y]
+                    self._pos_target[0] += sx * dt
+                    self._pos_target[1] += sy * dt
+                    ex = sx + kpos * (self._pos_target[0] - x) - vx
+                    ey = sy + kpos * (self._pos_target[1] - y) - vy
+                else:
+                    ex, ey = sx - vx, sy - vy
                 ux, uy = kp * ex + ix + k * vx, kp * ey + iy + k * vy
                 u = math.hypot(ux, uy)
                 if u > a_max:
@@ -539,13 +564,15 @@ class MultirotorDynamics:
                 else:
                     ax, ay = ux, uy
                     ix, iy = ix + ki * ex * dt, iy + ki * ey * dt     # no wind-up while saturated
-                vx += (ax - k * (vx - wx)) * dt
-                vy += (ay - k * (vy - wy)) * dt
+                bx, by = bx + (ax - bx) * lag, by + (ay - by) * lag
+                vx += (bx - k * (vx - wx)) * dt
+                vy += (by - k * (vy - wy)) * dt
                 x += vx * dt
                 y += vy * dt
-                factor = float(duty_factor(math.hypot(ax, ay), p.rpm_exponent))
+                factor = float(duty_factor(math.hypot(bx, by), p.rpm_exponent))
             else:
-                vx = vy = sx = sy = ix = iy = ax = ay = 0.0
+                vx = vy = sx = sy = ix = iy = ax = ay = bx = by = 0.0
+                self._pos_target = None
                 factor = 1.0
             if turbulent:
                 nx, ny = self._normal_pair()
@@ -571,6 +598,7 @@ class MultirotorDynamics:
         self._shaped = [sx, sy]
         self._integ = [ix, iy]
         self._accel = [ax, ay]
+        self._applied = [bx, by]
         self._factor = factor
         self.position_m[0], self.position_m[1] = x, y
         self.velocity_m_s[0], self.velocity_m_s[1] = vx, vy

@@ -72,21 +72,21 @@ class Scenario:
 SCENARIOS: dict[str, Scenario] = {
     "tour": Scenario(
         name="tour",
-        description="start at 0.8 m, hold 0.4 m, step to 0.3 m, a 0.3 m/s gust toward "
-                    "the wall, a lost-estimate episode, the pilot leaves GUIDED",
+        description="start at 0.8 m, hold 0.4 m, step to 0.3 m, a 3 m/s wind toward "
+                    "the wall for 3 s, a lost-estimate episode, the pilot leaves GUIDED",
         start_distance_m=0.8, duration_s=36.0, turbulence_m_s=0.03,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0, "engage", 0.4), Action(11.0, "set", 0.3),
-                 Action(17.0, "gust", 0.3, 2.0), Action(24.0, "mic_noise", 10.0, 4.0),
+                 Action(17.0, "gust", 3.0, 3.0), Action(24.0, "mic_noise", 10.0, 4.0),
                  Action(33.0, "pilot_mode", "LOITER"))),
     "bench": Scenario(
         name="bench",
         description="the issue's targets: step 0.6 -> 0.35 m, 20 s of hold in turbulence, "
-                    "a 0.3 m/s gust, a lost estimate, a mode change",
+                    "a 3 m/s wind for 3 s (as on ArduCopter SITL), a lost estimate, a mode change",
         start_distance_m=0.6, duration_s=60.0, turbulence_m_s=0.05,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0, "engage", 0.6), Action(9.0, "set", 0.35),
-                 Action(34.0, "gust", 0.3, 2.0), Action(42.0, "mic_noise", 10.0, 4.0),
+                 Action(34.0, "gust", 3.0, 3.0), Action(42.0, "mic_noise", 10.0, 4.0),
                  Action(56.0, "pilot_mode", "LOITER"))),
     "hold": Scenario(
         name="hold", description="hold 0.4 m for 30 s in turbulence",
@@ -142,7 +142,7 @@ class Metrics:
             (f"hold: RMS distance error over {HOLD_WINDOW_S:g} s in turbulence",
              f(self.hold_rms_m, "cm", 100, 2), "<= 1 cm",
              None if self.hold_rms_m is None else self.hold_rms_m <= 0.01),
-            ("0.3 m/s gust toward the wall: closest distance",
+            ("3 m/s wind toward the wall for 3 s: closest distance",
              f(self.gust_min_distance_m, "m", 1, 3), ">= 0.15 m",
              None if self.gust_min_distance_m is None else self.gust_min_distance_m >= GUST_MIN_M),
             ("estimate lost: held on odometry within ±2 cm (worst error)",
