@@ -139,7 +139,8 @@ def test_param_file_holds_every_parameter_with_its_default():
     assert plain["ACW_HOLD_KP"][0] == pytest.approx(0.8)
     assert plain["ACW_ORIENT"][0] == 25            # an integer, whatever the encoding
     defaults = decode_param_file(server.param_file(with_defaults=True))
-    assert defaults["ACW_HOLD_KP"] == (pytest.approx(0.8), pytest.approx(4.0))
+    assert defaults["ACW_HOLD_KP"] == (pytest.approx(0.8),
+                                       pytest.approx(CompanionConfig().wallhold.kp_1_s))
     assert defaults["ACW_ORIENT"] == (25, 0)
     assert defaults["ACW_HOLD_DIST"][0] == defaults["ACW_HOLD_DIST"][1]
 

@@ -460,7 +460,8 @@ def test_on_px4_integer_parameters_are_bytewise(run, table_44k_path, tmp_path):
                              target_system=1)
         assert echo is not None and struct.pack("<f", echo.value) == struct.pack("<i", 5), echo
         assert comp.wait_log("parameter set by 255/190", 2.0), comp.stderr()
-        assert "id = 5" in config.read_text()
+        # Saved right after that log line: wait for the file.
+        assert wait_for(lambda: "id = 5" in config.read_text(), 2.0), config.read_text()
     finally:
         stop.set()
         gcs.close()

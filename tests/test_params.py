@@ -157,9 +157,10 @@ def test_float32_round_trip_is_not_a_change():
         assert result.replies[0].param_value == float32(0.3)     # still acknowledged
     assert s.config is config
     # Set once, then again: only the first is a change.
-    first = s.handle(ParamSet(SYS, COMP, "ACW_HOLD_KD", float32(0.3), 9))
-    second = s.handle(ParamSet(SYS, COMP, "ACW_HOLD_KD", float32(0.3), 9))
-    assert first.changed == {"wallhold": {"kd": 0.3}} and second.changed == {}
+    assert config.wallhold.kd != 0.7
+    first = s.handle(ParamSet(SYS, COMP, "ACW_HOLD_KD", float32(0.7), 9))
+    second = s.handle(ParamSet(SYS, COMP, "ACW_HOLD_KD", float32(0.7), 9))
+    assert first.changed == {"wallhold": {"kd": 0.7}} and second.changed == {}
 
 
 @pytest.mark.parametrize("param_id, value, key, why", [

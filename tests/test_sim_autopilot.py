@@ -508,7 +508,9 @@ def test_mic_noise_burst_makes_the_estimator_lose_the_wall_until_it_ends(start_s
 
 def test_the_dynamics_duty_factor_reaches_the_motors_and_the_wall_distance():
     from sim.autopilot import AutopilotConfig, Vehicle
-    v = Vehicle(AutopilotConfig(wall_m=2.0, throttle_noise=0.0, spin_up_s=0.0), 22000.0, 0.5, 0.0)
+    # A brisk acceleration limit (2.5 m/s²) so that the thrust's rise is well above 1 %.
+    v = Vehicle(AutopilotConfig(wall_m=2.0, throttle_noise=0.0, spin_up_s=0.0,
+                                accel_max_m_s2=2.5), 22000.0, 0.5, 0.0)
     v.arm(0.0)
     v.mode = mm.COPTER_MODE_GUIDED
     v.update(1.0)

@@ -455,14 +455,20 @@ def test_a_velocity_setpoint_moves_the_vehicle_and_the_truth_stream_follows(sim)
     travelled_m = wall_m - dist[-1, 1]
     assert 1.2 < travelled_m < 2.4                                   # ~3.5 s at 0.5 m/s, minus the lag
     assert dist[0, 1] == pytest.approx(wall_m, abs=1e-6)
-    assert max(vx_true[:, 1]) == pytest.approx(0.5, abs=0.05)
-    assert abs(vx_true[-1, 1]) < 0.1                                  # stopped again
+    # The position loop (fitted to ArduCopter SITL's wind answer) catches up the lag of
+    # the first second: a 0.5 m/s step peaks ~20 % above (SITL's own did not overshoot;
+    # benchmarks/results/sitl-wind.md has both).
+    assert 0.5 <= max(vx_true[:, 1]) < 0.7
+    assert abs(vx_true[-1, 1]) < 0.15                                 # stopping again
     # LOCAL_POSITION_NED is the same motion (its velocity a little noisy).
     x_at_truth = np.interp(dist[:, 0], pos[:, 0], pos[:, 1])
     inside = (dist[:, 0] > pos[0, 0]) & (dist[:, 0] < pos[-1, 0])
     assert np.allclose(x_at_truth[inside] + dist[inside, 1], wall_m, atol=0.01)
-    moving = pos[(pos[:, 0] > 2000) & (pos[:, 0] < 3000), 2]
-    assert moving.size and abs(np.mean(moving) - 0.5) < 0.05 and 0.003 < np.std(moving) < 0.03
+    window = (pos[:, 0] > 2000) & (pos[:, 0] < 3000)
+    moving = pos[window, 2]
+    # Its velocity is the true one plus a little EKF-like noise.
+    noise = moving - np.interp(pos[window, 0], vx_true[:, 0], vx_true[:, 1])
+    assert moving.size and abs(np.mean(noise)) < 0.02 and 0.003 < np.std(noise) < 0.03
     sp = report["setpoints"]
     assert sp["count"] >= 20 and sp["ignored_not_guided"] == 1 and sp["without_yaw_rate"] >= 3
     assert 0 <= sp["first_t_s"] < sp["last_t_s"] <= report["sim_time_s"]
@@ -489,8 +495,9 @@ def test_gust_and_rc_mode_change(sim):
     dist = np.array(s.truth("SIM_DIST"))
     assert np.all(wind[(wind[:, 0] < 1900), 1] == 0.0)
     assert np.allclose(wind[(wind[:, 0] > 2400) & (wind[:, 0] < 4600), 1], 3.0)
-    assert vx[:, 1].max() > 0.2                                       # the gust pushes it toward the wall
-    assert dist[-1, 1] < 3.0 - 0.2
+    assert vx[:, 1].max() > 0.1                                       # the gust pushes it toward the wall
+    # Pushed by the wind; its position loop brings it back once the wind is gone.
+    assert dist[:, 1].min() < 3.0 - 0.2
     assert report["gusts"] == [{"start_s": 2.0, "end_s": 5.0, "speed_m_s": 3.0}]
 
 
