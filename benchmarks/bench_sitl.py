@@ -303,6 +303,24 @@ def arm(gcs: GroundStation, state: State, timeout_s: float = 150.0) -> None:
                        + " | ".join(t for _, t in state.texts[-6:]))
 
 
+def start_sitl(binary: str, defaults: str, workdir: Path):
+    """ArduCopter SITL (quad, home heading north) in ``workdir``: (process, its log file)."""
+    log_file = open(workdir / "sitl.log", "wb")
+    proc = subprocess.Popen([binary, "--model", "+", "--speedup", "1", f"-I{INSTANCE}",
+                             "--home", "51.0,0.0,0,0", "--defaults", defaults],
+                            cwd=workdir, stdout=log_file, stderr=subprocess.STDOUT)
+    return proc, log_file
+
+
+def request_streams(gcs: "GroundStation", state: State) -> None:
+    """Wait for SITL's heartbeat, then ask for the streams this script reads."""
+    if not wait_until(lambda: state.mode is not None, 30.0):
+        raise RuntimeError("no heartbeat from SITL")
+    for msg_id, interval in MSG_INTERVALS_US.items():
+        gcs.send(mm.CommandLong(1, 1, mm.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                (float(msg_id), float(interval))))
+
+
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -322,10 +340,7 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict) ->
         sections.setdefault(section, {}).update(values)
     config.write_text("".join(f"[{name}]\n" + "".join(f"{k} = {v}\n" for k, v in values.items())
                               for name, values in sections.items()))
-    sitl_log = open(workdir / "sitl.log", "wb")
-    sitl = subprocess.Popen([binary, "--model", "+", "--speedup", "1", f"-I{INSTANCE}",
-                             "--home", "51.0,0.0,0,0", "--defaults", defaults],
-                            cwd=workdir, stdout=sitl_log, stderr=subprocess.STDOUT)
+    sitl, sitl_log = start_sitl(binary, defaults, workdir)
     state = State()
     gcs = GroundStation(state)
     procs, closers = [sitl], []
@@ -347,11 +362,7 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict) ->
         mic = Microphone(state, lambda: wall["north"], comp.stdin, seed)
         mic.start()
         closers.append(mic.close)
-        if not wait_until(lambda: state.mode is not None, 30.0):
-            raise RuntimeError("no heartbeat from SITL")
-        for msg_id, interval in MSG_INTERVALS_US.items():
-            gcs.send(mm.CommandLong(1, 1, mm.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                    (float(msg_id), float(interval))))
+        request_streams(gcs, state)
         # LOCAL_POSITION_NED comes once the EKF has an origin (GPS lock): ~30-40 s.
         if not wait_until(lambda: state.north, 120.0, poll_s=0.5):
             raise RuntimeError("no LOCAL_POSITION_NED from SITL in 120 s: "
@@ -455,20 +466,13 @@ STEP_AT_S = (0.25, 0.5, 1.0, 1.5, 2.0, 2.25, 2.5, 3.0, 4.0)
 def wind_step_sitl(binary: str, defaults: str, workdir: Path) -> tuple[np.ndarray, np.ndarray]:
     """ArduCopter's GUIDED answer to a wind step with zero velocity commanded (what the
     companion sends while braking): (t s after the wind came on, displacement north m)."""
-    sitl_log = open(workdir / "sitl.log", "wb")
-    sitl = subprocess.Popen([binary, "--model", "+", "--speedup", "1", f"-I{INSTANCE}",
-                             "--home", "51.0,0.0,0,0", "--defaults", defaults],
-                            cwd=workdir, stdout=sitl_log, stderr=subprocess.STDOUT)
+    sitl, sitl_log = start_sitl(binary, defaults, workdir)
     state = State()
     gcs = GroundStation(state)
     try:
         gcs.connect()
         gcs.start()
-        if not wait_until(lambda: state.mode is not None, 30.0):
-            raise RuntimeError("no heartbeat from SITL")
-        for msg_id, interval in MSG_INTERVALS_US.items():
-            gcs.send(mm.CommandLong(1, 1, mm.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                    (float(msg_id), float(interval))))
+        request_streams(gcs, state)
         stop, flying = threading.Event(), threading.Event()
         command = {"v": 0.0}
 
