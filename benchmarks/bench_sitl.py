@@ -525,6 +525,16 @@ def wind_step_sitl(binary: str, defaults: str, workdir: Path) -> tuple[np.ndarra
     return (rows[:, 0], rows[:, 1]), (velocity[:, 0], velocity[:, 1])
 
 
+def simulated_autopilot_params():
+    """The ``DynamicsParams`` the simulated ArduCopter (``python -m sim``) flies with."""
+    from sim.autopilot import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S,
+                               ARDUCOPTER_VELOCITY_LOOP)
+    from sim.dynamics import DynamicsParams
+
+    return DynamicsParams(drag_n_per_m_s=ARDUCOPTER_DRAG_N_PER_M_S,
+                          accel_max_m_s2=ARDUCOPTER_ACCEL_MAX_M_S2, **ARDUCOPTER_VELOCITY_LOOP)
+
+
 def velocity_step_sim(params=None) -> tuple[np.ndarray, np.ndarray]:
     """``sim.dynamics``' velocity for the same velocity step (STEP_M_S for STEP_S)."""
     from sim.dynamics import DynamicsParams, MultirotorDynamics
@@ -649,15 +659,18 @@ def main() -> int:
         with tempfile.TemporaryDirectory(prefix="acw-sitl-") as tmp:
             measured, velocity = wind_step_sitl(binary, defaults, Path(tmp))
         fitted, rms_m = fit_sim_to(measured, velocity)
+        used = simulated_autopilot_params()
         curves = {"ArduCopter SITL": measured, "sim.dynamics (its defaults)": wind_step_sim(),
-                  "sim.dynamics fitted to SITL": wind_step_sim(fitted)}
+                  "sim.dynamics fitted to SITL now": wind_step_sim(fitted),
+                  "the simulated autopilot (sim/autopilot.py)": wind_step_sim(used)}
         resultfile.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
         np.savetxt(resultfile.RESULTS_DIR / "sitl-wind.csv", np.column_stack(measured),
                    delimiter=",", header="t_s,north_displacement_m", comments="", fmt="%.4f")
         np.savetxt(resultfile.RESULTS_DIR / "sitl-velocity-step.csv", np.column_stack(velocity),
                    delimiter=",", header="t_s,north_velocity_m_s", comments="", fmt="%.4f")
         steps = {"ArduCopter SITL": velocity, "sim.dynamics (its defaults)": velocity_step_sim(),
-                 "sim.dynamics fitted to SITL": velocity_step_sim(fitted)}
+                 "sim.dynamics fitted to SITL now": velocity_step_sim(fitted),
+                 "the simulated autopilot (sim/autopilot.py)": velocity_step_sim(used)}
         step_rows = ["| velocity step | " + " | ".join(f"{a:g} s" for a in STEP_AT_S) + " |",
                      "|---|" + "---|" * len(STEP_AT_S)]
         for name, (t, v) in steps.items():
