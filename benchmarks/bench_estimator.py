@@ -333,7 +333,12 @@ def main(argv=None):
                   [[c, m, "yes" if ok else "**MISSED**"] for c, m, ok in checks]))
     emit(f"\n(benchmark took {time.perf_counter() - t_start:.0f} s)")
     if args.out:
-        Path(args.out).write_text("\n".join(out) + "\n")
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import resultfile
+
+        command = "python benchmarks/bench_estimator.py " + " ".join(argv or sys.argv[1:])
+        Path(args.out).write_text("# Estimator benchmark\n\n" + resultfile.provenance()
+                                  + f"- command: `{command}`\n" + "\n".join(out) + "\n")
 
 
 if __name__ == "__main__":
