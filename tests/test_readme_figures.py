@@ -1,0 +1,33 @@
+"""The README's figures come from the benchmarks' results files, which say when, on
+which commit and on which machine they were measured: every results file the README
+links exists and carries that provenance, and every results file is linked (a figure
+nobody can find is as stale as a copied one)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def linked_results() -> set[str]:
+    return set(re.findall(r"\]\((benchmarks/results/[^)]+\.md)\)", README))
+
+
+def test_every_linked_results_file_exists_with_date_commit_and_machine():
+    linked = linked_results()
+    assert linked, "the README links no results file"
+    for rel in sorted(linked):
+        text = (ROOT / rel).read_text(encoding="utf-8")
+        head = "\n".join(text.splitlines()[:12])
+        assert re.search(r"\b20\d\d-\d\d-\d\d\b", head), (rel, "no date")
+        for field in ("commit", "machine"):
+            assert re.search(rf"\b{field}\b", head, re.I), (rel, field)
+
+
+def test_every_results_file_is_linked_from_the_readme():
+    files = {f"benchmarks/results/{p.name}" for p in RESULTS.glob("*.md")}
+    assert files - linked_results() == set()
