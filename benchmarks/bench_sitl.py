@@ -3,9 +3,8 @@
     ARDUCOPTER_BIN=/path/to/arducopter ARDUCOPTER_DEFAULTS=copter.parm,acw.parm \\
         python benchmarks/bench_sitl.py [--runs 3]
 
-Not a CI test: it needs an ArduCopter SITL binary built from ArduPilot's sources
-(``./waf configure --board sitl && ./waf copter``), which this repository neither ships
-nor builds. Without ``ARDUCOPTER_BIN`` it says so in one line and exits 0.
+Not a CI test: it needs an ArduCopter SITL binary built from ArduPilot's sources (as
+ArduPilot documents it), which this repository neither ships nor builds. Without ``ARDUCOPTER_BIN`` it says so in one line and exits 0.
 ``ARDUCOPTER_DEFAULTS`` (comma-separated parameter files, as ``--defaults`` takes them)
 must give at least ``PRX1_TYPE 2`` (MAVLink proximity: needs a reboot, so it must be a
 default), ``AVOID_ENABLE 0`` (simple avoidance would back away inside ``AVOID_MARGIN``)
