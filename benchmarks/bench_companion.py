@@ -51,6 +51,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import procstat  # noqa: E402
+
 from companion.app import Companion
 from companion.audio import ArraySource
 from companion.calibrate import build_table
@@ -261,26 +264,13 @@ def check_tree_imports(tree: Path) -> None:
         raise SystemExit(f"python imports companion from {out}, not from {tree}")
 
 
-def proc_cpu_s(pid: int) -> float | None:
-    """User + system CPU of a running process, s (None once it is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+proc_cpu_s = procstat.cpu_s
 
 
 def proc_peak_rss_mb(pid: int) -> float:
     """Peak resident memory (VmHWM) of a running process, MB (NaN once it is gone)."""
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return float("nan")
+    mb = procstat.status_mb(pid, "VmHWM")
+    return float("nan") if mb is None else mb
 
 
 def companion_process(tree: Path, table_path: Path, wav: Path, seconds: float,

@@ -52,6 +52,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import procstat  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 WALL_M = 0.40
 TABLE_DUTIES = (0.40, 0.45, 0.50, 0.55, 0.60)
@@ -108,24 +111,10 @@ def _free_port() -> int:
 
 
 def _rss_mb(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
+    return procstat.status_mb(pid, "VmRSS")
 
 
-def _cpu_s(pid: int) -> float | None:
-    """User + system CPU of a running process, s."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+_cpu_s = procstat.cpu_s
 
 
 def make_table(path: Path, sample_rate_hz: int) -> Path:
