@@ -330,15 +330,23 @@ def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
     return None
 
 
+def write_companion_config(path: Path, settings: dict) -> None:
+    """The companion's TOML for a SITL flight: its throttle from the motor outputs
+    (``SERVO_OUTPUT_RAW``, the duty the microphone is rendered with), its estimates at
+    full resolution (``ACW_DIST``), and ``settings`` ({section: {key: TOML value}}) over
+    them."""
+    sections = {"throttle": {"source": '"servo_output_raw"'}, "logging": {"named_values": "true"}}
+    for section, values in settings.items():
+        sections.setdefault(section, {}).update(values)
+    path.write_text("".join(f"[{name}]\n" + "".join(f"{k} = {v}\n" for k, v in values.items())
+                            for name, values in sections.items()))
+
+
 def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict) -> dict:
     table = workdir / "table.npz"
     calibrate(table, seed)
     config = workdir / "companion.toml"
-    sections = {"throttle": {"source": '"servo_output_raw"'}, "logging": {"named_values": "true"}}
-    for section, values in settings.items():
-        sections.setdefault(section, {}).update(values)
-    config.write_text("".join(f"[{name}]\n" + "".join(f"{k} = {v}\n" for k, v in values.items())
-                              for name, values in sections.items()))
+    write_companion_config(config, settings)
     sitl, sitl_log = start_sitl(binary, defaults, workdir)
     state = State()
     gcs = GroundStation(state)

@@ -28,7 +28,7 @@ from companion.engage import MAV_CMD_USER_1, WallHoldSupervisor
 from companion.errors import AudioError, AudioLostError, CompanionError, EndOfAudio
 from companion.estimator import make_estimator
 from companion.params import ParameterServer
-from companion.policy import SensorState, classify, reading_for
+from companion.policy import SensorState, classify, floor_reading_for, reading_for
 from companion.table import FreeFieldTable
 from companion.vehicle import VehicleState
 from companion.wallhold import Measurement
@@ -63,6 +63,7 @@ class CompanionStats:
 
     updates: int = 0
     readings_sent: int = 0
+    floor_readings_sent: int = 0
     keepalives_sent: int = 0
     silent_updates: int = 0
     heartbeats_sent: int = 0
@@ -138,6 +139,9 @@ class Companion:
                                       component_id=config.identity.component_id)
         #: The latest DISTANCE_SENSOR sent (for MAV_CMD_REQUEST_MESSAGE).
         self._last_reading = None
+        #: Where the height comes from (``VehicleState.height_above_floor``'s source), as
+        #: last logged; "" before anything was logged.
+        self._height_source: str | None = ""
         self.services = ComponentServices(config.identity.component_id, self.params,
                                           heartbeat=self._heartbeat_message,
                                           last_reading=lambda: self._last_reading)
@@ -562,14 +566,37 @@ class Companion:
         set_hint = getattr(self.estimator, "set_rate_hint", None)
         if set_hint is not None:
             set_hint(hint)
+        height = self._height(arrived_s)
         if self.recorder is not None:
-            self.recorder.on_audio(arrived_s, block, duty, self._temperature_c, hint)
+            self.recorder.on_audio(arrived_s, block, duty, self._temperature_c, hint, height)
         estimates = self.estimator.process(block, np.nan if duty is None else duty)
         for e in estimates:
             if self.recorder is not None:
                 self.recorder.on_estimate(arrived_s, e)
             self._publish(e, arrived_s)
         self._wall_hold(self.clock())
+
+    def _height(self, now_s: float) -> tuple[float, float, float] | None:
+        """Tell the estimator the microphone's height above the floor (see
+        ``VehicleState.height_above_floor``); returns ``(height_m, std_m, rate_m_s)`` or
+        None, as told. Says in the log when where the height comes from changes."""
+        set_height = getattr(self.estimator, "set_height", None)
+        if set_height is None or not self.vehicle.want_height:
+            return None
+        known = self.vehicle.height_above_floor(now_s)
+        source = None if known is None else known[3]
+        if source is not None and source != self._height_source:
+            log.info("floor: height from %s (%.2f m)", source, known[0])
+            self._height_source = source
+        elif source is None and self._height_source is not None and self.vehicle.armed:
+            log.warning("floor: no height known (no LOCAL_POSITION_NED, GLOBAL_POSITION_INT "
+                        "or downward rangefinder): the floor cannot be told from a wall")
+            self._height_source = None
+        if known is None:
+            set_height(None)
+            return None
+        set_height(*known[:3])
+        return known[:3]
 
     def _publish(self, e, arrived_s: float) -> None:
         from mavlink_bridge import messages as m
@@ -604,6 +631,13 @@ class Companion:
             if self.config.logging.named_values:
                 self._send(m.NamedValueFloat(time_boot_ms=self.time_boot_ms(), name="ACW_DIST",
                                              value=float(e.distance_m)))
+        floor_m = getattr(e, "floor_m", None)
+        if (self.config.logging.named_values and floor_m is not None
+                and state in (SensorState.MEASURING, SensorState.NO_ESTIMATE)):
+            self._send(m.NamedValueFloat(time_boot_ms=self.time_boot_ms(), name="ACW_FLOOR",
+                                         value=float(floor_m)))
+        if self.config.sensor.report_floor:
+            self._publish_floor(e, state)
         reading = reading_for(state, distance_m=e.distance_m, std_m=e.std_m, quality=e.quality,
                               config=self.config.sensor)
         if reading is None:
@@ -624,6 +658,28 @@ class Companion:
         else:
             self.stats.readings_sent += 1
             self.stats.latencies_s.append(self.clock() - arrived_s)
+
+    def _publish_floor(self, e, state: SensorState) -> None:
+        """The floor as a downward DISTANCE_SENSOR (``sensor.report_floor``)."""
+        from mavlink_bridge import messages as m
+
+        reading = floor_reading_for(state, floor_m=getattr(e, "floor_m", None),
+                                    std_m=getattr(e, "floor_std_m", None),
+                                    quality=getattr(e, "floor_quality", 0),
+                                    config=self.config.sensor)
+        if reading is None:
+            return
+        s = self.config.sensor
+        self._send(m.DistanceSensor(
+            time_boot_ms=self.time_boot_ms(), min_distance_cm=reading.min_distance_cm,
+            max_distance_cm=reading.max_distance_cm,
+            current_distance_cm=reading.current_distance_cm, type=s.type, id=s.id + 1,
+            orientation=m.MAV_SENSOR_ROTATION_PITCH_270, covariance_cm2=reading.covariance_cm2,
+            horizontal_fov_rad=math.radians(s.horizontal_fov_deg),
+            vertical_fov_rad=math.radians(s.vertical_fov_deg),
+            signal_quality=reading.signal_quality))
+        if not reading.keepalive:
+            self.stats.floor_readings_sent += 1
 
     # ------------------------------------------------------------------ run
     def run(self, duration_s: float | None = None) -> int:
@@ -656,10 +712,13 @@ class Recorder:
     override; the base class records nothing). Times are the companion's clock, s."""
 
     def on_audio(self, t_s: float, block: np.ndarray, duty: float | None,
-                 temperature_c: float, rate_hint_m_s: float | None = None) -> None:
+                 temperature_c: float, rate_hint_m_s: float | None = None,
+                 height: tuple[float, float, float] | None = None) -> None:
         """One block of audio, shape (n,) float32 in [-1, 1], as it arrived at ``t_s``,
-        with the throttle duty (None: unknown), air temperature (°C) and the distance
-        rate hint (m/s, None: none; see ``DefaultEstimator.set_rate_hint``) used for it."""
+        with the throttle duty (None: unknown), air temperature (°C), the distance
+        rate hint (m/s, None: none; see ``DefaultEstimator.set_rate_hint``) and the
+        height above the floor ``(height_m, std_m, rate_m_s)`` (None: none; see
+        ``DefaultEstimator.set_height``) used for it."""
 
     def on_estimate(self, t_s: float, estimate) -> None:
         """One :class:`~companion.estimator.Estimate` of the estimator."""

@@ -42,12 +42,14 @@ MIN_SECONDS = 3.0
 ROW_TONAL_PROMINENCE_DB = 2.0
 MEDIAN_BINS = 21
 EULER_GAMMA = 0.5772156649015329
+#: The level gate is this many times the largest level change calibration met.
+LEVEL_CHANGE_MARGIN = 1.5
 
 
 def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
                 nfft: int | None = None, false_alarm: float = 0.01,
-                config: EstimatorConfig = EstimatorConfig(), sources: list[str] | None = None
-                ) -> FreeFieldTable:
+                config: EstimatorConfig = EstimatorConfig(), sources: list[str] | None = None,
+                calibration_height_m: float | None = None) -> FreeFieldTable:
     """Free-field table from one recording per throttle.
 
     Parameters
@@ -62,6 +64,9 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
         the tracker's M-of-N confirmation (which lowers it much further).
     config : EstimatorConfig
         The estimator settings the threshold is learned for.
+    calibration_height_m : float, optional
+        The microphone's height above the floor while recording, m (the floor's
+        reflection is then in every row: the estimator keeps out of its delay).
 
     Returns
     -------
@@ -110,19 +115,51 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     windows, thresholds, cfar_info = _learn_thresholds(frames, duties, spectra, broadband, mask, scale,
                                                        analyser, sample_rate_hz, nfft,
                                                        false_alarm, config)
+    level_change = _learn_level_change(frames, analyser.band, nfft, sample_rate_hz)
     cfar = {"false_alarm": false_alarm, "n_cells": analyser.n_cells,
+            "level_change_db": level_change,
             "min_distance_m": config.min_distance_m, "max_distance_m": config.max_distance_m,
             "min_frequency_hz": config.min_frequency_hz, "max_frequency_hz": config.max_frequency_hz,
             "detrend_degree": config.detrend_degree, "zero_pad": config.zero_pad,
             "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info}
     meta = {"created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "software": f"companion {__version__}", "sources": list(sources or [])}
+    if calibration_height_m is not None:
+        meta["calibration_height_m"] = float(calibration_height_m)
     return FreeFieldTable(
         sample_rate_hz=float(sample_rate_hz), nfft=nfft, duties=duties, spectra_db=spectra,
         broadband_db=broadband, tonal_mask=mask, tonal_scale=scale, paper_spectra_db=np.array(paper),
         n_segments=np.array([f.shape[0] for f in frames], dtype=np.int64),
         cfar_window_s=np.array(windows), cfar_z_threshold=np.array(thresholds), cfar=cfar,
         meta=meta)
+
+
+def _learn_level_change(frames, band, nfft: int, fs: float) -> list:
+    """What the band level of this vehicle's own noise does within each averaging
+    window of ``CFAR_WINDOWS_S``: the largest change (max - min of the segments' levels
+    against their row), times ``LEVEL_CHANGE_MARGIN``, dB; None for a window the
+    recordings are too short for.
+
+    The estimator holds its estimates while the level jumps by more than this within
+    its window (a noise burst starting or ending inside it); real motors beat and
+    wander by several dB where simulated ones do not, so the gate is learned from the
+    vehicle as the CFAR threshold is.
+    """
+    hop = nfft // 2
+    levels = []
+    for f in frames:
+        rows = f[:, band]
+        ratio = rows / np.maximum(rows.mean(axis=0), 1e-300)
+        levels.append(10.0 * np.log10(np.maximum(ratio.mean(axis=1), 1e-30)))
+    out = []
+    for window_s in CFAR_WINDOWS_S:
+        k = max(1, 1 + (int(round(window_s * fs)) - nfft) // hop)
+        ranges = [np.ptp(np.lib.stride_tricks.sliding_window_view(lv, k), axis=1)
+                  for lv in levels if lv.size >= k]
+        ranges = np.concatenate(ranges) if ranges else np.zeros(0)
+        out.append(None if ranges.size < MIN_WINDOWS_FOR_FIT else
+                   round(LEVEL_CHANGE_MARGIN * float(np.max(ranges)), 3))
+    return out
 
 
 def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, analyser, fs, nfft,

@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nfft", type=int, default=None, help="FFT size (default ~46 ms)")
     p.add_argument("--false-alarm", type=float, default=0.01,
                    help="per-update false-alarm rate the threshold is set for (default 0.01)")
+    p.add_argument("--height-m", type=float, default=None, metavar="H",
+                   help="the microphone's height above the floor while recording, m: its "
+                        "reflection is in the table, and the estimator keeps out of its delay")
 
     p = sub.add_parser("estimate", help="estimate the wall distance in a WAV recording")
     p.add_argument("wav", metavar="WAV")
@@ -133,6 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--duty", type=float, help="constant throttle in [0, 1]")
     g.add_argument("--duty-log", metavar="CSV", help="throttle over time: rows t_s,duty")
     p.add_argument("--method", choices=("default", "paper"), default="default")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--height-m", type=float, metavar="H",
+                   help="the microphone's height above the floor, m (the floor is then told "
+                        "from a wall and reported as floor_m)")
+    g.add_argument("--height-log", metavar="CSV",
+                   help="the microphone's height above the floor over time: rows t_s,height_m")
+    p.add_argument("--height-std-m", type=float, default=None, metavar="M",
+                   help="1-sigma uncertainty of the height, m (default estimator.floor_height_std_m)")
     p.add_argument("--plot", metavar="PNG", default=None,
                    help="also write a plot of the run (needs matplotlib)")
     p.add_argument("--channel", type=int, default=None, help="channel of multichannel WAVs (from 0)")
@@ -260,6 +271,12 @@ def main(argv=None) -> int:
     return 0
 
 
+def _calibration_height(args) -> float | None:
+    if args.height_m is not None and not 0.0 < args.height_m <= 100.0:
+        raise UserError(f"--height-m {args.height_m:g} is outside (0, 100] m")
+    return args.height_m
+
+
 def cmd_calibrate(args) -> int:
     from companion.calibrate import build_table
     from companion.errors import CalibrationError
@@ -286,7 +303,8 @@ def cmd_calibrate(args) -> int:
         _warn_calibration_audio(path, x, fs)
         log.info("read %s: %.1f s at %d Hz for throttle %g", path, x.size / fs, fs, duty)
     table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
-                        sources=[p for _, p in args.recording])
+                        sources=[p for _, p in args.recording],
+                        calibration_height_m=_calibration_height(args))
     table.save(out)
     thr = ", ".join(f"{w:g} s: {t:.1f}" for w, t in zip(table.cfar_window_s, table.cfar_z_threshold))
     print(f"wrote {out}: {table.n_rows} row(s), throttle {table.duties[0]:g}-{table.duties[-1]:g}, "
@@ -323,7 +341,8 @@ def _calibrate_live(args, out) -> int:
             recordings = record_free_field(link, audio, duties, args.seconds)
             rate = audio.sample_rate_hz
         table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
-                            sources=[f"live {args.link}"])
+                            sources=[f"live {args.link}"],
+                            calibration_height_m=_calibration_height(args))
         table.save(out)
     except KeyboardInterrupt:
         raise CalibrationInterrupted("interrupted: the motors were told to stop; no table "
@@ -386,12 +405,26 @@ class _ReasonLog:
         self._analysis, self._problem = None, key
 
 
+def _height_at(t_s: float, log_t_s, log_height_m) -> tuple[float | None, float | None]:
+    """``(height_m, rate_m_s)`` at ``t_s`` from a height log: linear between its rows
+    (a height changes smoothly), held after the last, unknown before the first."""
+    import numpy as np
+
+    if t_s < log_t_s[0]:
+        return None, None
+    k = int(np.searchsorted(log_t_s, t_s, side="right")) - 1
+    if k >= log_t_s.size - 1:
+        return float(log_height_m[-1]), 0.0
+    rate = (log_height_m[k + 1] - log_height_m[k]) / (log_t_s[k + 1] - log_t_s[k])
+    return float(log_height_m[k] + rate * (t_s - log_t_s[k])), float(rate)
+
+
 def cmd_estimate(args) -> int:
     import numpy as np
 
     from companion.estimator import make_estimator
     from companion.table import FreeFieldTable
-    from companion.wavio import duty_at, read_duty_log, read_wav
+    from companion.wavio import duty_at, read_duty_log, read_height_log, read_wav
 
     config = _config_from_args(args)
     table = FreeFieldTable.load(args.calibration)
@@ -406,6 +439,11 @@ def cmd_estimate(args) -> int:
         log_t = log_d = None
     else:
         log_t, log_d = read_duty_log(args.duty_log)
+    if args.height_m is not None and not 0.0 < args.height_m <= 100.0:
+        raise UserError(f"--height-m {args.height_m:g} is outside (0, 100] m")
+    if args.height_std_m is not None and not 0.0 < args.height_std_m <= 10.0:
+        raise UserError(f"--height-std-m {args.height_std_m:g} is outside (0, 10] m")
+    heights = read_height_log(args.height_log) if args.height_log else None
     if args.plot:
         from companion.plots import require_matplotlib
         require_matplotlib()   # before the work, not after it
@@ -425,6 +463,12 @@ def cmd_estimate(args) -> int:
         else:
             duty = duty_at((start + np.arange(block.size)) / fs, log_t, log_d)
         lines = []
+        set_height = getattr(est, "set_height", None)
+        if set_height is not None and args.height_m is not None:
+            set_height(args.height_m, args.height_std_m, 0.0)
+        elif set_height is not None and heights is not None:
+            h, rate = _height_at((start + block.size / 2) / fs, *heights)
+            set_height(h, args.height_std_m, rate)
         batch = est.process(block, duty)
         for e in batch:
             reasons(e.t_s, e.distance_m, e.reason)

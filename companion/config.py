@@ -73,6 +73,13 @@ class SensorConfig:
     vertical_fov_deg: float = 60.0
     keepalive: bool = True               # out-of-range readings while the sensor cannot measure
     spinup_s: float = 3.0                # after arming, at most this long counts as spinning up
+    #: Also send the floor as a second DISTANCE_SENSOR, orientation 25 (down), id + 1.
+    report_floor: bool = False
+    floor_min_distance_m: float = 0.15
+    floor_max_distance_m: float = 2.0
+    #: The microphone's height above the floor while the vehicle stands on it, m (the
+    #: autopilot's heights are relative to where it armed, on the ground).
+    mic_height_on_ground_m: float = 0.10
 
 
 @dataclass(frozen=True)
@@ -107,7 +114,8 @@ class LoggingConfig:
     file_max_bytes: int = 5_000_000
     file_backups: int = 3
     #: Also send each confident estimate as NAMED_VALUE_FLOAT "ACW_DIST" (m, full
-    #: resolution: DISTANCE_SENSOR has 1 cm steps), for MAVProxy graphs and the simulator.
+    #: resolution: DISTANCE_SENSOR has 1 cm steps), and each floor estimate as
+    #: "ACW_FLOOR", for MAVProxy graphs and the simulator.
     named_values: bool = False
 
 
@@ -286,6 +294,15 @@ def validate(c: CompanionConfig) -> None:
         ("sensor.horizontal_fov_deg", 0.0 <= c.sensor.horizontal_fov_deg <= 360.0),
         ("sensor.vertical_fov_deg", 0.0 <= c.sensor.vertical_fov_deg <= 180.0),
         ("sensor.spinup_s", 0.0 <= c.sensor.spinup_s <= 60.0),
+        ("sensor.floor_min_distance_m",
+         0.0 < c.sensor.floor_min_distance_m < c.sensor.floor_max_distance_m),
+        ("sensor.floor_max_distance_m", c.sensor.floor_max_distance_m <= 655.0),
+        ("sensor.mic_height_on_ground_m", 0.0 <= c.sensor.mic_height_on_ground_m <= 5.0),
+        ("sensor.report_floor", not (c.sensor.report_floor and c.sensor.orientation == 25)),
+        # On the ground the floor reading is "out of range low": true only if it is.
+        ("sensor.mic_height_on_ground_m", not c.sensor.report_floor
+         or c.sensor.mic_height_on_ground_m < c.sensor.floor_min_distance_m),
+        ("sensor.id", not c.sensor.report_floor or c.sensor.id < 255),
         ("throttle.source", c.throttle.source in THROTTLE_SOURCES),
         ("throttle.servo_channels", bool(c.throttle.servo_channels)
          and all(1 <= ch <= 16 for ch in c.throttle.servo_channels)),

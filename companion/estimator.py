@@ -38,6 +38,13 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
 8. ``distance = f(c * q)`` with the geometry of :mod:`companion.physics` and
    ``c`` from the air temperature; the reported distance is the update's own peak
    moved to the update time with the tracked speed.
+9. The floor (:meth:`DefaultEstimator.set_height`): with the microphone's height known
+   roughly, the floor's reflection is searched where that height puts it (the peak
+   nearest to it, within ``floor_gate_sigmas``), confirmed and tracked on its own
+   (``Estimate.floor_m``, the height from its delay with the geometry of
+   :func:`~companion.physics.floor_path_difference_m`); its cells are excluded from the
+   wall's search, and a wall tracked into them gives no distance. Further reflectors (a
+   second wall, a ceiling) have tracks of their own (``Estimate.others_m``).
 
 Quality
 -------
@@ -50,12 +57,14 @@ ripple's signal-to-noise ratio, and the reported ``std_m`` falls with it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from collections import deque
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
 from companion.errors import ConfigError
 from companion.physics import (distance_from_path_difference_m, distance_per_path_m,
+                               floor_path_difference_m, height_from_floor_path_m,
                                path_difference_m, speed_of_sound_m_s)
 from companion.spectra import SegmentPSD, power_db, tonal_mask
 from companion.table import PAPER_NFFT, FreeFieldTable
@@ -75,6 +84,36 @@ SLOW_WALL_M_S = 0.01
 #: Distance at which a rate hint is turned into a rate of the extra path when no wall
 #: is tracked yet (the conversion varies little beyond a few source offsets), m.
 HINT_NOMINAL_M = 0.5
+#: A floor track is dropped after this long without a detection in its gate, s.
+FLOOR_COAST_S = 2.0
+#: A new floor track is on probation for this many updates (see DefaultEstimator._floor).
+FLOOR_PROBATION_UPDATES = 20
+#: The floor's rate changing by more than this within a window: the track follows the
+#: height (reseeded there, with this spread) until the window has passed, m/s, m.
+FLOOR_RATE_CHANGE_M_S = 0.1
+FLOOR_RESEED_STD_M = 0.02
+#: Relative error of a given climb rate, and the most speed steps searched each side.
+FLOOR_RATE_ERROR = 0.15
+FLOOR_MAX_SPEED_STEPS = 4
+#: A floor track is not sure while another reflector showed in the height's range in
+#: the last this long, s.
+FLOOR_RIVAL_CLEAR_S = 2.0
+#: Spread of the given height once the floor was followed (its offset learned), m, for
+#: this many floor updates, and kept this long after the last, s.
+FLOOR_SURE_STD_M = 0.04
+FLOOR_OFFSET_HITS = 20
+FLOOR_OFFSET_KEEP_S = 10.0
+#: A reflector this close to the double image of two reflectors among the floor's cells
+#: is that image, m; the images are kept this long without a new plain spectrum, s.
+IMAGE_TOLERANCE_M = 0.015
+IMAGE_KEEP_S = 0.5
+#: Half-width of the cells kept free of walls around the calibration floor's apparent
+#: distance, m (a few cells of the cepstrum's resolution).
+CALIBRATION_FLOOR_HALF_M = 0.015
+#: Further reflectors tracked besides the wall and the floor, and the peaks offered to
+#: them per update.
+N_OTHER_TRACKS = 2
+N_OTHER_CANDIDATES = 3
 
 
 @dataclass(frozen=True)
@@ -99,6 +138,8 @@ class EstimatorConfig:
     max_level_offset_db: float = 8.0
     fast_wall_m_s: float = 0.05
     fast_wall_window_s: float = 0.25
+    floor_height_std_m: float = 0.10
+    floor_gate_sigmas: float = 1.5
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
     def __post_init__(self):
@@ -116,6 +157,8 @@ class EstimatorConfig:
             "max_duty_change": 0.0 < self.max_duty_change <= 1.0,
             "max_level_change_db": 0.0 < self.max_level_change_db <= 60.0,
             "max_level_offset_db": 0.0 < self.max_level_offset_db <= 60.0,
+            "floor_height_std_m": 0.0 < self.floor_height_std_m <= 10.0,
+            "floor_gate_sigmas": 0.5 <= self.floor_gate_sigmas <= 10.0,
         }
         for key, ok in checks.items():
             if not ok:
@@ -159,6 +202,15 @@ class Estimate:
         One-sigma uncertainty of ``distance_m``, m.
     reason : str or None
         Why there is no distance (``"no wall detected"``, ``"filling window"`` ...).
+    floor_m, floor_std_m : float or None
+        The floor's distance below the microphone, vertical, m, and its 1-sigma spread;
+        None when no floor is tracked (see :meth:`DefaultEstimator.set_height`).
+        ``distance_m`` is never the floor.
+    floor_quality : int
+        0-100 as ``quality``, for the floor.
+    others_m : tuple of float
+        Further reflectors, each confirmed and tracked on its own (a second wall, a
+        ceiling), as wall distances, m; the wall and the floor are not among them.
     """
 
     t_s: float
@@ -169,11 +221,19 @@ class Estimate:
     z: float | None = None
     measured_m: float | None = None   # the window's own peak, before tracking (diagnostics)
     velocity_m_s: float | None = None  # rate of change of the distance (tracker), m/s
+    #: The floor's distance below the microphone (vertical), m; None when not found.
+    floor_m: float | None = None
+    floor_std_m: float | None = None
+    floor_quality: int = 0
+    #: Other confirmed reflectors this update measured (a second wall, a ceiling ...),
+    #: as wall distances, m, nearest first.
+    others_m: tuple = ()
 
     def as_json_dict(self) -> dict:
         return {"t_s": round(self.t_s, 6),
                 "distance_m": None if self.distance_m is None else round(self.distance_m, 5),
-                "quality": self.quality}
+                "quality": self.quality,
+                "floor_m": None if self.floor_m is None else round(self.floor_m, 5)}
 
 
 def quality_from_margin(z: float, threshold_z: float) -> int:
@@ -876,7 +936,43 @@ class DefaultEstimator(StreamingEstimator):
         if cells_cal:
             thr += math.log(self.analyser.n_cells / float(cells_cal))
         self.threshold_z = thr
+        # The level gate: what this vehicle's own noise does within a window (learned at
+        # calibration), and never below the configured one.
+        learned = table.level_change_db(config.window_s)
+        self.level_change_db = max(config.max_level_change_db,
+                                   learned if learned is not None else 0.0)
         self.tracker = WallTracker(config.tracker)
+        #: The floor's own track, over its apparent wall distance (see set_height).
+        # A floor stays where the height says: its track lives through longer gaps than a
+        # wall's, so that a weak floor is searched in its narrow gate (a low threshold)
+        # instead of the whole range the height allows.
+        self.floor_tracker = WallTracker(replace(config.tracker, coast_s=max(
+            config.tracker.coast_s, FLOOR_COAST_S)))
+        self._height: tuple[float, float, float] | None = None
+        #: Reflectors besides the wall and the floor (a second wall, a ceiling).
+        self.other_trackers = [WallTracker(config.tracker) for _ in range(N_OTHER_TRACKS)]
+        #: The floor's acoustic height minus the given one, learned while it is tracked
+        #: (a barometer's or EKF's height is off by a few cm to dm), m.
+        self._height_offset_m = 0.0
+        self._offset_hits = 0
+        self._offset_t: float | None = None
+        self._floor_sure = False
+        self._floor_probation = 0
+        #: When another reflector than the floor's track was last seen in the height's
+        #: range, s.
+        self._rival_t: float | None = None
+        self._rival_hits = deque(maxlen=config.tracker.confirm_window)
+        #: How many reflectors the height's range held in the last updates without a
+        #: floor track.
+        self._floor_rivals = deque(maxlen=config.tracker.confirm_window)
+        self._images: tuple = ((), None)
+        self._rates: deque = deque()          # (t_s, floor rate from the height) in the window
+        self._reseed_offset_m: float | None = None
+        #: The floor under the calibration recordings (``calibrate --height-m``) is in
+        #: every row of the table: flown at another height, it leaves its own ripple,
+        #: negated, at its delay. Its apparent distance, m, or None.
+        cal_h = table.meta.get("calibration_height_m") if isinstance(table.meta, dict) else None
+        self._calibration_floor_m = None if cal_h is None else self._apparent_of_height(float(cal_h))
         self._n_gated = 0
         self._missed = False
         self.velocity_step_m_s = self.analyser.velocity_resolution_m_s(
@@ -907,6 +1003,62 @@ class DefaultEstimator(StreamingEstimator):
         """Air temperature from now on (for the speed of sound), °C; keeps the window
         and the track (a wall's delay is the same, only its distance changes)."""
         self.analyser.set_speed_of_sound(speed_of_sound_m_s(temperature_c))
+
+    def set_height(self, height_m: float | None, std_m: float | None = None,
+                   rate_m_s: float | None = None) -> None:
+        """The microphone's height above the floor as the vehicle knows it, or None.
+
+        Parameters
+        ----------
+        height_m : float or None
+            Height of the microphone above the floor, m (None: unknown).
+        std_m : float, optional
+            Its 1-sigma uncertainty, m (default ``floor_height_std_m``).
+        rate_m_s : float, optional
+            Its rate of change (climbing positive), m/s (default 0).
+
+        The floor reflects the propeller noise exactly as a wall does. With a height
+        the floor's reflection is looked for where that height puts it, tracked on its
+        own (``Estimate.floor_m``) and never reported as a wall; a wall at the floor's
+        apparent distance gives no distance ("wall and floor at the same apparent
+        distance"). Without a height nothing tells the floor from a wall.
+        """
+        if height_m is None or not math.isfinite(height_m) or height_m <= 0.0:
+            self._height = None
+            return
+        std = self.config.floor_height_std_m if std_m is None or not math.isfinite(std_m) \
+            else max(float(std_m), 1e-3)
+        rate = 0.0 if rate_m_s is None or not math.isfinite(rate_m_s) else float(rate_m_s)
+        self._height = (float(height_m), std, rate)
+
+    def _apparent_of_height(self, height_m: float) -> float:
+        """The wall distance whose reflection has the floor's delay at this height, m."""
+        geo = self.analyser.geometry
+        return distance_from_path_difference_m(floor_path_difference_m(height_m, *geo), *geo)
+
+    def _height_of_apparent(self, distance_m: float) -> float:
+        geo = self.analyser.geometry
+        return height_from_floor_path_m(path_difference_m(distance_m, *geo), *geo)
+
+    def _calibration_floor_cells(self):
+        """The cells ``(lo, hi)`` of the calibration's floor (no wall is looked for
+        there), or None."""
+        d = self._calibration_floor_m
+        an = self.analyser
+        if d is None:
+            return None
+        half = CALIBRATION_FLOOR_HALF_M
+        lo = max(0, int(math.floor(an.cell_of_distance(d - half))))
+        hi = min(an.n_cells, int(math.ceil(an.cell_of_distance(d + half))) + 1)
+        return (lo, hi) if hi > lo else None
+
+    def _nothing(self, t_s: float, reason: str, z: float | None = None) -> Estimate:
+        """An update without a measurement: both tracks coast."""
+        self.tracker.update(t_s, None, None, self.lag_s)
+        self.floor_tracker.update(t_s, None, None, self.lag_s)
+        for tr in self.other_trackers:
+            tr.update(t_s, None, None, self.lag_s)
+        return Estimate(t_s, None, 0, reason=reason, z=z)
 
     def _reference(self, duty: float) -> np.ndarray:
         key, val = self._ref_cache
@@ -991,18 +1143,16 @@ class DefaultEstimator(StreamingEstimator):
             # lasts the reference does not describe what is heard. A wall's reflection
             # moves the band's level by a dB or so at most.
             level = self._level_ring
-            if float(level.max()) - float(level.min()) > self.config.max_level_change_db:
+            if float(level.max()) - float(level.min()) > self.level_change_db:
                 reason = "sound level changing fast"
             elif abs(float(np.add.reduce(level)) / level.size) > self.config.max_level_offset_db:
                 reason = "sound level off the table"
         if reason is not None:
-            self.tracker.update(t_s, None, None, self.lag_s)
-            return Estimate(t_s, None, 0, reason=reason)
+            return self._nothing(t_s, reason)
         meas_db, ref_db, valid = self.spectra()
         if float(meas_db.max()) - float(meas_db.min()) < 1e-9 or not (
                 valid is self.analyser.all_valid or valid.any()):
-            self.tracker.update(t_s, None, None, self.lag_s)
-            return Estimate(t_s, None, 0, reason="silent audio")
+            return self._nothing(t_s, "silent audio")
         v = self.tracker.velocity_m_s
         # A still wall tracked without a miss: every other update its gate is searched
         # in the plain spectrum, which costs a tenth of the motion search (its speed is
@@ -1011,10 +1161,22 @@ class DefaultEstimator(StreamingEstimator):
                  and self._n_gated % 2 == 1)
         full = (not self.tracker.confirmed or plain
                 or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)
-        # A hinted search replaces the plain spectrum (see _decide): do not compute it.
-        z, trend = self.analyser.analyse(meas_db - ref_db, valid, return_trend=True,
-                                         spectrum=full and not self._hinted_search())
+        # A hinted search replaces the plain spectrum (see _decide): do not compute it,
+        # unless the floor is looked for where the height puts it (in the plain one).
+        z, trend = self.analyser.analyse(
+            meas_db - ref_db, valid, return_trend=True,
+            spectrum=(full and not self._hinted_search()) or self._floor_prior_search())
         return self._decide(t_s, z, trend, valid, plain)
+
+    def _floor_prior_search(self) -> bool:
+        """The floor is looked for in the plain spectrum: around the given height (no
+        floor track yet), or in its gate while it is still."""
+        return self._height is not None and (not self.floor_tracker.confirmed
+                                             or self._floor_still())
+
+    def _floor_still(self) -> bool:
+        """The height does not change (the apparent distance's rate is close to it)."""
+        return self._height is not None and abs(self._height[2]) < SLOW_WALL_M_S
 
     def _hinted_search(self) -> bool:
         """No track while the vehicle moves: the whole range is searched in the spectrum
@@ -1049,13 +1211,13 @@ class DefaultEstimator(StreamingEstimator):
         gated = other = None
         velocity = None
         hint = self._rate_hint_m_s
+        z_plain = z
         if self._hinted_search():
             # No track while the vehicle moves: look for the wall in the spectrum moved
             # at the vehicle's own speed, over the short window (it may accelerate).
             z = self._moving_z(trend, valid, [hint], HINT_NOMINAL_M, self._n_fast, 0,
                                an.n_cells)[0]
             thr = self._thr_fast
-        best = an.peak(z) if z is not None else (0.0, 0.0)
         n_cells = an.n_cells
         gate = self.tracker.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         lo = hi = None
@@ -1110,6 +1272,28 @@ class DefaultEstimator(StreamingEstimator):
                     # compensated peak is the wall now, given the speed used.
                     gated = Detection(det.distance_m - sp[i] * self.lag_s, det.std_m,
                                       det.z, det.threshold_z)
+        # The floor: its own search and track. Its cells are no wall's: a wall tracked
+        # into them gives no distance, and no wall is found there.
+        floor, excl = self._floor(t_s, z_plain, trend, valid,
+                                  None if lo is None or hi <= lo else (lo, hi))
+        same = False
+        if gated is not None and excl is not None and self.floor_tracker.confirmed \
+                and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1]:
+            gated, same = None, True
+        # A wall hidden among the floor's cells still leaves its double reflection
+        # (wall, then floor) farther out: that is no wall either.
+        images = self._floor_images(t_s, z_plain, excl)
+        if gated is not None and any(abs(gated.distance_m - d) <= IMAGE_TOLERANCE_M
+                                     for d in images):
+            gated, same = None, True
+        cal = self._calibration_floor_cells()
+        image_cells = [self._cells(d, IMAGE_TOLERANCE_M) for d in images]
+        if z is not None and (excl is not None or cal is not None or images):
+            z = z.copy()
+            for cells in (excl, cal, *image_cells):
+                if cells is not None:
+                    z[cells[0]:cells[1]] = 0.0
+        best = an.peak(z) if z is not None else (0.0, 0.0)
         if best[1] >= thr:
             det = self._detection(best, thr)
             if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
@@ -1118,8 +1302,15 @@ class DefaultEstimator(StreamingEstimator):
         self._missed = gate is not None and gated is None
         tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
                                       velocity_std_m_s=self.velocity_step_m_s / 4.0)
+        fl = {} if floor is None else dict(floor_m=floor[0], floor_std_m=floor[1],
+                                           floor_quality=floor[2])
+        busy = [c for c in (excl, cal, *image_cells, (lo, hi) if lo is not None else None)
+                if c is not None]
+        fl["others_m"] = self._others(t_s, z_plain, thr, busy)
         if tracked is None:
-            return Estimate(t_s, None, 0, reason="no wall detected", z=best[1])
+            reason = "wall and floor at the same apparent distance" if same \
+                else "no wall detected"
+            return Estimate(t_s, None, 0, reason=reason, z=best[1], **fl)
         # The track's job is gating, confirmation and the wall's speed; the distance
         # itself is this update's own peak moved to the update time with that speed
         # (the filtered position lags a moving wall and is no better for a still one).
@@ -1127,7 +1318,324 @@ class DefaultEstimator(StreamingEstimator):
         std = tracked[1]
         return Estimate(t_s, d, quality_from_margin(gated.z, gated.threshold_z), std_m=std,
                         z=gated.z, measured_m=gated.distance_m,
-                        velocity_m_s=self.tracker.velocity_m_s)
+                        velocity_m_s=self.tracker.velocity_m_s, **fl)
+
+    def _others(self, t_s: float, z_plain, thr: float, busy: list) -> tuple:
+        """Track further reflectors (a second wall, a ceiling ...), each with its own
+        confirmation: the strongest peaks of the plain spectrum outside the wall's and
+        the floor's cells. Returns the distances (m, as walls) of the confirmed ones."""
+        an = self.analyser
+        candidates = []
+        if z_plain is None:
+            # Not searched in this update (a tracked wall's gate only): nothing seen,
+            # nothing missed; the tracks wait for the next full search.
+            return ()
+        if z_plain is not None:
+            z = z_plain.copy()
+            for a, b in busy:
+                z[a:b] = 0.0
+            for tr in self.other_trackers:
+                if tr.confirmed:
+                    centre, half = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
+                    now = centre + tr.velocity_m_s * self.lag_s
+                    for a, b in busy:
+                        if a <= an.cell_of_distance(now) < b:
+                            tr.reset()      # it became the wall or the floor
+            # The local maxima above the threshold, strongest first.
+            inner = z[1:-1]
+            tops = np.flatnonzero((inner >= thr) & (inner >= z[:-2]) & (inner >= z[2:])) + 1
+            for k in tops[np.argsort(z[tops])[::-1]][:N_OTHER_CANDIDATES].tolist():
+                delta, zk = _refine(z, k)
+                candidates.append(self._detection(((an.j_min + k + delta) * an.dq_s, zk), thr))
+        out = []
+        for tr in self.other_trackers:
+            det = None
+            if tr.confirmed and candidates:
+                centre, half = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
+                inside = [c for c in candidates if abs(c.distance_m - centre) <= half]
+                if inside:
+                    det = max(inside, key=lambda c: c.z)
+                    candidates.remove(det)
+                tracked = tr.update(t_s, det, None, self.lag_s)
+            else:
+                # A tracker without a track takes the strongest candidate left.
+                if candidates:
+                    det = candidates.pop(0)
+                tracked = tr.update(t_s, None, det, self.lag_s)
+            if tracked is not None:
+                out.append(tracked[0])
+        return tuple(sorted(out))
+
+    def _floor(self, t_s: float, z_plain, trend: np.ndarray, valid: np.ndarray, wall_cells):
+        """Look for the floor and track it.
+
+        Without a floor track it is looked for in the plain spectrum around the
+        apparent distance of the given height (``floor_gate_sigmas`` of its spread),
+        as the peak nearest to it; a tracked floor is searched in its gate in spectra
+        moved at its own speed, as a wall is. ``wall_cells``: the cells of this update's
+        wall detection, which are not the floor's.
+
+        A new floor track is on probation for ``FLOOR_PROBATION_UPDATES``, and it is not
+        sure while another reflector showed within the height's range in the last
+        ``FLOOR_RIVAL_CLEAR_S``: nothing tells which of the two is the floor. The floor
+        is then not reported, and the whole range stays out of the wall's search. Once a
+        track has passed, its offset from the given height is learned and the range narrows to
+        ``FLOOR_SURE_STD_M``: a floor followed from take-off is known to the centimetre
+        where a barometer is not.
+
+        Returns
+        -------
+        floor : tuple (floor_m, std_m, quality) or None
+            The floor's height below the microphone now, when this update measured it.
+        cells : tuple (lo, hi) or None
+            The cells that are the floor's (or may be), which are no wall's.
+        """
+        an = self.analyser
+        tr = self.floor_tracker
+        prior = self._height
+        thr = self.threshold_z
+        was_confirmed = tr.confirmed
+        gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
+        prior_cells = None
+        if prior is not None:
+            h = max(prior[0] + self._height_offset_m, 0.01)
+            dh = 0.005
+            slope = (self._apparent_of_height(h + dh) - self._apparent_of_height(h - dh)) \
+                / (2 * dh) if h > dh else 1.0
+            # The rate of the floor's apparent distance: the height's own.
+            v_prior = slope * prior[2]
+            std = min(prior[1], FLOOR_SURE_STD_M) if self._offset_known(t_s) else prior[1]
+            centre_p = self._apparent_of_height(h)
+            cell_m = an.c_m_s * an.dq_s * float(distance_per_path_m(centre_p, *an.geometry))
+            half_p = slope * self.config.floor_gate_sigmas * std + 2.0 * cell_m
+            prior_cells = self._cells(centre_p, half_p)
+        if prior is not None:
+            self._rates.append((t_s, v_prior))
+            while self._rates[0][0] < t_s - self.config.window_s - 0.05:
+                self._rates.popleft()
+            rates = [r for _, r in self._rates]
+            if gate is not None and max(rates) - min(rates) > FLOOR_RATE_CHANGE_M_S:
+                # The climb starts or stops within the window: a spectrum moved at one
+                # speed no longer lines the floor up (it would put it where the old
+                # speed carries it). Follow the height until the window has passed, at
+                # the track's own distance from it when the change began.
+                if self._reseed_offset_m is None:
+                    self._reseed_offset_m = gate[0] + tr.velocity_m_s * self.lag_s - centre_p
+                at = centre_p + self._reseed_offset_m
+                tr.reseed(t_s, at, v_prior, FLOOR_RESEED_STD_M)
+                return None, self._floor_cells(prior_cells, self._cells(at, half_p))
+            self._reseed_offset_m = None
+        if gate is not None:
+            centre, half = gate
+            v = tr.velocity_m_s if prior is None else v_prior
+            now = centre + tr.velocity_m_s * self.lag_s
+            if prior is not None and self._floor_sure and self._offset_known(t_s):
+                # A sure floor, its offset learned, is where the height says: its own
+                # kinematics would carry a climb's speed past the end of the climb.
+                now = centre_p
+            cells = self._cells(now, half)
+        elif prior is not None:
+            now, half, v, cells = centre_p, half_p, v_prior, prior_cells
+        else:
+            tr.update(t_s, None, None, self.lag_s)
+            return None, None
+        if cells is None or (gate is None and z_plain is None):
+            tr.update(t_s, None, None, self.lag_s)
+            self._floor_forget_if_lost()
+            return None, prior_cells
+        lo, hi = cells
+        if gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S):
+            # Still (a hover): the plain spectrum, which is computed anyway.
+            speeds = [0.0]
+            zv = z_plain[None, lo:hi]
+        else:
+            # Climbing or descending: spectra moved at a few speeds around the height's
+            # own rate (or the track's, without a height), as many as its error needs
+            # (a barometer's climb rate is a few per cent off).
+            step = 0.7 * self.velocity_step_m_s
+            k = 1 if prior is None else min(FLOOR_MAX_SPEED_STEPS, max(1, math.ceil(
+                (FLOOR_RATE_ERROR * abs(v) + 0.5 * step) / step)))
+            speeds = [v + step * j for j in range(-k, k + 1)]
+            zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi)
+        if wall_cells is not None and gate is None:
+            a, b = max(wall_cells[0], lo) - lo, min(wall_cells[1], hi) - lo
+            if b > a:
+                zv = zv.copy()
+                zv[:, a:b] = 0.0
+        thr_gate = self._gate_threshold(thr, hi - lo, len(speeds))
+        if gate is None:
+            # Around the given height there may be a wall too, and a stronger one: the
+            # floor is the peak nearest to where the height puts it, not the highest.
+            tops = self._tops(zv[0], thr_gate)
+            self._floor_rivals.append(len(tops))
+            peaks = [(0.0, 0.0)]
+            if tops:
+                k = min(tops, key=lambda t: abs(t + lo - an.cell_of_distance(now)))
+                delta, zk = _refine(zv[0], k)
+                peaks = [((an.j_min + lo + k + delta) * an.dq_s, zk)]
+        else:
+            peaks = an.peaks_in(zv, lo)
+        i = max(range(len(peaks)), key=lambda k: peaks[k][1])
+        det = None
+        if peaks[i][1] >= thr_gate:
+            d = self._detection(peaks[i], thr_gate)
+            det = Detection(d.distance_m - speeds[i] * self.lag_s, d.std_m, d.z, d.threshold_z)
+        if gate is None:
+            tr.update(t_s, None, det, self.lag_s)
+            if tr.confirmed and not was_confirmed:
+                # Confirmed: on probation; a rival already if the height's range held
+                # two reflectors while it was being confirmed.
+                self._floor_probation = FLOOR_PROBATION_UPDATES
+                self._floor_sure = False
+                if max(self._floor_rivals) >= 2:
+                    self._rival_t = t_s
+            return None, self._floor_cells(prior_cells, None)
+        # The floor's rate is measured by the best of several speeds, or, in the plain
+        # spectrum, is the height's own (a track that kept the climb's speed after the
+        # vehicle stopped would overshoot the floor onto the next reflector).
+        if det is not None and len(speeds) > 1:
+            rate, rate_std = float(speeds[i]), self.velocity_step_m_s / 4.0
+        elif det is not None and prior is not None:
+            rate, rate_std = v_prior, FLOOR_RATE_ERROR * abs(v_prior) + self.velocity_step_m_s / 4.0
+        else:
+            rate = rate_std = None
+        tracked = tr.update(t_s, det, None, self.lag_s, velocity_m_s=rate,
+                            velocity_std_m_s=rate_std)
+        if not tr.confirmed:
+            self._floor_forget_if_lost()
+            return None, prior_cells
+        if prior_cells is not None and z_plain is not None:
+            # Another reflector in the height's range, besides this track and the wall?
+            plo, phi = prior_cells
+            zp = z_plain[plo:phi].copy()
+            # The wall's double reflection in the floor is no rival either.
+            others = [cells, wall_cells]
+            if wall_cells is not None:
+                wall_m = an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s)
+                others.append(self._cells(self._double_image_m(wall_m, now), IMAGE_TOLERANCE_M))
+            for other in others:
+                if other is not None:
+                    zp[max(other[0] - plo, 0):max(other[1] - plo, 0)] = 0.0
+            # A rival is as strong as a wall detection, and seen twice in a few updates
+            # (not one noise peak among the range's cells).
+            self._rival_hits.append(bool(self._tops(zp, thr)))
+            if sum(self._rival_hits) >= 2:
+                self._rival_t = t_s
+        self._floor_probation = max(self._floor_probation - 1, 0)
+        # Sure once off probation and no rival for FLOOR_RIVAL_CLEAR_S; a rival makes it
+        # unsure again (which of the two is the floor?).
+        self._floor_sure = self._floor_probation == 0 and (
+            self._rival_t is None or t_s - self._rival_t > FLOOR_RIVAL_CLEAR_S)
+        excl = self._floor_cells(prior_cells, cells)
+        if tracked is None:
+            return None, excl
+        d_now = det.distance_m + self.lag_s * tr.velocity_m_s
+        height = self._height_of_apparent(d_now)
+        if prior is not None:
+            offset = height - prior[0]
+            if abs(offset) > self.config.floor_gate_sigmas * prior[1] + 2.0 * half:
+                # Not the floor the vehicle's height says (it followed something else).
+                tr.reset()
+                self._floor_forget_if_lost()
+                return None, prior_cells
+            if self._floor_sure:
+                self._height_offset_m += 0.1 * (offset - self._height_offset_m)
+                self._offset_hits += 1
+                self._offset_t = t_s
+        if not self._floor_sure:
+            return None, excl
+        per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
+            max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
+        return (height, tracked[1] * per_m, quality_from_margin(det.z, det.threshold_z)), excl
+
+    def _floor_images(self, t_s: float, z_plain, excl) -> list:
+        """Apparent distances (m) of the double reflections between the reflectors among
+        the floor's cells (the floor, and a wall that may hide there).
+
+        The image of a wall's reflection in the floor travels ``sqrt(r_w^2 + r_f^2 -
+        r_d^2)`` (``r_w``, ``r_f``: the wall's and the floor's paths, ``r_d`` the direct
+        one), farther than either: seen while the wall itself is hidden, it would read
+        as a wall a few centimetres beyond it. Kept for ``IMAGE_KEEP_S`` across
+        updates whose plain spectrum was not computed.
+        """
+        if excl is None:
+            self._images = ((), None)
+            return []
+        if z_plain is None:
+            images, t = self._images
+            return list(images) if t is not None and t_s - t <= IMAGE_KEEP_S else []
+        an = self.analyser
+        lo, hi = excl
+        found = [an.distance_of_delay((an.j_min + lo + k) * an.dq_s)
+                 for k in self._tops(z_plain[lo:hi], self._gate_threshold(
+                     self.threshold_z, hi - lo, 1))]
+        if self.floor_tracker.confirmed:
+            centre, _ = self.floor_tracker.gate(t_s, self.lag_s, 0.0)
+            if all(abs(centre - d) > 2 * self.config.tracker.gate_min_m for d in found):
+                found.append(centre)
+        images = [self._double_image_m(found[i], found[j])
+                  for i in range(len(found)) for j in range(i + 1, len(found))]
+        self._images = (tuple(images), t_s)
+        return images
+
+    def _double_image_m(self, a_m: float, b_m: float) -> float:
+        """Apparent distance (m) of the double reflection of a wall and a floor whose
+        own apparent distances are ``a_m`` and ``b_m`` (either way round: the path
+        ``sqrt(r_a^2 + r_b^2 - r_d^2)`` is symmetric)."""
+        geo = self.analyser.geometry
+        r_d = math.hypot(*geo)
+        r_a = r_d + float(path_difference_m(float(a_m), *geo))
+        r_b = r_d + float(path_difference_m(float(b_m), *geo))
+        delta = math.sqrt(r_a * r_a + r_b * r_b - r_d * r_d) - r_d
+        return float(distance_from_path_difference_m(delta, *geo))
+
+    def _cells(self, centre_m: float, half_m: float):
+        """Cells ``(lo, hi)`` of the distances ``centre_m +- half_m``, or None."""
+        an = self.analyser
+        lo = max(0, int(math.floor(an.cell_of_distance(centre_m - half_m))))
+        hi = min(an.n_cells, int(math.ceil(an.cell_of_distance(centre_m + half_m))) + 1)
+        return (lo, hi) if hi > lo else None
+
+    def _gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
+        """The threshold over ``n`` cells and ``n_speeds`` speeds for the false-alarm
+        rate per update of ``thr`` over all cells."""
+        return max(thr - math.log(self.analyser.n_cells / n) + math.log(n_speeds), 0.5 * thr)
+
+    def _tops(self, row: np.ndarray, thr: float) -> list:
+        """Local maxima of ``row`` at or above ``thr``, one per reflector (maxima closer
+        than twice the tracker's smallest gate are one)."""
+        above = np.flatnonzero(row >= thr)
+        if not above.size:
+            return []
+        left = np.concatenate(([-np.inf], row[:-1]))[above]
+        right = np.concatenate((row[1:], [-np.inf]))[above]
+        tops = above[(row[above] >= left) & (row[above] >= right)].tolist()
+        cell_m = self.analyser.c_m_s * self.analyser.dq_s / 2.0
+        apart = max(1, int(2 * self.config.tracker.gate_min_m / cell_m))
+        out = []
+        for t in sorted(tops, key=lambda k: -row[k]):
+            if all(abs(t - o) > apart for o in out):
+                out.append(t)
+        return out
+
+    def _floor_cells(self, prior_cells, track_cells):
+        """The cells kept from the wall: the track's once the floor is sure, else all
+        the height allows (either reflector there may be the floor)."""
+        if self._floor_sure or prior_cells is None:
+            return track_cells if track_cells is not None else prior_cells
+        if track_cells is None:
+            return prior_cells
+        return min(prior_cells[0], track_cells[0]), max(prior_cells[1], track_cells[1])
+
+    def _floor_forget_if_lost(self) -> None:
+        if not self.floor_tracker.confirmed:
+            self._floor_sure = False
+            self._floor_probation = 0
+
+    def _offset_known(self, t_s: float) -> bool:
+        """The floor was followed long enough, lately, to trust the learned offset."""
+        return (self._offset_hits >= FLOOR_OFFSET_HITS and self._offset_t is not None
+                and t_s - self._offset_t <= FLOOR_OFFSET_KEEP_S)
 
 
 class PaperEstimator(StreamingEstimator):

@@ -15,6 +15,15 @@ and with amplitude ratio ``R * r_direct / r_image`` (1/r spreading, reflection
 coefficient R). For ``h = 0`` (the default) ``delta = 2 d0`` exactly, whatever ``s`` is,
 which is the paper's ``d0 = c tau / 2``. With a lateral offset the inversion below is
 exact; it matters by up to a few per cent for walls closer than ``h``.
+
+The floor is a horizontal plane ``H`` below the microphone, with the source at the
+microphone's height. Its image is ``2 H`` below the source, so its extra path is
+
+    delta_f(H) = sqrt(s^2 + h^2 + (2 H)^2) - sqrt(s^2 + h^2)
+
+which is not ``2 H``: a floor ``H`` below reads, to the wall formula, as a wall at
+``distance_from_path_difference_m(delta_f(H))``, a little nearer than ``H``
+(:func:`floor_path_difference_m`, :func:`height_from_floor_path_m`).
 """
 
 from __future__ import annotations
@@ -93,3 +102,47 @@ def distance_per_path_m(distance_m, source_axial_m: float = 0.15, source_lateral
         return abs(u) / (2.0 * u)
     u = s + 2.0 * np.asarray(distance_m, dtype=float)
     return np.hypot(u, h) / (2.0 * u)
+
+
+def floor_path_difference_m(height_m, source_axial_m: float = 0.15, source_lateral_m: float = 0.0):
+    """Extra path length of the floor reflection over the direct sound.
+
+    Parameters
+    ----------
+    height_m : float or ndarray
+        Microphone (and source) height above the floor, m.
+    source_axial_m, source_lateral_m : float
+        Effective source position behind / beside the microphone, m.
+
+    Returns
+    -------
+    float or ndarray
+        ``sqrt(s^2 + h^2 + 4 H^2) - sqrt(s^2 + h^2)``, m.
+    """
+    r_d = math.hypot(source_axial_m, source_lateral_m)
+    if type(height_m) is float:
+        return math.sqrt(r_d * r_d + 4.0 * height_m * height_m) - r_d
+    h = np.asarray(height_m, dtype=float)
+    return np.sqrt(r_d * r_d + 4.0 * h * h) - r_d
+
+
+def height_from_floor_path_m(delta_m, source_axial_m: float = 0.15,
+                             source_lateral_m: float = 0.0):
+    """Invert :func:`floor_path_difference_m`: the floor's height from its extra path.
+
+    Parameters
+    ----------
+    delta_m : float or ndarray
+        Path difference ``c * tau`` of the floor's reflection, m (>= 0).
+
+    Returns
+    -------
+    float or ndarray
+        Microphone height above the floor, m.
+    """
+    r_d = math.hypot(source_axial_m, source_lateral_m)
+    if type(delta_m) is float:
+        a = max(delta_m, 0.0) + r_d
+        return math.sqrt(max(a * a - r_d * r_d, 0.0)) / 2.0
+    a = np.maximum(np.asarray(delta_m, dtype=float), 0.0) + r_d
+    return np.sqrt(np.maximum(a * a - r_d * r_d, 0.0)) / 2.0

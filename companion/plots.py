@@ -113,7 +113,7 @@ _EVENT_COLOURS = {"action": "tab:blue", "mode_seen": "tab:purple", "refused": "t
 
 
 def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle, events, *,
-                     spans=(), title: str = "") -> None:
+                     spans=(), title: str = "", true_height_m=None, floor_m=None) -> None:
     """Write a PNG of a closed-loop wall-hold run (``companion sim``).
 
     Parameters
@@ -132,10 +132,15 @@ def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle
         wall-hold transitions among them are drawn and labelled.
     spans : sequence of (t0_s, t1_s, label)
         Intervals to shade (a gust, a noise burst at the microphone).
+    true_height_m, floor_m : ndarray, shape (n,), optional
+        The microphone's true height above the floor and the companion's floor reading
+        (downward DISTANCE_SENSOR; NaN: none), m: a fourth panel when either is given.
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, constrained_layout=True,
-                             gridspec_kw={"height_ratios": [3, 1.4, 1]})
+    floor_panel = true_height_m is not None or floor_m is not None
+    ratios = [3, 1.4, 1] + ([1.6] if floor_panel else [])
+    fig, axes = plt.subplots(len(ratios), 1, figsize=(11, 8.5 + (2.2 if floor_panel else 0.0)), sharex=True,
+                             constrained_layout=True, gridspec_kw={"height_ratios": ratios})
     ax = axes[0]
     ax.plot(t_s, true_m, color="k", lw=1.2, label="true distance")
     ax.plot(t_s, estimate_m, ".", color="tab:orange", ms=2.5, label="estimate (ACW_DIST)")
@@ -174,8 +179,21 @@ def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle
     ax = axes[2]
     ax.plot(t_s, throttle, color="tab:brown", lw=1)
     ax.set_ylabel("throttle")
-    ax.set_xlabel("time (autopilot), s")
     ax.grid(alpha=0.3)
+    if floor_panel:
+        ax = axes[3]
+        if true_height_m is not None:
+            ax.plot(t_s, true_height_m, color="k", lw=1.2, label="true height of the microphone")
+        if floor_m is not None:
+            floor = np.asarray(floor_m, dtype=float)
+            n_read = int(np.count_nonzero(np.isfinite(floor)))
+            ax.plot(t_s, floor, ".", color="tab:olive", ms=2.5,
+                    label=f"floor reading (DISTANCE_SENSOR down){'' if n_read else ': none'}")
+        ax.set_ylabel("above the floor, m")
+        ax.set_ylim(bottom=0.0)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (autopilot), s")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

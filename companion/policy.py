@@ -125,9 +125,42 @@ def reading_for(state: SensorState, *, distance_m: float | None, std_m: float | 
     if state is not SensorState.MEASURING or distance_m is None:
         return None
     cm = min(max(int(round(distance_m * 100)), lo), 65534)
-    if std_m is None or not math.isfinite(std_m):
-        cov = COVARIANCE_UNKNOWN
-    else:
-        cov = int(min(254, max(1, math.ceil((std_m * 100) ** 2))))
     # 1 means "invalid" in MAVLink: a measurement is at least 2.
-    return Reading(cm, lo, hi, cov, int(min(100, max(2, quality))), False)
+    return Reading(cm, lo, hi, _covariance_cm2(std_m), int(min(100, max(2, quality))), False)
+
+
+def floor_reading_for(state: SensorState, *, floor_m: float | None, std_m: float | None,
+                      quality: int, config: SensorConfig) -> Reading | None:
+    """The downward ``DISTANCE_SENSOR`` (the floor, ``sensor.report_floor``) in ``state``
+    (the forward sensor's, see :func:`classify`), or None (send nothing).
+
+    * Disarmed or spinning up (on the ground): a keep-alive at ``floor_min_distance_m``
+      - 1 cm, quality 1, when ``sensor.keepalive``. ArduPilot's rangefinder pre-arm check
+      fails on "No Data" but passes "out of range low", which is the truth on the
+      ground: the microphone stands lower than the minimum (``mic_height_on_ground_m <
+      floor_min_distance_m`` is checked with the configuration).
+    * Flying: a confident floor estimate inside ``[floor_min_distance_m,
+      floor_max_distance_m]``; otherwise nothing, so that the autopilot's rangefinder
+      reads "no data" and it relies on its barometer. No made-up value, never "out of
+      range high" because a weak floor was not heard.
+    * No autopilot, or a fault: nothing.
+    """
+    lo = int(round(config.floor_min_distance_m * 100))
+    hi = int(round(config.floor_max_distance_m * 100))
+    if state in (SensorState.DISARMED, SensorState.SPINNING_UP):
+        if not config.keepalive:
+            return None
+        return Reading(max(lo - 1, 0), lo, hi, COVARIANCE_UNKNOWN, 1, True)
+    if state not in (SensorState.MEASURING, SensorState.NO_ESTIMATE) or floor_m is None:
+        return None
+    cm = int(round(floor_m * 100))
+    if not lo <= cm <= hi:
+        return None
+    return Reading(cm, lo, hi, _covariance_cm2(std_m), int(min(100, max(2, quality))), False)
+
+
+def _covariance_cm2(std_m: float | None) -> int:
+    """``DISTANCE_SENSOR.covariance`` (cm², 1-254; 255 unknown) of a 1-sigma spread."""
+    if std_m is None or not math.isfinite(std_m):
+        return COVARIANCE_UNKNOWN
+    return int(min(254, max(1, math.ceil((std_m * 100) ** 2))))

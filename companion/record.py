@@ -103,6 +103,10 @@ BLOCK_COLUMNS = ("t_s", "first_frame", "n_frames", "duty", "temperature_c", "new
 #: the rate of change of the distance the estimator was told to expect (the vehicle's
 #: own velocity along the sensor axis), m/s, empty for none.
 BLOCK_HINT_COLUMN = "rate_hint_m_s"
+#: Written after the hint (optional when read): the microphone's height above the floor
+#: the estimator was told (``DefaultEstimator.set_height``), its spread and rate, empty
+#: for none.
+BLOCK_HEIGHT_COLUMNS = ("height_m", "height_std_m", "height_rate_m_s")
 ESTIMATE_COLUMNS = ("t_s", "frame", "distance_m", "quality", "std_m", "reason", "velocity_m_s")
 SAMPLE_FORMATS = ("float32", "pcm16")
 
@@ -283,7 +287,7 @@ class SessionRecorder(Recorder):
             self._messages_f = self._open_text(MESSAGES_FILE)
             self._blocks_csv = csv.writer(self._blocks_f, lineterminator="\n")
             self._estimates_csv = csv.writer(self._estimates_f, lineterminator="\n")
-            self._blocks_csv.writerow(BLOCK_COLUMNS + (BLOCK_HINT_COLUMN,))
+            self._blocks_csv.writerow(BLOCK_COLUMNS + (BLOCK_HINT_COLUMN,) + BLOCK_HEIGHT_COLUMNS)
             self._estimates_csv.writerow(ESTIMATE_COLUMNS)
         except OSError as exc:
             self._close_files()
@@ -303,11 +307,12 @@ class SessionRecorder(Recorder):
 
     # ------------------------------------------------------------ loop's hooks
     # These run in the companion's loop: an append to a deque, nothing more.
-    def on_audio(self, t_s, block, duty, temperature_c, rate_hint_m_s=None) -> None:
+    def on_audio(self, t_s, block, duty, temperature_c, rate_hint_m_s=None,
+                 height=None) -> None:
         if not self._stopped:
             # A copy: a capture driver may reuse its buffer.
             self._pending.append((_AUDIO, t_s, np.array(block, dtype=np.float32),
-                                  duty, temperature_c, rate_hint_m_s))
+                                  duty, temperature_c, rate_hint_m_s, height))
             if len(self._pending) > self._max_pending:
                 self._fail("the disk does not keep up with the audio")
 
@@ -372,7 +377,7 @@ class SessionRecorder(Recorder):
                 self._t_origin = t_s
             t_rel = t_s - self._t_origin
             if kind == _AUDIO:
-                self._write_block(t_rel, item[2], item[3], item[4], item[5])
+                self._write_block(t_rel, item[2], item[3], item[4], item[5], item[6])
             elif kind == _ESTIMATE:
                 e = item[2]
                 frame = self._estimator_origin + int(round(e.t_s * self.sample_rate_hz))
@@ -385,7 +390,7 @@ class SessionRecorder(Recorder):
                 self._next_new_estimator = True
 
     def _write_block(self, t_rel: float, block: np.ndarray, duty, temperature_c,
-                     rate_hint_m_s=None) -> None:
+                     rate_hint_m_s=None, height=None) -> None:
         wav = self._wav
         if (wav.frames + block.size) * wav.bytes_per_frame > _MAX_DATA_BYTES:
             self._fail("audio.wav reached the 4 GB limit of a WAV file")
@@ -407,7 +412,9 @@ class SessionRecorder(Recorder):
             self._estimator_origin = first
         self._blocks_csv.writerow((t_rel, first, block.size, duty, temperature_c,
                                    int(self._next_new_estimator),
-                                   "" if rate_hint_m_s is None else repr(float(rate_hint_m_s))))
+                                   "" if rate_hint_m_s is None else repr(float(rate_hint_m_s)),
+                                   *(("", "", "") if height is None
+                                     else (repr(float(v)) for v in height))))
         self._next_new_estimator = False
         self._counts["blocks"] += 1
 

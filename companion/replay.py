@@ -49,12 +49,15 @@ class Blocks:
     temperature_c: np.ndarray  # float64, °C
     new_estimator: np.ndarray  # bool
     rate_hint_m_s: np.ndarray  # float64, NaN: none (absent in older sessions)
+    #: shape (n, 3): height above the floor, its spread, its rate (NaN: none)
+    height: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.t_s.size
 
     def head(self, n: int) -> "Blocks":
-        return Blocks(*(getattr(self, f.name)[:n] for f in fields(self)))
+        return Blocks(*(None if getattr(self, f.name) is None else getattr(self, f.name)[:n]
+                        for f in fields(self)))
 
 
 @dataclass(frozen=True)
@@ -222,7 +225,7 @@ def _csv_rows(path: Path, columns: tuple[str, ...]):
 
 def _read_blocks(path: Path) -> Blocks:
     cols = {c: [] for c in BLOCK_COLUMNS}
-    hints = []
+    hints, heights = [], []
     for lineno, row in _csv_rows(path, BLOCK_COLUMNS):
         try:
             t = float(row[0])
@@ -231,6 +234,7 @@ def _read_blocks(path: Path) -> Blocks:
             temp = float(row[4])
             new = bool(int(row[5]))
             hint = float(row[6]) if len(row) > 6 and row[6] else math.nan
+            height = tuple(float(v) if v else math.nan for v in (row[7:10] + ["", "", ""])[:3])
         except ValueError:
             raise InputFileError(f"{path}:{lineno}: not numbers: {','.join(row)!r}") from None
         expected = cols["first_frame"][-1] + cols["n_frames"][-1] if cols["t_s"] else 0
@@ -244,12 +248,13 @@ def _read_blocks(path: Path) -> Blocks:
         for c, v in zip(BLOCK_COLUMNS, (t, first, n, duty, temp, new)):
             cols[c].append(v)
         hints.append(hint)
+        heights.append(height)
     if not cols["t_s"]:
         raise InputFileError(f"{path}: no audio blocks")
     return Blocks(np.array(cols["t_s"], float), np.array(cols["first_frame"], np.int64),
                   np.array(cols["n_frames"], np.int64), np.array(cols["duty"], float),
                   np.array(cols["temperature_c"], float), np.array(cols["new_estimator"], bool),
-                  np.array(hints, float))
+                  np.array(hints, float), np.array(heights, float).reshape(-1, 3))
 
 
 def _read_estimates(path: Path) -> list:
@@ -318,6 +323,10 @@ def replay(session: Session, table, method: str, settings, *,
         if set_hint is not None:
             hint = float(b.rate_hint_m_s[i])
             set_hint(None if math.isnan(hint) else hint)
+        set_height = getattr(est, "set_height", None)
+        if set_height is not None and b.height is not None:
+            h, sd, rate = (float(v) for v in b.height[i])
+            set_height(None if math.isnan(h) else h, sd, rate)
         for e in est.process(x[first:first + n], duty):
             updates.append(ReplayedEstimate(t_s, origin + int(round(e.t_s * fs)), duty, e))
     elapsed = time.perf_counter() - t0

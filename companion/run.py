@@ -136,9 +136,11 @@ def cmd_run(args) -> int:
         return companion.run(duration_s=args.duration_s)
     finally:
         stats, link_stats = companion.stats, link.stats
-        log.info("%d updates: %d readings, %d keep-alives, %d silent; %d heartbeats; "
-                 "link: %d messages in, %d of unknown types skipped, %d bad frames",
+        log.info("%d updates: %d readings, %d keep-alives, %d silent, %d floor readings; "
+                 "%d heartbeats; link: %d messages in, %d of unknown types skipped, "
+                 "%d bad frames",
                  stats.updates, stats.readings_sent, stats.keepalives_sent, stats.silent_updates,
+                 stats.floor_readings_sent,
                  stats.heartbeats_sent, link_stats.received, link_stats.unknown_messages,
                  link_stats.bad_frames)
         link.close()

@@ -163,6 +163,19 @@ class FreeFieldTable:
         """The paper's lookup: the 1024-point row whose duty is nearest, shape (513,)."""
         return self.paper_spectra_db[int(np.argmin(np.abs(self.duties - duty)))]
 
+    def level_change_db(self, window_s: float) -> float | None:
+        """The largest change of the band level within a window of ``window_s`` that
+        the vehicle's own noise makes (learned at calibration, with a margin), dB,
+        interpolated in log(window); None for tables made before it was learned."""
+        values = self.cfar.get("level_change_db")
+        if not values or len(values) != self.cfar_window_s.size:
+            return None
+        known = [(w, v) for w, v in zip(self.cfar_window_s.tolist(), values) if v is not None]
+        if not known:
+            return None
+        w, v = zip(*known)
+        return float(np.interp(np.log(window_s), np.log(w), v))
+
     def z_threshold(self, window_s: float) -> float:
         """CFAR threshold on ``z`` for an averaging window, interpolated in log(window)."""
         w = np.log(self.cfar_window_s)

@@ -9,8 +9,9 @@ A track is confirmed after ``confirm_hits`` mutually consistent detections withi
 last ``confirm_window`` updates (M-of-N), which keeps isolated noise peaks (no wall)
 from ever being reported. It is dropped after ``coast_s`` without a detection inside
 its gate. A consistent set of detections elsewhere replaces it when it has been
-missing or when the new wall is nearer (a wall closer than the tracked one matters
-more).
+missing, or when the new wall is nearer and has been steady in every recent update (a
+wall closer than the tracked one matters more, and a wall's first image is its
+nearest).
 """
 
 from __future__ import annotations
@@ -75,6 +76,18 @@ class WallTracker:
         self._x = self._p = self._t = self._last_hit_t = None
         self._prediction = None
         self._recent.clear()
+
+    def reseed(self, t_s: float, distance_m: float, velocity_m_s: float, std_m: float) -> None:
+        """Put a confirmed track at ``distance_m`` (now, ``t_s``) moving at
+        ``velocity_m_s``, with spread ``std_m``, as if it had been hit: for a reflector
+        whose motion is known better from elsewhere than from the spectra (the floor,
+        from the vehicle's height, while the climb rate changes within the window)."""
+        if self._x is None:
+            return
+        self._x = (float(distance_m), float(velocity_m_s))
+        self._p = (float(std_m) ** 2, 0.0, 0.0, 0.05 ** 2)
+        self._t = self._last_hit_t = t_s
+        self._prediction = None
 
     # -------------------------------------------------------------- Kalman steps
     def _predicted(self, t_s: float):
@@ -161,8 +174,14 @@ class WallTracker:
             return
         missing = self._x is None or t_s - self._last_hit_t > 0.0
         nearer = self._x is not None and newest[1] < self._x[0] - self.config.gate_min_m
-        if self._x is None or (missing and nearer) or (self._last_hit_t is not None
-                                                       and t_s - self._last_hit_t > self.config.coast_s / 2):
+        # A nearer reflector replaces even a track that is being hit, when it is steady
+        # in every one of the last updates: the first reflection of a wall is its
+        # nearest image (a wall-floor double reflection, say, lies farther), and a
+        # nearer wall matters more.
+        steady = (len(hits) == self.config.confirm_window
+                  and all(abs(r[1] - newest[1]) <= 2 * self.config.gate_min_m for r in hits))
+        if self._x is None or (nearer and (missing or steady)) or (
+                self._last_hit_t is not None and t_s - self._last_hit_t > self.config.coast_s / 2):
             ts = np.array([r[0] for r in consistent])
             ds = np.array([r[1] for r in consistent])
             v = float(np.polyfit(ts, ds, 1)[0]) if np.ptp(ts) > 0 else 0.0

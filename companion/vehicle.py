@@ -7,6 +7,7 @@ I/O and no clock of its own, so it is tested message by message.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 from companion.config import CompanionConfig
@@ -14,6 +15,7 @@ from mavlink_bridge.messages import (MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_
                                      MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_SAFETY_ARMED,
                                      MSG_ID_ATTITUDE as MSG_ATTITUDE,
                                      MSG_ID_ESC_STATUS as MSG_ESC_STATUS,
+                                     MSG_ID_GLOBAL_POSITION_INT as MSG_GLOBAL_POSITION_INT,
                                      MSG_ID_LOCAL_POSITION_NED as MSG_LOCAL_POSITION_NED,
                                      MSG_ID_SCALED_PRESSURE as MSG_SCALED_PRESSURE,
                                      MSG_ID_SERVO_OUTPUT_RAW as MSG_SERVO_OUTPUT_RAW,
@@ -32,6 +34,25 @@ REQUEST_RETRY_S = 2.0
 MOTION_STALE_S = 0.5
 #: Rate of LOCAL_POSITION_NED and ATTITUDE while wall-hold may need them, Hz.
 MOTION_RATE_HZ = 20.0
+#: Rate of the height streams (LOCAL_POSITION_NED, GLOBAL_POSITION_INT) for the floor, Hz.
+HEIGHT_RATE_HZ = 10.0
+#: A height counts as known for this long after its message, s.
+HEIGHT_STALE_S = 1.0
+#: 1-sigma spread of each height source, m: a downward rangefinder (plus its own
+#: covariance); the EKF's height over a flight (barometer drift, ground effect at
+#: take-off); the height above home (the same, plus home's own altitude error).
+RANGEFINDER_HEIGHT_STD_M = 0.03
+LOCAL_HEIGHT_STD_M = 0.15
+GLOBAL_HEIGHT_STD_M = 0.25
+#: Near the ground where it armed the EKF's height is good to a few cm; its error grows
+#: with the climb (barometer scale, ground effect): ``std = min(LOCAL_HEIGHT_STD_M,
+#: HEIGHT_STD_AT_GROUND_M + HEIGHT_STD_PER_M * height above the ground)``.
+HEIGHT_STD_AT_GROUND_M = 0.03
+HEIGHT_STD_PER_M = 0.10
+#: On the ground the height is the configured one, within this, m.
+GROUND_HEIGHT_STD_M = 0.02
+#: DISTANCE_SENSOR orientation of a downward rangefinder (MAV_SENSOR_ROTATION_PITCH_270).
+ORIENTATION_DOWN = 25
 #: ArduCopter's GUIDED custom mode.
 COPTER_MODE_GUIDED = 4
 #: PX4's OFFBOARD main mode (custom_mode bits 16-23, see px4_custom_mode.h).
@@ -42,6 +63,12 @@ COPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED"
                 17: "BRAKE", 18: "THROW", 20: "GUIDED_NOGPS", 21: "SMART_RTL"}
 PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
                   7: "STABILIZED", 8: "RATTITUDE"}
+
+
+def local_height_std_m(above_ground_m: float) -> float:
+    """1-sigma error of the EKF's height ``above_ground_m`` over where it armed, m."""
+    return min(LOCAL_HEIGHT_STD_M,
+               HEIGHT_STD_AT_GROUND_M + HEIGHT_STD_PER_M * abs(above_ground_m))
 
 
 @dataclass(frozen=True)
@@ -68,6 +95,15 @@ class VehicleState:
         self.autopilot_type: int | None = None      # MAV_AUTOPILOT_* of the heartbeat
         #: Ask for LOCAL_POSITION_NED and ATTITUDE (wall-hold needs the velocity).
         self.want_motion = False
+        #: Ask for the vehicle's height (the estimator tells the floor from a wall with
+        #: it); not for a downward sensor, whose "wall" is the floor.
+        self.want_height = config.sensor.orientation != ORIENTATION_DOWN
+        #: LOCAL_POSITION_NED z while the vehicle stood on the ground (disarmed), m.
+        self._z_ground: float | None = None
+        self._position_s: float | None = None
+        self._relative_alt: tuple[float, float, float] | None = None   # (m, vz, t)
+        self._range: tuple[float, float, float] | None = None          # (m, std, t)
+        self._echo_warned = False
         self._velocity_ned: tuple[float, float, float] | None = None
         self._position_ned: tuple[float, float, float] | None = None
         self._velocity_s: float | None = None
@@ -151,6 +187,36 @@ class VehicleState:
             return None
         return self._position_ned
 
+    def height_above_floor(self, now_s: float) -> tuple[float, float, float, str] | None:
+        """The microphone's height above the floor: ``(height_m, std_m, rate_m_s,
+        source)``, climbing positive, or None when nothing tells it.
+
+        In order: a downward rangefinder of the autopilot (``DISTANCE_SENSOR``
+        orientation 25, not while the companion reports the floor itself: that one
+        would be its own reading echoed back); ``LOCAL_POSITION_NED`` z against its
+        value while the vehicle stood on the ground (disarmed); ``GLOBAL_POSITION_INT``
+        ``relative_alt`` (above home, where it armed). Both heights above the ground
+        add ``sensor.mic_height_on_ground_m``. Disarmed, it stands on the ground.
+        """
+        if not self.want_height:
+            return None          # a downward sensor: its "wall" is the floor
+        ground = self.config.sensor.mic_height_on_ground_m
+        if not self.armed and self.autopilot_known(now_s):
+            return ground, GROUND_HEIGHT_STD_M, 0.0, "on the ground"
+        vel = self.velocity_ned_m_s(now_s)
+        if self._range is not None and now_s - self._range[2] <= HEIGHT_STALE_S:
+            return (self._range[0], self._range[1], 0.0 if vel is None else -vel[2],
+                    "rangefinder")
+        if (self._z_ground is not None and self._position_s is not None
+                and now_s - self._position_s <= HEIGHT_STALE_S):
+            above = self._z_ground - self._position_ned[2]
+            return (ground + above, local_height_std_m(above), -self._velocity_ned[2],
+                    "local_position_ned")
+        if self._relative_alt is not None and now_s - self._relative_alt[2] <= HEIGHT_STALE_S:
+            return (ground + self._relative_alt[0], GLOBAL_HEIGHT_STD_M, self._relative_alt[1],
+                    "global_position_int")
+        return None
+
     def yaw_rad(self, now_s: float) -> float | None:
         """The heading (ATTITUDE.yaw), or None when unknown or stale."""
         if self._yaw_s is None or now_s - self._yaw_s > MOTION_STALE_S:
@@ -165,6 +231,10 @@ class VehicleState:
         out = {ids[self.config.throttle.source]: interval, MSG_SYSTEM_TIME: 1_000_000}
         if self.config.temperature.source == "scaled_pressure":
             out[MSG_SCALED_PRESSURE] = 1_000_000
+        if self.want_height:
+            height_us = int(round(1e6 / HEIGHT_RATE_HZ))
+            out[MSG_LOCAL_POSITION_NED] = height_us
+            out[MSG_GLOBAL_POSITION_INT] = height_us
         if self.want_motion:
             motion_us = int(round(1e6 / MOTION_RATE_HZ))
             out[MSG_LOCAL_POSITION_NED] = motion_us
@@ -232,11 +302,32 @@ class VehicleState:
             self._seen(MSG_LOCAL_POSITION_NED, now_s)
             self._velocity_ned = (float(msg.vx_m_s), float(msg.vy_m_s), float(msg.vz_m_s))
             self._position_ned = (float(msg.x_m), float(msg.y_m), float(msg.z_m))
-            self._velocity_s = now_s
+            self._velocity_s = self._position_s = now_s
+            if not self.armed:
+                # Standing on the ground: the heights in flight are measured from here.
+                self._z_ground = float(msg.z_m)
+        elif name == "GlobalPositionInt":
+            self._seen(MSG_GLOBAL_POSITION_INT, now_s)
+            self._relative_alt = (msg.relative_alt_mm / 1000.0, -msg.vz_cm_s / 100.0, now_s)
+        elif name == "DistanceSensor" and msg.orientation == ORIENTATION_DOWN:
+            self._rangefinder(msg, now_s)
         elif name == "Attitude":
             self._seen(MSG_ATTITUDE, now_s)
             self._yaw_rad, self._yaw_s = float(msg.yaw_rad), now_s
         return events
+
+    def _rangefinder(self, msg, now_s: float) -> None:
+        if self.config.sensor.report_floor:
+            if not self._echo_warned:
+                self._echo_warned = True
+                log.info("floor: the autopilot's downward DISTANCE_SENSOR is not used as the "
+                         "height (sensor.report_floor is on: it may be our own floor echoed)")
+            return
+        if msg.min_distance_cm <= msg.current_distance_cm <= msg.max_distance_cm:
+            cov = msg.covariance_cm2
+            std = RANGEFINDER_HEIGHT_STD_M if cov in (0, 255) else max(
+                RANGEFINDER_HEIGHT_STD_M, math.sqrt(cov) / 100.0)
+            self._range = (msg.current_distance_cm / 100.0, std, now_s)
 
     def _seen(self, msg_id: int, now_s: float) -> None:
         self._seen_s[msg_id] = now_s

@@ -398,8 +398,10 @@ class WallHoldController:
         """Start holding ``distance_m`` (None: the one in use).
 
         HOLDING when the latest measurement passed to :meth:`update` is still fresh,
-        else SUSPENDED until one arrives. Engaging again while engaged only changes the
-        set distance.
+        else BRAKING (zero velocity for ``brake_s``, then SUSPENDED) until one arrives:
+        an autopilot just switched to its offboard mode needs setpoints at once (PX4
+        leaves OFFBOARD after ``COM_OF_LOSS_T`` without them, and without RC falls back
+        to Return). Engaging again while engaged only changes the set distance.
 
         Returns
         -------
@@ -421,8 +423,10 @@ class WallHoldController:
         if self._fresh(now_s, self._measurement):
             self._state = HoldState.HOLDING
         else:
-            self._state = HoldState.SUSPENDED
-            events.append("waiting for an estimate")
+            self._state = HoldState.BRAKING
+            self._brake_t_s = now_s
+            self._reason = "waiting for an estimate"
+            events.append("waiting for an estimate: braking")
         return tuple(events)
 
     def disengage(self, now_s: float, reason: str) -> tuple[str, ...]:
@@ -504,7 +508,7 @@ class WallHoldController:
             self._state = HoldState.HOLDING
             events.append(_event(f"estimate back: holding {self._distance_m:.2f} m"))
         elif self._state is not HoldState.HOLDING:
-            if self._reason is None:
+            if self._reason in (None, "waiting for an estimate"):
                 head = "estimate found"
             elif self._reason == "estimate lost":
                 head = "estimate back"

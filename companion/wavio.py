@@ -132,38 +132,57 @@ def read_duty_log(path) -> tuple[np.ndarray, np.ndarray]:
     duty : ndarray, shape (n,)
         Throttle in [0, 1].
     """
+    return _read_time_log(path, "duty log", "duty", lambda d: 0.0 <= d <= 1.0, "outside [0, 1]")
+
+
+def read_height_log(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a height log: CSV rows ``t_s,height_m`` (the microphone above the floor, m;
+    a header line is allowed).
+
+    Returns
+    -------
+    t_s : ndarray, shape (n,)
+        Strictly increasing times, s.
+    height_m : ndarray, shape (n,)
+        Heights, m (> 0).
+    """
+    return _read_time_log(path, "height log", "height_m", lambda h: 0.0 < h <= 100.0,
+                          "outside (0, 100] m")
+
+
+def _read_time_log(path, what: str, column: str, ok, out_of_range: str):
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise InputFileError(f"{path}: no such duty log") from None
+        raise InputFileError(f"{path}: no such {what}") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(f"{path}: unreadable duty log ({exc})") from exc
-    times, duties = [], []
+        raise InputFileError(f"{path}: unreadable {what} ({exc})") from exc
+    times, values = [], []
     seen_header = False
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
         if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
             continue
         if len(row) < 2:
-            raise InputFileError(f"{path}:{lineno}: expected 't_s,duty', got {','.join(row)!r}")
+            raise InputFileError(f"{path}:{lineno}: expected 't_s,{column}', got {','.join(row)!r}")
         try:
-            t, d = float(row[0]), float(row[1])
+            t, v = float(row[0]), float(row[1])
         except ValueError:
             if not times and not seen_header and not _is_number(row[0]):
                 seen_header = True
                 continue  # a header such as "t_s,duty" before the first numbers
             raise InputFileError(f"{path}:{lineno}: not numbers: {','.join(row)!r}") from None
-        if not (np.isfinite(t) and np.isfinite(d)):
+        if not (np.isfinite(t) and np.isfinite(v)):
             raise InputFileError(f"{path}:{lineno}: not finite: {','.join(row)!r}")
-        if not 0.0 <= d <= 1.0:
-            raise InputFileError(f"{path}:{lineno}: duty {d} outside [0, 1]")
+        if not ok(v):
+            raise InputFileError(f"{path}:{lineno}: {column} {v} {out_of_range}")
         if times and t <= times[-1]:
             raise InputFileError(f"{path}:{lineno}: times must increase ({t} after {times[-1]})")
         times.append(t)
-        duties.append(d)
+        values.append(v)
     if not times:
-        raise InputFileError(f"{path}: no 't_s,duty' rows")
-    return np.array(times), np.array(duties)
+        raise InputFileError(f"{path}: no 't_s,{column}' rows")
+    return np.array(times), np.array(values)
 
 
 def _is_number(text: str) -> bool:

@@ -240,6 +240,10 @@ def to_pymavlink(message):
         if isinstance(m, mm.LocalPositionNed):
             return d.MAVLink_local_position_ned_message(m.time_boot_ms, m.x_m, m.y_m, m.z_m,
                                                         m.vx_m_s, m.vy_m_s, m.vz_m_s)
+        if isinstance(m, mm.GlobalPositionInt):
+            return d.MAVLink_global_position_int_message(
+                m.time_boot_ms, m.lat_e7, m.lon_e7, m.alt_mm, m.relative_alt_mm, m.vx_cm_s,
+                m.vy_cm_s, m.vz_cm_s, m.hdg_cdeg)
         if isinstance(m, mm.Attitude):
             return d.MAVLink_attitude_message(m.time_boot_ms, m.roll_rad, m.pitch_rad, m.yaw_rad,
                                               m.rollspeed_rad_s, m.pitchspeed_rad_s, m.yawspeed_rad_s)
@@ -371,6 +375,9 @@ def from_pymavlink(msg):
         return mm.SystemTime(msg.time_unix_usec, msg.time_boot_ms)
     if i == mm.MSG_ID_LOCAL_POSITION_NED:
         return mm.LocalPositionNed(msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+    if i == mm.MSG_ID_GLOBAL_POSITION_INT:
+        return mm.GlobalPositionInt(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt,
+                                    msg.vx, msg.vy, msg.vz, msg.hdg)
     if i == mm.MSG_ID_ATTITUDE:
         return mm.Attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed,
                            msg.yawspeed)

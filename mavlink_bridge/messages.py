@@ -39,6 +39,7 @@ MSG_ID_PARAM_SET = 23
 MSG_ID_SCALED_PRESSURE = 29
 MSG_ID_ATTITUDE = 30
 MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_GLOBAL_POSITION_INT = 33
 MSG_ID_SERVO_OUTPUT_RAW = 36
 MSG_ID_COMMAND_INT = 75
 MSG_ID_VFR_HUD = 74
@@ -520,6 +521,23 @@ class LocalPositionNed:
     vx_m_s: float
     vy_m_s: float
     vz_m_s: float
+
+
+@dataclass(frozen=True)
+class GlobalPositionInt:
+    """``GLOBAL_POSITION_INT`` (33): the fused global position; ``relative_alt_mm`` is
+    the height above home (where the vehicle armed), ``vz_cm_s`` positive down."""
+
+    MSG_ID: ClassVar[int] = MSG_ID_GLOBAL_POSITION_INT
+    time_boot_ms: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    relative_alt_mm: int
+    vx_cm_s: int
+    vy_cm_s: int
+    vz_cm_s: int
+    hdg_cdeg: int = 65535
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,13 @@ Model
   each delayed by ``(r - r_d) / c`` after the direct sound. The floor formulas are
   exact for a horizontal floor, a vertical wall and microphone and source at the
   same height; higher-order images (wall-floor-wall, ...) are neglected. Delays and
-  gains follow ``distance_m`` sample by sample through a Kaiser-windowed-sinc
-  fractional delay, evaluated at the reception time.
+  gains follow ``distance_m`` and the height ``H`` sample by sample through a
+  Kaiser-windowed-sinc fractional delay, evaluated at the reception time. ``H`` is
+  :attr:`Geometry.floor_height_m` (fixed, or ``None`` for no floor) unless
+  :meth:`AcousticWorld.render` is given a (per-sample) ``floor_height_m``: a vehicle
+  that climbs or descends moves its floor reflection without clicks, as a moving
+  wall does. A floor reflection coefficient of 0.6 (the default) is a concrete or
+  wooden floor heard by an omnidirectional microphone at the rotors' height.
 * **Microphone**: white self-noise at ``mic_noise_dbfs`` RMS, clipping to [-1, 1]
   and optional 16-bit quantisation.
 
@@ -72,6 +77,7 @@ __all__ = [
     "render_recording",
     "write_wav",
     "image_path_gain_delay",
+    "floor_image_gain_delay",
     "interpolate_at",
     "fractional_delay",
     "FRACTIONAL_DELAY_TAPS",
@@ -134,6 +140,8 @@ _BAND_UPPER_EDGE_FRACTION_OF_FS = 0.49
 _CHUNK_SAMPLES = 32768
 # Walls farther than this are refused: the history buffer is sized for them.
 _DEFAULT_MAX_DISTANCE_M = 20.0
+# Floors farther below than this are refused, for the same reason.
+_DEFAULT_MAX_FLOOR_HEIGHT_M = 20.0
 
 
 # --------------------------------------------------------------------------- params
@@ -430,6 +438,40 @@ def image_path_gain_delay(distance_m, geometry: Geometry = Geometry(),
     r_w = np.hypot(geometry.source_axial_m + 2.0 * np.where(wall, d, 0.0), geometry.source_lateral_m)
     gain = np.where(wall, geometry.reflection_coefficient * r_d / r_w, 0.0)
     delay_s = np.where(wall, (r_w - r_d) / speed_of_sound_m_s, 0.0)
+    return gain, delay_s
+
+
+def floor_image_gain_delay(floor_height_m, geometry: Geometry = Geometry(),
+                           speed_of_sound_m_s: float = SPEED_OF_SOUND_20C_M_S,
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Gain and extra delay of the floor image relative to the direct sound.
+
+    ``r_f = sqrt(r_d^2 + (2 H)^2)``, gain ``R_f * r_d / r_f``, delay ``(r_f - r_d) / c``
+    (microphone and source both ``H`` above the floor). Infinite height means no floor:
+    gain 0, delay 0.
+
+    Parameters
+    ----------
+    floor_height_m : float or ndarray, shape (n,)
+        Height above the floor, m (> 0, or ``inf``).
+    geometry : Geometry
+        Its source position and ``floor_reflection_coefficient`` (its own
+        ``floor_height_m`` is not used).
+    speed_of_sound_m_s : float
+
+    Returns
+    -------
+    gain : ndarray, shape like ``floor_height_m``
+    delay_s : ndarray, shape like ``floor_height_m``
+    """
+    h = np.asarray(floor_height_m, dtype=float)
+    if np.any(np.isnan(h)) or np.any(h <= 0):
+        raise ValueError("floor_height_m must be > 0 (or inf for no floor); got NaN or a value <= 0")
+    floor = np.isfinite(h)
+    r_d = geometry.direct_path_m
+    r_f = np.hypot(r_d, 2.0 * np.where(floor, h, 0.0))
+    gain = np.where(floor, geometry.floor_reflection_coefficient * r_d / r_f, 0.0)
+    delay_s = np.where(floor, (r_f - r_d) / speed_of_sound_m_s, 0.0)
     return gain, delay_s
 
 
@@ -732,6 +774,8 @@ class AcousticWorld:
         Seed; the source uses the same seed as ``MotorPropSource(seed=seed)``.
     max_distance_m : float
         Largest wall distance accepted (sizes the delay history).
+    max_floor_height_m : float
+        Largest floor height accepted by :meth:`render` (sizes the delay history).
 
     Attributes
     ----------
@@ -745,9 +789,12 @@ class AcousticWorld:
     def __init__(self, sample_rate_hz: float, source: SourceParams = SourceParams(),
                  geometry: Geometry = Geometry(), temperature_c: float = 20.0,
                  mic_noise_dbfs: float = -75.0, quantize_16bit: bool = True,
-                 seed: int | None = 0, max_distance_m: float = _DEFAULT_MAX_DISTANCE_M) -> None:
+                 seed: int | None = 0, max_distance_m: float = _DEFAULT_MAX_DISTANCE_M,
+                 max_floor_height_m: float = _DEFAULT_MAX_FLOOR_HEIGHT_M) -> None:
         if not max_distance_m > 0:
             raise ValueError(f"max_distance_m must be > 0, got {max_distance_m!r}")
+        if not max_floor_height_m > 0:
+            raise ValueError(f"max_floor_height_m must be > 0, got {max_floor_height_m!r}")
         if math.isnan(mic_noise_dbfs) or mic_noise_dbfs > 0:
             raise ValueError(f"mic_noise_dbfs must be <= 0 dBFS, got {mic_noise_dbfs!r}")
         seeds = _seed_sequence(seed)
@@ -761,20 +808,20 @@ class AcousticWorld:
         self.quantize_16bit = bool(quantize_16bit)
         self.latency_samples = FRACTIONAL_DELAY_TAPS // 2
         r_d = geometry.direct_path_m
-        self._floor_gain = 0.0
-        self._floor_delay_samples = 0.0
-        longest_path_m = math.hypot(geometry.source_axial_m + 2.0 * self.max_distance_m, geometry.source_lateral_m)
         if geometry.floor_height_m is not None:
-            two_h = 2.0 * geometry.floor_height_m
-            r_f = math.hypot(r_d, two_h)
-            self._floor_gain = geometry.floor_reflection_coefficient * r_d / r_f
-            self._floor_delay_samples = (r_f - r_d) / self.speed_of_sound_m_s * self.sample_rate_hz
-            longest_path_m = math.hypot(longest_path_m, two_h)
+            max_floor_height_m = max(float(max_floor_height_m), geometry.floor_height_m)
+        self.max_floor_height_m = float(max_floor_height_m)
+        # Sized for the longest path a render may ask for (the wall+floor image of the
+        # farthest wall over the highest floor), whether or not there is a floor now: a
+        # larger history changes no sample, so blocks still equal one call.
+        longest_path_m = math.hypot(geometry.source_axial_m + 2.0 * self.max_distance_m, geometry.source_lateral_m)
+        longest_path_m = math.hypot(longest_path_m, 2.0 * self.max_floor_height_m)
         max_delay = (longest_path_m - r_d) / self.speed_of_sound_m_s * self.sample_rate_hz
         self._history = np.zeros(self.latency_samples + int(math.ceil(max_delay)) + FRACTIONAL_DELAY_TAPS)
         self._clip_warned = False
 
-    def render(self, duty, distance_m, n_samples: int | None = None) -> np.ndarray:
+    def render(self, duty, distance_m, n_samples: int | None = None, *,
+               floor_height_m=None) -> np.ndarray:
         """Render the next block of microphone samples.
 
         Parameters
@@ -785,8 +832,12 @@ class AcousticWorld:
             Microphone-to-wall distance at each output sample, m; ``np.inf`` or
             ``None`` for no wall (an array may mix finite and ``inf`` values).
         n_samples : int, optional
-            Block length; needed when both ``duty`` and ``distance_m`` are scalars,
-            and must match their length otherwise.
+            Block length; needed when ``duty``, ``distance_m`` (and ``floor_height_m``)
+            are all scalars, and must match their length otherwise.
+        floor_height_m : float or ndarray of shape (n,), optional
+            Height of microphone and source above the floor at each output sample, m
+            (> 0, at most ``max_floor_height_m``; ``np.inf`` for no floor). Default: the
+            geometry's fixed :attr:`Geometry.floor_height_m` (``None`` there: no floor).
 
         Returns
         -------
@@ -795,32 +846,45 @@ class AcousticWorld:
         """
         duty_arr = np.asarray(duty, dtype=float)
         dist_arr = np.asarray(np.inf if distance_m is None else distance_m, dtype=float)
-        lengths = {a.shape[0] for a in (duty_arr, dist_arr) if a.ndim == 1}
-        if any(a.ndim > 1 for a in (duty_arr, dist_arr)):
-            raise ValueError("duty and distance_m must be scalars or 1-D arrays")
+        if floor_height_m is None:
+            fixed = self.geometry.floor_height_m
+            floor_arr = np.asarray(np.inf if fixed is None else fixed, dtype=float)
+        else:
+            floor_arr = np.asarray(floor_height_m, dtype=float)
+        arrays = (duty_arr, dist_arr, floor_arr)
+        lengths = {a.shape[0] for a in arrays if a.ndim == 1}
+        if any(a.ndim > 1 for a in arrays):
+            raise ValueError("duty, distance_m and floor_height_m must be scalars or 1-D arrays")
         if n_samples is not None:
             lengths.add(int(n_samples))
         if not lengths:
             raise ValueError("duty and distance_m are both scalars: pass n_samples")
         if len(lengths) > 1:
-            raise ValueError(f"inconsistent block lengths {sorted(lengths)} of duty / distance_m / n_samples")
+            raise ValueError(f"inconsistent block lengths {sorted(lengths)} of duty / distance_m / "
+                             f"floor_height_m / n_samples")
         n = lengths.pop()
         if n < 0:
             raise ValueError(f"n_samples must be >= 0, got {n}")
         duty_arr = _validate_duty(np.broadcast_to(duty_arr, (n,)))
         dist_arr = np.broadcast_to(dist_arr, (n,))
+        floor_arr = np.broadcast_to(floor_arr, (n,))
         if np.any(np.isfinite(dist_arr) & (dist_arr > self.max_distance_m)):
             raise ValueError(f"distance_m above max_distance_m={self.max_distance_m} m (use inf for no wall)")
+        if np.any(np.isnan(floor_arr)) or np.any(floor_arr <= 0.0):
+            raise ValueError("floor_height_m must be > 0 (or inf for no floor); got NaN or a value <= 0")
+        if np.any(np.isfinite(floor_arr) & (floor_arr > self.max_floor_height_m)):
+            raise ValueError(f"floor_height_m above max_floor_height_m={self.max_floor_height_m} m "
+                             f"(use inf for no floor)")
         gain, delay_s = image_path_gain_delay(dist_arr, self.geometry, self.speed_of_sound_m_s)
         out = np.empty(n)
         for start in range(0, n, _CHUNK_SAMPLES):
             stop = min(start + _CHUNK_SAMPLES, n)
             out[start:stop] = self._render_chunk(duty_arr[start:stop], dist_arr[start:stop],
-                                                 gain[start:stop], delay_s[start:stop])
+                                                 gain[start:stop], delay_s[start:stop], floor_arr[start:stop])
         return self._microphone(out)
 
     def _render_chunk(self, duty: np.ndarray, distance_m: np.ndarray, wall_gain: np.ndarray,
-                      wall_delay_s: np.ndarray) -> np.ndarray:
+                      wall_delay_s: np.ndarray, floor_height_m: np.ndarray) -> np.ndarray:
         fs = self.sample_rate_hz
         n = duty.size
         x = self.source.generate(duty)
@@ -832,16 +896,21 @@ class AcousticWorld:
         wall = wall_gain != 0.0
         if np.any(wall):
             out += wall_gain * interpolate_at(buffer, emitted - wall_delay_s * fs)
-        if self._floor_gain != 0.0:
-            out += self._floor_gain * interpolate_at(buffer, emitted - self._floor_delay_samples)
-            if np.any(wall):
-                g = self.geometry
-                two_h = 2.0 * g.floor_height_m
-                r_d = g.direct_path_m
-                r_w = np.hypot(g.source_axial_m + 2.0 * np.where(wall, distance_m, 0.0), g.source_lateral_m)
+        g = self.geometry
+        floor = np.isfinite(floor_height_m)
+        if g.floor_reflection_coefficient != 0.0 and np.any(floor):
+            c = self.speed_of_sound_m_s
+            r_d = g.direct_path_m
+            two_h = 2.0 * np.where(floor, floor_height_m, 0.0)
+            floor_gain, floor_delay = floor_image_gain_delay(floor_height_m, g, c)
+            out += floor_gain * interpolate_at(buffer, emitted - floor_delay * fs)
+            both = wall & floor
+            if np.any(both):
+                r_w = np.hypot(g.source_axial_m + 2.0 * np.where(both, distance_m, 0.0), g.source_lateral_m)
                 r_wf = np.hypot(r_w, two_h)
-                gain_wf = np.where(wall, g.reflection_coefficient * g.floor_reflection_coefficient * r_d / r_wf, 0.0)
-                delay_wf = np.where(wall, (r_wf - r_d) / self.speed_of_sound_m_s * fs, 0.0)
+                gain_wf = np.where(both, g.reflection_coefficient * g.floor_reflection_coefficient * r_d / r_wf,
+                                   0.0)
+                delay_wf = np.where(both, (r_wf - r_d) / c * fs, 0.0)
                 out += gain_wf * interpolate_at(buffer, emitted - delay_wf)
         return out
 
@@ -865,7 +934,8 @@ def render_recording(sample_rate_hz: float, duration_s: float,
                      distance_m: float | None | Callable[[np.ndarray], np.ndarray], *,
                      source: SourceParams = SourceParams(), geometry: Geometry = Geometry(),
                      temperature_c: float = 20.0, mic_noise_dbfs: float = -75.0,
-                     seed: int | None = 0, quantize_16bit: bool = True) -> np.ndarray:
+                     seed: int | None = 0, quantize_16bit: bool = True,
+                     floor_height_m: float | None | Callable[[np.ndarray], np.ndarray] = None) -> np.ndarray:
     """Render a whole recording in one go.
 
     Parameters
@@ -882,19 +952,32 @@ def render_recording(sample_rate_hz: float, duration_s: float,
         ``distance_m(t_s) -> ndarray``.
     source, geometry, temperature_c, mic_noise_dbfs, seed, quantize_16bit
         As for :class:`AcousticWorld`.
+    floor_height_m : float, None or callable
+        Height above the floor (m; ``inf`` for none), or ``floor_height_m(t_s) ->
+        ndarray``; None (default): the geometry's fixed ``floor_height_m``.
 
     Returns
     -------
     ndarray, shape (round(duration_s * sample_rate_hz),), float64
     """
-    world = AcousticWorld(sample_rate_hz, source, geometry, temperature_c=temperature_c,
-                          mic_noise_dbfs=mic_noise_dbfs, quantize_16bit=quantize_16bit, seed=seed)
-    n = int(round(duration_s * world.sample_rate_hz))
-    t_s = np.arange(n) / world.sample_rate_hz
+    n = int(round(duration_s * float(sample_rate_hz)))
+    t_s = np.arange(n) / float(sample_rate_hz)
     duty_values = np.asarray(duty(t_s) if callable(duty) else duty, dtype=float)
     dist_values = distance_m(t_s) if callable(distance_m) else distance_m
     dist_values = np.asarray(np.inf if dist_values is None else dist_values, dtype=float)
-    return world.render(np.broadcast_to(duty_values, (n,)), np.broadcast_to(dist_values, (n,)))
+    floor_values = None
+    max_floor_m = _DEFAULT_MAX_FLOOR_HEIGHT_M
+    if floor_height_m is not None:
+        floor_values = np.broadcast_to(np.asarray(floor_height_m(t_s) if callable(floor_height_m)
+                                                  else floor_height_m, dtype=float), (n,))
+        finite = floor_values[np.isfinite(floor_values)]
+        if finite.size:
+            max_floor_m = max(max_floor_m, float(np.max(finite)))
+    world = AcousticWorld(sample_rate_hz, source, geometry, temperature_c=temperature_c,
+                          mic_noise_dbfs=mic_noise_dbfs, quantize_16bit=quantize_16bit, seed=seed,
+                          max_floor_height_m=max_floor_m)
+    return world.render(np.broadcast_to(duty_values, (n,)), np.broadcast_to(dist_values, (n,)),
+                        floor_height_m=floor_values)
 
 
 _WAV_FULL_SCALE = {"int16": 32768.0, "int32": 2147483648.0}

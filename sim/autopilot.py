@@ -20,8 +20,14 @@ MAVLink
     * Streams, all off until requested with ``MAV_CMD_SET_MESSAGE_INTERVAL`` (as on
       ArduPilot master, interval -1 = off, 0 = default, else µs), except ``HEARTBEAT``:
       ``VFR_HUD``, ``SERVO_OUTPUT_RAW``, ``SCALED_PRESSURE``, ``LOCAL_POSITION_NED``,
-      ``ATTITUDE``, ``SYSTEM_TIME``, ``ESC_STATUS`` (PX4's) and ``ESC_TELEMETRY_1_TO_4``
-      (ArduPilot's).
+      ``GLOBAL_POSITION_INT``, ``ATTITUDE``, ``SYSTEM_TIME``, ``ESC_STATUS`` (PX4's) and
+      ``ESC_TELEMETRY_1_TO_4`` (ArduPilot's). ``LOCAL_POSITION_NED`` has the origin on
+      the ground where the vehicle armed: ``z = -altitude``, ``vz`` the (downward)
+      vertical velocity; ``GLOBAL_POSITION_INT`` has ``relative_alt`` = altitude (mm,
+      above home, where it armed), ``vz`` (cm/s, down), latitude and longitude of
+      ArduPilot SITL's default home (CMAC) moved by x (north) and y (east), ``alt`` the
+      home's 584.09 m AMSL plus the altitude, heading 0; ``VFR_HUD`` alt / climb are the
+      altitude and climb rate.
     * Reboot (``--reboot-after S`` or the reboot command): the link closes for
       ``--reboot-duration`` s (a TCP client sees the connection drop), then comes back
       with ``time_boot_ms`` from 0, disarmed, STABILIZE, and every stream rate back to
@@ -41,7 +47,8 @@ Vehicle
       for the timeout with a pause of half the timeout between them. A new test
       replaces the running one; throttle 0 stops it.
     * ``SET_POSITION_TARGET_LOCAL_NED`` is used in GUIDED only, as a velocity target
-      (position ignored, z held), in the frames LOCAL_NED (1), LOCAL_OFFSET_NED (7),
+      (position ignored; vz ignored too: the height follows the take-off and
+      ``--height``), in the frames LOCAL_NED (1), LOCAL_OFFSET_NED (7),
       BODY_NED (8) and BODY_OFFSET_NED (9) (yaw stays 0, so they agree) when the
       velocity bits are not ignored; without a new target for 3 s the target falls to
       zero (ArduCopter's ``GUID_TIMEOUT``), and it is zero whenever the vehicle is not
@@ -68,6 +75,23 @@ Vehicle
       ``a`` (including the drag of fighting the wind), and since thrust goes as rpm²
       and rpm as ``duty ** rpm_exponent``, duty = hover * ``(T / m g) ** (1 / (2
       rpm_exponent))`` (exactly the hover throttle in a still hover).
+    * Height: the vehicle starts on the ground, disarmed; its microphone (at the
+      rotors' height) is then ``--mic-ground-height-m`` (0.10 m) above the floor. Once
+      armed (in any mode) and spun up it takes off to ``--takeoff-m`` (1.0 m; 0 stays
+      on the ground) at up to 0.5 m/s, with the first-order vertical answer of
+      :mod:`sim.dynamics` (about 4 s to 1 m). ``--height T:ALT,...`` changes the target
+      altitude at T s (the world's script, like ``--gust``; 0 lands, and on touchdown
+      it disarms as ArduCopter's LAND mode does). The vertical loop is driven only by
+      the take-off and this script, never by the companion's velocity setpoints
+      (their vz is ignored): in a real flight the pilot's throttle stick or a mission
+      sets the height, and the companion's wall-hold only flies the horizontal axis.
+      A ``--height`` before the take-off is overridden by it. Disarmed in the air
+      (a disarm command, a reboot) it falls to the ground (logged with its speed).
+      The thrust also carries the vertical acceleration and the drag of climbing, so
+      the duty rises by ~1-5 % while it climbs and falls while it descends.
+      The floor's reflection is in the audio at the microphone's true height
+      (``--mic-ground-height-m`` + altitude), reflection coefficient
+      ``--floor-reflection`` (0.6, a concrete or wooden floor; 0 = no floor).
     * The wall is ``--wall-m D`` ahead of the start position along the sensor (body x)
       axis, or moves with ``--wall-profile T:D,T:D,...`` (piecewise linear in
       simulated time); the microphone-to-wall distance is the wall position minus the
@@ -111,7 +135,8 @@ Truth
     ``--truth`` (simulation only, not an ArduPilot message stream) sends
     ``NAMED_VALUE_FLOAT`` at 20 Hz simulated with ``time_boot_ms``: ``SIM_DIST`` (true
     microphone-to-wall distance, m; not sent without a wall), ``SIM_VX`` (true velocity
-    along x, m/s) and ``SIM_WIND`` (wind along x, m/s).
+    along x, m/s), ``SIM_WIND`` (wind along x, m/s) and ``SIM_HGT`` (true height of the
+    microphone above the floor, m: ``--mic-ground-height-m`` + altitude).
 Time
     Everything runs on one simulated clock, ``--speed`` times the wall clock: stream
     rates, ``time_boot_ms``, timeouts, ``--duration`` and ``--reboot-after`` are in
@@ -123,8 +148,10 @@ Report
     ``setpoints`` (SET_POSITION_TARGET_LOCAL_NED received: count, first and last time,
     ignored while not armed in GUIDED, without yaw rate), ``min_wall_distance_m`` (true,
     null without a wall), ``collisions``, ``avoidance`` (margin, activations, back-ups,
-    activation times), ``mode_changes`` (time, mode, by command or RC) and the
-    ``gusts`` and ``mic_noise`` intervals.
+    activation times), ``mode_changes`` (time, mode, by command or RC), the
+    ``gusts`` and ``mic_noise`` intervals and ``height`` (take-off altitude, microphone
+    height on the ground, floor reflection coefficient, the scripted heights, the
+    final and highest altitude, touchdowns with their speed).
 
 SIGTERM / SIGINT stop it cleanly (report written, exit status 0).
 """
@@ -171,6 +198,16 @@ MIC_NOISE_EDGE_S = 0.05
 MIC_NOISE_LEVEL_DB = 20.0
 #: Standard deviation of the EKF-like noise on LOCAL_POSITION_NED velocities, m/s.
 LOCAL_VELOCITY_NOISE_M_S = 0.01
+#: Height of the microphone above the floor while the vehicle stands on the ground, m.
+MIC_GROUND_HEIGHT_M = 0.10
+#: Take-off altitude after arming, m.
+TAKEOFF_M = 1.0
+#: Floors farther below the microphone than this are not rendered (their reflection
+#: is ~-50 dB), m.
+FLOOR_MAX_M = 19.0
+#: Home of GLOBAL_POSITION_INT: ArduPilot SITL's default location (CMAC), deg, deg, m AMSL.
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = -35.3632621, 149.1652374, 584.09
+_EARTH_RADIUS_M = 6378137.0
 #: Per-motor PWM differences on SERVO_OUTPUT_RAW, µs.
 MOTOR_PWM_OFFSETS_US = (4, -3, 2, -5)
 ARMABLE_MODES = {mm.COPTER_MODE_STABILIZE: "STABILIZE", mm.COPTER_MODE_GUIDED: "GUIDED",
@@ -189,6 +226,7 @@ STREAM_DEFAULTS = {
     mm.MSG_ID_SERVO_OUTPUT_RAW: None,
     mm.MSG_ID_SCALED_PRESSURE: None,
     mm.MSG_ID_LOCAL_POSITION_NED: None,
+    mm.MSG_ID_GLOBAL_POSITION_INT: None,
     mm.MSG_ID_ATTITUDE: None,
     mm.MSG_ID_SYSTEM_TIME: None,
     mm.MSG_ID_ESC_STATUS: None,
@@ -197,7 +235,8 @@ STREAM_DEFAULTS = {
 STREAM_NAMES = {
     mm.MSG_ID_HEARTBEAT: "HEARTBEAT", mm.MSG_ID_VFR_HUD: "VFR_HUD",
     mm.MSG_ID_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", mm.MSG_ID_SCALED_PRESSURE: "SCALED_PRESSURE",
-    mm.MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED", mm.MSG_ID_ATTITUDE: "ATTITUDE",
+    mm.MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED", mm.MSG_ID_GLOBAL_POSITION_INT: "GLOBAL_POSITION_INT",
+    mm.MSG_ID_ATTITUDE: "ATTITUDE",
     mm.MSG_ID_SYSTEM_TIME: "SYSTEM_TIME", mm.MSG_ID_ESC_STATUS: "ESC_STATUS",
     mm.MSG_ID_ESC_TELEMETRY_1_TO_4: "ESC_TELEMETRY_1_TO_4",
 }
@@ -278,6 +317,15 @@ class AutopilotConfig:
         Stream the true distance, velocity and wind as NAMED_VALUE_FLOAT.
     avoid_margin_m : float or None
         Simple avoidance margin from the forward proximity sensor, m (None = off).
+    takeoff_m : float
+        Altitude the vehicle takes off to once armed and spun up, m (0: stays on the ground).
+    mic_ground_height_m : float
+        Height of the microphone above the floor while on the ground, m.
+    heights : tuple of (t_s, altitude_m)
+        Scripted target altitudes (the world's; 0 lands).
+    floor_reflection : float or None
+        Floor reflection coefficient of the audio (0: no floor; None: the geometry's,
+        0.6 by default).
     """
 
     link_url: str = DEFAULT_LINK
@@ -306,6 +354,10 @@ class AutopilotConfig:
     mode_changes: tuple[tuple[float, int], ...] = ()
     truth: bool = False
     avoid_margin_m: float | None = None
+    takeoff_m: float = TAKEOFF_M
+    mic_ground_height_m: float = MIC_GROUND_HEIGHT_M
+    heights: tuple[tuple[float, float], ...] = ()
+    floor_reflection: float | None = None
 
     def __post_init__(self):
         checks = {
@@ -324,6 +376,9 @@ class AutopilotConfig:
             "accel_max_m_s2": 0.1 <= self.accel_max_m_s2 <= 20.0,
             "turbulence_m_s": 0.0 <= self.turbulence_m_s <= 10.0,
             "avoid_margin_m": self.avoid_margin_m is None or 0.0 < self.avoid_margin_m <= 10.0,
+            "takeoff_m": 0.0 <= self.takeoff_m <= 15.0,
+            "mic_ground_height_m": 0.01 <= self.mic_ground_height_m <= 2.0,
+            "floor_reflection": self.floor_reflection is None or -1.0 <= self.floor_reflection <= 1.0,
         }
         for key, ok in checks.items():
             # not (ok) also catches NaN, which fails every comparison
@@ -339,6 +394,10 @@ class AutopilotConfig:
                     and -40.0 <= level_db <= 40.0):
                 raise UserError(f"sim-autopilot: mic noise {t_s:g}:{duration_s:g}:{level_db:g} needs a time "
                                 f">= 0 s, a duration > 0 s and a level within ±40 dB")
+        for t_s, altitude_m in self.heights:
+            if not (_finite(t_s, altitude_m) and t_s >= 0 and 0.0 <= altitude_m <= 15.0):
+                raise UserError(f"sim-autopilot: height {t_s:g}:{altitude_m:g} needs a time >= 0 s "
+                                f"and an altitude in [0, 15] m")
         for t_s, mode in self.mode_changes:
             if not (_finite(t_s) and t_s >= 0):
                 raise UserError(f"sim-autopilot: mode change time {t_s!r} must be >= 0 s")
@@ -420,6 +479,14 @@ class Vehicle:
                                 gusts=tuple(Gust(*g) for g in config.gusts), rpm_exponent=rpm_exponent)
         self.dynamics = MultirotorDynamics(params, seed=config.seed + 11, wall_profile=wall,
                                            min_wall_gap_m=COLLISION_DISTANCE_M)
+        # The world's script of target altitudes (the pilot's or a mission's; the
+        # dynamics applies each at its time, after any take-off scheduled before it).
+        for t_s, altitude_m in config.heights:
+            self.dynamics.set_target_altitude(t_s, altitude_m)
+        self._been_airborne = False        # since the latest arming
+        self._touchdowns_logged = 0
+        self.touchdowns: list[dict] = []
+        self.max_altitude_m = 0.0
         self.target_velocity_m_s = np.zeros(3)
         self.target_time_s: float | None = None
         self._flown = (0.0, 0.0)          # the velocity the dynamics was last told to fly
@@ -449,7 +516,13 @@ class Vehicle:
 
     def arm(self, t_s: float) -> None:
         self.armed = True
+        self._been_airborne = False
         self.dynamics.set_flying(t_s, True)
+        # On the ground while the motors spin up, then the take-off (ArduCopter waits
+        # for the spool-up too).
+        self.dynamics.set_target_altitude(t_s, 0.0)
+        if self.config.takeoff_m > 0.0:
+            self.dynamics.set_target_altitude(t_s + self.config.spin_up_s, self.config.takeoff_m)
         self._push(_Segment(t_s, "armed"))
 
     def disarm(self, t_s: float) -> None:
@@ -556,11 +629,39 @@ class Vehicle:
         if (vx, vy) != self._flown:
             self.dynamics.set_target_velocity(t_s, vx, vy)
             self._flown = (vx, vy)
-        self.dynamics.step(t_s)
+        state = self.dynamics.step(t_s)
+        self.max_altitude_m = max(self.max_altitude_m, state.altitude_m)
+        if state.airborne and state.altitude_m > 0.0:
+            self._been_airborne = True
+        if self.dynamics.touchdowns > self._touchdowns_logged:
+            self._touchdowns_logged = self.dynamics.touchdowns
+            speed = self.dynamics.last_touchdown_m_s
+            self.touchdowns.append({"t_s": round(t_s, 3), "speed_m_s": round(speed, 3),
+                                    "armed": self.armed})
+            if self.armed:
+                log.info("landed at t = %.2f s (%.2f m/s)", t_s, speed)
+            else:
+                log.warning("disarmed in the air: the vehicle fell and hit the ground at %.1f m/s "
+                            "(t = %.2f s)", speed, t_s)
+        if self.armed and self._been_airborne and not state.airborne and state.target_altitude_m == 0.0:
+            log.info("landed: disarming (as ArduCopter's LAND mode does)")
+            self.disarm(t_s)
         if self.dynamics.collisions > self._collisions_logged:
             self._collisions_logged = self.dynamics.collisions
             log.warning("the vehicle hit the wall at t = %.2f s (held %.0f mm from it)", t_s,
                         1000 * COLLISION_DISTANCE_M)
+
+    def altitude_m(self, t_s) -> np.ndarray:
+        """Altitude above the ground where it armed at times ``t_s`` (the dynamics'
+        history, interpolated), m."""
+        alt, _ = self.dynamics.sample_altitude(np.asarray(t_s, dtype=float))
+        return alt
+
+    def floor_height_m(self, t_s) -> np.ndarray:
+        """Height of the microphone above the floor at times ``t_s`` (inf beyond
+        :data:`FLOOR_MAX_M`), m."""
+        h = self.config.mic_ground_height_m + self.altitude_m(t_s)
+        return np.where(h > FLOOR_MAX_M, np.inf, h)
 
     def wall_position_m(self, t_s) -> np.ndarray | None:
         cfg = self.config
@@ -726,11 +827,15 @@ class AudioWriter(threading.Thread):
         units, raised-cosine edges of :data:`MIC_NOISE_EDGE_S`.
     seed : int
         Seed of the bursts' noise.
+    floor : bool
+        Render the floor's reflection at the microphone's height (the vehicle's
+        :meth:`Vehicle.floor_height_m`, sample by sample).
     """
 
     def __init__(self, vehicle: Vehicle, clock: SimClock, world, sink, on_broken_pipe,
-                 limit_s: float | None = None, mic_noise=(), seed: int = 0):
+                 limit_s: float | None = None, mic_noise=(), seed: int = 0, floor: bool = True):
         super().__init__(name="sim-audio", daemon=True)
+        self.floor = bool(floor)
         self.limit_s = limit_s
         self.mic_noise = tuple(mic_noise)
         self._noise_rng = np.random.default_rng(seed)
@@ -788,7 +893,9 @@ class AudioWriter(threading.Thread):
                 log.warning("audio rendering is %.1f s behind the simulated clock: lower --speed", todo / fs)
             n = min(todo, 8 * block) if finishing else block * min(todo // block, 8)
             t = (self.samples_written + np.arange(n)) / fs
-            y = self.world.render(self.vehicle.duty(t), self.vehicle.wall_distance_m(t))
+            floor_m = self.vehicle.floor_height_m(t) if self.floor else np.inf
+            y = self.world.render(self.vehicle.duty(t), self.vehicle.wall_distance_m(t), n,
+                                  floor_height_m=floor_m)
             if self.mic_noise:
                 y = self._add_mic_noise(t, y)
             pcm = np.clip(np.round(y * 32768.0), -32768, 32767).astype("<i2")
@@ -866,17 +973,24 @@ class SimAutopilot:
     source : sim.acoustics.SourceParams, optional
         Motor-propeller noise (default ``SourceParams()``); also sets the ESC rpm.
     geometry : sim.acoustics.Geometry, optional
-        Source position and reflection coefficient (default ``Geometry()``).
+        Source position and reflection coefficients (default ``Geometry()``). Its
+        ``floor_height_m`` is not used: the floor is at the vehicle's height
+        (``config.mic_ground_height_m`` + altitude); ``config.floor_reflection``, when
+        set, replaces its ``floor_reflection_coefficient`` (0: no floor).
     audio_sink : callable, optional
         ``sink(bytes)`` receiving the int16 PCM instead of ``config.audio_out``
         (for in-process use); raise BrokenPipeError from it to stop the simulator.
     """
 
     def __init__(self, config: AutopilotConfig, source=None, geometry=None, audio_sink=None):
+        from dataclasses import replace
+
         from sim.acoustics import Geometry, SourceParams
         self.config = config
         self.source = source if source is not None else SourceParams()
         self.geometry = geometry if geometry is not None else Geometry()
+        if config.floor_reflection is not None:
+            self.geometry = replace(self.geometry, floor_reflection_coefficient=config.floor_reflection)
         self.clock = SimClock(config.speed)
         self.vehicle = Vehicle(config, self.source.rpm_max, self.source.rpm_exponent,
                                self.source.rotor_rpm_spread)
@@ -959,7 +1073,7 @@ class SimAutopilot:
             return
         from sim.acoustics import AcousticWorld
         world = AcousticWorld(cfg.sample_rate_hz, self.source, self.geometry, temperature_c=cfg.temperature_c,
-                              seed=cfg.seed)
+                              seed=cfg.seed, max_floor_height_m=FLOOR_MAX_M)
         if self._audio_sink is not None:
             sink, close = self._audio_sink, None
         else:
@@ -973,7 +1087,8 @@ class SimAutopilot:
                   for t_s, duration_s, level_db in cfg.mic_noise]
         self._audio = AudioWriter(self.vehicle, self.clock, world, sink,
                                   on_broken_pipe=lambda: self.stop("audio reader closed the pipe"),
-                                  limit_s=cfg.duration_s, mic_noise=bursts, seed=cfg.seed + 17)
+                                  limit_s=cfg.duration_s, mic_noise=bursts, seed=cfg.seed + 17,
+                                  floor=self.geometry.floor_reflection_coefficient != 0.0)
         self._audio.start()
         log.info("audio: %d Hz int16 mono PCM to %s", cfg.sample_rate_hz,
                  "stdout" if cfg.audio_out == "-" else (cfg.audio_out or "an in-process sink"))
@@ -1103,6 +1218,7 @@ class SimAutopilot:
         state = v.dynamics.state
         self._send(mm.NamedValueFloat(boot_ms, "SIM_VX", state.velocity_m_s[0]))
         self._send(mm.NamedValueFloat(boot_ms, "SIM_WIND", state.wind_m_s[0]))
+        self._send(mm.NamedValueFloat(boot_ms, "SIM_HGT", self.config.mic_ground_height_m + state.altitude_m))
 
     def heartbeat(self) -> mm.Heartbeat:
         v = self.vehicle
@@ -1139,6 +1255,15 @@ class SimAutopilot:
             vel = v.velocity_m_s + (LOCAL_VELOCITY_NOISE_M_S * self._velocity_noise_rng.standard_normal(3)
                                     if v.armed else 0.0)
             return mm.LocalPositionNed(boot_ms, *map(float, p), *map(float, vel))
+        if msg_id == mm.MSG_ID_GLOBAL_POSITION_INT:
+            p, vel = v.position_m, v.velocity_m_s
+            lat = HOME_LAT_DEG + math.degrees(float(p[0]) / _EARTH_RADIUS_M)
+            lon = HOME_LON_DEG + math.degrees(float(p[1]) / (_EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+            altitude_m = float(-p[2])
+            return mm.GlobalPositionInt(boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                        int(round((HOME_ALT_M + altitude_m) * 1000.0)),
+                                        int(round(altitude_m * 1000.0)), *(int(round(100.0 * float(c)))
+                                                                          for c in vel), 0)
         if msg_id == mm.MSG_ID_ATTITUDE:
             # Tilt into the thrust's horizontal acceleration; a tiny wobble while the motors run.
             wobble = 0.005 * duty * math.sin(2 * math.pi * 0.7 * now)
@@ -1400,6 +1525,13 @@ class SimAutopilot:
             "armed": self.vehicle.armed,
             "mode": self.vehicle.mode,
             "position_m": [round(float(x), 4) for x in self.vehicle.position_m],
+            "height": {"takeoff_m": self.config.takeoff_m,
+                       "mic_ground_height_m": self.config.mic_ground_height_m,
+                       "floor_reflection": self.geometry.floor_reflection_coefficient,
+                       "scripted": [{"t_s": t, "altitude_m": a} for t, a in self.config.heights],
+                       "altitude_m": round(float(-self.vehicle.position_m[2]), 4),
+                       "max_altitude_m": round(self.vehicle.max_altitude_m, 4),
+                       "touchdowns": list(self.vehicle.touchdowns)},
             "audio_samples": self._audio.samples_written if self._audio is not None else 0,
             "sample_rate_hz": self.config.sample_rate_hz,
             "link": link_stats,
@@ -1458,6 +1590,14 @@ def _mic_noise(text: str):
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected T:DURATION[:LEVEL_DB],... (seconds:seconds:dB), got {text!r}") from None
+
+
+def _heights(text: str):
+    try:
+        return tuple(tuple(_floats(item, 2, 2)) for item in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected T:ALT,... (seconds:metres), got {text!r}") from None
 
 
 def _mode_changes(text: str):
@@ -1541,9 +1681,22 @@ def build_parser(prog: str = "python -m sim") -> argparse.ArgumentParser:
     dyn.add_argument("--avoid-margin-m", type=float, default=None, metavar="M",
                      help="simple avoidance from the forward DISTANCE_SENSOR: approach speed limited to "
                           "sqrt(2 accel-max (d - M)), back away at up to 0.75 m/s inside M (default off)")
+    dyn.add_argument("--takeoff-m", type=float, default=TAKEOFF_M, metavar="ALT",
+                     help="once armed and spun up, take off to ALT m at up to 0.5 m/s "
+                          "(default %(default)s; 0 stays on the ground)")
+    dyn.add_argument("--height", type=_heights, default=(), metavar="T:ALT[,...]",
+                     help="the world's script of heights: from T s fly at ALT m above the ground "
+                          "(0 lands and disarms); the companion's setpoints never change the height")
+    dyn.add_argument("--mic-ground-height-m", type=float, default=MIC_GROUND_HEIGHT_M, metavar="M",
+                     help="height of the microphone above the floor while on the ground "
+                          "(default %(default)s)")
+    dyn.add_argument("--floor-reflection", type=float, default=None, metavar="R",
+                     help="reflection coefficient of the floor in the audio (default 0.6, a concrete "
+                          "or wooden floor; 0 = no floor)")
     dyn.add_argument("--truth", action="store_true",
                      help="stream NAMED_VALUE_FLOAT SIM_DIST (true distance to the wall, m), SIM_VX "
-                          "(velocity along x, m/s) and SIM_WIND (wind along x, m/s) at 20 Hz")
+                          "(velocity along x, m/s), SIM_WIND (wind along x, m/s) and SIM_HGT (true "
+                          "height of the microphone above the floor, m) at 20 Hz")
     p.add_argument("--report", default=None, metavar="FILE", help="write a JSON report at exit")
     p.add_argument("--seed", type=int, default=0, help="seed of the audio and throttle noise")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -1561,7 +1714,9 @@ def config_from_args(args: argparse.Namespace) -> AutopilotConfig:
         arm_at_start=args.arm, prx_arming_check=args.prx_arming_check, mass_kg=args.mass_kg,
         drag_n_per_m_s=args.drag, accel_max_m_s2=args.accel_max, turbulence_m_s=args.turbulence_m_s,
         gusts=args.gust, mic_noise=args.mic_noise, mode_changes=args.mode_change, truth=args.truth,
-        avoid_margin_m=args.avoid_margin_m)
+        avoid_margin_m=args.avoid_margin_m, takeoff_m=args.takeoff_m,
+        mic_ground_height_m=args.mic_ground_height_m, heights=args.height,
+        floor_reflection=args.floor_reflection)
 
 
 def main(argv=None, prog: str = "python -m sim") -> int:

@@ -1,10 +1,10 @@
-"""Horizontal point-mass dynamics of a multirotor under an ArduPilot-like velocity controller.
+"""Point-mass dynamics of a multirotor under an ArduPilot-like velocity controller.
 
 Pure and deterministic given a seed (numpy only, no clock or I/O): the simulated
 autopilot (:mod:`sim.autopilot`) feeds it time-stamped inputs and asks it where the
 vehicle is and how hard the motors work, sample by sample, for the microphone audio.
 
-Model (local NED x and y; z is held and yaw stays 0, so the body frame is the local frame)
+Model (local NED; yaw stays 0, so the body frame is the local frame)
     * **Vehicle**: mass ``m``, linear drag ``D`` on the air-relative velocity::
 
           m dv/dt = m a_h - D (v - w)
@@ -22,13 +22,33 @@ Model (local NED x and y; z is held and yaw stays 0, so the body frame is the lo
       ``turbulence_m_s`` and correlation time ``turbulence_correlation_s`` per axis
       (started from its stationary distribution), plus scripted :class:`Gust` s along
       +x (toward the wall) with raised-cosine edges of :data:`GUST_EDGE_S`.
-    * **Throttle**: the thrust must carry the weight and give ``a_h``:
-      ``T = m sqrt(g^2 + |a_h|^2)``. Thrust goes as rpm², and rpm as
+    * **Height** (z = -altitude, altitude 0 on the ground where the vehicle started):
+      held (not integrated) until a target altitude is given with
+      :meth:`MultirotorDynamics.set_target_altitude`; from then on a simplified
+      ArduCopter altitude controller: the climb-rate demand is
+      ``clip(altitude_p_1_s * (target - altitude), ±climb_rate_max_m_s)``
+      (``PSC_POSZ_P`` = 1/s; ``climb_rate_max_m_s`` 0.5 m/s like a gentle
+      ``WPNAV_SPEED_UP``), and the climb rate follows that demand to first order,
+      ``dv_up/dt = clip((demand - v_up) / climb_tau_s, ±vertical_accel_max_m_s2)``
+      (0.25 s, 0.5 m/s²: with P = 1/s the two loops are critically damped, and the
+      vehicle reaches 1 m about 4 s after it leaves the ground). The vertical loop only
+      follows its target: who sets the target (a take-off, the pilot's stick, a
+      mission) is the caller's business (:mod:`sim.autopilot`). The vertical drag is
+      the horizontal one, ``D v_up``, fed forward by the controller, so the thrust's
+      vertical acceleration beyond gravity is ``a_z = dv_up/dt + (D / m) v_up``: a
+      little more thrust while climbing, a little less while descending. A target of 0
+      (or below) lands: the controller aims :data:`LANDING_AIM_M` below the ground so
+      that it touches down at ~0.25 m/s, and the vehicle then stays on the ground.
+    * **Throttle**: the thrust must carry the weight and give ``a_h`` and ``a_z``:
+      ``T = m sqrt((g + a_z)^2 + |a_h|^2)``. Thrust goes as rpm², and rpm as
       ``duty ** rpm_exponent`` (the acoustic source model), so the collective duty is
       ``hover_duty * (T / (m g)) ** (1 / (2 rpm_exponent))``; :attr:`DynamicsState.duty_factor`
       is that factor (exactly 1 in a still hover).
-    * **Ground**: while not flying (disarmed) the vehicle sits still, the controller is
-      reset and the factor is 1.
+    * **Ground**: while not flying (disarmed), or flying with a target altitude but
+      still on the ground (altitude 0, no climb demanded: spinning up, landed), the
+      vehicle sits still, the horizontal controller is reset and the factor is 1.
+      Disarmed in the air it falls (gravity and drag, no thrust) to the ground, where it
+      stops dead (the touchdown speed is kept in :attr:`MultirotorDynamics.last_touchdown_m_s`).
     * **Wall** (optional, piecewise linear in time along x): the vehicle cannot get
       closer than ``min_wall_gap_m``; contacts are counted and the closest distance kept.
     * **Simple avoidance** (:func:`simple_avoidance`, applied by the caller to the
@@ -40,12 +60,14 @@ time on the grid ``k * step_s``, whatever the call pattern: :meth:`MultirotorDyn
 advances to the last grid time not after its argument, and inputs take effect at the
 first grid step that starts at or after their time stamp. Two runs with the same seed
 and the same time-stamped inputs give the same states however often ``step`` is called.
-A short history of ``(t, x, vx, duty_factor)`` (``history_s``) can be read from another
-thread (the audio renderer) at any time, interpolated.
+A short history of ``(t, x, vx, duty_factor, altitude, climb rate)`` (``history_s``) can
+be read from another thread (the audio renderer) at any time, interpolated
+(:meth:`MultirotorDynamics.sample`, :meth:`MultirotorDynamics.sample_altitude`).
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 from dataclasses import dataclass
@@ -53,6 +75,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["GRAVITY_M_S2", "GUST_EDGE_S", "MAX_STEP_S", "AVOID_BACKUP_SPEED_M_S", "AVOID_POSITION_P_1_S",
+           "LANDING_AIM_M",
            "Gust", "DynamicsParams", "DynamicsState", "MultirotorDynamics", "gust_wind_m_s", "duty_factor",
            "simple_avoidance", "sqrt_controller"]
 
@@ -66,6 +89,9 @@ MAX_STEP_S = 0.005
 AVOID_BACKUP_SPEED_M_S = 0.75
 #: ArduCopter's horizontal position P gain (``PSC_POSXY_P``), which simple avoidance uses, 1/s.
 AVOID_POSITION_P_1_S = 1.0
+#: A target altitude of 0 (or below) aims this far below the ground, so that the
+#: altitude loop (P 1/s) touches down at about this speed in m/s instead of creeping, m.
+LANDING_AIM_M = 0.25
 #: How far past the newest history entry a position is extrapolated with its velocity, s.
 _EXTRAPOLATE_MAX_S = 0.1
 _NORMALS_BLOCK = 256
@@ -132,8 +158,9 @@ def _gusts_at(gusts, t_s: float) -> float:
     return total
 
 
-def duty_factor(accel_m_s2, rpm_exponent: float, gravity_m_s2: float = GRAVITY_M_S2):
-    """Collective duty relative to hover for a horizontal thrust acceleration.
+def duty_factor(accel_m_s2, rpm_exponent: float, gravity_m_s2: float = GRAVITY_M_S2,
+                vertical_accel_m_s2=0.0):
+    """Collective duty relative to hover for the acceleration the thrust produces.
 
     Parameters
     ----------
@@ -142,13 +169,16 @@ def duty_factor(accel_m_s2, rpm_exponent: float, gravity_m_s2: float = GRAVITY_M
     rpm_exponent : float
         ``rpm = rpm_max * duty ** rpm_exponent``.
     gravity_m_s2 : float
+    vertical_accel_m_s2 : float or ndarray
+        Upward acceleration the thrust produces beyond carrying the weight, ``a_z``, m/s²
+        (positive climbing faster or fighting drag on the way up).
 
     Returns
     -------
     float or ndarray
-        ``(sqrt(g^2 + a^2) / g) ** (1 / (2 rpm_exponent))``, >= 1.
+        ``(sqrt((g + a_z)^2 + a^2) / g) ** (1 / (2 rpm_exponent))``: >= 1 without ``a_z``.
     """
-    thrust_ratio = np.hypot(gravity_m_s2, accel_m_s2) / gravity_m_s2
+    thrust_ratio = np.hypot(np.maximum(gravity_m_s2 + vertical_accel_m_s2, 0.0), accel_m_s2) / gravity_m_s2
     return thrust_ratio ** (0.5 / rpm_exponent)
 
 
@@ -264,6 +294,14 @@ class DynamicsParams:
         Scripted gusts along +x.
     rpm_exponent : float
         Exponent of the rpm-duty law of the source (``sim.acoustics.SourceParams``).
+    climb_rate_max_m_s : float
+        Fastest climb or descent the altitude loop demands, m/s.
+    altitude_p_1_s : float
+        P gain of the altitude loop (climb-rate demand per metre of error), 1/s.
+    climb_tau_s : float
+        Time constant of the climb rate's first-order answer to the demand, s.
+    vertical_accel_max_m_s2 : float
+        Limit of the vertical acceleration (beyond the drag it also fights), m/s².
     step_s : float
         Integration step, s (at most :data:`MAX_STEP_S`).
     history_s : float
@@ -281,6 +319,10 @@ class DynamicsParams:
     turbulence_correlation_s: float = 1.0
     gusts: tuple = ()
     rpm_exponent: float = 0.5
+    climb_rate_max_m_s: float = 0.5
+    altitude_p_1_s: float = 1.0
+    climb_tau_s: float = 0.25
+    vertical_accel_max_m_s2: float = 0.5
     step_s: float = MAX_STEP_S
     history_s: float = 4.0
 
@@ -296,6 +338,10 @@ class DynamicsParams:
             "turbulence_m_s": self.turbulence_m_s >= 0.0,
             "turbulence_correlation_s": self.turbulence_correlation_s > 0.0,
             "rpm_exponent": self.rpm_exponent > 0.0,
+            "climb_rate_max_m_s": self.climb_rate_max_m_s > 0.0,
+            "altitude_p_1_s": self.altitude_p_1_s > 0.0,
+            "climb_tau_s": self.climb_tau_s > 0.0,
+            "vertical_accel_max_m_s2": self.vertical_accel_max_m_s2 > 0.0,
             "step_s": 0.0 < self.step_s <= MAX_STEP_S,
             "history_s": self.history_s > 0.0,
         }
@@ -328,6 +374,17 @@ class DynamicsState:
     duty_factor : float
         Collective duty relative to hover.
     flying : bool
+        Armed (the motors carry it when airborne).
+    altitude_m : float
+        Height above the ground where it started, m (``-z``).
+    climb_rate_m_s : float
+        Upward velocity, m/s (``-vz``).
+    target_altitude_m : float or None
+        The latest target altitude (None: the height is held).
+    vertical_accel_m_s2 : float
+        Upward acceleration the thrust produces beyond the weight, ``a_z``, m/s².
+    airborne : bool
+        Flying and off the ground (without a target altitude: whenever flying).
     """
 
     t_s: float
@@ -339,6 +396,11 @@ class DynamicsState:
     accel_m_s2: tuple
     duty_factor: float
     flying: bool
+    altitude_m: float = 0.0
+    climb_rate_m_s: float = 0.0
+    target_altitude_m: float | None = None
+    vertical_accel_m_s2: float = 0.0
+    airborne: bool = False
 
 
 class MultirotorDynamics:
@@ -357,12 +419,18 @@ class MultirotorDynamics:
     Attributes
     ----------
     position_m, velocity_m_s : ndarray, shape (3,)
-        Current x, y, z state (z is held). Assigning to them between steps places the
-        vehicle (a test convenience); the history records it at the next :meth:`step`.
+        Current x, y, z state (NED: z = -altitude; held until a target altitude is set).
+        Assigning to them between steps places the vehicle (a test convenience); the
+        history records it at the next :meth:`step`.
     collisions : int
         Contacts with the wall (entries into ``min_wall_gap_m``).
     min_wall_distance_m : float
         Smallest vehicle-to-wall distance so far (inf without a wall), m.
+    last_touchdown_m_s : float or None
+        Downward speed of the latest arrival on the ground from the air (a landing, or
+        a fall after disarming in the air), m/s.
+    touchdowns : int
+        Arrivals on the ground from the air so far.
     """
 
     def __init__(self, params: DynamicsParams = DynamicsParams(), seed: int = 0,
@@ -403,24 +471,45 @@ class MultirotorDynamics:
         self._factor = 1.0
         self._target = (0.0, 0.0)
         self._flying = False
+        self._alt_target: float | None = None  # None: the height is held
+        self._vertical_accel = 0.0             # a_z of the thrust (beyond the weight)
+        self._airborne = False
+        self.last_touchdown_m_s: float | None = None
+        self.touchdowns = 0
         self._events: list[tuple[float, str, object]] = []     # (t_s, kind, value), time order
         cap = int(math.ceil(p.history_s / self._dt)) + 2
-        self._hist = np.zeros((cap, 4))        # rows t, x, vx, duty_factor (ring)
+        self._hist = np.zeros((cap, 6))        # rows t, x, vx, duty_factor, altitude, climb (ring)
         self._hist_start = 0
         self._hist_n = 1                       # the initial state at t = 0
         self._hist_k0 = 0                      # grid step of the oldest row
         self._hist_lock = threading.Lock()
-        self._last_recorded = (0.0, 0.0)
+        self._last_recorded = (0.0, 0.0, 0.0, 0.0)
 
     # -- inputs ------------------------------------------------------------------------
 
+    def _add_event(self, t_s: float, kind: str, value) -> None:
+        # In time order (inputs given out of order, e.g. a scripted height change
+        # before an arming, take effect at their own times); equal times keep the
+        # order they were given in.
+        bisect.insort_right(self._events, (float(t_s), kind, value), key=lambda e: e[0])
+
     def set_target_velocity(self, t_s: float, vx_m_s: float, vy_m_s: float) -> None:
         """From grid time ``t_s`` on, follow the target velocity ``(vx, vy)``, m/s."""
-        self._events.append((float(t_s), "target", (float(vx_m_s), float(vy_m_s))))
+        self._add_event(t_s, "target", (float(vx_m_s), float(vy_m_s)))
 
     def set_flying(self, t_s: float, flying: bool) -> None:
         """From ``t_s`` on, fly (armed) or sit on the ground (disarmed)."""
-        self._events.append((float(t_s), "flying", bool(flying)))
+        self._add_event(t_s, "flying", bool(flying))
+
+    def set_target_altitude(self, t_s: float, altitude_m: float) -> None:
+        """From ``t_s`` on, climb or descend to ``altitude_m`` above the start (0: land), m.
+
+        The first call switches the vertical loop on (until then the height is held).
+        """
+        altitude_m = float(altitude_m)
+        if not math.isfinite(altitude_m):
+            raise ValueError(f"target altitude {altitude_m!r} is not finite")
+        self._add_event(t_s, "altitude", max(altitude_m, 0.0))
 
     # -- queries -----------------------------------------------------------------------
 
@@ -437,7 +526,8 @@ class MultirotorDynamics:
         wind = (self._turb[0] + _gusts_at(self._gusts, t), self._turb[1])
         return DynamicsState(t, (float(pos[0]), float(pos[1])), (float(vel[0]), float(vel[1])), wind,
                              self._target, tuple(self._shaped), tuple(self._accel), self._factor,
-                             self._flying)
+                             self._flying, float(-pos[2]), float(-vel[2]), self._alt_target,
+                             self._vertical_accel, self._airborne)
 
     def wall_x_m(self, t_s):
         """Wall position along x at ``t_s`` (None without a wall), m."""
@@ -463,6 +553,34 @@ class MultirotorDynamics:
         t = np.asarray(t_s, dtype=float)
         if t.size == 0:
             return t.copy(), t.copy(), t.copy()
+        h, newest = self._history_rows(t)
+        ht, hx, hv, hf = h[:, 0], h[:, 1], h[:, 2], h[:, 3]
+        x = np.interp(t, ht, hx)
+        v = np.interp(t, ht, hv)
+        f = np.interp(t, ht, hf)
+        ahead = np.clip(t - newest[0], 0.0, _EXTRAPOLATE_MAX_S)
+        x = x + newest[2] * ahead
+        return x, v, f
+
+    def sample_altitude(self, t_s):
+        """Altitude and climb rate at times ``t_s`` from the history (as :meth:`sample`:
+        interpolated, extrapolated with the climb rate for at most 0.1 s, never below
+        the ground). Safe to call from any thread.
+
+        Returns
+        -------
+        altitude_m, climb_rate_m_s : ndarray, shape of ``t_s``
+        """
+        t = np.asarray(t_s, dtype=float)
+        if t.size == 0:
+            return t.copy(), t.copy()
+        h, newest = self._history_rows(t)
+        alt = np.interp(t, h[:, 0], h[:, 4])
+        climb = np.interp(t, h[:, 0], h[:, 5])
+        ahead = np.clip(t - newest[0], 0.0, _EXTRAPOLATE_MAX_S)
+        return np.maximum(alt + newest[5] * ahead, 0.0), climb
+
+    def _history_rows(self, t: np.ndarray):
         # Row j of the history is grid step k0 + j: copy only the rows around the times asked.
         k_lo = int(math.floor(float(np.min(t)) / self._dt)) - 1
         k_hi = int(math.ceil(float(np.max(t)) / self._dt)) + 1
@@ -472,13 +590,7 @@ class MultirotorDynamics:
             idx = (self._hist_start + np.arange(lo, hi + 1)) % self._hist.shape[0]
             h = self._hist[idx]
             newest = self._hist[(self._hist_start + self._hist_n - 1) % self._hist.shape[0]].copy()
-        ht, hx, hv, hf = h[:, 0], h[:, 1], h[:, 2], h[:, 3]
-        x = np.interp(t, ht, hx)
-        v = np.interp(t, ht, hv)
-        f = np.interp(t, ht, hf)
-        ahead = np.clip(t - newest[0], 0.0, _EXTRAPOLATE_MAX_S)
-        x = x + newest[2] * ahead
-        return x, v, f
+        return h, newest
 
     # -- stepping ----------------------------------------------------------------------
 
@@ -519,8 +631,9 @@ class MultirotorDynamics:
         dt, k, kp, ki, a_max = self._dt, self._k, self._kp, p.velocity_i_1_s2, p.accel_max_m_s2
         x, y = float(self.position_m[0]), float(self.position_m[1])
         vx, vy = float(self.velocity_m_s[0]), float(self.velocity_m_s[1])
-        if (x, vx) != self._last_recorded:       # placed from outside since the last step
-            self._replace_last((self.t_s, x, vx, self._factor))
+        alt, vup = -float(self.position_m[2]), -float(self.velocity_m_s[2])
+        if (x, vx, alt, vup) != self._last_recorded:       # placed from outside since the last step
+            self._replace_last((self.t_s, x, vx, self._factor, alt, vup))
         n_target = int(math.floor(t_s / dt + 1e-9))
         rows = []
         sx, sy = self._shaped
@@ -530,18 +643,56 @@ class MultirotorDynamics:
         kpos = p.position_p_1_s
         lag = min(dt / p.response_lag_s, 1.0) if p.response_lag_s > 0.0 else 1.0
         factor = self._factor
+        az = self._vertical_accel
+        airborne = self._airborne
         turbulent = p.turbulence_m_s > 0.0
+        vmax_z, kp_z, tau_z, amax_z = (p.climb_rate_max_m_s, p.altitude_p_1_s, p.climb_tau_s,
+                                       p.vertical_accel_max_m_s2)
         while self._k_step < n_target:
             t0 = self._k_step * dt
             while self._events and self._events[0][0] <= t0 + 1e-9:
                 _, kind, value = self._events.pop(0)
                 if kind == "target":
                     self._target = value
+                elif kind == "altitude":
+                    self._alt_target = value
                 else:
                     self._flying = value
             wx = self._turb[0] + (_gusts_at(self._gusts, t0) if self._gusts else 0.0)
             wy = self._turb[1]
-            if self._flying:
+            # Vertical: the altitude loop while flying with a target, a fall while not flying.
+            az = 0.0
+            if self._flying and self._alt_target is not None:
+                aim = self._alt_target if self._alt_target > 0.0 else -LANDING_AIM_M
+                demand = min(max(kp_z * (aim - alt), -vmax_z), vmax_z)
+                if alt <= 0.0 and demand <= 0.0:
+                    airborne = False                 # on the ground (spinning up, or landed)
+                    vup = 0.0
+                else:
+                    airborne = True
+                    a_up = min(max((demand - vup) / tau_z, -amax_z), amax_z)
+                    az = a_up + k * vup              # the drag fed forward
+                    vup += a_up * dt
+                    alt += vup * dt
+                    if alt <= 0.0:                   # touchdown
+                        self.last_touchdown_m_s = -vup
+                        self.touchdowns += 1
+                        alt, vup, airborne = 0.0, 0.0, False
+            elif self._flying:
+                airborne = True                      # height held (no vertical loop)
+                vup = 0.0
+            else:
+                airborne = False
+                if alt > 0.0 or vup > 0.0:           # disarmed in the air: it falls
+                    vup += (-GRAVITY_M_S2 - k * vup) * dt
+                    alt += vup * dt
+                    if alt <= 0.0:
+                        self.last_touchdown_m_s = -vup
+                        self.touchdowns += 1
+                        alt, vup = 0.0, 0.0
+                else:
+                    alt, vup = max(alt, 0.0), 0.0
+            if airborne:
                 # Target shaping: the shaped velocity moves toward the target at <= a_max.
                 dx, dy = self._target[0] - sx, self._target[1] - sy
                 dv = math.hypot(dx, dy)
@@ -569,7 +720,7 @@ class MultirotorDynamics:
                 vy += (by - k * (vy - wy)) * dt
                 x += vx * dt
                 y += vy * dt
-                factor = float(duty_factor(math.hypot(bx, by), p.rpm_exponent))
+                factor = float(duty_factor(math.hypot(bx, by), p.rpm_exponent, vertical_accel_m_s2=az))
             else:
                 vx = vy = sx = sy = ix = iy = ax = ay = bx = by = 0.0
                 self._pos_target = None
@@ -594,15 +745,17 @@ class MultirotorDynamics:
                 elif gap > self.min_wall_gap_m + 0.005:
                     self._in_contact = False
                 self.min_wall_distance_m = min(self.min_wall_distance_m, gap)
-            rows.append((t1, x, vx, factor))
+            rows.append((t1, x, vx, factor, alt, vup))
         self._shaped = [sx, sy]
         self._integ = [ix, iy]
         self._accel = [ax, ay]
         self._applied = [bx, by]
         self._factor = factor
-        self.position_m[0], self.position_m[1] = x, y
-        self.velocity_m_s[0], self.velocity_m_s[1] = vx, vy
-        self._last_recorded = (x, vx)
+        self._vertical_accel = az
+        self._airborne = airborne
+        self.position_m[0], self.position_m[1], self.position_m[2] = x, y, 0.0 - alt
+        self.velocity_m_s[0], self.velocity_m_s[1], self.velocity_m_s[2] = vx, vy, 0.0 - vup
+        self._last_recorded = (x, vx, alt, vup)
         if rows:
             self._record(rows)
         return self.state

@@ -3,8 +3,11 @@
 A :class:`Scenario` is a timeline in the simulated autopilot's time (its
 ``time_boot_ms``): what the ground station does (arm, GUIDED, ``MAV_CMD_USER_1``) and
 what the world does (the start distance, turbulence, gusts, a noise burst at the
-microphone, the pilot flipping the mode switch). :mod:`sim.session` plays it against
-the simulated autopilot and the companion; :func:`metrics` scores the log it records.
+microphone, the pilot flipping the mode switch, the pilot changing the height). The
+vehicle starts on the ground and, once armed, takes off to ``takeoff_m`` (1 m) in
+about 5 s, so wall-hold is engaged 6 s after arming, once it is up. :mod:`sim.session`
+plays it against the simulated autopilot and the companion; :func:`metrics` scores
+the log it records.
 """
 
 from __future__ import annotations
@@ -23,7 +26,10 @@ class Action:
     ``"engage"`` (``MAV_CMD_USER_1`` on at ``value`` m), ``"set"`` (a new set distance,
     m), ``"disengage"``, ``"gust"`` (``value`` m/s toward the wall for ``duration_s``),
     ``"mic_noise"`` (a noise burst at the microphone for ``duration_s``, ``value`` dB
-    above the propeller noise: the estimate is lost; +10 dB does not clip), ``"pilot_mode"`` (the pilot's RC switch to mode ``value``).
+    above the propeller noise: the estimate is lost; +10 dB does not clip),
+    ``"pilot_mode"`` (the pilot's RC switch to mode ``value``), ``"height"`` (the pilot
+    flies at ``value`` m above the ground from then on; the companion never changes the
+    height).
     """
 
     t_s: float
@@ -34,7 +40,7 @@ class Action:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A closed-loop run: start distance, turbulence, timeline, length."""
+    """A closed-loop run: start distance, turbulence, timeline, length, take-off altitude."""
 
     name: str
     description: str
@@ -42,6 +48,7 @@ class Scenario:
     duration_s: float
     turbulence_m_s: float
     actions: tuple[Action, ...] = field(default_factory=tuple)
+    takeoff_m: float = 1.0
 
     def of_kind(self, kind: str) -> list[Action]:
         return [a for a in self.actions if a.kind == kind]
@@ -54,6 +61,10 @@ class Scenario:
         noise = [f"{a.t_s:g}:{a.duration_s:g}" + ("" if a.value is None else f":{a.value:g}")
                  for a in self.of_kind("mic_noise")]
         modes = [f"{a.t_s:g}:{a.value}" for a in self.of_kind("pilot_mode")]
+        heights = [f"{a.t_s:g}:{a.value:g}" for a in self.of_kind("height")]
+        args += ["--takeoff-m", f"{self.takeoff_m:g}"]
+        if heights:
+            args += ["--height", ",".join(heights)]
         if gusts:
             args += ["--gust", ",".join(gusts)]
         if noise:
@@ -69,30 +80,39 @@ class Scenario:
                       key=lambda a: a.t_s)
 
 
+#: Every scenario's events after the take-off come this much later than before the
+#: vehicle had to take off (arming at 1 s, airborne from 2 s, at 1 m from ~6 s).
+TAKEOFF_DELAY_S = 3.0
+_D = TAKEOFF_DELAY_S
+
 SCENARIOS: dict[str, Scenario] = {
     "tour": Scenario(
         name="tour",
-        description="start at 0.8 m, hold 0.4 m, step to 0.3 m, a 3 m/s wind toward "
-                    "the wall for 3 s, a lost-estimate episode, the pilot leaves GUIDED",
-        start_distance_m=0.8, duration_s=36.0, turbulence_m_s=0.03,
+        description="take off to 1 m, start at 0.8 m, hold 0.4 m, step to 0.3 m, down to 0.5 m, "
+                    "a 3 m/s wind toward the wall for 3 s, a lost-estimate episode, back up to 1 m, "
+                    "the pilot leaves GUIDED",
+        start_distance_m=0.8, duration_s=36.0 + _D, turbulence_m_s=0.03,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
-                 Action(4.0, "engage", 0.4), Action(11.0, "set", 0.3),
-                 Action(17.0, "gust", 3.0, 3.0), Action(24.0, "mic_noise", 10.0, 4.0),
-                 Action(33.0, "pilot_mode", "LOITER"))),
+                 Action(4.0 + _D, "engage", 0.4), Action(11.0 + _D, "set", 0.3),
+                 Action(13.0 + _D, "height", 0.5),
+                 Action(17.0 + _D, "gust", 3.0, 3.0), Action(24.0 + _D, "mic_noise", 10.0, 4.0),
+                 Action(29.0 + _D, "height", 1.0),
+                 Action(33.0 + _D, "pilot_mode", "LOITER"))),
     "bench": Scenario(
         name="bench",
         description="the issue's targets: step 0.6 -> 0.35 m, 20 s of hold in turbulence, "
-                    "a 3 m/s wind for 3 s (as on ArduCopter SITL), a lost estimate, a mode change",
-        start_distance_m=0.6, duration_s=60.0, turbulence_m_s=0.05,
+                    "a 3 m/s wind for 3 s (as on ArduCopter SITL), a lost estimate, a mode change "
+                    "(at 1 m above the floor)",
+        start_distance_m=0.6, duration_s=60.0 + _D, turbulence_m_s=0.05,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
-                 Action(4.0, "engage", 0.6), Action(9.0, "set", 0.35),
-                 Action(34.0, "gust", 3.0, 3.0), Action(42.0, "mic_noise", 10.0, 4.0),
-                 Action(56.0, "pilot_mode", "LOITER"))),
+                 Action(4.0 + _D, "engage", 0.6), Action(9.0 + _D, "set", 0.35),
+                 Action(34.0 + _D, "gust", 3.0, 3.0), Action(42.0 + _D, "mic_noise", 10.0, 4.0),
+                 Action(56.0 + _D, "pilot_mode", "LOITER"))),
     "hold": Scenario(
-        name="hold", description="hold 0.4 m for 30 s in turbulence",
-        start_distance_m=0.4, duration_s=36.0, turbulence_m_s=0.05,
+        name="hold", description="hold 0.4 m for 30 s in turbulence (at 1 m above the floor)",
+        start_distance_m=0.4, duration_s=36.0 + _D, turbulence_m_s=0.05,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
-                 Action(4.0, "engage", 0.4))),
+                 Action(4.0 + _D, "engage", 0.4))),
 }
 
 #: Windows and tolerances of the targets (issue #4).
@@ -102,6 +122,10 @@ HOLD_WINDOW_S = 20.0
 GUST_MIN_M = 0.15
 #: While the estimate is lost the hold goes on on odometry: within this of the set distance.
 LOST_HOLD_M = 0.02
+#: The floor detection rate counts the times the vehicle is this far above the ground, m.
+FLOOR_AIRBORNE_M = 0.2
+#: A floor reading older than this no longer counts as the reading of a slot, s.
+FLOOR_READING_MAX_AGE_S = 0.15
 
 
 def lost_limits(wallhold) -> tuple[float, float]:
@@ -127,6 +151,8 @@ class Metrics:
     setpoints_after_mode_change: int | None = None
     min_distance_m: float | None = None
     setpoint_rate_hz: float | None = None
+    floor_median_abs_error_m: float | None = None
+    floor_detection_rate: float | None = None
 
     def rows(self, lost_stop_limit_s: float, lost_zero_limit_s: float = 0.5
              ) -> list[tuple[str, str, str, bool | None]]:
@@ -160,12 +186,18 @@ class Metrics:
              else self.setpoints_after_mode_change == 0),
             ("setpoint rate while holding", f(self.setpoint_rate_hz, "Hz", 1, 1), ">= 10 Hz",
              None if self.setpoint_rate_hz is None else self.setpoint_rate_hz >= 10.0),
+            # The floor (downward DISTANCE_SENSOR): measured, no target yet.
+            ("floor: median |reading - true height|", f(self.floor_median_abs_error_m, "cm", 100, 1),
+             "-", None),
+            (f"floor: slots with a reading while above {FLOOR_AIRBORNE_M:g} m",
+             f(self.floor_detection_rate, "%", 100, 0), "-", None),
         ]
         return out
 
 
 def metrics(scenario: Scenario, truth: np.ndarray, setpoints: np.ndarray, events: list,
-            *, estimates: np.ndarray | None = None) -> Metrics:
+            *, estimates: np.ndarray | None = None, heights: np.ndarray | None = None,
+            floor: np.ndarray | None = None, ground_height_m: float = 0.10) -> Metrics:
     """Score a run.
 
     Parameters
@@ -183,6 +215,14 @@ def metrics(scenario: Scenario, truth: np.ndarray, setpoints: np.ndarray, events
     estimates : ndarray, shape (m, 2), optional
         (t_s, confident estimate m): the last one before a noise burst is when the
         estimate was lost.
+    heights : ndarray, shape (h, 2), optional
+        (t_s, true height of the microphone above the floor m), in time order.
+    floor : ndarray, shape (r, 2), optional
+        (t_s, floor distance m) of every floor estimate the companion sent
+        (``ACW_FLOOR``), NaN for none. The floor metrics (:func:`floor_metrics`) are None
+        without any.
+    ground_height_m : float
+        The microphone's height above the floor on the ground, m.
     """
     t, d = truth[:, 0], truth[:, 1]
     out: dict = {}
@@ -257,7 +297,54 @@ def metrics(scenario: Scenario, truth: np.ndarray, setpoints: np.ndarray, events
             span = sp_t[sel][-1] - sp_t[sel][0]
             if span > 0:
                 out["setpoint_rate_hz"] = float((np.count_nonzero(sel) - 1) / span)
+    if heights is not None and floor is not None:
+        out.update(floor_metrics(heights, floor, ground_height_m))
     return Metrics(**out)
+
+
+def floor_metrics(heights: np.ndarray, floor: np.ndarray, ground_height_m: float = 0.10) -> dict:
+    """Scores of the companion's downward (floor) readings.
+
+    ``floor_median_abs_error_m``: the median over the in-range readings of
+    ``|reading - true height|``, the true height interpolated at each reading's time.
+    ``floor_detection_rate``: over the truth samples (20 Hz slots) at which the vehicle
+    is more than :data:`FLOOR_AIRBORNE_M` above the ground (true height minus
+    ``ground_height_m``), the fraction whose latest floor message, no older than
+    :data:`FLOOR_READING_MAX_AGE_S`, is an in-range reading. Both are None without any
+    floor message; the error is None without an in-range reading, the rate without a
+    slot in the air.
+
+    Parameters
+    ----------
+    heights : ndarray, shape (h, 2)
+        (t_s, true microphone height above the floor m), in time order.
+    floor : ndarray, shape (r, 2)
+        (t_s, reading m or NaN), in time order.
+    ground_height_m : float
+
+    Returns
+    -------
+    dict
+        ``floor_median_abs_error_m`` and ``floor_detection_rate``.
+    """
+    out = {"floor_median_abs_error_m": None, "floor_detection_rate": None}
+    heights = np.asarray(heights, dtype=float).reshape(-1, 2)
+    floor = np.asarray(floor, dtype=float).reshape(-1, 2)
+    if floor.shape[0] == 0 or heights.shape[0] == 0:
+        return out
+    ok = np.isfinite(floor[:, 1])
+    if np.any(ok):
+        true_at = np.interp(floor[ok, 0], heights[:, 0], heights[:, 1])
+        out["floor_median_abs_error_m"] = float(np.median(np.abs(floor[ok, 1] - true_at)))
+    t, h = heights[:, 0], heights[:, 1]
+    airborne = (h - ground_height_m) > FLOOR_AIRBORNE_M
+    if np.any(airborne):
+        idx = np.searchsorted(floor[:, 0], t[airborne], side="right") - 1
+        have = idx >= 0
+        j = np.maximum(idx, 0)
+        fresh = have & (t[airborne] - floor[j, 0] <= FLOOR_READING_MAX_AGE_S) & np.isfinite(floor[j, 1])
+        out["floor_detection_rate"] = float(np.mean(fresh))
+    return out
 
 
 def _next_world_event(scenario: Scenario, after_s: float) -> float:

@@ -11,15 +11,24 @@ Three processes and real MAVLink over UDP, as on a vehicle:
   the autopilot and the companion, sends its own ``HEARTBEAT`` as a GCS, plays the
   scenario's ground-station actions (GUIDED, arm, ``MAV_CMD_USER_1``) at their times,
   and records what passes: the simulator's truth stream (``NAMED_VALUE_FLOAT``
-  ``SIM_DIST``), the companion's estimates (``ACW_DIST``) and ``DISTANCE_SENSOR``, its
+  ``SIM_DIST``, ``SIM_HGT``), the companion's estimates (``ACW_DIST``) and
+  ``DISTANCE_SENSOR`` (forward: the wall; orientation 25, downward: the floor), its
   velocity setpoints, the status texts and mode changes.
 
-Before the run it calibrates the simulated vehicle's free-field table (the noise of
-the same simulated propellers with no wall, at the throttles around hover). After it,
-it writes ``run.csv`` (one row per truth sample), ``events.csv``, ``metrics.json`` and
-``run.png`` into the output directory, with the logs of both processes, and prints the
-metrics against the targets. All times are the autopilot's (simulated) seconds, so a
-run at ``--speed 3`` gives the same figures as one in real time.
+The simulated vehicle starts on the ground and flies above a floor (reflection 0.6);
+the scenario takes it to 1 m and changes its height (:mod:`sim.scenario`). Before the
+run the session calibrates the simulated vehicle's free-field table as a user would:
+the noise of the same simulated propellers with no wall, hovering high in an open
+space (the floor :data:`CALIBRATION_FLOOR_M` below), at the throttles around hover.
+The companion is asked for its floor readings (``sensor.report_floor = true``, see
+:data:`REPORT_FLOOR`). After the run it writes ``run.csv`` (one row per truth sample),
+``events.csv``, ``metrics.json`` and ``run.png`` into the output directory, with the
+logs of both processes, and prints the metrics against the targets (the floor's have
+no target yet). ``run.csv`` has ``true_height_m`` (``SIM_HGT``) and ``floor_m`` (the
+companion's latest floor estimate, ``NAMED_VALUE_FLOAT`` ``ACW_FLOOR`` at full
+resolution, no older than 0.15 s; empty when none, like the other columns); its
+downward ``DISTANCE_SENSOR`` readings are kept apart (``Log.floor_readings``). All times are the autopilot's (simulated) seconds, so a run at
+``--speed 3`` gives the same figures as one in real time.
 """
 
 from __future__ import annotations
@@ -43,8 +52,9 @@ import numpy as np
 
 from companion.errors import UserError
 from companion.vehicle import COPTER_MODES as VEHICLE_MODES
-from mavlink_bridge.messages import MAV_COMP_ID_ONBOARD_COMPUTER, Received
-from sim.scenario import SCENARIOS, Metrics, Scenario, metrics
+from mavlink_bridge.messages import MAV_COMP_ID_ONBOARD_COMPUTER, MAV_SENSOR_ROTATION_PITCH_270, Received
+from sim.autopilot import MIC_GROUND_HEIGHT_M
+from sim.scenario import FLOOR_READING_MAX_AGE_S, SCENARIOS, Metrics, Scenario, metrics
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +64,13 @@ AUTOPILOT = (1, 1)
 COMPANION_COMPONENT_ID = MAV_COMP_ID_ONBOARD_COMPUTER
 TABLE_DUTIES = (0.40, 0.45, 0.50, 0.55, 0.60)
 TABLE_SECONDS = 4.0
+#: The free-field table is recorded hovering this high above the floor, m.
+CALIBRATION_FLOOR_M = 3.0
+#: Ask the companion for its downward floor readings (``sensor.report_floor = true``):
+#: a second DISTANCE_SENSOR, orientation 25, id ``sensor.id + 1``. Only set when the
+#: companion's configuration has that key (an older companion refuses unknown keys);
+#: ``--set sensor.report_floor=false`` turns it off for a run.
+REPORT_FLOOR = True
 #: ArduCopter's custom modes by name (the companion's own table, turned round).
 COPTER_MODES = {name: number for number, name in VEHICLE_MODES.items()}
 #: A refused or unanswered ground-station command is sent again this often, s (sim).
@@ -77,9 +94,13 @@ class _Pending:
 class RunLog:
     """What the ground station saw, in the autopilot's time (s)."""
 
-    truth: list = field(default_factory=list)          # (t, distance, vx, wind)
+    truth: list = field(default_factory=list)          # (t, distance, vx, wind, height)
+    heights: list = field(default_factory=list)        # (t, true microphone height) SIM_HGT
     estimates: list = field(default_factory=list)      # (t, distance) ACW_DIST
-    readings: list = field(default_factory=list)       # (t, DISTANCE_SENSOR cm, quality)
+    readings: list = field(default_factory=list)       # (t, DISTANCE_SENSOR cm, quality): the wall
+    floor: list = field(default_factory=list)          # (t, floor m) ACW_FLOOR
+    #: (t, current, min, max cm): the companion's downward DISTANCE_SENSOR (orientation 25)
+    floor_readings: list = field(default_factory=list)
     setpoints: list = field(default_factory=list)      # (t, vx toward the wall)
     throttle: list = field(default_factory=list)       # (t, duty)
     events: list = field(default_factory=list)         # (t, kind, detail)
@@ -181,11 +202,14 @@ def _free_udp_port() -> int:
 
 def calibrate(out_dir: Path, sample_rate_hz: int, seed: int) -> Path:
     """The simulated vehicle's free-field table (the same simulated propellers and
-    microphone as ``python -m sim``, no wall), written to ``out_dir/table.npz``."""
+    microphone as ``python -m sim``, no wall, hovering high in an open space: the
+    floor :data:`CALIBRATION_FLOOR_M` below), written to ``out_dir/table.npz``."""
     from companion.calibrate import build_table
-    from sim.acoustics import render_recording
+    from sim.acoustics import Geometry, render_recording
 
-    recordings = {d: render_recording(sample_rate_hz, TABLE_SECONDS, d, None, seed=seed + 50 + i)
+    geometry = Geometry(floor_height_m=CALIBRATION_FLOOR_M)
+    recordings = {d: render_recording(sample_rate_hz, TABLE_SECONDS, d, None, geometry=geometry,
+                                      seed=seed + 50 + i)
                   for i, d in enumerate(TABLE_DUTIES)}
     # Simulated free field is stationary: a few seconds per row are enough here (the
     # calibration's advice of 10-30 s is for real recordings).
@@ -216,6 +240,8 @@ def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_po
         "logging": {"named_values": "true"},
         "wallhold": {"engage": "false"},
     }
+    if REPORT_FLOOR and companion_knows("sensor", "report_floor"):
+        sections.setdefault("sensor", {})["report_floor"] = "true"
     for section, values in (settings or {}).items():
         sections.setdefault(section, {}).update(values)
     path = out_dir / "companion.toml"
@@ -225,6 +251,20 @@ def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_po
     from companion.config import load_config
     load_config(path)           # a bad --set is a one-line error now, not a dead companion
     return path
+
+
+def companion_knows(section: str, key: str) -> bool:
+    """Whether the companion's configuration has ``[section] key`` (it refuses unknown keys)."""
+    import dataclasses
+
+    from companion.config import CompanionConfig
+
+    fields = {f.name: f for f in dataclasses.fields(CompanionConfig)}
+    if section not in fields:
+        return False
+    default = CompanionConfig()
+    sub = getattr(default, section, None)
+    return dataclasses.is_dataclass(sub) and key in {f.name for f in dataclasses.fields(sub)}
 
 
 def parse_settings(items) -> dict:
@@ -255,8 +295,9 @@ class Session:
     """One closed-loop run. See the module docstring."""
 
     def __init__(self, scenario: Scenario, out_dir: Path, *, speed: float, sample_rate_hz: int,
-                 seed: int, progress=None):
+                 seed: int, progress=None, floor_reflection: float | None = None):
         self.scenario = scenario
+        self.floor_reflection = floor_reflection
         self.out_dir = out_dir
         self.speed = speed
         self.sample_rate_hz = sample_rate_hz
@@ -295,6 +336,8 @@ class Session:
                     "--duration", f"{sc.duration_s + 2.0:g}", "--truth",
                     "--sample-rate", str(self.sample_rate_hz), "--seed", str(self.seed),
                     "--report", str(self.out_dir / "sim-report.json"), *sc.sim_args()]
+        if self.floor_reflection is not None:
+            sim_argv += ["--floor-reflection", f"{self.floor_reflection:g}"]
         comp_argv = [sys.executable, "-m", "companion", "run", "--config", str(config_path),
                      "--time-scale", f"{self.speed:g}"]
         self._sim_err = open(self.out_dir / "sim.log", "wb")
@@ -359,13 +402,17 @@ class Session:
             if name == "NamedValueFloat":
                 t = msg.time_boot_ms / 1000.0
                 if msg.name == "SIM_DIST":
-                    lg.truth.append([t, msg.value, math.nan, math.nan])
+                    lg.truth.append([t, msg.value, math.nan, math.nan, math.nan])
                     lg.set_distance.append((t, self._set_m))
                     self._last["true"] = msg.value
                 elif msg.name == "SIM_VX" and lg.truth and lg.truth[-1][0] == t:
                     lg.truth[-1][2] = msg.value
                 elif msg.name == "SIM_WIND" and lg.truth and lg.truth[-1][0] == t:
                     lg.truth[-1][3] = msg.value
+                elif msg.name == "SIM_HGT":
+                    lg.heights.append((t, msg.value))
+                    if lg.truth and lg.truth[-1][0] == t:
+                        lg.truth[-1][4] = msg.value
             elif name == "Heartbeat" and (rx.system_id, rx.component_id) == AUTOPILOT:
                 if msg.custom_mode != self._mode:
                     if self._mode is not None:
@@ -384,8 +431,15 @@ class Session:
         if name == "NamedValueFloat" and msg.name == "ACW_DIST":
             lg.estimates.append((now, msg.value))
             self._last["est"] = msg.value
+        elif name == "NamedValueFloat" and msg.name == "ACW_FLOOR":
+            # The floor estimate at full resolution (DISTANCE_SENSOR has 1 cm steps).
+            lg.floor.append((now, msg.value))
         elif name == "DistanceSensor":
-            lg.readings.append((now, msg.current_distance_cm, msg.signal_quality))
+            if msg.orientation == MAV_SENSOR_ROTATION_PITCH_270:
+                lg.floor_readings.append((now, msg.current_distance_cm, msg.min_distance_cm,
+                                          msg.max_distance_cm))
+            else:
+                lg.readings.append((now, msg.current_distance_cm, msg.signal_quality))
         elif name == "SetPositionTargetLocalNed":
             lg.setpoints.append((now, msg.vx_m_s))
             self._last["cmd"] = msg.vx_m_s
@@ -467,7 +521,7 @@ class Session:
 def _arrays(lg: RunLog):
     def arr(rows, cols):
         return np.asarray(rows, dtype=float).reshape(-1, cols)
-    return (arr(lg.truth, 4), arr(lg.estimates, 2), arr(lg.setpoints, 2), arr(lg.throttle, 2),
+    return (arr(lg.truth, 5), arr(lg.estimates, 2), arr(lg.setpoints, 2), arr(lg.throttle, 2),
             arr(lg.set_distance, 2))
 
 
@@ -488,23 +542,29 @@ def _latest(t: np.ndarray, series: np.ndarray, max_age_s: float) -> np.ndarray:
 def write_outputs(session: Session, out_dir: Path, plot: bool) -> Metrics:
     lg = session.log
     truth, est, sp, thr, setd = _arrays(lg)
+    heights = np.asarray(lg.heights, dtype=float).reshape(-1, 2)
+    floor = np.asarray(lg.floor, dtype=float).reshape(-1, 2)
     t = truth[:, 0]
     est_at = _latest(t, est, 0.15)
     cmd_at = _latest(t, sp, 0.15)
     thr_at = _latest(t, thr, 0.5)
+    floor_at = _latest(t, floor, FLOOR_READING_MAX_AGE_S)
     with open(out_dir / "run.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t_s", "true_distance_m", "estimate_m", "set_distance_m",
-                    "commanded_velocity_m_s", "vehicle_velocity_m_s", "wind_m_s", "throttle"])
+                    "commanded_velocity_m_s", "vehicle_velocity_m_s", "wind_m_s", "throttle",
+                    "true_height_m", "floor_m"])
         for i in range(t.size):
             w.writerow([f"{t[i]:.3f}", _fmt(truth[i, 1]), _fmt(est_at[i]), _fmt(setd[i, 1]),
-                        _fmt(cmd_at[i]), _fmt(truth[i, 2]), _fmt(truth[i, 3]), _fmt(thr_at[i])])
+                        _fmt(cmd_at[i]), _fmt(truth[i, 2]), _fmt(truth[i, 3]), _fmt(thr_at[i]),
+                        _fmt(truth[i, 4]), _fmt(floor_at[i])])
     with open(out_dir / "events.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t_s", "kind", "detail"])
         for ts, kind, detail in lg.events:
             w.writerow([f"{ts:.3f}", kind, detail])
-    result = metrics(session.scenario, truth[:, :2], sp, lg.events, estimates=est)
+    result = metrics(session.scenario, truth[:, :2], sp, lg.events, estimates=est, heights=heights,
+                     floor=floor, ground_height_m=MIC_GROUND_HEIGHT_M)
     (out_dir / "metrics.json").write_text(json.dumps(
         {"scenario": session.scenario.name, "speed": session.speed, **asdict(result)},
         indent=2, allow_nan=True) + "\n")
@@ -516,7 +576,8 @@ def write_outputs(session: Session, out_dir: Path, plot: bool) -> Metrics:
                   for a in session.scenario.of_kind("mic_noise")]
         plot_closed_loop(out_dir / "run.png", t, truth[:, 1], est_at, setd[:, 1], cmd_at,
                          thr_at, lg.events, spans=spans, title=f"companion sim: {session.scenario.name} — "
-                                                  f"{session.scenario.description}")
+                                                  f"{session.scenario.description}",
+                         true_height_m=truth[:, 4], floor_m=floor_at)
     return result
 
 
@@ -539,6 +600,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-rate", type=int, default=44100)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-plot", action="store_true", help="skip the PNG (no matplotlib needed)")
+    p.add_argument("--floor-reflection", type=float, default=None, metavar="R",
+                   help="reflection coefficient of the floor the vehicle flies above (default 0.6; "
+                        "0 = no floor, as before the simulator had one)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="a companion setting for the run, e.g. wallhold.kp_1_s=6 or "
                         "estimation.window_s=0.5 (TOML values; repeat)")
@@ -556,6 +620,9 @@ def cmd_sim(args) -> int:
         raise UserError(f"--speed {args.speed:g} is out of range (0.25 to 20)")
     if args.sample_rate not in (22050, 32000, 44100, 48000):
         raise UserError(f"--sample-rate {args.sample_rate}: use 22050, 32000, 44100 or 48000")
+    floor_reflection = getattr(args, "floor_reflection", None)
+    if floor_reflection is not None and not -1.0 <= floor_reflection <= 1.0:
+        raise UserError(f"--floor-reflection {floor_reflection:g} is out of range (-1 to 1)")
     plot = not args.no_plot
     if plot:
         try:
@@ -580,7 +647,7 @@ def cmd_sim(args) -> int:
     table_path = calibrate(out_dir, args.sample_rate, args.seed)
     out.write(f"{time.perf_counter() - t0:.1f} s\n")
     session = Session(scenario, out_dir, speed=args.speed, sample_rate_hz=args.sample_rate,
-                      seed=args.seed, progress=_progress_printer(out, tty))
+                      seed=args.seed, progress=_progress_printer(out, tty), floor_reflection=floor_reflection)
     config_path = companion_config(out_dir, table_path, args.sample_rate, session.router.co_port,
                                    parse_settings(args.set))
     out.write(f"2. simulated ArduCopter + companion over UDP, {scenario.duration_s:g} s at "
@@ -611,6 +678,9 @@ def cmd_sim(args) -> int:
     width = max(len(r[0]) for r in rows)
     for name, measured, target, met in rows:
         if measured == "-":
+            continue
+        if met is None:
+            out.write(f"   {name:<{width}s}  {measured:>10s}  (no target)\n")
             continue
         mark = "met" if met else "MISSED"
         out.write(f"   {name:<{width}s}  {measured:>10s}  (target {target}) {mark}\n")

@@ -49,7 +49,7 @@ def check_stream(rows, fs_hz, n_samples, max_hop=MAX_HOP):
     """The output contract of ``estimate`` for a recording of ``n_samples``."""
     t = np.array([r["t_s"] for r in rows])
     for r in rows:
-        assert set(r) == {"t_s", "distance_m", "quality"}
+        assert set(r) == {"t_s", "distance_m", "quality", "floor_m"}
         assert isinstance(r["quality"], int) and 0 <= r["quality"] <= 100
         assert (r["quality"] == 0) == (r["distance_m"] is None)
         assert r["distance_m"] is None or isinstance(r["distance_m"], float)

@@ -484,8 +484,14 @@ def test_heartbeat_identity_at_1_hz_following_the_first_autopilot_only(fake_run)
     run = fake_run
     hbs = run.ap.received(mm.Heartbeat)
     assert len(hbs) >= 10
-    for _, hb, sysid, compid in hbs:
-        assert (sysid, compid) == (3, mm.MAV_COMP_ID_ONBOARD_COMPUTER)
+    # The companion speaks first as system 1; a heartbeat may leave before it has read
+    # the autopilot's. After the first one as system 3, every one is system 3.
+    ids = [(sysid, compid) for _, _, sysid, compid in hbs]
+    first_own = ids.index((3, mm.MAV_COMP_ID_ONBOARD_COMPUTER))
+    assert first_own <= 1, ids
+    assert set(ids[:first_own]) <= {(1, mm.MAV_COMP_ID_ONBOARD_COMPUTER)}, ids
+    assert set(ids[first_own:]) == {(3, mm.MAV_COMP_ID_ONBOARD_COMPUTER)}, ids
+    for _, hb, _, _ in hbs:
         assert (hb.type, hb.autopilot) == (mm.MAV_TYPE_ONBOARD_CONTROLLER, mm.MAV_AUTOPILOT_INVALID)
         assert hb.system_status in (mm.MAV_STATE_ACTIVE, mm.MAV_STATE_CRITICAL)
     gaps = np.diff([t for t, *_ in hbs])
@@ -703,7 +709,9 @@ def test_streams_requested_and_requested_again_after_a_reboot(procs, table_44k_p
 def test_link_loss_survived_and_readings_resume_with_a_new_autopilot(procs, table_44k_path,
                                                                      wall_wavs, tmp_path):
     port = free_udp_port()
-    sim_args = ["--link", f"udpout:127.0.0.1:{port}", "--arm", "--spin-up", "0", "-q"]
+    # On the ground (no take-off): the WAV's throttle is the hover's, not a climb's.
+    sim_args = ["--link", f"udpout:127.0.0.1:{port}", "--arm", "--spin-up", "0", "-q",
+                "--takeoff-m", "0"]
     comp = procs("companion", "--link", f"udpin:127.0.0.1:{port}", "--audio",
                  f"wav:{wall_wavs['long']}", "--calibration", table_44k_path)
     first = procs("sim", *sim_args, "--seed", SEED + 40)
@@ -740,7 +748,7 @@ def test_wav_source_end_to_end_with_orientation_25(procs, table_44k_path, wall_w
     port = free_udp_port()
     report = tmp_path / "wav.json"
     sim = procs("sim", "--link", f"udpout:127.0.0.1:{port}", "--arm", "--spin-up", "0", "-q",
-                "--report", report, "--seed", SEED + 50)
+                "--report", report, "--seed", SEED + 50, "--takeoff-m", "0")
     t0 = time.monotonic()
     comp = procs("companion", "--link", f"udpin:127.0.0.1:{port}", "--audio",
                  f"wav:{wall_wavs['short']}", "--calibration", table_44k_path,

@@ -83,9 +83,11 @@ class Pipeline:
              "--report", str(self.report_path), "--seed", "3", *sim_args],
             cwd=ROOT, env=_env(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
             stderr=self._sim_err)
+        # The motor test runs on the ground: the floor, the simulator's 0.10 m below the
+        # microphone, is in every row (--height-m says so; the estimator keeps out of it).
         args = companion_args or ["calibrate", "--live", "--link", f"udpin:127.0.0.1:{port}",
                                   "--audio", "stdin", "--duties", duties, "--seconds",
-                                  f"{seconds:g}", "--out", str(out)]
+                                  f"{seconds:g}", "--out", str(out), "--height-m", "0.1"]
         self.companion = subprocess.Popen([sys.executable, "-m", "companion", *args], cwd=ROOT,
                                           env=_env(), stdin=self.sim.stdout,
                                           stdout=subprocess.DEVNULL, stderr=self._err)

@@ -108,10 +108,10 @@ class Tee(Recorder):
         if self.first_t_s is None:
             self.first_t_s = t_s
 
-    def on_audio(self, t_s, block, duty, temperature_c, rate_hint_m_s=None):
+    def on_audio(self, t_s, block, duty, temperature_c, rate_hint_m_s=None, height=None):
         self._t(t_s)
         self.blocks.append((t_s, block.copy(), duty, temperature_c))
-        self.inner.on_audio(t_s, block, duty, temperature_c, rate_hint_m_s)
+        self.inner.on_audio(t_s, block, duty, temperature_c, rate_hint_m_s, height)
 
     def on_estimate(self, t_s, estimate):
         self._t(t_s)
@@ -578,8 +578,10 @@ def test_run_record_then_replay_end_to_end(table_44k_path, tmp_path):
     write_wav(wav, render_recording(FS_HZ, 3.5, 0.5, 0.4, seed=SEED + 2), FS_HZ)
     session = tmp_path / "flight"
     port = free_udp_port()
+    # On the ground (no take-off): the WAV's throttle is the hover's, not a climb's.
     sim = subprocess.Popen([sys.executable, "-m", "sim", "--link", f"udpout:127.0.0.1:{port}",
-                            "--arm", "--spin-up", "0", "-q", "--seed", str(SEED + 3)],
+                            "--arm", "--spin-up", "0", "-q", "--seed", str(SEED + 3),
+                            "--takeoff-m", "0"],
                            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, env=_env())
     try:

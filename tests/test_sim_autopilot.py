@@ -223,12 +223,14 @@ def test_arming_ramps_throttle_up_in_vfr_hud_and_servo_output(shared):
     early = [pct for t, pct in hud if t < 0.3]
     late = [pct for t, pct in hud if t > 1.2]
     assert early and max(early) <= 20                        # spinning up over ~1 s
-    assert late and all(abs(pct - 50) <= 2 for pct in late)  # hover throttle 0.5 (+ small noise)
+    # Hover throttle 0.5 (+ small noise), and from 1 s the take-off to 1 m: accelerating
+    # upward at <= 0.5 m/s² needs up to ~6 % more throttle (tests/test_sim_floor.py).
+    assert late and all(49 <= pct <= 58 for pct in late) and np.mean(late) > 51
     ramp = [pct for t, pct in hud if t < 1.0]
     assert all(b >= a - 1 for a, b in zip(ramp, ramp[1:]))   # rising
     for t, pwm in servo:
         if t > 1.2:
-            assert all(1480 <= p <= 1520 for p in pwm[:4]) and len(set(pwm[:4])) > 1
+            assert all(1480 <= p <= 1590 for p in pwm[:4]) and len(set(pwm[:4])) > 1
             assert pwm[4:] == (0,) * 12
     assert gcs.command(mm.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == mm.MAV_RESULT_ACCEPTED
     gcs.collect(0.15)
@@ -298,6 +300,10 @@ def test_guided_velocity_target_and_its_3_s_timeout(start_sim):
     assert all(abs(r.message.vx_m_s) < 1e-6 for r in gcs.collect(0.3, LocalPositionNed))
     gcs.command(mm.MAV_CMD_DO_SET_MODE, mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mm.COPTER_MODE_GUIDED)
     assert gcs.command(mm.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mm.MAV_RESULT_ACCEPTED
+    # On the ground while the motors spin up (1 s): it does not slide, whatever the target.
+    standing = gcs.collect(0.15, LocalPositionNed)
+    assert standing and all(abs(r.message.x_m) < 1e-6 and r.message.z_m == 0.0 for r in standing)
+    gcs.collect(0.12)                                          # taking off at 1 s simulated
     gcs.link.send(target)
     t0 = time.monotonic()
     pos = [((r.time_s - t0) * 5.0, r.message) for r in gcs.collect(1.2, LocalPositionNed)]   # 6 s simulated
@@ -513,14 +519,15 @@ def test_the_dynamics_duty_factor_reaches_the_motors_and_the_wall_distance():
                                 accel_max_m_s2=2.5), 22000.0, 0.5, 0.0)
     v.arm(0.0)
     v.mode = mm.COPTER_MODE_GUIDED
-    v.update(1.0)
-    assert v.duty(1.0) == pytest.approx(0.5)                          # still hover: the hover throttle
-    v.set_velocity_target(1.0, (2.0, 0.0, 0.0))
+    v.update(12.0)                                                    # taken off to 1 m long ago
+    assert -v.position_m[2] == pytest.approx(1.0, abs=1e-5)
+    assert v.duty(12.0) == pytest.approx(0.5)                         # still hover: the hover throttle
+    v.set_velocity_target(12.0, (2.0, 0.0, 0.0))
     duties = []
     for k in range(1, 201):
-        v.update(1.0 + 0.005 * k)
-        duties.append(float(v.duty(1.0 + 0.005 * k)))
+        v.update(12.0 + 0.005 * k)
+        duties.append(float(v.duty(12.0 + 0.005 * k)))
     assert max(duties) > 0.5 * 1.01                                   # accelerating takes thrust
-    t = np.array([1.5, 1.7, 1.9])
+    t = np.array([12.5, 12.7, 12.9])
     x, _, _ = v.dynamics.sample(t)
     assert np.allclose(v.wall_distance_m(t), 2.0 - x) and x[2] > x[0] > 0

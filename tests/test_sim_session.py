@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from companion.wallhold import WallHoldConfig
-from sim.scenario import SCENARIOS, Action, Scenario, lost_limits, metrics
-from sim.session import parse_settings
+from sim.scenario import SCENARIOS, Action, Scenario, floor_metrics, lost_limits, metrics
+from sim.session import companion_config, companion_knows, parse_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,8 +49,9 @@ def test_metrics_of_a_synthetic_step_hold_gust_and_loss():
 
 def test_a_step_that_never_settles_is_infinite():
     sc = SCENARIOS["bench"]
-    t = np.arange(0.0, 30.0, 0.05)
-    d = np.where(t < 9.0, 0.6, 0.45)                       # stuck 10 cm off
+    step_s = sc.of_kind("set")[0].t_s                       # 12 s (after the take-off)
+    t = np.arange(0.0, step_s + 21.0, 0.05)
+    d = np.where(t < step_s, 0.6, 0.45)                     # stuck 10 cm off
     m = metrics(sc, np.column_stack([t, d]), np.zeros((0, 2)), [])
     assert math.isinf(m.step_settle_s) and m.step_overshoot_m == 0.0
     assert m.hold_rms_m == pytest.approx(0.10)            # the hold is scored all the same
@@ -68,6 +69,92 @@ def test_scenarios_name_the_world_for_the_simulator():
     args = SCENARIOS["tour"].sim_args()
     assert args[:2] == ["--wall-m", "0.8"]
     assert "--gust" in args and "--mic-noise" in args and "--mode-change" in args
+    # It takes off to 1 m, comes down to 0.5 m between the step and the gust, and climbs
+    # back after the lost estimate.
+    assert args[args.index("--takeoff-m") + 1] == "1"
+    assert args[args.index("--height") + 1] == "16:0.5,32:1"
+    for name in ("bench", "hold"):
+        other = SCENARIOS[name].sim_args()
+        assert other[other.index("--takeoff-m") + 1] == "1" and "--height" not in other
+
+
+def test_every_scenario_engages_after_the_take_off():
+    """Armed at 1 s, the vehicle is off the ground from 2 s and at 1 m (within 2 cm) ~4.5 s
+    later: wall-hold comes after that, and the world's events keep their order."""
+    from sim.autopilot import AutopilotConfig, Vehicle
+
+    v = Vehicle(AutopilotConfig(throttle_noise=0.0), 22000.0, 0.5, 0.0)
+    v.arm(1.0)
+    t = 1.0
+    while abs(-v.position_m[2] - 1.0) > 0.02:
+        t += 0.005
+        v.update(t)
+    for sc in SCENARIOS.values():
+        engage = sc.of_kind("engage")[0]
+        assert engage.t_s >= t + 0.5, (sc.name, engage.t_s, t)
+        times = [a.t_s for a in sc.actions]
+        assert times == sorted(times) and max(times) < sc.duration_s
+
+
+def test_floor_metrics():
+    t = np.arange(0.0, 20.0, 0.05)
+    height = np.clip(0.1 + 0.5 * (t - 2.0), 0.1, 1.1)          # up at 2 s, at 1.1 m from 4 s
+    heights = np.column_stack([t, height])
+    r_t = np.arange(0.0, 20.0, 1 / 43.0)
+    reading = np.interp(r_t, t, height) + 0.03                 # 3 cm high ...
+    reading[(r_t > 10.0) & (r_t < 15.0)] = np.nan              # ... and nothing for 5 s
+    m = floor_metrics(heights, np.column_stack([r_t, reading]), ground_height_m=0.1)
+    assert m["floor_median_abs_error_m"] == pytest.approx(0.03, abs=1e-3)
+    airborne_s = 20.0 - 2.4                                    # above 0.2 m from 2.4 s
+    assert m["floor_detection_rate"] == pytest.approx(1.0 - 5.0 / airborne_s, abs=0.01)
+    assert floor_metrics(heights, np.zeros((0, 2))) == {"floor_median_abs_error_m": None,
+                                                         "floor_detection_rate": None}
+    silent = floor_metrics(heights, np.column_stack([r_t, np.full(r_t.size, np.nan)]))
+    assert silent == {"floor_median_abs_error_m": None, "floor_detection_rate": 0.0}
+    # metrics() passes them through (the JSON's keys), None without floor readings.
+    sc = SCENARIOS["hold"]
+    truth = np.column_stack([t, np.full(t.size, 0.4)])
+    with_floor = metrics(sc, truth, np.zeros((0, 2)), [], heights=heights,
+                         floor=np.column_stack([r_t, reading]))
+    assert with_floor.floor_detection_rate == m["floor_detection_rate"]
+    assert metrics(sc, truth, np.zeros((0, 2)), []).floor_median_abs_error_m is None
+
+
+def test_the_companion_is_asked_for_the_floor_when_it_knows_the_key(tmp_path):
+    import tomllib
+    path = companion_config(tmp_path, tmp_path / "table.npz", 44100, 14550)
+    sensor = tomllib.loads(path.read_text()).get("sensor", {})
+    assert sensor.get("report_floor", False) is companion_knows("sensor", "report_floor")
+    off = companion_config(tmp_path, tmp_path / "table.npz", 44100, 14550,
+                           parse_settings(["sensor.report_floor=false"])) \
+        if companion_knows("sensor", "report_floor") else None
+    if off is not None:
+        assert tomllib.loads(off.read_text())["sensor"]["report_floor"] is False
+    assert not companion_knows("sensor", "no_such_key") and not companion_knows("nope", "x")
+
+
+def test_the_table_is_calibrated_hovering_high_above_a_floor(tmp_path, monkeypatch):
+    import sim.acoustics
+    import sim.session
+
+    seen = []
+    real = sim.acoustics.render_recording
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("geometry"))
+        return real(*args, **kwargs)
+
+    class Table:
+        def save(self, path):
+            Path(path).write_bytes(b"table")
+
+    import companion.calibrate
+    monkeypatch.setattr(sim.acoustics, "render_recording", spy)
+    monkeypatch.setattr(companion.calibrate, "build_table", lambda recordings, fs: Table())
+    monkeypatch.setattr(sim.session, "TABLE_SECONDS", 0.2)
+    assert sim.session.calibrate(tmp_path, 22050, 0).is_file()
+    assert len(seen) == len(sim.session.TABLE_DUTIES)
+    assert all(g is not None and g.floor_height_m == sim.session.CALIBRATION_FLOOR_M == 3.0 for g in seen)
 
 
 # ------------------------------------------------------------- the closed loop
@@ -82,7 +169,8 @@ def run_sim(tmp_path, *args, timeout_s=240):
 def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_change(tmp_path):
     """The tour between real processes over UDP: its targets (the gust, the lost estimate
     held on odometry, the mode change, the setpoint rate; the tour has no 0.6 -> 0.35 m
-    step, the bench scenario scores that), the files, and the hold at 0.3 m."""
+    step, the bench scenario scores that), the files, and the hold at 0.3 m, above a
+    floor: taken off to 1 m and down to 0.5 m from 16 s."""
     proc, out = run_sim(tmp_path, "--scenario", "tour", "--speed", "2")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
@@ -101,9 +189,16 @@ def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_
     rows = list(csv.DictReader(open(out / "run.csv")))
     t = np.array([float(r["t_s"]) for r in rows])
     true_m = np.array([float(r["true_distance_m"]) for r in rows])
-    assert t[-1] > 30.0 and true_m[0] == pytest.approx(0.8, abs=0.01)
-    # Holding 0.3 m from 15 s to the gust: the vehicle is there, and the estimate agrees.
-    hold = (t > 14.0) & (t < 17.0)
+    assert t[-1] > 33.0 and true_m[0] == pytest.approx(0.8, abs=0.01)
+    # The height: on the ground (microphone 0.1 m above the floor), 1 m up, 0.5 m up.
+    height = np.array([float(r["true_height_m"]) for r in rows])
+    assert height[0] == pytest.approx(0.10, abs=1e-3)
+    assert np.all(np.abs(height[(t > 10.0) & (t < 16.0)] - 1.10) < 0.01)
+    assert np.all(np.abs(height[(t > 21.0) & (t < 32.0)] - 0.60) < 0.01)
+    assert "floor_m" in rows[0]
+    assert "floor_median_abs_error_m" in m and "floor_detection_rate" in m
+    # Holding 0.3 m from 18 s to the gust: the vehicle is there, and the estimate agrees.
+    hold = (t > 17.0) & (t < 20.0)
     error_m = np.abs(true_m[hold] - 0.3)
     assert np.percentile(error_m, 90) < 0.02 and np.max(error_m) < 0.05
     est = np.array([float(r["estimate_m"]) if r["estimate_m"] else np.nan for r in rows])

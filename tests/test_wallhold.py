@@ -87,7 +87,7 @@ def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
         wall=_zero, override=lambda t_s: None, tau_s: float = 0.5,
         velocity_delay_s: float = 0.0, dropout=(math.inf, math.inf),
         odometry: bool = False) -> Flight:
-    """Closed loop: engaged at t = 0 (SUSPENDED until the first estimate).
+    """Closed loop: engaged at t = 0 (BRAKING until the first estimate).
 
     ``disturbance(t)`` and ``wall(t)`` are velocities (m/s, toward the wall / the wall
     moving away); ``override(t)`` is the velocity the autopilot flies instead of the
@@ -399,7 +399,8 @@ def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     # 0.27 against 0.21 m with the shipped gains (kp 1.5; the push is 0.2 m/s for 1 s).
     assert closest_fused > closest_braked + 0.05, (closest_fused, closest_braked)
     assert closest_fused > 0.25
-    assert not [c for c in fused.commands if c.state is HoldState.BRAKING]
+    # Braking only at the start, before the first estimate; never in the dropout.
+    assert not [c for c in fused.commands if c.state is HoldState.BRAKING and c.t_s > 1.0]
 
 
 def test_fault_brakes_at_once_and_names_the_fault():
@@ -442,18 +443,30 @@ def test_off_and_disengage_send_nothing():
     assert ctl.disengage(0.2, "again") == ()
 
 
-def test_engage_without_estimate_waits_then_holds():
+def test_engage_without_estimate_brakes_then_holds():
+    """Zero velocity at once (an autopilot just switched to offboard control needs
+    setpoints: PX4 leaves OFFBOARD without them), then the hold when an estimate comes."""
     ctl = WallHoldController(TUNED)
-    assert ctl.engage(0.0, 0.4) == ("wall-hold on: 0.40 m", "waiting for an estimate")
-    assert ctl.state is HoldState.SUSPENDED and ctl.distance_m == 0.4
-    assert ctl.update(0.05, None, 0.0).velocity_m_s is None
+    assert ctl.engage(0.0, 0.4) == ("wall-hold on: 0.40 m", "waiting for an estimate: braking")
+    assert ctl.state is HoldState.BRAKING and ctl.distance_m == 0.4
+    assert ctl.update(0.05, None, 0.0).velocity_m_s == 0.0
     stale = Measurement(0.05 - TUNED.lost_timeout_s - 0.01, 0.5, 0.0)
-    assert ctl.update(0.05, stale, 0.0).velocity_m_s is None
+    assert ctl.update(0.05, stale, 0.0).velocity_m_s == 0.0
     cmd = ctl.update(0.1, Measurement(0.08, 0.5, 0.0), 0.0)
     assert cmd.state is HoldState.HOLDING
     assert cmd.events == ("estimate found: holding 0.40 m",)
     assert cmd.velocity_m_s == 0.0                   # slewing from the still vehicle
     assert ctl.update(0.15, Measurement(0.1, 0.5, 0.0), 0.0).velocity_m_s > 0.0
+
+
+def test_engage_without_estimate_stops_setpoints_after_the_brake_time():
+    ctl = WallHoldController(TUNED)
+    ctl.engage(0.0, 0.4)
+    cmds = [ctl.update(i * PERIOD_S, None, 0.0) for i in range(1, 41)]
+    braking = [c for c in cmds if c.t_s < TUNED.brake_s - 1e-9]
+    assert braking and all(c.velocity_m_s == 0.0 for c in braking)
+    assert cmds[-1].state is HoldState.SUSPENDED and cmds[-1].velocity_m_s is None
+    assert any("waiting for an estimate: setpoints stopped" in e for c in cmds for e in c.events)
 
 
 def test_events_fit_a_statustext():

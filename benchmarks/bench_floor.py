@@ -1,0 +1,268 @@
+"""Floor benchmark: the floor below is not reported as a wall, and is measured itself.
+
+Run from a checkout after ``pip install .``::
+
+    nice -n 10 python benchmarks/bench_floor.py            # full grid, a few minutes
+    nice -n 10 python benchmarks/bench_floor.py --quick    # a smaller grid
+
+The table is calibrated as a user would: hovering high in an open space, the floor
+3 m below (5 rows, 0.40-0.60). Each test flight (its own noise seed) hovers at a
+throttle half a row gap off the rows, with the floor ``H`` below the microphone and a
+wall ``d`` ahead (or none). The estimator is told the height as an autopilot would
+know it: off by a bias (+-8 cm, by seed) with a 15 cm spread (``LOCAL_POSITION_NED``'s
+``LOCAL_HEIGHT_STD_M``). Scores per update (the updates while the first window fills
+are not counted):
+
+* **phantom**: a forward distance that is not the wall (no wall there, or more than
+  2 cm from it): the floor's apparent distance included;
+* **found**: a distance within 1 cm of the wall; compared with the same flight with
+  no floor (same seed);
+* **floor**: a floor estimate; its error against the true height. Beside it, how often
+  a wall with the same ripple (at the floor's apparent distance, the same reflection
+  coefficient, no floor) is found within 1 cm: the floor cannot be heard better than
+  that wall.
+
+The paper's method has no notion of a floor or of confidence: it reports a distance in
+every update, so its phantom rate with no wall is 100 %. Both methods are scored.
+Writes ``benchmarks/results/floor.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import resultfile  # noqa: E402
+
+from companion.calibrate import build_table  # noqa: E402
+from companion.estimator import make_estimator  # noqa: E402
+from companion.physics import distance_from_path_difference_m, floor_path_difference_m  # noqa: E402
+from companion.vehicle import LOCAL_HEIGHT_STD_M, local_height_std_m  # noqa: E402
+from sim.acoustics import Geometry, render_recording  # noqa: E402
+
+FS_HZ = 44100
+TABLE_DUTIES = (0.40, 0.45, 0.50, 0.55, 0.60)
+TABLE_SECONDS = 8.0
+CALIBRATION_FLOOR_M = 3.0
+TEST_DUTY = 0.525
+FLIGHT_SECONDS = 6.0
+BLOCK = 4096
+FLOORS_M = (0.3, 0.5, 0.75, 1.0, 1.5, 2.0)
+WALLS_M = (None, 0.1, 0.25, 0.5, 0.75, 1.0)
+FLOOR_R = (0.6, 0.9)
+SEEDS = (1, 2)
+QUICK = dict(floors=(0.5, 1.0, 1.5), walls=(None, 0.25, 0.75), floor_r=(0.6, 0.9), seeds=(1,))
+HEIGHT_BIAS_M = {1: 0.08, 2: -0.08, 3: 0.0}
+HEIGHT_SCALE_ERROR = {1: 0.08, 2: -0.08, 3: 0.0}
+GROUND_M = 0.10
+GROUND_S = 1.0
+CLIMB_M_S = 0.4
+FOUND_M = 0.01
+WRONG_M = 0.02
+FLOOR_RANGE_M = (0.2, 1.5)
+
+
+@dataclass
+class Run:
+    method: str
+    floor_m: float | None
+    floor_r: float
+    wall_m: float | None
+    seed: int
+    n: int
+    phantom: float
+    found: float
+    floor_rate: float
+    floor_err_m: float
+
+
+def table():
+    rec = {d: render_recording(FS_HZ, TABLE_SECONDS, d, None, seed=500 + i,
+                               geometry=Geometry(floor_height_m=CALIBRATION_FLOOR_M))
+           for i, d in enumerate(TABLE_DUTIES)}
+    return build_table(rec, FS_HZ)
+
+
+def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) -> Run:
+    """One flight, scored over its hover at ``floor_m``. ``takeoff``: from the ground
+    (the microphone ``GROUND_M`` above the floor, motors running for ``GROUND_S``),
+    climbing at ``CLIMB_M_S`` to the hover; the height is told with a scale error of
+    ``HEIGHT_SCALE_ERROR`` (barometer: exact at the ground where it armed, off by 8 % of
+    the climb) and the spread the companion gives it (``local_height_std_m``). Else the flight starts in the hover (the companion started in flight),
+    the height told ``HEIGHT_BIAS_M`` off."""
+    geo = Geometry(floor_height_m=floor_m, floor_reflection_coefficient=floor_r,
+                   reflection_coefficient=wall_r)
+    climb_s = 0.0 if floor_m is None or not takeoff else (floor_m - GROUND_M) / CLIMB_M_S
+    start_s = GROUND_S + climb_s if takeoff and floor_m is not None else 0.0
+    scale = 1.0 + HEIGHT_SCALE_ERROR[seed]
+
+    def height(t):
+        return np.clip(GROUND_M + CLIMB_M_S * (np.asarray(t) - GROUND_S), GROUND_M, floor_m)
+
+    floor_arg = height if start_s > 0 else None
+    x = render_recording(FS_HZ, start_s + FLIGHT_SECONDS, TEST_DUTY, wall_m, geometry=geo,
+                         seed=1000 * seed + 7, floor_height_m=floor_arg).astype(np.float32)
+    est = make_estimator(method, tab)
+    out = []
+    for i in range(0, x.size, BLOCK):
+        if floor_m is not None and hasattr(est, "set_height"):
+            if start_s > 0:
+                t = (i + BLOCK / 2) / FS_HZ
+                h = float(height(t))
+                rate = CLIMB_M_S if GROUND_S < t < start_s else 0.0
+                told = (h - GROUND_M) * scale
+                est.set_height(GROUND_M + told, local_height_std_m(told), rate * scale)
+            else:
+                est.set_height(floor_m + HEIGHT_BIAS_M[seed], LOCAL_HEIGHT_STD_M, 0.0)
+        out += est.process(x[i:i + BLOCK], TEST_DUTY)
+    out = [e for e in out if e.reason != "filling window" and e.t_s >= start_s]
+    d = np.array([np.nan if e.distance_m is None else e.distance_m for e in out])
+    fl = np.array([np.nan if getattr(e, "floor_m", None) is None else e.floor_m for e in out])
+    has = ~np.isnan(d)
+    if wall_m is None:
+        phantom, found = has.mean(), float("nan")
+    else:
+        phantom = (has & (np.abs(d - wall_m) > WRONG_M)).mean()
+        found = (has & (np.abs(d - wall_m) <= FOUND_M)).mean()
+    has_f = ~np.isnan(fl)
+    err = float(np.median(np.abs(fl[has_f] - floor_m))) if has_f.any() and floor_m else float("nan")
+    return Run(method, floor_m, floor_r, wall_m, seed, len(out), float(phantom), float(found),
+               float(has_f.mean()), err)
+
+
+def pct(v) -> str:
+    return "–" if v is None or np.isnan(v) else f"{100 * v:.1f} %"
+
+
+def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> str:
+    lines = []
+    for method in ("default", "paper"):
+        rs = [r for r in runs if r.method == method and r.floor_m is not None]
+        ph = np.mean([r.phantom for r in rs])
+        ph_none = np.mean([r.phantom for r in rs if r.wall_m is None])
+        worst = max(rs, key=lambda r: r.phantom)
+        lines.append(f"- **{method}**: phantom walls {pct(ph)} of updates over all flights "
+                     f"with a floor ({pct(ph_none)} with no wall); worst flight {pct(worst.phantom)} "
+                     f"(floor {worst.floor_m} m, R {worst.floor_r}, wall {worst.wall_m})")
+    lines.append("")
+    lines.append("Walls found (within 1 cm) with the floor, against the same flight without "
+                 "one (default method; points = percentage points):")
+    lines.append("")
+    lines.append("| floor H, m | floor R | " + " | ".join(f"wall {w} m" for w in WALLS_M if w) + " |")
+    lines.append("|---|---|" + "---|" * sum(1 for w in WALLS_M if w))
+    drops = []
+    for h in sorted({r.floor_m for r in runs if r.floor_m is not None}):
+        for fr in sorted({r.floor_r for r in runs if r.floor_m is not None}):
+            cells = []
+            for w in WALLS_M:
+                if w is None:
+                    continue
+                with_f = [r.found for r in runs if r.method == "default" and r.floor_m == h
+                          and r.floor_r == fr and r.wall_m == w]
+                without = [r.found for r in runs if r.method == "default" and r.floor_m is None
+                           and r.wall_m == w]
+                if not with_f or not without:
+                    cells.append("–")
+                    continue
+                a, b = float(np.mean(with_f)), float(np.mean(without))
+                drops.append(b - a)
+                cells.append(f"{100 * a:.0f} / {100 * b:.0f}")
+            lines.append(f"| {h} | {fr} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Each cell: % with the floor / % without it.")
+    lines.append("")
+    worst_drop = max(drops) if drops else float("nan")
+    lines.append(f"- Largest drop: {100 * worst_drop:.1f} points; mean {100 * np.mean(drops):.1f} "
+                 "points (target: within 5 points)")
+    lines.append("")
+    lines.append("Floor estimates (default method), all walls and seeds together:")
+    lines.append("")
+    lines.append("| floor H, m | floor R | updates with a floor | median error | "
+                 "a wall with the same ripple, no floor: found |")
+    lines.append("|---|---|---|---|---|")
+    in_range = []
+    for h in sorted({r.floor_m for r in runs if r.floor_m is not None}):
+        for fr in sorted({r.floor_r for r in runs if r.floor_m is not None}):
+            rs = [r for r in runs if r.method == "default" and r.floor_m == h and r.floor_r == fr]
+            if not rs:
+                continue
+            rate = float(np.mean([r.floor_rate for r in rs]))
+            errs = [r.floor_err_m for r in rs if not np.isnan(r.floor_err_m)]
+            err = float(np.median(errs)) if errs else float("nan")
+            if FLOOR_RANGE_M[0] <= h <= FLOOR_RANGE_M[1] and fr >= 0.9:
+                in_range.append((rate, err))
+            lines.append(f"| {h} | {fr} | {pct(rate)} | "
+                         f"{'–' if np.isnan(err) else f'{1000 * err:.1f} mm'} | "
+                         f"{pct(same_wall[h]) if fr >= 0.9 else ''} |")
+    lines.append("")
+    if in_range:
+        lines.append(f"- Floors 0.2-1.5 m reflecting as a wall does (R 0.9): worst detection "
+                     f"{pct(min(r for r, _ in in_range))}, worst median error "
+                     f"{1000 * np.nanmax([e for _, e in in_range]):.1f} mm "
+                     "(targets: >= 90 %, <= 10 mm)")
+    lines.append("")
+    lines.append(f"{len(runs)} flights of {FLIGHT_SECONDS:g} s, {'quick' if quick else 'full'} "
+                 f"grid, {elapsed_s:.0f} s.")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="a smaller grid")
+    args = p.parse_args(argv)
+    grid = QUICK if args.quick else dict(floors=FLOORS_M, walls=WALLS_M, floor_r=FLOOR_R,
+                                         seeds=SEEDS)
+    t0 = time.perf_counter()
+    tab = table()
+    runs = []
+    # The same ripple as each floor's (a wall at its apparent distance has the floor's
+    # delay and, with the same coefficient, its amplitude), with no floor: how often a
+    # wall is found where the floor is looked for.
+    same_wall = {}
+    for h in grid["floors"]:
+        apparent = float(distance_from_path_difference_m(floor_path_difference_m(h)))
+        same_wall[h] = float(np.mean([fly(tab, "default", None, 0.0, apparent, seed, 0.9).found
+                                      for seed in grid["seeds"]]))
+    modes = {}
+    for takeoff in (True, False):
+        runs = []
+        for seed in grid["seeds"]:
+            for w in grid["walls"]:
+                if w is not None:
+                    runs.append(fly(tab, "default", None, 0.0, w, seed))
+                for h in grid["floors"]:
+                    for fr in grid["floor_r"]:
+                        for method in ("default", "paper"):
+                            runs.append(fly(tab, method, h, fr, w, seed, takeoff=takeoff))
+            print(f"{'take-off' if takeoff else 'in flight'}: seed {seed} done, "
+                  f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        modes[takeoff] = runs
+    elapsed = time.perf_counter() - t0
+    body = ("## From take-off\n\nThe vehicle arms on the ground and climbs at "
+            f"{CLIMB_M_S} m/s to the hover; the height is told with a "
+            f"{100 * HEIGHT_SCALE_ERROR[1]:.0f} % scale error (as a barometer: exact where it "
+            "armed). Scored over the hover.\n\n"
+            + report(modes[True], same_wall, elapsed, args.quick)
+            + "\n\n## Started in flight\n\nThe companion starts in the hover (restarted "
+            f"in flight): the height told {100 * HEIGHT_BIAS_M[1]:.0f} cm off, no floor "
+            "history.\n\n" + report(modes[False], same_wall, elapsed, args.quick))
+    cmd = "python benchmarks/bench_floor.py" + (" --quick" if args.quick else "")
+    path = resultfile.write("floor", "Floor benchmark", body, cmd)
+    print(path.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

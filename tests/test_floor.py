@@ -1,0 +1,366 @@
+"""The floor is not a wall: the floor's geometry, the estimator's floor track, where the
+companion gets the height, and the downward DISTANCE_SENSOR it may send."""
+
+import json
+import math
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.calibrate import build_table
+from companion.config import CompanionConfig, SensorConfig, merge
+from companion.errors import ConfigError
+from companion.estimator import DefaultEstimator
+from companion.physics import (distance_from_path_difference_m, floor_path_difference_m,
+                               height_from_floor_path_m)
+from companion.policy import SensorState, floor_reading_for
+from companion.vehicle import LOCAL_HEIGHT_STD_M, VehicleState, local_height_std_m
+from mavlink_bridge import messages as m
+from sim.acoustics import Geometry, render_recording, write_wav
+
+FS_HZ = 44100
+DUTIES = (0.45, 0.50, 0.55)
+DUTY = 0.525                      # between two rows, as in flight
+SEED = 93000
+
+
+@pytest.fixture(scope="module")
+def floor_table():
+    """Calibrated as a user would: hovering high, the floor 3 m below."""
+    rec = {d: render_recording(FS_HZ, 5.0, d, None, seed=SEED + i,
+                               geometry=Geometry(floor_height_m=3.0))
+           for i, d in enumerate(DUTIES)}
+    return build_table(rec, FS_HZ)
+
+
+def flight(table, floor_m, wall_m, *, height=None, seconds=4.0, seed=1):
+    """Run the default estimator over a hover; returns the updates after the window filled."""
+    x = render_recording(FS_HZ, seconds, DUTY, wall_m, seed=SEED + 100 + seed,
+                         geometry=Geometry(floor_height_m=floor_m)).astype(np.float32)
+    est = DefaultEstimator(table)
+    if height is not None:
+        est.set_height(*height)
+    out = []
+    for i in range(0, x.size, 4096):
+        out += est.process(x[i:i + 4096], DUTY)
+    return [e for e in out if e.reason != "filling window"]
+
+
+def distances(updates):
+    return np.array([np.nan if e.distance_m is None else e.distance_m for e in updates])
+
+
+def floors(updates):
+    return np.array([np.nan if e.floor_m is None else e.floor_m for e in updates])
+
+
+# ------------------------------------------------------------------ geometry
+
+@pytest.mark.parametrize("height_m", [0.05, 0.3, 1.0, 2.5])
+def test_floor_path_is_the_image_model_of_the_simulator_and_inverts(height_m):
+    geo = Geometry(source_axial_m=0.15, floor_height_m=height_m)
+    r_d = geo.direct_path_m
+    r_f = math.sqrt(r_d ** 2 + (2 * height_m) ** 2)
+    assert floor_path_difference_m(height_m, 0.15) == pytest.approx(r_f - r_d, rel=1e-12)
+    assert height_from_floor_path_m(floor_path_difference_m(height_m, 0.15, 0.05), 0.15, 0.05) \
+        == pytest.approx(height_m, rel=1e-9)
+    # Not 2 H: to the wall formula the floor is a nearer wall.
+    assert distance_from_path_difference_m(r_f - r_d, 0.15) < height_m
+    np.testing.assert_allclose(floor_path_difference_m(np.array([height_m]), 0.15), [r_f - r_d])
+
+
+# ------------------------------------------------------------------ estimator
+
+def test_without_a_height_the_floor_reads_as_a_wall(floor_table):
+    """What the floor issue found: a floor 0.6 m below and no wall gives a 'wall' at the
+    floor's apparent distance. (This is why the companion needs the height.)"""
+    d = distances(flight(floor_table, 0.6, None))
+    apparent = distance_from_path_difference_m(floor_path_difference_m(0.6, 0.15), 0.15)
+    assert np.mean(~np.isnan(d)) > 0.9
+    assert np.nanmedian(d) == pytest.approx(apparent, abs=0.01)
+
+
+@pytest.mark.parametrize("floor_m, told_m", [(0.6, 0.68), (0.4, 0.32), (1.0, 1.0)])
+def test_with_a_rough_height_no_phantom_wall_and_the_floor_measured(floor_table, floor_m, told_m):
+    ups = flight(floor_table, floor_m, None, height=(told_m, LOCAL_HEIGHT_STD_M, 0.0))
+    assert np.all(np.isnan(distances(ups)))            # never a wall that is not there
+    f = floors(ups)
+    late = f[len(f) // 3:]
+    if floor_m <= 0.6:
+        assert np.mean(~np.isnan(late)) >= 0.9
+    assert np.any(~np.isnan(late))
+    assert np.nanmedian(np.abs(late - floor_m)) <= 0.01
+    quality = [e.floor_quality for e in ups if e.floor_m is not None]
+    assert all(1 <= q <= 100 for q in quality)
+
+
+def test_wall_and_floor_both_tracked_and_never_swapped(floor_table):
+    # A height good to a few cm: both, each in its own track.
+    ups = flight(floor_table, 0.4, 0.6, height=(0.42, 0.04, 0.0), seconds=5.0)
+    d, f = distances(ups), floors(ups)
+    late = slice(len(ups) // 2, None)
+    assert np.mean(np.abs(d[late] - 0.6) <= 0.01) >= 0.9
+    assert np.nanmax(np.abs(d - 0.6)) <= 0.02
+    assert np.mean(np.abs(f[late] - 0.4) <= 0.01) >= 0.9
+
+
+@pytest.mark.parametrize("floor_m, wall_m, told_m", [(0.4, 0.6, 0.52), (0.5, 0.5, 0.58),
+                                                     (0.3, 0.5, 0.38)])
+def test_a_wall_inside_the_heights_range_is_not_guessed_at(floor_table, floor_m, wall_m, told_m):
+    """The height told 8-12 cm high with its 15 cm spread: the wall lies where the floor
+    may be. Nothing tells which is which, so neither is reported as the other: no
+    distance that is not the wall (the floor's place, or the wall's double reflection
+    in the floor just beyond it), no floor that is not the floor."""
+    ups = flight(floor_table, floor_m, wall_m, height=(told_m, LOCAL_HEIGHT_STD_M, 0.0))
+    d, f = distances(ups), floors(ups)
+    assert not np.any(np.abs(d[~np.isnan(d)] - wall_m) > 0.02)
+    assert not np.any(np.abs(f[~np.isnan(f)] - floor_m) > 0.02)
+
+
+def test_a_wall_at_the_floors_apparent_distance_gives_no_distance(floor_table):
+    """A wall flown into the floor's apparent distance is not guessed at: no wall
+    reading while they coincide, and the reason says why."""
+    floor_m = 0.5
+    apparent = distance_from_path_difference_m(floor_path_difference_m(floor_m, 0.15), 0.15)
+    speed = 0.08
+    start = apparent + 0.16
+    x = render_recording(FS_HZ, 5.0, DUTY, lambda t: start - speed * t, seed=SEED + 7,
+                         geometry=Geometry(floor_height_m=floor_m)).astype(np.float32)
+    est = DefaultEstimator(floor_table)
+    est.set_height(floor_m, 0.05, 0.0)
+    est.set_rate_hint(-speed)
+    ups = []
+    for i in range(0, x.size, 4096):
+        ups += est.process(x[i:i + 4096], DUTY)
+    ups = [e for e in ups if e.reason != "filling window"]
+    truth = np.array([start - speed * e.t_s for e in ups])
+    d = distances(ups)
+    assert np.mean(~np.isnan(d)) > 0.2                           # the wall was found
+    assert np.nanmax(np.abs(d - truth)) <= 0.02                  # and never the floor
+    near = np.abs(truth - apparent) < 0.01
+    assert near.any() and np.all(np.isnan(d[near]))
+    assert any(e.reason == "wall and floor at the same apparent distance" for e in ups)
+
+
+def test_height_ignored_values_and_no_floor_without_one(floor_table):
+    est = DefaultEstimator(floor_table)
+    for bad in (None, float("nan"), -1.0, 0.0):
+        est.set_height(bad)
+        assert est._height is None
+    ups = flight(floor_table, None, 0.5, height=None)
+    assert all(e.floor_m is None for e in ups)
+    d = distances(ups)
+    assert np.mean(np.abs(d - 0.5) <= 0.01) > 0.9
+
+
+# ------------------------------------------------------------------ the vehicle's height
+
+def rx(msg, sysid=1, compid=1):
+    return m.Received(msg, sysid, compid, 0.0)
+
+
+def heartbeat(armed):
+    return m.Heartbeat(type=m.MAV_TYPE_QUADROTOR, autopilot=m.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                       base_mode=m.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0, custom_mode=4,
+                       system_status=m.MAV_STATE_ACTIVE)
+
+
+def lpn(z, vz=0.0):
+    return m.LocalPositionNed(0, 0.0, 0.0, z, 0.0, 0.0, vz)
+
+
+def test_height_from_local_position_against_the_ground_then_global_then_none():
+    v = VehicleState(merge(CompanionConfig(), {"sensor": {"mic_height_on_ground_m": 0.12}}))
+    v.on_message(rx(heartbeat(False)), 0.0)
+    v.on_message(rx(lpn(-0.3)), 0.0)                   # EKF origin not at the ground
+    assert v.height_above_floor(0.0)[:1] == (0.12,) and v.height_above_floor(0.0)[3] == "on the ground"
+    v.on_message(rx(heartbeat(True)), 1.0)
+    v.on_message(rx(lpn(-1.3, vz=-0.5)), 1.1)          # 1 m up, climbing at 0.5 m/s
+    h, std, rate, source = v.height_above_floor(1.2)
+    # The EKF's height is good near where it armed; its spread grows with the climb.
+    assert (source, std) == ("local_position_ned", pytest.approx(0.13))
+    assert local_height_std_m(0.0) == 0.03 and local_height_std_m(5.0) == LOCAL_HEIGHT_STD_M
+    assert h == pytest.approx(1.12) and rate == pytest.approx(0.5)
+    v.on_message(rx(m.GlobalPositionInt(0, 0, 0, 0, 900, 0, 0, 20)), 1.5)
+    # LOCAL_POSITION_NED goes stale: the height above home takes over.
+    h, std, rate, source = v.height_above_floor(2.3)
+    assert source == "global_position_int" and h == pytest.approx(1.02) and rate == pytest.approx(-0.2)
+    assert v.height_above_floor(3.0) is None
+
+
+def test_first_heard_armed_has_no_ground_reference_and_uses_height_above_home():
+    v = VehicleState(CompanionConfig())
+    v.on_message(rx(heartbeat(True)), 0.0)
+    v.on_message(rx(lpn(-1.0)), 0.1)
+    assert v.height_above_floor(0.2) is None
+    v.on_message(rx(m.GlobalPositionInt(0, 0, 0, 0, 800, 0, 0, 0)), 0.3)
+    assert v.height_above_floor(0.4)[0] == pytest.approx(0.9)
+
+
+def test_downward_rangefinder_first_but_not_our_own_echo():
+    ds = m.DistanceSensor(0, 10, 400, 73, 0, 0, 25, 0)
+    v = VehicleState(CompanionConfig())
+    v.on_message(rx(heartbeat(True)), 0.0)
+    v.on_message(rx(m.GlobalPositionInt(0, 0, 0, 0, 800, 0, 0, 0)), 0.1)
+    v.on_message(rx(ds), 0.1)
+    assert v.height_above_floor(0.2)[::3] == (0.73, "rangefinder")
+    v.on_message(rx(m.DistanceSensor(0, 10, 400, 5, 0, 0, 25, 0)), 0.3)   # below its minimum
+    assert v.height_above_floor(0.4)[0] == 0.73
+    echo = VehicleState(merge(CompanionConfig(), {"sensor": {"report_floor": True}}))
+    echo.on_message(rx(heartbeat(True)), 0.0)
+    echo.on_message(rx(m.GlobalPositionInt(0, 0, 0, 0, 800, 0, 0, 0)), 0.1)
+    echo.on_message(rx(ds), 0.1)
+    assert echo.height_above_floor(0.2)[3] == "global_position_int"
+
+
+def test_height_streams_requested_except_for_a_downward_sensor():
+    v = VehicleState(CompanionConfig())
+    v.on_message(rx(heartbeat(False)), 0.0)
+    asked = v.streams_to_request(0.0)
+    assert asked[m.MSG_ID_GLOBAL_POSITION_INT] == 100_000
+    assert asked[m.MSG_ID_LOCAL_POSITION_NED] == 100_000
+    down = VehicleState(merge(CompanionConfig(), {"sensor": {"orientation": 25}}))
+    down.on_message(rx(heartbeat(False)), 0.0)
+    assert m.MSG_ID_GLOBAL_POSITION_INT not in down.streams_to_request(0.0)
+    assert down.height_above_floor(0.0) is None
+
+
+# ------------------------------------------------------------------ what is sent
+
+def test_floor_reading_flying_in_range_keepalive_on_the_ground_nothing_else():
+    cfg = SensorConfig(report_floor=True, floor_min_distance_m=0.15, floor_max_distance_m=2.0)
+    ok = dict(floor_m=0.734, std_m=0.004, quality=80, config=cfg)
+    for state in (SensorState.MEASURING, SensorState.NO_ESTIMATE):   # the wall's state
+        r = floor_reading_for(state, **ok)
+        assert (r.current_distance_cm, r.min_distance_cm, r.max_distance_cm) == (73, 15, 200)
+        assert r.covariance_cm2 == 1 and r.signal_quality == 80 and not r.keepalive
+    for floor_m in (None, 0.10, 2.5):
+        assert floor_reading_for(SensorState.MEASURING, **{**ok, "floor_m": floor_m}) is None
+    for state in (SensorState.NO_AUTOPILOT, SensorState.FAULT):
+        assert floor_reading_for(state, **ok) is None
+    # On the ground: "out of range low" (ArduPilot's rangefinder pre-arm check passes).
+    for state in (SensorState.DISARMED, SensorState.SPINNING_UP):
+        r = floor_reading_for(state, **ok)
+        assert r.keepalive and r.current_distance_cm == 14 and r.signal_quality == 1
+        assert floor_reading_for(state, **{**ok, "config": replace(cfg, keepalive=False)}) is None
+
+
+def test_report_floor_config_checks():
+    with pytest.raises(ConfigError, match="sensor.report_floor"):
+        merge(CompanionConfig(), {"sensor": {"report_floor": True, "orientation": 25}})
+    with pytest.raises(ConfigError, match="sensor.floor_min_distance_m"):
+        merge(CompanionConfig(), {"sensor": {"floor_min_distance_m": 3.0}})
+    with pytest.raises(ConfigError, match="sensor.mic_height_on_ground_m"):
+        merge(CompanionConfig(), {"sensor": {"report_floor": True, "mic_height_on_ground_m": 0.2}})
+
+
+# ------------------------------------------------------------------ command line
+
+def test_estimate_cli_height_gives_floor_m_and_no_phantom(floor_table, tmp_path):
+    table = tmp_path / "t.npz"
+    floor_table.save(table)
+    wav = tmp_path / "floor.wav"
+    write_wav(wav, render_recording(FS_HZ, 3.0, DUTY, None, seed=SEED + 50,
+                                    geometry=Geometry(floor_height_m=0.5)), FS_HZ)
+    log = tmp_path / "h.csv"
+    log.write_text("t_s,height_m\n0,0.46\n3,0.47\n")
+
+    def run(*extra):
+        return subprocess.run([sys.executable, "-m", "companion", "estimate", str(wav),
+                               "--calibration", str(table), "--duty", str(DUTY), *extra],
+                              capture_output=True, text=True, timeout=120)
+
+    plain = [json.loads(line) for line in run().stdout.splitlines()]
+    assert sum(r["distance_m"] is not None for r in plain) > len(plain) / 2   # the floor as a wall
+    for extra in (["--height-m", "0.46"], ["--height-log", str(log)]):
+        rows = [json.loads(line) for line in run(*extra).stdout.splitlines()]
+        assert all(r["distance_m"] is None for r in rows)
+        got = [r["floor_m"] for r in rows if r["floor_m"] is not None]
+        assert len(got) > len(rows) / 2 and abs(np.median(got) - 0.5) <= 0.01
+    for extra, msg in ((["--height-m", "-1"], "--height-m -1 is outside"),
+                       (["--height-log", str(tmp_path / "none.csv")], "no such height log"),
+                       (["--height-m", "1", "--height-log", str(log)], "not allowed with")):
+        r = run(*extra)
+        assert r.returncode != 0 and msg in r.stderr and "Traceback" not in r.stderr
+
+
+def test_several_reflectors_each_tracked_the_floor_among_them_without_a_height(floor_table):
+    """Without a height the floor is one more reflector: the wall is reported, the floor
+    is confirmed and tracked on its own as another (``others_m``), never mixed up."""
+    apparent = distance_from_path_difference_m(floor_path_difference_m(0.4, 0.15), 0.15)
+    ups = flight(floor_table, 0.4, 0.6, seconds=5.0)
+    d = distances(ups)
+    late = ups[len(ups) // 3:]
+    assert np.mean(np.abs(d[len(ups) // 3:] - 0.6) <= 0.01) >= 0.9
+    seen = [o for e in late for o in e.others_m]
+    assert seen and np.median(np.abs(np.array(seen) - apparent)) <= 0.03
+    assert all(abs(o - 0.6) > 0.05 for o in seen)          # the wall is not among them
+    # With the height the floor has its own track and is not an "other" reflector.
+    told = flight(floor_table, 0.4, 0.6, height=(0.4, LOCAL_HEIGHT_STD_M, 0.0), seconds=5.0)
+    assert not [o for e in told for o in e.others_m if abs(o - apparent) < 0.03]
+
+
+def test_height_log_is_linear_between_rows_held_after_and_unknown_before():
+    from companion.cli import _height_at
+    t, h = np.array([1.0, 3.0, 4.0]), np.array([0.5, 1.0, 1.0])
+    assert _height_at(0.5, t, h) == (None, None)
+    assert _height_at(2.0, t, h) == pytest.approx((0.75, 0.25))
+    assert _height_at(3.5, t, h) == pytest.approx((1.0, 0.0))
+    assert _height_at(9.0, t, h) == pytest.approx((1.0, 0.0))
+
+
+def test_a_floor_under_the_calibration_is_kept_out_of_the_wall_search():
+    """Calibrated on the ground (the floor 0.10 m below, a motor test): that floor is in
+    every row, and flown higher its trace reads as a wall at its apparent distance
+    unless the table says how high the calibration was (``calibrate --height-m``)."""
+    rec = {d: render_recording(FS_HZ, 4.0, d, None, seed=SEED + 60 + i,
+                               geometry=Geometry(floor_height_m=0.10))
+           for i, d in enumerate(DUTIES)}
+    x = render_recording(FS_HZ, 3.0, DUTY, 0.30, seed=SEED + 70).astype(np.float32)
+    apparent = distance_from_path_difference_m(floor_path_difference_m(0.10, 0.15), 0.15)
+    for height, phantom_expected in ((None, True), (0.10, False)):
+        table = build_table(rec, FS_HZ, calibration_height_m=height)
+        assert table.meta.get("calibration_height_m") == height
+        est = DefaultEstimator(table)
+        ups = []
+        for i in range(0, x.size, 4096):
+            ups += est.process(x[i:i + 4096], DUTY)
+        d = distances([e for e in ups if e.reason != "filling window"])
+        near_floor = np.abs(d - apparent) < 0.02
+        assert near_floor.any() == phantom_expected
+        if not phantom_expected:
+            assert np.mean(np.abs(d - 0.30) <= 0.01) >= 0.9
+
+
+def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table):
+    """Armed on the ground (the floor 0.10 m below), a climb at 0.4 m/s to 0.5 m with a
+    wall 0.25 m ahead, the height told as a barometer would (8 % scale error): the
+    floor is found on the ground, followed up (through the wall's apparent distance),
+    its offset learned; in the hover both are measured, each as itself."""
+    from companion.vehicle import local_height_std_m
+
+    ground, rate, top = 0.10, 0.4, 0.5
+    start_s = 1.0 + (top - ground) / rate
+
+    def height(t):
+        return np.clip(ground + rate * (np.asarray(t) - 1.0), ground, top)
+
+    x = render_recording(FS_HZ, start_s + 3.0, DUTY, 0.25, seed=SEED + 80,
+                         floor_height_m=height, geometry=Geometry(floor_height_m=top)
+                         ).astype(np.float32)
+    est = DefaultEstimator(floor_table)
+    ups = []
+    for i in range(0, x.size, 4096):
+        t = (i + 2048) / FS_HZ
+        told = (float(height(t)) - ground) * 1.08
+        est.set_height(ground + told, local_height_std_m(told), rate * 1.08 if 1.0 < t < start_s else 0.0)
+        ups += est.process(x[i:i + 4096], DUTY)
+    hover = [e for e in ups if e.t_s > start_s + 0.6]
+    d, f = distances(hover), floors(hover)
+    assert np.mean(np.abs(d - 0.25) <= 0.01) >= 0.9
+    assert np.mean(np.abs(f - top) <= 0.01) >= 0.9
+    every = distances([e for e in ups if e.reason != "filling window"])
+    assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom

@@ -1,0 +1,57 @@
+"""The estimator on the real motor recording (``../shared/data``), not only on its own
+simulator: a table calibrated from the first 14 s, a wall modelled into the rest."""
+
+import numpy as np
+import pytest
+
+from companion.calibrate import build_table
+from companion.estimator import DefaultEstimator, EstimatorConfig
+from companion.wavio import read_wav
+from sim.real import add_reflection
+
+DUTY = 0.7          # the recording's throttle (all motors at 70 %)
+
+
+@pytest.fixture(scope="module")
+def real(real_wav):
+    x, fs = read_wav(real_wav)
+    return x, fs, build_table({DUTY: x[:int(14 * fs)]}, fs)
+
+
+def run(table, y, window_s):
+    est = DefaultEstimator(table, EstimatorConfig(window_s=window_s))
+    out = []
+    for i in range(0, y.size, 2048):
+        out += est.process(y[i:i + 2048], DUTY)
+    return est, [e for e in out if e.reason != "filling window"]
+
+
+@pytest.mark.parametrize("window_s", [0.5, 1.0])
+def test_strong_wall_on_real_motor_noise_is_measured_in_95_percent_of_updates(real, window_s):
+    """-10.5 dB at 0.15 m (default geometry). Real motors beat and wander by several dB
+    within a window: the level gate learned from the calibration recordings lets that
+    through, where a fixed 4 dB gate threw away half the updates."""
+    x, fs, table = real
+    y = add_reflection(x[int(16 * fs):], fs, 0.15).astype(np.float32)
+    est, ups = run(table, y, window_s)
+    d = np.array([np.nan if e.distance_m is None else e.distance_m for e in ups])
+    assert est.level_change_db > est.config.max_level_change_db     # learned, not the default
+    assert np.mean(np.abs(d - 0.15) <= 0.005) >= 0.95
+
+
+def test_a_noise_burst_on_real_motor_noise_never_reads_as_a_wall(real):
+    """A broadband burst 12 dB above the motors for 1.5 s (wind on the microphone): no
+    distance from any window that holds a part of it, though the learned gate is wider
+    than the fixed one. (The recording itself has a reflector near 1.27 m, from its
+    room, that the table does not fully cancel: updates away from the burst may report
+    it, so only the burst's windows are checked.)"""
+    x, fs, table = real
+    y = x[int(16 * fs):].astype(np.float32).copy()
+    rng = np.random.default_rng(5)
+    start_s, length_s = 3.0, 1.5
+    start, n = int(start_s * fs), int(length_s * fs)
+    y[start:start + n] += (rng.standard_normal(n) * 4.0 * float(np.std(y))).astype(np.float32)
+    est, ups = run(table, y, 0.5)
+    touched = [e for e in ups if start_s < e.t_s < start_s + length_s + est.config.window_s + 0.05]
+    assert touched and not [e.distance_m for e in touched if e.distance_m is not None]
+    assert any((e.reason or "").startswith("sound level") for e in touched)
