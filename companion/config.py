@@ -88,7 +88,10 @@ class ThrottleConfig:
     servo_channels: tuple[int, ...] = (1, 2, 3, 4)
     pwm_min_us: int = 1000
     pwm_max_us: int = 2000
-    rpm_max: float = 22000.0             # esc_rpm: duty = (rpm / rpm_max) ** (1 / rpm_exponent)
+    #: esc_rpm only: the motors' rpm at full throttle, duty = (rpm / rpm_max) ** (1 /
+    #: rpm_exponent). Unset (0) by default: it is the user's vehicle's, and needed
+    #: only with esc_rpm (a clear error then).
+    rpm_max: float = 0.0
     rpm_exponent: float = 0.5
     stale_s: float = 0.5                 # no throttle update for this long: no estimates
 
@@ -275,6 +278,10 @@ def _looks_like_link_url(url: str) -> bool:
 
 def validate(c: CompanionConfig) -> None:
     """Raise ConfigError naming the first out-of-range key."""
+    if c.throttle.source == "esc_rpm" and not c.throttle.rpm_max > 0:
+        raise ConfigError("throttle.rpm_max is not set: with throttle.source = \"esc_rpm\" "
+                          "give the motors' rpm at full throttle (ESC telemetry during a "
+                          "motor test at 100 %)")
     checks = [
         ("identity.system_id", 0 <= c.identity.system_id <= 255),
         ("identity.component_id", 1 <= c.identity.component_id <= 255),
@@ -308,7 +315,7 @@ def validate(c: CompanionConfig) -> None:
          and all(1 <= ch <= 16 for ch in c.throttle.servo_channels)),
         ("throttle.pwm_min_us", 500 <= c.throttle.pwm_min_us < c.throttle.pwm_max_us),
         ("throttle.pwm_max_us", c.throttle.pwm_max_us <= 2500),
-        ("throttle.rpm_max", c.throttle.rpm_max > 0),
+        ("throttle.rpm_max", c.throttle.rpm_max >= 0),
         ("throttle.rpm_exponent", c.throttle.rpm_exponent > 0),
         ("throttle.stale_s", c.throttle.stale_s > 0),
         ("temperature.source", c.temperature.source in TEMPERATURE_SOURCES),

@@ -109,7 +109,7 @@ IMAGE_TOLERANCE_M = 0.015
 IMAGE_KEEP_S = 0.5
 #: Half-width of the cells kept free of walls around the calibration floor's apparent
 #: distance, m (a few cells of the cepstrum's resolution).
-CALIBRATION_FLOOR_HALF_M = 0.015
+CALIBRATION_FLOOR_HALF_M = 0.02
 #: Further reflectors tracked besides the wall and the floor, and the peaks offered to
 #: them per update.
 N_OTHER_TRACKS = 2
@@ -1287,6 +1287,9 @@ class DefaultEstimator(StreamingEstimator):
                                      for d in images):
             gated, same = None, True
         cal = self._calibration_floor_cells()
+        if gated is not None and cal is not None \
+                and cal[0] <= an.cell_of_distance(gated.distance_m) < cal[1]:
+            gated = None             # a track drawn into the calibration floor's trace
         image_cells = [self._cells(d, IMAGE_TOLERANCE_M) for d in images]
         if z is not None and (excl is not None or cal is not None or images):
             z = z.copy()
@@ -1573,8 +1576,11 @@ class DefaultEstimator(StreamingEstimator):
             centre, _ = self.floor_tracker.gate(t_s, self.lag_s, 0.0)
             if all(abs(centre - d) > 2 * self.config.tracker.gate_min_m for d in found):
                 found.append(centre)
+        # Pairs of different reflectors, and each with itself: a wall at the floor's own
+        # apparent distance is one peak with the floor, and its double image is the
+        # floor's with itself.
         images = [self._double_image_m(found[i], found[j])
-                  for i in range(len(found)) for j in range(i + 1, len(found))]
+                  for i in range(len(found)) for j in range(i, len(found))]
         self._images = (tuple(images), t_s)
         return images
 
@@ -1584,8 +1590,8 @@ class DefaultEstimator(StreamingEstimator):
         ``sqrt(r_a^2 + r_b^2 - r_d^2)`` is symmetric)."""
         geo = self.analyser.geometry
         r_d = math.hypot(*geo)
-        r_a = r_d + float(path_difference_m(float(a_m), *geo))
-        r_b = r_d + float(path_difference_m(float(b_m), *geo))
+        r_a = r_d + max(float(path_difference_m(float(a_m), *geo)), 0.0)
+        r_b = r_d + max(float(path_difference_m(float(b_m), *geo)), 0.0)
         delta = math.sqrt(r_a * r_a + r_b * r_b - r_d * r_d) - r_d
         return float(distance_from_path_difference_m(delta, *geo))
 

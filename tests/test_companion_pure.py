@@ -191,3 +191,13 @@ def test_bad_security_and_wallhold_settings_name_the_key(tmp_path, text, key):
     with pytest.raises(ConfigError) as exc:
         load_config(f, environ={})
     assert key in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_esc_rpm_needs_the_vehicles_own_rpm_max():
+    """rpm_max is the user's motors' figure: shipped unset, a clear error with esc_rpm."""
+    assert CompanionConfig().throttle.rpm_max == 0.0
+    with pytest.raises(ConfigError, match="throttle.rpm_max is not set") as exc:
+        merge(CompanionConfig(), {"throttle": {"source": "esc_rpm"}})
+    assert "\n" not in str(exc.value)
+    merge(CompanionConfig(), {"throttle": {"source": "esc_rpm", "rpm_max": 18000}})
+    merge(CompanionConfig(), {"throttle": {"source": "vfr_hud"}})     # not needed there
