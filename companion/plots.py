@@ -188,7 +188,7 @@ def plot_closed_loop(path, t_s, true_m, estimate_m, set_m, command_m_s, throttle
             floor = np.asarray(floor_m, dtype=float)
             n_read = int(np.count_nonzero(np.isfinite(floor)))
             ax.plot(t_s, floor, ".", color="tab:olive", ms=2.5,
-                    label=f"floor reading (DISTANCE_SENSOR down){'' if n_read else ': none'}")
+                    label=f"floor estimate (ACW_FLOOR){'' if n_read else ': none'}")
         ax.set_ylabel("above the floor, m")
         ax.set_ylim(bottom=0.0)
         ax.legend(loc="upper right", fontsize=8)
