@@ -186,7 +186,7 @@ class Metrics:
              else self.setpoints_after_mode_change == 0),
             ("setpoint rate while holding", f(self.setpoint_rate_hz, "Hz", 1, 1), ">= 10 Hz",
              None if self.setpoint_rate_hz is None else self.setpoint_rate_hz >= 10.0),
-            # The floor (downward DISTANCE_SENSOR): measured, no target yet.
+            # The floor (the companion's ACW_FLOOR estimates): measured, no target yet.
             ("floor: median |reading - true height|", f(self.floor_median_abs_error_m, "cm", 100, 1),
              "-", None),
             (f"floor: slots with a reading while above {FLOOR_AIRBORNE_M:g} m",

@@ -34,7 +34,8 @@ from companion.wallhold import (
 #: Gains for this file's idealized vehicle, whose disturbances add straight to its
 #: velocity (no autopilot loop rejects them): it needs a stiffer, faster controller
 #: than the product defaults, which are tuned in closed loop against the simulated
-#: ArduCopter (``companion sim --scenario bench``, README).
+#: ArduCopter (``companion sim --scenario bench``, README). The shipped defaults are
+#: checked against that ArduCopter's own dynamics at the end of this file.
 TUNED = WallHoldConfig(kp_1_s=9.0, ki_1_s2=0.5, kd=2.7, max_speed_m_s=1.0, max_accel_m_s2=8.0,
                        deadband_m=0.002, integral_limit_m_s=0.2)
 PERIOD_S = 1.0 / TUNED.rate_hz
@@ -674,3 +675,69 @@ def test_paper_servo_is_proportional_on_the_estimate_and_keeps_the_safety_rules(
 def test_controller_names_are_checked():
     with pytest.raises(ConfigError, match="wallhold.controller"):
         WallHoldConfig(controller="pid")
+
+
+# ------------------------------------------------- closed loop, the shipped defaults
+def fly_copter(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
+               set_distance=(), gusts=(), turbulence_m_s: float = 0.0):
+    """The shipped controller against the simulated ArduCopter's dynamics (its velocity
+    and position loops fitted to ArduCopter 4.7 SITL, ``sim.autopilot``): estimates of
+    the true distance 50 ms late with 1 mm noise, the EKF's position and velocity.
+    Returns ``(t_s, distance_m)`` at the controller's rate."""
+    from sim.autopilot import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S,
+                               ARDUCOPTER_VELOCITY_LOOP)
+    from sim.dynamics import DynamicsParams, Gust, MultirotorDynamics
+
+    params = DynamicsParams(drag_n_per_m_s=ARDUCOPTER_DRAG_N_PER_M_S,
+                            accel_max_m_s2=ARDUCOPTER_ACCEL_MAX_M_S2,
+                            turbulence_m_s=turbulence_m_s, gusts=tuple(Gust(*g) for g in gusts),
+                            **ARDUCOPTER_VELOCITY_LOOP)
+    vehicle = MultirotorDynamics(params, seed=seed, wall_profile=((0.0, start_m),))
+    vehicle.set_flying(0.0, True)
+    controller = WallHoldController(config)
+    controller.engage(0.0)
+    rng = np.random.default_rng(seed)
+    changes, history, measurement = sorted(set_distance), [], None
+    out_t, out_d = [], []
+    for k in range(int(round(seconds * config.rate_hz))):
+        state = vehicle.step(k / config.rate_hz)
+        distance = start_m - state.position_m[0]
+        history.append((state.t_s, distance, -state.velocity_m_s[0]))
+        late = [h for h in history if h[0] <= state.t_s - LATENCY_S]
+        if late:
+            t_m, d_m, rate_m_s = late[-1]
+            measurement = Measurement(t_m, d_m + rng.normal(0.0, DISTANCE_NOISE_M),
+                                      rate_m_s + rng.normal(0.0, RATE_NOISE_M_S))
+        while changes and changes[0][0] <= state.t_s:
+            controller.set_distance(changes.pop(0)[1])
+        command = controller.update(state.t_s, measurement, state.velocity_m_s[0], None,
+                                    state.position_m[0])
+        vehicle.set_target_velocity(state.t_s, command.velocity_m_s or 0.0, 0.0)
+        out_t.append(state.t_s)
+        out_d.append(distance)
+    return np.array(out_t), np.array(out_d)
+
+
+def test_shipped_defaults_step_settles_on_the_copter():
+    """Issue #4's step: 0.6 -> 0.35 m within ±2 cm in <= 3 s, overshoot <= 3 cm."""
+    t, d = fly_copter(WallHoldConfig(distance_m=0.6), start_m=0.6, seconds=8.0, seed=1,
+                      set_distance=((2.0, 0.35),))
+    error = d[t >= 2.0] - 0.35
+    outside = np.flatnonzero(np.abs(error) > 0.02)
+    assert outside.size and (outside[-1] + 1) / WallHoldConfig().rate_hz <= 3.0
+    assert -error.min() <= 0.03
+
+
+def test_shipped_defaults_keep_their_distance_in_a_3_m_s_wind_on_the_copter():
+    t, d = fly_copter(WallHoldConfig(distance_m=0.35), start_m=0.35, seconds=10.0, seed=2,
+                      gusts=((3.0, 3.0, 3.0),))
+    assert 0.15 <= d.min() < 0.30               # pushed, and kept off the wall
+    assert abs(d[-1] - 0.35) < 0.01
+
+
+def test_shipped_defaults_hold_within_1_cm_rms_in_turbulence_on_the_copter():
+    t, d = fly_copter(WallHoldConfig(distance_m=0.4), start_m=0.4, seconds=22.0, seed=3,
+                      turbulence_m_s=0.05)
+    error = d[t > 2.0] - 0.4
+    assert np.sqrt(np.mean(error ** 2)) <= 0.01
+    assert np.ptp(d) > 0.005                     # the turbulence did move it
