@@ -31,3 +31,25 @@ def test_every_linked_results_file_exists_with_date_commit_and_machine():
 def test_every_results_file_is_linked_from_the_readme():
     files = {f"benchmarks/results/{p.name}" for p in RESULTS.glob("*.md")}
     assert files - linked_results() == set()
+
+
+def test_every_test_the_readme_names_exists():
+    """The README's tables say which test proves each promise (the fault table, the
+    wall-hold and estimator sections): a renamed or removed test must not leave the
+    promise standing with nothing behind it."""
+    import ast
+
+    named = sorted(set(re.findall(r"(tests/[A-Za-z0-9_]+\.py)::([A-Za-z0-9_]+)", README)))
+    assert len(named) >= 20, named
+    missing = []
+    for rel, name in named:
+        path = ROOT / rel
+        if not path.is_file():
+            missing.append(f"{rel} (no such file)")
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        functions = {node.name for node in ast.walk(tree)
+                     if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))}
+        if name not in functions:
+            missing.append(f"{rel}::{name}")
+    assert not missing, missing
