@@ -48,7 +48,11 @@ WALL_M = 0.4
 UPDATE_RATE_HZ = FS_HZ / 1024
 #: Seeds of this file's simulations (other test files use others).
 SEED = 95000
-AUTOPILOT_TIMEOUT_S = 3.0            # [link] autopilot_timeout_s, the default
+#: [link] autopilot_timeout_s of this file's link run: 5 s, not the default 3 s. With 20 %
+#: of the datagrams lost for 8 s, three heartbeats in a row are lost in about one run in
+#: twenty ("autopilot lost", a second of no readings): that is the timeout doing its job,
+#: not what the loss test is about (losing the autopilot is the pause's test).
+AUTOPILOT_TIMEOUT_S = 5.0
 #: ArduPilot reports a DISTANCE_SENSOR sensor unhealthy after this long without one, s.
 ARDUPILOT_TIMEOUT_S = 0.5
 
@@ -123,9 +127,11 @@ def link_run(table_44k_path, tmp_path_factory):
                 "--audio-out", "-", "-q", "--arm", "--wall-m", str(WALL_M), "--duration", "90",
                 "--report", str(report), "--seed", str(SEED + 1)], tmp / "sim.stderr",
                stdout=subprocess.PIPE)
+    config = tmp / "companion.toml"
+    config.write_text(f"[link]\nautopilot_timeout_s = {AUTOPILOT_TIMEOUT_S}\n")
     comp = Proc([sys.executable, "-m", "companion", "run", "--link", f"udpin:127.0.0.1:{port}",
-                 "--audio", "stdin", "--calibration", str(table_44k_path)], tmp / "comp.stderr",
-                stdin=sim.proc.stdout)
+                 "--audio", "stdin", "--calibration", str(table_44k_path),
+                 "--config", str(config)], tmp / "comp.stderr", stdin=sim.proc.stdout)
     sim.proc.stdout.close()                       # the companion holds the pipe now
     sim.proc.stdout = None
     run.tap, run.gcs, run.intruder, run.relay, run.comp = tap, gcs, intruder, relay, comp
