@@ -631,7 +631,7 @@ class Companion:
             if self.config.logging.named_values:
                 self._send(m.NamedValueFloat(time_boot_ms=self.time_boot_ms(), name="ACW_DIST",
                                              value=float(e.distance_m)))
-        floor_m = getattr(e, "floor_m", None)
+        floor_m = e.floor_m
         if (self.config.logging.named_values and floor_m is not None
                 and state in (SensorState.MEASURING, SensorState.NO_ESTIMATE)):
             self._send(m.NamedValueFloat(time_boot_ms=self.time_boot_ms(), name="ACW_FLOOR",
@@ -663,9 +663,8 @@ class Companion:
         """The floor as a downward DISTANCE_SENSOR (``sensor.report_floor``)."""
         from mavlink_bridge import messages as m
 
-        reading = floor_reading_for(state, floor_m=getattr(e, "floor_m", None),
-                                    std_m=getattr(e, "floor_std_m", None),
-                                    quality=getattr(e, "floor_quality", 0),
+        reading = floor_reading_for(state, floor_m=e.floor_m, std_m=e.floor_std_m,
+                                    quality=e.floor_quality,
                                     config=self.config.sensor)
         if reading is None:
             return

@@ -1044,13 +1044,7 @@ class DefaultEstimator(StreamingEstimator):
         """The cells ``(lo, hi)`` of the calibration's floor (no wall is looked for
         there), or None."""
         d = self._calibration_floor_m
-        an = self.analyser
-        if d is None:
-            return None
-        half = CALIBRATION_FLOOR_HALF_M
-        lo = max(0, int(math.floor(an.cell_of_distance(d - half))))
-        hi = min(an.n_cells, int(math.ceil(an.cell_of_distance(d + half))) + 1)
-        return (lo, hi) if hi > lo else None
+        return None if d is None else self._cells(d, CALIBRATION_FLOOR_HALF_M)
 
     def _nothing(self, t_s: float, reason: str, z: float | None = None) -> Estimate:
         """An update without a measurement: both tracks coast."""
@@ -1333,23 +1327,22 @@ class DefaultEstimator(StreamingEstimator):
             # Not searched in this update (a tracked wall's gate only): nothing seen,
             # nothing missed; the tracks wait for the next full search.
             return ()
-        if z_plain is not None:
-            z = z_plain.copy()
-            for a, b in busy:
-                z[a:b] = 0.0
-            for tr in self.other_trackers:
-                if tr.confirmed:
-                    centre, half = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
-                    now = centre + tr.velocity_m_s * self.lag_s
-                    for a, b in busy:
-                        if a <= an.cell_of_distance(now) < b:
-                            tr.reset()      # it became the wall or the floor
-            # The local maxima above the threshold, strongest first.
-            inner = z[1:-1]
-            tops = np.flatnonzero((inner >= thr) & (inner >= z[:-2]) & (inner >= z[2:])) + 1
-            for k in tops[np.argsort(z[tops])[::-1]][:N_OTHER_CANDIDATES].tolist():
-                delta, zk = _refine(z, k)
-                candidates.append(self._detection(((an.j_min + k + delta) * an.dq_s, zk), thr))
+        z = z_plain.copy()
+        for a, b in busy:
+            z[a:b] = 0.0
+        for tr in self.other_trackers:
+            if tr.confirmed:
+                centre, half = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
+                now = centre + tr.velocity_m_s * self.lag_s
+                for a, b in busy:
+                    if a <= an.cell_of_distance(now) < b:
+                        tr.reset()      # it became the wall or the floor
+        # The local maxima above the threshold, strongest first.
+        inner = z[1:-1]
+        tops = np.flatnonzero((inner >= thr) & (inner >= z[:-2]) & (inner >= z[2:])) + 1
+        for k in tops[np.argsort(z[tops])[::-1]][:N_OTHER_CANDIDATES].tolist():
+            delta, zk = _refine(z, k)
+            candidates.append(self._detection(((an.j_min + k + delta) * an.dq_s, zk), thr))
         out = []
         for tr in self.other_trackers:
             det = None
@@ -1412,7 +1405,6 @@ class DefaultEstimator(StreamingEstimator):
             cell_m = an.c_m_s * an.dq_s * float(distance_per_path_m(centre_p, *an.geometry))
             half_p = slope * self.config.floor_gate_sigmas * std + 2.0 * cell_m
             prior_cells = self._cells(centre_p, half_p)
-        if prior is not None:
             self._rates.append((t_s, v_prior))
             while self._rates[0][0] < t_s - self.config.window_s - 0.05:
                 self._rates.popleft()
