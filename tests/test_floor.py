@@ -281,6 +281,7 @@ def test_estimate_cli_height_gives_floor_m_and_no_phantom(floor_table, tmp_path)
         got = [r["floor_m"] for r in rows if r["floor_m"] is not None]
         assert len(got) > len(rows) / 2 and abs(np.median(got) - 0.5) <= 0.01
     for extra, msg in ((["--height-m", "-1"], "--height-m -1 is outside"),
+                       (["--height-m", "0.5", "--height-std-m", "0"], "--height-std-m 0 is outside"),
                        (["--height-log", str(tmp_path / "none.csv")], "no such height log"),
                        (["--height-m", "1", "--height-log", str(log)], "not allowed with")):
         r = run(*extra)
@@ -364,3 +365,14 @@ def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table)
     assert np.mean(np.abs(f - top) <= 0.01) >= 0.9
     every = distances([e for e in ups if e.reason != "filling window"])
     assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom
+
+
+def test_calibrate_height_out_of_range_is_a_one_line_error(tmp_path):
+    wav = tmp_path / "ff.wav"
+    write_wav(wav, render_recording(FS_HZ, 3.5, 0.5, None, seed=SEED + 90), FS_HZ)
+    out = tmp_path / "t.npz"
+    r = subprocess.run([sys.executable, "-m", "companion", "calibrate", "--out", str(out),
+                        "--recording", f"0.5={wav}", "--height-m", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "--height-m 0 is outside (0, 100] m" in r.stderr and not out.exists()
