@@ -271,7 +271,8 @@ def main(argv=None) -> int:
     return 0
 
 
-def _calibration_height(args) -> float | None:
+def _height_arg(args) -> float | None:
+    """``--height-m`` (calibrate and estimate), checked."""
     if args.height_m is not None and not 0.0 < args.height_m <= 100.0:
         raise UserError(f"--height-m {args.height_m:g} is outside (0, 100] m")
     return args.height_m
@@ -304,7 +305,7 @@ def cmd_calibrate(args) -> int:
         log.info("read %s: %.1f s at %d Hz for throttle %g", path, x.size / fs, fs, duty)
     table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
                         sources=[p for _, p in args.recording],
-                        calibration_height_m=_calibration_height(args))
+                        calibration_height_m=_height_arg(args))
     table.save(out)
     thr = ", ".join(f"{w:g} s: {t:.1f}" for w, t in zip(table.cfar_window_s, table.cfar_z_threshold))
     print(f"wrote {out}: {table.n_rows} row(s), throttle {table.duties[0]:g}-{table.duties[-1]:g}, "
@@ -342,7 +343,7 @@ def _calibrate_live(args, out) -> int:
             rate = audio.sample_rate_hz
         table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
                             sources=[f"live {args.link}"],
-                            calibration_height_m=_calibration_height(args))
+                            calibration_height_m=_height_arg(args))
         table.save(out)
     except KeyboardInterrupt:
         raise CalibrationInterrupted("interrupted: the motors were told to stop; no table "
@@ -413,10 +414,9 @@ def _height_at(t_s: float, log_t_s, log_height_m) -> tuple[float | None, float |
     if t_s < log_t_s[0]:
         return None, None
     k = int(np.searchsorted(log_t_s, t_s, side="right")) - 1
-    if k >= log_t_s.size - 1:
-        return float(log_height_m[-1]), 0.0
-    rate = (log_height_m[k + 1] - log_height_m[k]) / (log_t_s[k + 1] - log_t_s[k])
-    return float(log_height_m[k] + rate * (t_s - log_t_s[k])), float(rate)
+    rate = 0.0 if k >= log_t_s.size - 1 else float(
+        (log_height_m[k + 1] - log_height_m[k]) / (log_t_s[k + 1] - log_t_s[k]))
+    return float(np.interp(t_s, log_t_s, log_height_m)), rate
 
 
 def cmd_estimate(args) -> int:
@@ -439,8 +439,7 @@ def cmd_estimate(args) -> int:
         log_t = log_d = None
     else:
         log_t, log_d = read_duty_log(args.duty_log)
-    if args.height_m is not None and not 0.0 < args.height_m <= 100.0:
-        raise UserError(f"--height-m {args.height_m:g} is outside (0, 100] m")
+    _height_arg(args)
     if args.height_std_m is not None and not 0.0 < args.height_std_m <= 10.0:
         raise UserError(f"--height-std-m {args.height_std_m:g} is outside (0, 10] m")
     heights = read_height_log(args.height_log) if args.height_log else None

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from companion.config import CompanionConfig
-from mavlink_bridge.messages import (MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_INVALID,
+from mavlink_bridge.messages import (MAV_AUTOPILOT_INVALID,
                                      MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_SAFETY_ARMED,
                                      MSG_ID_ATTITUDE as MSG_ATTITUDE,
                                      MSG_ID_ESC_STATUS as MSG_ESC_STATUS,
@@ -100,7 +100,6 @@ class VehicleState:
         self.want_height = config.sensor.orientation != ORIENTATION_DOWN
         #: LOCAL_POSITION_NED z while the vehicle stood on the ground (disarmed), m.
         self._z_ground: float | None = None
-        self._position_s: float | None = None
         self._relative_alt: tuple[float, float, float] | None = None   # (m, vz, t)
         self._range: tuple[float, float, float] | None = None          # (m, std, t)
         self._echo_warned = False
@@ -207,8 +206,9 @@ class VehicleState:
         if self._range is not None and now_s - self._range[2] <= HEIGHT_STALE_S:
             return (self._range[0], self._range[1], 0.0 if vel is None else -vel[2],
                     "rangefinder")
-        if (self._z_ground is not None and self._position_s is not None
-                and now_s - self._position_s <= HEIGHT_STALE_S):
+        # LOCAL_POSITION_NED's time is _velocity_s (position and velocity come together).
+        if (self._z_ground is not None and self._velocity_s is not None
+                and now_s - self._velocity_s <= HEIGHT_STALE_S):
             above = self._z_ground - self._position_ned[2]
             return (ground + above, local_height_std_m(above), -self._velocity_ned[2],
                     "local_position_ned")
@@ -302,7 +302,7 @@ class VehicleState:
             self._seen(MSG_LOCAL_POSITION_NED, now_s)
             self._velocity_ned = (float(msg.vx_m_s), float(msg.vy_m_s), float(msg.vz_m_s))
             self._position_ned = (float(msg.x_m), float(msg.y_m), float(msg.z_m))
-            self._velocity_s = self._position_s = now_s
+            self._velocity_s = now_s
             if not self.armed:
                 # Standing on the ground: the heights in flight are measured from here.
                 self._z_ground = float(msg.z_m)

@@ -1572,12 +1572,18 @@ def _floats(item: str, n_min: int, n_max: int) -> list[float]:
     return values
 
 
-def _gusts(text: str):
-    try:
-        return tuple(tuple(_floats(item, 3, 3)) for item in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected T:SPEED:DURATION,... (seconds:m/s:seconds), got {text!r}") from None
+def _float_tuples(n: int, expected: str):
+    """An argparse type: comma-separated items of ``n`` colon-separated numbers."""
+    def parse(text: str):
+        try:
+            return tuple(tuple(_floats(item, n, n)) for item in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    return parse
+
+
+_gusts = _float_tuples(3, "T:SPEED:DURATION,... (seconds:m/s:seconds)")
+_heights = _float_tuples(2, "T:ALT,... (seconds:metres)")
 
 
 def _mic_noise(text: str):
@@ -1590,14 +1596,6 @@ def _mic_noise(text: str):
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected T:DURATION[:LEVEL_DB],... (seconds:seconds:dB), got {text!r}") from None
-
-
-def _heights(text: str):
-    try:
-        return tuple(tuple(_floats(item, 2, 2)) for item in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected T:ALT,... (seconds:metres), got {text!r}") from None
 
 
 def _mode_changes(text: str):
