@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 from datetime import datetime, timezone
 
 import numpy as np
 
 from companion import __version__
 from companion.errors import CalibrationError
-from companion.estimator import EstimatorConfig, RippleAnalyser
+from companion.estimator import DefaultEstimator, EstimatorConfig, RippleAnalyser
+from companion.physics import distance_from_path_difference_m, path_difference_m
 from companion.spectra import (SegmentPSD, default_nfft, power_db, running_median, tonal_mask,
                                tonal_scale)
 from companion.table import (PAPER_NFFT, FreeFieldTable, between_rows_mask,
@@ -44,6 +46,12 @@ MEDIAN_BINS = 21
 EULER_GAMMA = 0.5772156649015329
 #: The level gate is this many times the largest level change calibration met.
 LEVEL_CHANGE_MARGIN = 1.5
+#: Wall calibration: the averaging window, s (the vehicle is still), the share of its
+#: updates that must find the wall, and how far from the measured distance it may be
+#: found (a wrong geometry moves it by centimetres; more is a wrong distance or wall).
+WALL_WINDOW_S = 1.0
+WALL_MIN_SHARE = 0.3
+WALL_SEARCH_M = (0.05, 0.25)
 
 
 def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
@@ -218,3 +226,109 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
         windows.append(window_s)
         thresholds.append(thr)
     return windows, thresholds, info
+
+
+def learn_wall_geometry(table: FreeFieldTable, walls: list, *,
+                        config: EstimatorConfig = EstimatorConfig()) -> FreeFieldTable:
+    """The table with the effective source position learned at measured wall distances.
+
+    Nobody knows where their vehicle's "effective source" is: four rotors around the
+    microphone leave one blended ripple whose delay maps to a distance through none of
+    their positions. Each wall recording (the vehicle held or hung still, the
+    microphone at a measured distance from a flat wall) gives the path difference the
+    rotors really produce at that distance: the estimator's delay with the configured
+    geometry, mapped back to a path. The source ``(s, h)`` of
+    :func:`~companion.physics.path_difference_m` is then fitted to those paths:
+
+    * one distance: ``h`` with ``s`` as configured (one equation, one unknown; a
+      lateral offset is what bends the mapping, ``h = 0`` gives ``2 d`` for any ``s``);
+    * two or more (best one near, one far, e.g. 0.15 and 0.5 m): ``s`` and ``h`` by
+      least squares.
+
+    Parameters
+    ----------
+    table : FreeFieldTable
+        Free-field table of the vehicle (any learned geometry in it is ignored).
+    walls : list of (distance_m, duty, samples, source)
+        Measured microphone-to-wall distance, m; throttle in [0, 1]; audio at the
+        table's rate, shape (n,); a name for the messages and the table.
+    config : EstimatorConfig
+        The configured geometry (the prior for one distance) and temperature.
+
+    Returns
+    -------
+    FreeFieldTable
+        A copy of ``table`` whose ``meta["wall_geometry"]`` holds the source position
+        and, per wall, the measured path and the fit's residual.
+
+    Raises
+    ------
+    CalibrationError
+        A recording in which no steady wall is found near its distance, or distances
+        that no source position explains.
+    """
+    import scipy.optimize
+
+    if not walls:
+        raise CalibrationError("no wall recordings given")
+    meta = {k: v for k, v in table.meta.items() if k != "wall_geometry"}
+    bare = replace(table, meta=meta)
+    prior = (config.source_axial_m, config.source_lateral_m)
+    cfg = replace(config, window_s=WALL_WINDOW_S,
+                            max_distance_m=max(config.max_distance_m,
+                                               1.2 * max(w[0] for w in walls) + 0.3))
+    rows = []
+    for distance_m, duty, samples, source in walls:
+        if not 0.03 <= distance_m <= 5.0:
+            raise CalibrationError(f"{source}: wall distance {distance_m:g} m is outside 0.03-5 m")
+        if not table.covers(duty, cfg.duty_tolerance):
+            raise CalibrationError(f"{source}: throttle {duty:g} is outside the table's "
+                                   f"{table.duties[0]:g}-{table.duties[-1]:g}")
+        est = DefaultEstimator(bare, cfg).process(np.asarray(samples, dtype=np.float64), duty)
+        n = sum(e.reason != "filling window" for e in est)
+        reach = WALL_SEARCH_M[0] + WALL_SEARCH_M[1] * distance_m
+        found = np.array([e.distance_m for e in est if e.distance_m is not None
+                          and abs(e.distance_m - distance_m) <= reach])
+        if n == 0 or found.size < max(3, WALL_MIN_SHARE * n):
+            raise CalibrationError(
+                f"{source}: no steady wall within {reach:.2f} m of {distance_m:g} m "
+                f"({found.size} of {n} updates found one): check the distance, the "
+                "throttle, and that the vehicle was still")
+        found_m = float(np.median(found))
+        path_m = float(path_difference_m(found_m, *prior))
+        rows.append({"distance_m": float(distance_m), "duty": float(duty), "source": str(source),
+                     "found_m": found_m, "path_m": path_m,
+                     "updates_with_wall": round(found.size / n, 3)})
+    d = np.array([r["distance_m"] for r in rows])
+    p = np.array([r["path_m"] for r in rows])
+    if len(rows) == 1:
+        s_m = prior[0]
+        gap = float(path_difference_m(d[0], s_m, 0.0)) - p[0]
+        if gap <= 0.0:
+            # h only shortens the path: a longer one is noise (or a wrong distance).
+            h_m = 0.0
+            if gap < -0.01:
+                log.warning("%s: the wall reads %.0f mm farther than %g m; no source position "
+                            "does that: check the distance", rows[0]["source"],
+                            1000 * (rows[0]["found_m"] - d[0]), d[0])
+        else:
+            h_m = float(scipy.optimize.brentq(
+                lambda h: float(path_difference_m(d[0], s_m, h)) - p[0], 0.0, 2.0))
+    else:
+        if np.unique(np.round(d, 3)).size < 2:
+            raise CalibrationError("the wall recordings are all at one distance: give two "
+                                   "(one near, one far) or one")
+        fit = scipy.optimize.least_squares(
+            lambda q: path_difference_m(d, q[0], q[1]) - p, x0=[max(prior[0], 0.02), 0.05],
+            bounds=([0.005, 0.0], [2.0, 2.0]))
+        s_m, h_m = (float(v) for v in fit.x)
+    for r in rows:
+        r["residual_mm"] = round(1000.0 * (float(distance_from_path_difference_m(
+            r["path_m"], s_m, h_m)) - r["distance_m"]), 2)
+    worst = max(abs(r["residual_mm"]) for r in rows)
+    if worst > 10.0:
+        raise CalibrationError(f"no source position explains these wall distances (off by up "
+                               f"to {worst:.0f} mm): check the distances")
+    geometry = {"source_axial_m": round(s_m, 5), "source_lateral_m": round(h_m, 5),
+                "temperature_c": config.temperature_c, "walls": rows}
+    return replace(table, meta={**meta, "wall_geometry": geometry})

@@ -128,6 +128,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height-m", type=float, default=None, metavar="H",
                    help="the microphone's height above the floor while recording, m: its "
                         "reflection is in the table, and the estimator keeps out of its delay")
+    g = p.add_argument_group(
+        "wall geometry", "learn where the rotors' sound really comes from: record the vehicle "
+        "held still at measured distances from a flat wall (best two, one near and one far)")
+    g.add_argument("--wall-recording", action="append", type=_parse_recording, default=[],
+                   metavar="DUTY=WAV", help="a recording at a measured wall distance; repeat")
+    g.add_argument("--wall-distance-m", action="append", type=float, default=[], metavar="D",
+                   help="the microphone-to-wall distance of each --wall-recording, m, in order")
+    g.add_argument("--table", metavar="TABLE", default=None,
+                   help="learn the wall geometry into this existing table (written to --out) "
+                        "instead of building one from --recording or --live")
+    g.add_argument("--temperature-c", type=float, default=20.0,
+                   help="air temperature of the wall recordings, °C (default 20)")
+    g.add_argument("--source-axial-m", type=float, default=0.15,
+                   help="with one wall recording: the source's distance behind the "
+                        "microphone, kept as given (default 0.15)")
 
     p = sub.add_parser("estimate", help="estimate the wall distance in a WAV recording")
     p.add_argument("wav", metavar="WAV")
@@ -281,37 +296,73 @@ def _height_arg(args) -> float | None:
 def cmd_calibrate(args) -> int:
     from companion.calibrate import build_table
     from companion.errors import CalibrationError
+    from companion.table import FreeFieldTable
     from companion.wavio import read_wav
 
     out = Path(args.out)
-    if args.live == bool(args.recording):
-        raise UserError("give either --recording DUTY=WAV (repeat) or --live")
+    if sum((args.live, bool(args.recording), args.table is not None)) != 1:
+        raise UserError("give one of --recording DUTY=WAV (repeat), --live, or --table TABLE "
+                        "(with --wall-recording)")
+    if len(args.wall_recording) != len(args.wall_distance_m):
+        raise UserError(f"{len(args.wall_recording)} --wall-recording but "
+                        f"{len(args.wall_distance_m)} --wall-distance-m: give one distance "
+                        "per wall recording")
+    if args.table is not None and not args.wall_recording:
+        raise UserError("--table needs --wall-recording DUTY=WAV and --wall-distance-m D")
     if out.is_dir():
         raise UserError(f"{out}: is a directory; give a file name for the table")
     if not out.parent.is_dir():
         raise UserError(f"{out.parent}: no such directory for the table")
     if args.live:
         return _calibrate_live(args, out)
-    recordings, rate = {}, None
-    for duty, path in args.recording:
-        if duty in recordings:
-            raise CalibrationError(f"two recordings for throttle {duty:g}")
-        x, fs = read_wav(path, args.channel)
-        if rate is not None and fs != rate:
-            raise CalibrationError(f"{path} is at {fs} Hz but the other recordings are at {rate} Hz")
-        rate = fs
-        recordings[duty] = x
-        _warn_calibration_audio(path, x, fs)
-        log.info("read %s: %.1f s at %d Hz for throttle %g", path, x.size / fs, fs, duty)
-    table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
-                        sources=[p for _, p in args.recording],
-                        calibration_height_m=_height_arg(args))
+    if args.table is not None:
+        table = FreeFieldTable.load(args.table)
+    else:
+        recordings, rate = {}, None
+        for duty, path in args.recording:
+            if duty in recordings:
+                raise CalibrationError(f"two recordings for throttle {duty:g}")
+            x, fs = read_wav(path, args.channel)
+            if rate is not None and fs != rate:
+                raise CalibrationError(f"{path} is at {fs} Hz but the other recordings are at "
+                                       f"{rate} Hz")
+            rate = fs
+            recordings[duty] = x
+            _warn_calibration_audio(path, x, fs)
+            log.info("read %s: %.1f s at %d Hz for throttle %g", path, x.size / fs, fs, duty)
+        table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
+                            sources=[p for _, p in args.recording],
+                            calibration_height_m=_height_arg(args))
+    table = _learn_wall_geometry(args, table)
     table.save(out)
     thr = ", ".join(f"{w:g} s: {t:.1f}" for w, t in zip(table.cfar_window_s, table.cfar_z_threshold))
     print(f"wrote {out}: {table.n_rows} row(s), throttle {table.duties[0]:g}-{table.duties[-1]:g}, "
           f"{table.sample_rate_hz:g} Hz, nfft {table.nfft}; detection thresholds z ({thr})",
           file=sys.stderr)
     return 0
+
+
+def _learn_wall_geometry(args, table):
+    """``--wall-recording`` / ``--wall-distance-m`` learned into ``table`` (or it as is)."""
+    if not args.wall_recording:
+        return table
+    from companion.calibrate import learn_wall_geometry
+    from companion.estimator import EstimatorConfig
+    from companion.wavio import read_wav
+
+    walls = []
+    for (duty, path), distance_m in zip(args.wall_recording, args.wall_distance_m):
+        x, fs = read_wav(path, args.channel)
+        table.check_audio(fs)
+        walls.append((distance_m, duty, x, path))
+    config = EstimatorConfig(temperature_c=args.temperature_c, source_axial_m=args.source_axial_m)
+    table = learn_wall_geometry(table, walls, config=config)
+    geo = table.meta["wall_geometry"]
+    found = "; ".join(f"{w['distance_m']:g} m: found at {w['found_m']:.3f} m before, "
+                      f"{w['residual_mm']:+.1f} mm after" for w in geo["walls"])
+    print(f"wall geometry: the rotors' sound comes from {geo['source_axial_m']:.3f} m behind and "
+          f"{geo['source_lateral_m']:.3f} m beside the microphone ({found})", file=sys.stderr)
+    return table
 
 
 def _calibrate_live(args, out) -> int:
@@ -344,6 +395,7 @@ def _calibrate_live(args, out) -> int:
         table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
                             sources=[f"live {args.link}"],
                             calibration_height_m=_height_arg(args))
+        table = _learn_wall_geometry(args, table)
         table.save(out)
     except KeyboardInterrupt:
         raise CalibrationInterrupted("interrupted: the motors were told to stop; no table "

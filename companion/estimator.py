@@ -35,8 +35,9 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    raised by ``ln(speeds tried)`` -- the same false-alarm rate per update. Fast walls
    (above ``fast_wall_m_s``) are followed over the last ``fast_wall_window_s`` only,
    because over a long window their path is no longer straight.
-8. ``distance = f(c * q)`` with the geometry of :mod:`companion.physics` and
-   ``c`` from the air temperature; the reported distance is the update's own peak
+8. ``distance = f(c * q)`` with the geometry of :mod:`companion.physics` (the source
+   position the table learned at measured wall distances, when it has one, else the
+   configured one) and ``c`` from the air temperature; the reported distance is the update's own peak
    moved to the update time with the tracked speed.
 9. The floor (:meth:`DefaultEstimator.set_height`): with the microphone's height known
    roughly, the floor's reflection is searched where that height puts it (the peak
@@ -898,6 +899,10 @@ class DefaultEstimator(StreamingEstimator):
                  t0_s: float = 0.0):
         super().__init__(table.sample_rate_hz, table.nfft, t0_s)
         self.table = table
+        # A source position measured at known wall distances beats a guessed one.
+        if table.wall_geometry is not None:
+            s_m, h_m = table.wall_geometry
+            config = replace(config, source_axial_m=s_m, source_lateral_m=h_m)
         self.config = config
         self.analyser = RippleAnalyser(table.freqs_hz, config)
         band = self.analyser.band

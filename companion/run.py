@@ -96,6 +96,10 @@ def cmd_run(args) -> int:
         DEFAULT_CONFIG_PATH if DEFAULT_CONFIG_PATH.is_file() else None)
     _file_logging(config)
     table = FreeFieldTable.load(config.estimation.calibration)
+    if table.wall_geometry is not None:
+        log.info("source position from the table's wall calibration: %.3f m behind, %.3f m "
+                 "beside the microphone (estimator.source_axial_m / source_lateral_m unused)",
+                 *table.wall_geometry)
     channel = None if config.audio.channel < 0 else config.audio.channel
 
     def audio_source():

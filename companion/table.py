@@ -10,7 +10,9 @@ array                     shape / dtype    meaning
 ``meta``                  0-d str          JSON: ``format``, ``format_version``,
                                            ``sample_rate_hz``, ``nfft``, ``hop``,
                                            ``averaging``, ``paper_nfft``, ``cfar`` settings,
-                                           ``created_utc``, ``sources``, ``software``
+                                           ``created_utc``, ``sources``, ``software``;
+                                           optional ``calibration_height_m`` and
+                                           ``wall_geometry`` (below)
 ``duties``                (R,) float64     throttle of each row, strictly increasing, [0, 1]
 ``spectra_db``            (R, B) float64   Welch PSD, dB re 1 FS²/Hz, B = nfft/2 + 1
 ``broadband_db``          (R, B) float64   the broadband part: ``min(spectrum, running median)``;
@@ -24,6 +26,11 @@ array                     shape / dtype    meaning
 ``cfar_z_threshold``      (W,) float64     detection threshold on the normalised ripple
                                            power ``z`` for each window
 ========================  ===============  ==============================================
+
+``meta["wall_geometry"]`` (optional, ``companion calibrate --wall-distance-m``): the
+effective source position learned from recordings at measured wall distances,
+``{"source_axial_m", "source_lateral_m", "walls": [...]}``; the estimator maps delays to
+distances with it instead of the configured ``source_axial_m`` / ``source_lateral_m``.
 
 A table only fits audio of its own sample rate; :meth:`FreeFieldTable.check_audio`
 raises :class:`~companion.errors.TableMismatchError` otherwise.
@@ -95,6 +102,14 @@ class FreeFieldTable:
         for name in ("spectra_db", "broadband_db", "paper_spectra_db", "cfar_z_threshold"):
             if not np.all(np.isfinite(getattr(self, name))):
                 problems.append(f"{name} is not finite")
+        geo = self.meta.get("wall_geometry") if isinstance(self.meta, dict) else None
+        if geo is not None:
+            try:
+                s_m, h_m = float(geo["source_axial_m"]), float(geo["source_lateral_m"])
+                if not (0.0 < s_m <= 2.0 and 0.0 <= h_m <= 2.0):
+                    raise ValueError
+            except (TypeError, KeyError, ValueError):
+                problems.append("wall_geometry is not a source position in metres")
         if problems:
             raise TableError("invalid free-field table: " + "; ".join(problems))
         for name in _ARRAYS:
@@ -175,6 +190,15 @@ class FreeFieldTable:
             return None
         w, v = zip(*known)
         return float(np.interp(np.log(window_s), np.log(w), v))
+
+    @property
+    def wall_geometry(self) -> tuple[float, float] | None:
+        """The effective source ``(axial, lateral)`` behind / beside the microphone, m,
+        learned from recordings at measured wall distances; None if not learned."""
+        geo = self.meta.get("wall_geometry") if isinstance(self.meta, dict) else None
+        if geo is None:
+            return None
+        return float(geo["source_axial_m"]), float(geo["source_lateral_m"])
 
     def z_threshold(self, window_s: float) -> float:
         """CFAR threshold on ``z`` for an averaging window, interpolated in log(window)."""
