@@ -42,6 +42,7 @@ import contextlib
 import json
 import os
 import secrets
+import tokenize
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -275,7 +276,9 @@ class FreeFieldTable:
                 arrays = {name: np.array(z[name]) for name in _ARRAYS}
         except TableError:
             raise
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, zlib.error) as exc:
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, zlib.error,
+                SyntaxError, tokenize.TokenError) as exc:
+            # (numpy parses an array's header with tokenize: a damaged one raises its errors)
             raise TableError(f"{path}: corrupt calibration table ({_one_line(exc)})") from exc
         if meta.get("format") != FORMAT:
             raise TableError(f"{path}: not a free-field table (format {meta.get('format')!r})")

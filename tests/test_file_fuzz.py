@@ -11,10 +11,11 @@ import wave
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companion.errors import CompanionError
+from companion.errors import CompanionError, TableError
 from companion.table import FreeFieldTable
 from companion.wavio import read_wav
 
@@ -84,3 +85,22 @@ def test_a_damaged_table_gives_a_table_or_our_error(table_22k_single_path, cut, 
         assert "\n" not in str(exc) and str(exc)
         return
     assert table.sample_rate_hz > 0
+
+
+def test_an_array_header_cut_inside_its_dict_is_a_corrupt_table(tmp_path):
+    # Found by the fuzzer above: numpy parses the header with tokenize, whose error on
+    # an unterminated dict is neither a ValueError nor an OSError.
+    import struct
+    import zipfile
+
+    from companion.table import _ARRAYS
+
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (3,"
+    header += b" " * (118 - len(header)) + b"\n"
+    npy = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header + bytes(24)
+    path = tmp_path / "t.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        for name in ("meta",) + _ARRAYS:
+            z.writestr(name + ".npy", npy)
+    with pytest.raises(TableError, match="t.npz: corrupt calibration table"):
+        FreeFieldTable.load(path)
