@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from dataclasses import replace
 from datetime import datetime, timezone
 
@@ -49,6 +50,17 @@ LEVEL_CHANGE_MARGIN = 1.5
 #: Wall calibration: the averaging window, s (the vehicle is still), the share of its
 #: updates that must find the wall, and how far from the measured distance it may be
 #: found (a wrong geometry moves it by centimetres; more is a wrong distance or wall).
+#: The clutter map (see _clutter_cells): which cells count as quiet, the share of
+#: their threshold at which a cell's residue makes it clutter, how far the mask is
+#: widened, and the margin on the clutter cells' own threshold.
+CLUTTER_RATIO = 2.0
+CLUTTER_FRACTION = 0.75
+CLUTTER_WIDEN_CELLS = 3
+CLUTTER_MARGIN = 2.0
+MIN_CLUTTER_CASES = 50
+#: A clutter map is kept only if some window's clutter threshold is this much above
+#: the quiet cells'.
+CLUTTER_USEFUL = 1.1
 WALL_WINDOW_S = 1.0
 WALL_MIN_SHARE = 0.3
 WALL_SEARCH_M = (0.05, 0.25)
@@ -120,16 +132,17 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     scale = np.array([tonal_scale(spectra[i], spectra[i + 1], psd.freqs_hz)
                       for i in range(len(duties) - 1)])
     analyser = RippleAnalyser(psd.freqs_hz, config)
-    windows, thresholds, cfar_info = _learn_thresholds(frames, duties, spectra, broadband, mask, scale,
-                                                       analyser, sample_rate_hz, nfft,
-                                                       false_alarm, config)
+    windows, thresholds, cfar_info, clutter = _learn_thresholds(
+        frames, duties, spectra, broadband, mask, scale, analyser, sample_rate_hz, nfft,
+        false_alarm, config)
     level_change = _learn_level_change(frames, analyser.band, nfft, sample_rate_hz)
     cfar = {"false_alarm": false_alarm, "n_cells": analyser.n_cells,
             "level_change_db": level_change,
             "min_distance_m": config.min_distance_m, "max_distance_m": config.max_distance_m,
             "min_frequency_hz": config.min_frequency_hz, "max_frequency_hz": config.max_frequency_hz,
             "detrend_degree": config.detrend_degree, "zero_pad": config.zero_pad,
-            "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info}
+            "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info,
+            "clutter": clutter}
     meta = {"created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "software": f"companion {__version__}", "sources": list(sources or [])}
     if calibration_height_m is not None:
@@ -170,12 +183,71 @@ def _learn_level_change(frames, band, nfft: int, fs: float) -> list:
     return out
 
 
+def _gumbel_threshold(maxima: np.ndarray, false_alarm: float, floor: float) -> float:
+    """Threshold with ``false_alarm`` of a Gumbel fit (method of moments) to maxima,
+    never below their 99th percentile or ``floor``."""
+    beta = max(float(np.std(maxima)) * math.sqrt(6.0) / math.pi, 1e-3)
+    mu = float(np.mean(maxima)) - EULER_GAMMA * beta
+    thr = mu - beta * math.log(-math.log(1.0 - false_alarm))
+    return max(thr, float(np.quantile(maxima, 0.99)), floor)
+
+
+def _clutter_cells(cases, j_min: int, n_cells: int, false_alarm: float,
+                   floor: float) -> np.ndarray:
+    """Delay cells (at the first row's rpm) where the calibration's own residue sits.
+
+    ``cases`` is, per window length, a list of ``(z, r)``: a no-wall ``z`` over the
+    cells and the relative rpm of its row. Residue of the rotor lines (the comb of
+    their skirts between rows) sits at delays that scale with ``1 / rpm``, so each
+    ``z`` is moved to the first row's rpm (cell ``j`` to ``j * r``) before the cells are
+    compared. A cell is clutter, for any window length, where the 99th percentile of
+    its ``z`` reaches :data:`CLUTTER_FRACTION` of the threshold the other cells need
+    (those whose 99th percentile is below :data:`CLUTTER_RATIO` times the median
+    cell's): left in the common search, it alone would cross that threshold in about
+    one update in a hundred. The mask is widened by :data:`CLUTTER_WIDEN_CELLS`. Only
+    window lengths with :data:`MIN_CLUTTER_CASES` windows or more are looked at; the
+    cells found hold for every window length.
+    """
+    r_max = max(r for per_window in cases for _, r in per_window)
+    n_nu = int(math.ceil((j_min + n_cells) * r_max)) - j_min + 1
+    clutter = np.zeros(n_nu, dtype=bool)
+    for per_window in cases:
+        # A 99th percentile per cell needs many windows: with few, every cell's is its
+        # largest value, and the map would be noise.
+        if len(per_window) < MIN_CLUTTER_CASES:
+            continue
+        grid = np.full((len(per_window), n_nu), np.nan)
+        for row, (z, r) in enumerate(per_window):
+            grid[row, _nu_cells(z.size, j_min, r)] = z
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            p99 = np.nanquantile(grid, 0.99, axis=0)
+            seen = np.isfinite(p99)
+            if not seen.any():
+                continue
+            quiet = seen & (p99 <= CLUTTER_RATIO * float(np.median(p99[seen])))
+            maxima = np.nanmax(np.where(quiet, grid, np.nan), axis=1)
+        thr = _gumbel_threshold(maxima[np.isfinite(maxima)], false_alarm, floor)
+        clutter |= seen & (p99 >= CLUTTER_FRACTION * thr)
+    if clutter.any():
+        k = np.ones(2 * CLUTTER_WIDEN_CELLS + 1)
+        clutter = np.convolve(clutter.astype(float), k, mode="same") > 0
+    return clutter
+
+
+def _nu_cells(n: int, j_min: int, r: float) -> np.ndarray:
+    """Indices of cells ``0..n-1`` of a row at relative rpm ``r`` on the first row's
+    delay axis (a delay scales with ``1 / rpm``)."""
+    return np.rint((j_min + np.arange(n)) * r).astype(int) - j_min
+
+
 def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, analyser, fs, nfft,
                       false_alarm, config):
     band = analyser.band
     theory = math.log(analyser.n_cells / (analyser.config.zero_pad * false_alarm))
-    windows, thresholds, info = [], [], []
     hop = nfft // 2
+    # Each row's rpm relative to the first row's (the lines' common frequency ratio).
+    rpm = np.concatenate([[1.0], np.cumprod(scale)]) if len(scale) else np.ones(1)
     # The masks the estimator will use: on a row, that row's lines; between rows
     # (row i left out), the lines of rows i-1 and i+1 moved to row i's throttle.
     masks_on = [row_masks[i][band] for i in range(len(frames))]
@@ -187,9 +259,10 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
                                      spectra[i + 1], broadband[i + 1], row_masks[i + 1], ratio, w)
         lines = between_rows_mask(row_masks[i - 1], row_masks[i + 1], ratio, w)
         between[i] = (ref[band], lines[band])
+    cases = []
     for window_s in CFAR_WINDOWS_S:
         k = max(1, 1 + (int(round(window_s * fs)) - nfft) // hop)
-        maxima = []
+        per_window = []
         for i, f in enumerate(frames):
             total = f.sum(axis=0)
             rest = f.shape[0] - k
@@ -197,35 +270,73 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
                 chunk = f[start:start + k].sum(axis=0)
                 meas_db = power_db(chunk / k)
                 measured_lines = tonal_mask(meas_db, config.tonal_prominence_db)[band]
-                cases = []
+                refs = []
                 if rest >= k:   # on the row, this window left out
-                    cases.append((power_db((total - chunk) / rest)[band], masks_on[i]))
+                    refs.append((power_db((total - chunk) / rest)[band], masks_on[i]))
                 if i in between:   # between rows, this row left out
-                    cases.append(between[i])
-                for ref_db, lines in cases:
+                    refs.append(between[i])
+                for ref_db, lines in refs:
                     valid = ~(measured_lines | lines) if config.mask_tonal_lines else \
                         np.ones(band.size, dtype=bool)
-                    z = analyser.analyse(meas_db[band] - ref_db, valid)
-                    maxima.append(float(z.max()))
-        if len(maxima) >= MIN_WINDOWS_FOR_FIT:
-            m = np.array(maxima)
-            beta = max(float(np.std(m)) * math.sqrt(6.0) / math.pi, 1e-3)
-            mu = float(np.mean(m)) - EULER_GAMMA * beta
-            thr = mu - beta * math.log(-math.log(1.0 - false_alarm))
-            thr = max(thr, float(np.quantile(m, 0.99)), theory * 0.5)
-            info.append({"window_s": window_s, "n": len(maxima), "fit": "gumbel",
-                         "mean_max_z": round(float(np.mean(m)), 3)})
+                    per_window.append((analyser.analyse(meas_db[band] - ref_db, valid),
+                                       float(rpm[i])))
+        cases.append(per_window)
+    clutter = _clutter_cells(cases, analyser.j_min, analyser.n_cells, false_alarm, theory * 0.5)
+    thresholds, clutter_thresholds, info = _fit_thresholds(cases, clutter, analyser.j_min,
+                                                           false_alarm, theory)
+    if clutter.any() and all(c <= CLUTTER_USEFUL * t for c, t in zip(clutter_thresholds,
+                                                                      thresholds)):
+        # The clutter needs no threshold of its own: one for all cells, as without a map.
+        clutter = np.zeros_like(clutter)
+        thresholds, clutter_thresholds, info = _fit_thresholds(cases, clutter, analyser.j_min,
+                                                               false_alarm, theory)
+    clutter_info = None
+    if clutter.any():
+        # Runs of clutter cells as delay ranges, s, at the first row's rpm.
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], clutter.astype(int), [0]])))
+        dq = analyser.dq_s
+        clutter_info = {"delays_s": [[round((analyser.j_min + a - 0.5) * dq, 8),
+                                      round((analyser.j_min + b - 0.5) * dq, 8)]
+                                     for a, b in zip(edges[::2], edges[1::2])],
+                        "z_threshold": [round(t, 4) for t in clutter_thresholds]}
+    return list(CFAR_WINDOWS_S), thresholds, info, clutter_info
+
+
+def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, theory: float):
+    """Per window length: the threshold of the quiet cells and of the clutter cells
+    (the same without clutter), and what the fit was."""
+    thresholds, clutter_thresholds, info = [], [], []
+    for window_s, per_window in zip(CFAR_WINDOWS_S, cases):
+        if len(per_window) >= MIN_WINDOWS_FOR_FIT:
+            plain, cluttered = [], []
+            for z, r in per_window:
+                hit = clutter[np.clip(_nu_cells(z.size, j_min, r), 0, clutter.size - 1)]
+                plain.append(float(z[~hit].max()) if (~hit).any() else 0.0)
+                cluttered.append(float(z[hit].max()) if hit.any() else 0.0)
+            # Two regions, each at half the false-alarm rate: their union has it.
+            p_each = false_alarm / 2.0 if clutter.any() else false_alarm
+            thr = _gumbel_threshold(np.array(plain), p_each, theory * 0.5)
+            # The clutter's own fit, its excess over the common threshold widened by a
+            # margin: the residue depends on where between two rows the throttle is, and
+            # calibration sees only the rows' own throttles.
+            if clutter.any():
+                fit = _gumbel_threshold(np.array(cluttered), p_each, theory * 0.5)
+                clutter_thresholds.append(thr + CLUTTER_MARGIN * max(fit - thr, 0.0))
+            else:
+                clutter_thresholds.append(thr)
+            info.append({"window_s": window_s, "n": len(per_window), "fit": "gumbel",
+                         "mean_max_z": round(float(np.mean(plain)), 3)})
         else:
             # Too few windows to fit: the noise-only value is far too low for real
             # residue (fitted thresholds run 1.5-2.5 times it), so be conservative:
             # twice the theory, and never below a threshold fitted for a shorter window.
             thr = max([2.0 * theory] + thresholds)
-            info.append({"window_s": window_s, "n": len(maxima), "fit": "fallback"})
+            clutter_thresholds.append(max([thr] + clutter_thresholds))
+            info.append({"window_s": window_s, "n": len(per_window), "fit": "fallback"})
             log.warning("free-field recordings too short to learn the threshold for a %.2f s "
                         "window; using a conservative %.1f", window_s, thr)
-        windows.append(window_s)
         thresholds.append(thr)
-    return windows, thresholds, info
+    return thresholds, clutter_thresholds, info
 
 
 def learn_wall_geometry(table: FreeFieldTable, walls: list, *,

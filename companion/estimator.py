@@ -519,26 +519,31 @@ class RippleAnalyser:
         f_rms = float(np.sqrt(np.mean(self.freqs_hz ** 2)))
         return self.c_m_s / (4.0 * f_rms * window_s)
 
-    def peak(self, z: np.ndarray, lo: int = 0, hi: int | None = None):
-        """Strongest cell in ``z[lo:hi]``, refined; returns ``(delay_s, z_peak)``."""
+    def peak(self, z: np.ndarray, lo: int = 0, hi: int | None = None, gain=None, offset: int = 0):
+        """Strongest cell in ``z[lo:hi]``, refined; returns ``(delay_s, z_peak)``.
+
+        ``gain`` (shape (n_cells,), or None): the per-cell factors ``z`` was scaled by
+        (the clutter map), ``z[0]`` being cell ``offset``; the peak is located on the
+        unscaled values.
+        """
         hi = z.size if hi is None else hi
         seg = z[lo:hi]
         if seg.size == 0:
             return None
         k = lo + int(seg.argmax())
-        delta, zk = _refine(z, k)
+        delta, zk = _refine(z, k, gain, offset)
         return (self.j_min + k + delta) * self.dq_s, zk
 
-    def peak_in(self, z_part: np.ndarray, lo: int):
+    def peak_in(self, z_part: np.ndarray, lo: int, gain=None):
         """:meth:`peak` of cells ``lo:lo + len(z_part)`` given only those cells."""
-        delay_s, zk = self.peak(z_part)
+        delay_s, zk = self.peak(z_part, gain=gain, offset=lo)
         return delay_s + lo * self.dq_s, zk
 
-    def peaks_in(self, z_parts: np.ndarray, lo: int) -> list:
+    def peaks_in(self, z_parts: np.ndarray, lo: int, gain=None) -> list:
         """:meth:`peak_in` of each row of ``z_parts`` (shape (V, n)), one argmax for all."""
         out = []
         for row, k in zip(z_parts, z_parts.argmax(axis=1).tolist()):
-            delta, zk = _refine(row, k)
+            delta, zk = _refine(row, k, gain, lo)
             out.append(((self.j_min + k + delta) * self.dq_s + lo * self.dq_s, zk))
         return out
 
@@ -560,10 +565,24 @@ class RippleAnalyser:
         return float(self.c_m_s * sigma_tau * distance_per_path_m(distance_m, *self.geometry))
 
 
-def _refine(z: np.ndarray, k: int):
+def _refine(z: np.ndarray, k: int, gain=None, offset: int = 0):
     """Gaussian interpolation of the peak at cell ``k`` of ``z``: ``(offset, height)``,
     the peak at cell ``k + offset`` (Python floats: ``math.log``/``exp`` give the same
-    bits as numpy's on scalars, at a fraction of the call's cost)."""
+    bits as numpy's on scalars, at a fraction of the call's cost).
+
+    With ``gain`` (per-cell factors ``z`` was scaled by, ``z[0]`` being cell
+    ``offset``), a peak on a step of the factor is located on the unscaled values
+    (their maximum next to ``k``; the offset is then from ``k``): the step would move
+    it. The height is scaled by the factor at the peak."""
+    if gain is not None and 0 < k < z.size - 1:
+        g = gain[offset:offset + z.size]
+        if not (g[k - 1] == g[k] == g[k + 1]):
+            raw = z / g
+            k0 = k
+            while 0 < k < z.size - 1 and max(raw[k - 1], raw[k + 1]) > raw[k]:
+                k = k + 1 if raw[k + 1] > raw[k - 1] else k - 1
+            delta, zk = _refine(raw, k)
+            return k - k0 + delta, zk * float(g[k])
     zk = float(z[k])
     delta = 0.0
     if 0 < k < z.size - 1:
@@ -941,6 +960,17 @@ class DefaultEstimator(StreamingEstimator):
         if cells_cal:
             thr += math.log(self.analyser.n_cells / float(cells_cal))
         self.threshold_z = thr
+        # The clutter map: delays where this vehicle's own residue sits (the comb of its
+        # rotor lines between rows) keep their own, higher threshold. Their z is scaled
+        # by threshold / clutter threshold, so every later test stays against one number.
+        self._clutter = None
+        clutter = table.clutter_at(config.window_s)
+        if clutter is not None and clutter[1] > table.z_threshold(config.window_s):
+            self._clutter = (clutter[0], table.z_threshold(config.window_s) / clutter[1])
+        #: The clutter map's factors of this update's cells (None: none), and the last
+        #: throttle they were computed for.
+        self._gain = None
+        self._gain_cache: tuple = (None, None)
         # The level gate: what this vehicle's own noise does within a window (learned at
         # calibration), and never below the configured one.
         learned = table.level_change_db(config.window_s)
@@ -1165,7 +1195,25 @@ class DefaultEstimator(StreamingEstimator):
         z, trend = self.analyser.analyse(
             meas_db - ref_db, valid, return_trend=True,
             spectrum=(full and not self._hinted_search()) or self._floor_prior_search())
+        self._gain = self._cell_gain(duty)
+        if z is not None and self._gain is not None:
+            z = z * self._gain
         return self._decide(t_s, z, trend, valid, plain)
+
+    def _cell_gain(self, duty: float):
+        """Per-cell factor on ``z`` of the clutter map at this throttle (None: 1)."""
+        if self._clutter is None:
+            return None
+        key = round(float(duty), 3)
+        if key != self._gain_cache[0]:
+            an = self.analyser
+            # Clutter delays scale with 1 / rpm; the map is at the first row's rpm.
+            nu_s = (an.j_min + np.arange(an.n_cells)) * an.dq_s * self.table.relative_rpm(key)
+            hit = np.zeros(an.n_cells, dtype=bool)
+            for lo, hi in self._clutter[0]:
+                hit |= (nu_s >= lo) & (nu_s <= hi)
+            self._gain_cache = (key, np.where(hit, self._clutter[1], 1.0) if hit.any() else None)
+        return self._gain_cache[1]
 
     def _floor_prior_search(self) -> bool:
         """The floor is looked for in the plain spectrum: around the given height (no
@@ -1199,9 +1247,10 @@ class DefaultEstimator(StreamingEstimator):
             n = self.n_segments
             order = self._orders[key] = [(j + self._ratio.i) % n for j in range(n - n_segments, n)]
         per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
-        return self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
-                                            trend, valid, np.asarray(speeds_m_s) * per_m, lo,
-                                            hi, order=order)
+        z = self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
+                                         trend, valid, np.asarray(speeds_m_s) * per_m, lo,
+                                         hi, order=order)
+        return z if self._gain is None else z * self._gain[lo:hi]
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
                 plain: bool = False) -> Estimate:
@@ -1251,7 +1300,7 @@ class DefaultEstimator(StreamingEstimator):
                 base = self._thr_fast if fast else thr
                 thr_gate = max(base - math.log(n_cells / (hi - lo)) + math.log(len(speeds)),
                                0.5 * base)
-                peaks = an.peaks_in(zv, lo)
+                peaks = an.peaks_in(zv, lo, self._gain)
                 heights = [p[1] for p in peaks]
                 # The first of the highest, as np.argmax (Python floats from here on:
                 # the same operations without a numpy call each).
@@ -1295,7 +1344,7 @@ class DefaultEstimator(StreamingEstimator):
             for cells in (excl, cal, *image_cells):
                 if cells is not None:
                     z[cells[0]:cells[1]] = 0.0
-        best = an.peak(z) if z is not None else (0.0, 0.0)
+        best = an.peak(z, gain=self._gain) if z is not None else (0.0, 0.0)
         if best[1] >= thr:
             det = self._detection(best, thr)
             if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
@@ -1346,7 +1395,7 @@ class DefaultEstimator(StreamingEstimator):
         inner = z[1:-1]
         tops = np.flatnonzero((inner >= thr) & (inner >= z[:-2]) & (inner >= z[2:])) + 1
         for k in tops[np.argsort(z[tops])[::-1]][:N_OTHER_CANDIDATES].tolist():
-            delta, zk = _refine(z, k)
+            delta, zk = _refine(z, k, self._gain)
             candidates.append(self._detection(((an.j_min + k + delta) * an.dq_s, zk), thr))
         out = []
         for tr in self.other_trackers:
@@ -1471,10 +1520,10 @@ class DefaultEstimator(StreamingEstimator):
             peaks = [(0.0, 0.0)]
             if tops:
                 k = min(tops, key=lambda t: abs(t + lo - an.cell_of_distance(now)))
-                delta, zk = _refine(zv[0], k)
+                delta, zk = _refine(zv[0], k, self._gain, lo)
                 peaks = [((an.j_min + lo + k + delta) * an.dq_s, zk)]
         else:
-            peaks = an.peaks_in(zv, lo)
+            peaks = an.peaks_in(zv, lo, self._gain)
         i = max(range(len(peaks)), key=lambda k: peaks[k][1])
         det = None
         if peaks[i][1] >= thr_gate:

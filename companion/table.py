@@ -192,6 +192,23 @@ class FreeFieldTable:
         w, v = zip(*known)
         return float(np.interp(np.log(window_s), np.log(w), v))
 
+    def relative_rpm(self, duty: float) -> float:
+        """The rotors' rpm at ``duty`` over the first row's (from the lines' frequency
+        ratios between rows; beyond the end rows, the end row's)."""
+        rpm = np.concatenate([[1.0], np.cumprod(self.tonal_scale)])
+        i, w = self._bracket(duty)
+        return float(rpm[i] if w is None else rpm[i] * float(self.tonal_scale[i]) ** w)
+
+    def clutter_at(self, window_s: float):
+        """The clutter map (``calibrate``'s delay ranges where the vehicle's own residue
+        sits, at the first row's rpm, s) and its threshold on ``z`` for ``window_s``;
+        None for tables without one."""
+        c = self.cfar.get("clutter")
+        if not c or len(c.get("z_threshold", ())) != self.cfar_window_s.size:
+            return None
+        thr = float(np.interp(np.log(window_s), np.log(self.cfar_window_s), c["z_threshold"]))
+        return [tuple(r) for r in c["delays_s"]], thr
+
     @property
     def wall_geometry(self) -> tuple[float, float] | None:
         """The effective source ``(axial, lateral)`` behind / beside the microphone, m,
