@@ -297,17 +297,19 @@ def pct(a: int, b: int) -> str:
     return f"{100.0 * a / b:.1f}" if b else "-"
 
 
+def _groups(results: list):
+    """``(key, results)`` per (flight, wall, method, feed), in first-seen order."""
+    groups: dict = {}
+    for r in results:
+        groups.setdefault((r["kind"], r["wall"], r["method"], r["feed"]), []).append(r)
+    return groups.items()
+
+
 def table_rows(results: list) -> list:
     lines = ["| flight | wall | method | throttle given | updates | with a distance (%) | "
              "within 5 mm (% of updates) | wrong > 5 cm (% of updates) | wrong (% of distances) |",
              "|---|---|---|---|---:|---:|---:|---:|---:|"]
-    keys = []
-    for r in results:
-        k = (r["kind"], r["wall"], r["method"], r["feed"])
-        if k not in keys:
-            keys.append(k)
-    for k in keys:
-        rs = [r for r in results if (r["kind"], r["wall"], r["method"], r["feed"]) == k]
+    for k, rs in _groups(results):
         n = sum(r["n"] for r in rs)
         w = sum(r["with"] for r in rs)
         if k[1] is None:
@@ -324,13 +326,7 @@ def table_rows(results: list) -> list:
 def wrong_and_reasons(results: list) -> list:
     lines = ["| flight | wall | method | throttle given | wrong/no-wall distances: counts per bin (m) | "
              "reasons for no distance |", "|---|---|---|---|---|---|"]
-    keys = []
-    for r in results:
-        k = (r["kind"], r["wall"], r["method"], r["feed"])
-        if k not in keys:
-            keys.append(k)
-    for k in keys:
-        rs = [r for r in results if (r["kind"], r["wall"], r["method"], r["feed"]) == k]
+    for k, rs in _groups(results):
         d = np.concatenate([r["wrong_d"] for r in rs])
         hist, _ = np.histogram(d, bins=WRONG_BINS_M)
         bins = ", ".join(f"{lo:g}-{hi:g}: {c}" for lo, hi, c in zip(WRONG_BINS_M[:-1], WRONG_BINS_M[1:], hist)
