@@ -37,8 +37,8 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    because over a long window their path is no longer straight.
 8. ``distance = f(c * q)`` with the geometry of :mod:`companion.physics` (the source
    position the table learned at measured wall distances, when it has one, else the
-   configured one) and ``c`` from the air temperature; the reported distance is the update's own peak
-   moved to the update time with the tracked speed.
+   configured one) and ``c`` from the air temperature; the reported distance is the
+   update's own peak moved to the update time with the tracked speed.
 9. The floor (:meth:`DefaultEstimator.set_height`): with the microphone's height known
    roughly, the floor's reflection is searched where that height puts it (the peak
    nearest to it, within ``floor_gate_sigmas``), confirmed and tracked on its own

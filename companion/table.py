@@ -27,6 +27,10 @@ array                     shape / dtype    meaning
                                            power ``z`` for each window
 ========================  ===============  ==============================================
 
+``meta["cfar"]["clutter"]`` (or null): the clutter map of :mod:`companion.calibrate`,
+``{"delays_s": [[lo, hi], ...], "z_threshold": [...]}``: delay ranges at the first
+row's rpm where the vehicle's own residue sits, and their threshold per CFAR window.
+
 ``meta["wall_geometry"]`` (optional, ``companion calibrate --wall-distance-m``): the
 effective source position learned from recordings at measured wall distances,
 ``{"source_axial_m", "source_lateral_m", "walls": [...]}``; the estimator maps delays to
@@ -111,6 +115,16 @@ class FreeFieldTable:
                     raise ValueError
             except (TypeError, KeyError, ValueError):
                 problems.append("wall_geometry is not a source position in metres")
+        clutter = self.cfar.get("clutter") if isinstance(self.cfar, dict) else None
+        if clutter is not None:
+            try:
+                ranges = np.asarray(clutter["delays_s"], dtype=float)
+                thr = np.asarray(clutter["z_threshold"], dtype=float)
+                if not (ranges.ndim == 2 and ranges.shape[1] == 2 and np.all(np.isfinite(ranges))
+                        and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr))):
+                    raise ValueError
+            except (TypeError, KeyError, ValueError):
+                problems.append("cfar.clutter is not a clutter map")
         if problems:
             raise TableError("invalid free-field table: " + "; ".join(problems))
         for name in _ARRAYS:
@@ -204,7 +218,7 @@ class FreeFieldTable:
         sits, at the first row's rpm, s) and its threshold on ``z`` for ``window_s``;
         None for tables without one."""
         c = self.cfar.get("clutter")
-        if not c or len(c.get("z_threshold", ())) != self.cfar_window_s.size:
+        if not c:
             return None
         thr = float(np.interp(np.log(window_s), np.log(self.cfar_window_s), c["z_threshold"]))
         return [tuple(r) for r in c["delays_s"]], thr

@@ -87,3 +87,16 @@ def test_the_map_follows_the_rpm(table):
     first = [q_s[np.flatnonzero(est._cell_gain(d) < 1.0)[0]] for d in (lo_d, hi_d)]
     ratio = table.relative_rpm(hi_d) / table.relative_rpm(lo_d)
     assert first[0] / first[1] == pytest.approx(ratio, rel=0.02)
+
+
+def test_a_broken_clutter_map_is_a_corrupt_table(table, tmp_path):
+    from companion.errors import TableError
+    from companion.table import FreeFieldTable
+
+    for bad in ({"delays_s": [[0.001]], "z_threshold": [1.0] * 5}, {"delays_s": []},
+                {"delays_s": [[0.001, 0.002]], "z_threshold": [1.0]}):
+        with pytest.raises(TableError, match="cfar.clutter is not a clutter map"):
+            replace(table, cfar={**table.cfar, "clutter": bad})
+    path = tmp_path / "t.npz"
+    table.save(path)
+    assert FreeFieldTable.load(path).clutter_at(0.5) == table.clutter_at(0.5)
