@@ -540,10 +540,24 @@ class RippleAnalyser:
         return delay_s + lo * self.dq_s, zk
 
     def peaks_in(self, z_parts: np.ndarray, lo: int, gain=None) -> list:
-        """:meth:`peak_in` of each row of ``z_parts`` (shape (V, n)), one argmax for all."""
+        """:meth:`peak_in` of each row of ``z_parts`` (shape (V, n)), one argmax for all.
+
+        With ``gain`` (see :meth:`peak`) the rows -- hypotheses of one reflector's speed
+        -- are compared on their unscaled peaks, all scaled by the factor at the best
+        one's cell: a row whose peak sits on the other side of a step of the factor
+        must not win for that (it would bias the speed, and the distance with it).
+        """
+        if gain is not None:
+            g = gain[lo:lo + z_parts.shape[1]]
+            if not (g == g[0]).all():
+                raw = z_parts / g
+                found = [(k, *_refine(row, k)) for row, k in zip(raw, raw.argmax(axis=1).tolist())]
+                factor = float(g[max(found, key=lambda f: f[2])[0]])
+                return [((self.j_min + k + delta) * self.dq_s + lo * self.dq_s, zk * factor)
+                        for k, delta, zk in found]
         out = []
         for row, k in zip(z_parts, z_parts.argmax(axis=1).tolist()):
-            delta, zk = _refine(row, k, gain, lo)
+            delta, zk = _refine(row, k)
             out.append(((self.j_min + k + delta) * self.dq_s + lo * self.dq_s, zk))
         return out
 

@@ -100,3 +100,30 @@ def test_a_broken_clutter_map_is_a_corrupt_table(table, tmp_path):
     path = tmp_path / "t.npz"
     table.save(path)
     assert FreeFieldTable.load(path).clutter_at(0.5) == table.clutter_at(0.5)
+
+
+def test_a_wall_on_the_edge_of_a_clutter_range_is_not_moved(table):
+    """The map's factor steps between two cells of a wall's peak: the peak and its
+    speed are located on the unscaled ripple power, so the distance does not move."""
+    from companion.physics import path_difference_m
+
+    d = distance_for_ratio(LAYOUT, 0.85, 10 ** (-14.0 / 20.0), 0.08, 1.0)
+    x = _mic(DUTY, 6.0, 12, 90, distance_m=d)
+    an = DefaultEstimator(table, CONFIG).analyser
+    nu_s = float(path_difference_m(d, 0.12, 0.0)) / an.c_m_s * table.relative_rpm(DUTY)
+    cfar = {**table.cfar, "clutter": {
+        "delays_s": [[nu_s + 0.6 * an.dq_s * table.relative_rpm(DUTY), nu_s + 0.01]],
+        "z_threshold": (2.0 * table.cfar_z_threshold).tolist()}}
+    edged = replace(table, cfar=cfar)
+    est = DefaultEstimator(edged, CONFIG)
+    gain = est._cell_gain(DUTY)
+    k = int(round(an.cell_of_distance(d)))
+    assert gain[k - 1] == gain[k] == 1.0 and gain[k + 1] == pytest.approx(0.5)
+    bare = replace(table, cfar={k: v for k, v in table.cfar.items() if k != "clutter"})
+    medians = []
+    for t in (edged, bare):
+        ds = [e.distance_m for e in DefaultEstimator(t, CONFIG).process(x, DUTY)
+              if e.distance_m is not None]
+        assert len(ds) > 200
+        medians.append(float(np.median(ds)))
+    assert abs(medians[0] - d) < 0.0005 and abs(medians[0] - medians[1]) < 0.0003, (d, medians)
