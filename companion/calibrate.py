@@ -14,6 +14,14 @@ for the configured false-alarm rate per update; it is never set below the empiri
 99th percentile. Windows the recordings are too short for fall back, with a
 warning, to a conservative value: twice the noise-only ``ln(cells / (zero_pad * p_fa))``
 and never below the threshold of a shorter window.
+
+The same windows give the **clutter map** (:func:`_clutter_cells`): the delay cells
+where the vehicle's own residue sits (the comb its rotor lines leave between rows, at
+delays that scale with ``1 / rpm``). Those cells get a threshold of their own, the
+quiet cells theirs (``cfar["clutter"]`` in the table).
+
+:func:`learn_wall_geometry` learns the effective source position from recordings at
+measured wall distances (``companion calibrate --wall-distance-m``).
 """
 
 from __future__ import annotations
@@ -47,12 +55,10 @@ MEDIAN_BINS = 21
 EULER_GAMMA = 0.5772156649015329
 #: The level gate is this many times the largest level change calibration met.
 LEVEL_CHANGE_MARGIN = 1.5
-#: Wall calibration: the averaging window, s (the vehicle is still), the share of its
-#: updates that must find the wall, and how far from the measured distance it may be
-#: found (a wrong geometry moves it by centimetres; more is a wrong distance or wall).
 #: The clutter map (see _clutter_cells): which cells count as quiet, the share of
 #: their threshold at which a cell's residue makes it clutter, how far the mask is
-#: widened, and the margin on the clutter cells' own threshold.
+#: widened, the margin on the clutter cells' own threshold, and the windows of one
+#: length it needs.
 CLUTTER_RATIO = 2.0
 CLUTTER_FRACTION = 0.75
 CLUTTER_WIDEN_CELLS = 3
@@ -61,6 +67,9 @@ MIN_CLUTTER_CASES = 50
 #: A clutter map is kept only if some window's clutter threshold is this much above
 #: the quiet cells'.
 CLUTTER_USEFUL = 1.1
+#: Wall calibration: the averaging window, s (the vehicle is still), the share of its
+#: updates that must find the wall, and how far from the measured distance it may be
+#: found (a wrong geometry moves it by centimetres; more is a wrong distance or wall).
 WALL_WINDOW_S = 1.0
 WALL_MIN_SHARE = 0.3
 WALL_SEARCH_M = (0.05, 0.25)
