@@ -41,7 +41,7 @@ from companion.physics import distance_from_path_difference_m, path_difference_m
 from companion.spectra import (SegmentPSD, default_nfft, power_db, running_median, tonal_mask,
                                tonal_scale)
 from companion.table import (PAPER_NFFT, FreeFieldTable, between_rows_mask,
-                             reference_between_rows)
+                             reference_between_rows, rows_rpm)
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +256,7 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
     theory = math.log(analyser.n_cells / (analyser.config.zero_pad * false_alarm))
     hop = nfft // 2
     # Each row's rpm relative to the first row's (the lines' common frequency ratio).
-    rpm = np.concatenate([[1.0], np.cumprod(scale)]) if len(scale) else np.ones(1)
+    rpm = rows_rpm(scale)
     # The masks the estimator will use: on a row, that row's lines; between rows
     # (row i left out), the lines of rows i-1 and i+1 moved to row i's throttle.
     masks_on = [row_masks[i][band] for i in range(len(frames))]

@@ -534,13 +534,9 @@ class RippleAnalyser:
         delta, zk = _refine(z, k, gain, offset)
         return (self.j_min + k + delta) * self.dq_s, zk
 
-    def peak_in(self, z_part: np.ndarray, lo: int, gain=None):
-        """:meth:`peak` of cells ``lo:lo + len(z_part)`` given only those cells."""
-        delay_s, zk = self.peak(z_part, gain=gain, offset=lo)
-        return delay_s + lo * self.dq_s, zk
-
     def peaks_in(self, z_parts: np.ndarray, lo: int, gain=None) -> list:
-        """:meth:`peak_in` of each row of ``z_parts`` (shape (V, n)), one argmax for all.
+        """:meth:`peak` of each row of ``z_parts`` (shape (V, n): cells ``lo:lo + n``),
+        ``(delay_s, z_peak)`` per row, one argmax for all.
 
         With ``gain`` (see :meth:`peak`) the rows -- hypotheses of one reflector's speed
         -- are compared on their unscaled peaks, all scaled by the factor at the best
@@ -967,7 +963,8 @@ class DefaultEstimator(StreamingEstimator):
         self._ages_s = (self.nfft / (2.0 * self.sample_rate_hz)
                         + hop_s * np.arange(self.n_segments - 1, -1, -1))
         self.lag_s = (self.nfft + (self.n_segments - 1) * self.hop) / (2.0 * self.sample_rate_hz)
-        thr = table.z_threshold(config.window_s)
+        thr_table = table.z_threshold(config.window_s)
+        thr = thr_table
         # The table's threshold was learned over its own search range; a different
         # range has a different number of cells (max of n Exp(1) variables).
         cells_cal = table.cfar.get("n_cells")
@@ -979,8 +976,8 @@ class DefaultEstimator(StreamingEstimator):
         # by threshold / clutter threshold, so every later test stays against one number.
         self._clutter = None
         clutter = table.clutter_at(config.window_s)
-        if clutter is not None and clutter[1] > table.z_threshold(config.window_s):
-            self._clutter = (clutter[0], table.z_threshold(config.window_s) / clutter[1])
+        if clutter is not None and clutter[1] > thr_table:
+            self._clutter = (clutter[0], thr_table / clutter[1])
         #: The clutter map's factors of this update's cells (None: none), and the last
         #: throttle they were computed for.
         self._gain = None
@@ -1030,7 +1027,7 @@ class DefaultEstimator(StreamingEstimator):
         self._n_fast = segments_in_window(fast_s, self.sample_rate_hz, self.nfft)
         self._vstep_fast = self.analyser.velocity_resolution_m_s(
             self._n_fast * self.hop / self.sample_rate_hz)
-        self._thr_fast = table.z_threshold(fast_s) + (thr - table.z_threshold(config.window_s))
+        self._thr_fast = table.z_threshold(fast_s) + (thr - thr_table)
         self._rate_hint_m_s: float | None = None
         # The ring's rows of the newest n segments, oldest first, for each ring position.
         self._orders: dict[tuple[int, int], list[int]] = {}

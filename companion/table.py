@@ -209,7 +209,7 @@ class FreeFieldTable:
     def relative_rpm(self, duty: float) -> float:
         """The rotors' rpm at ``duty`` over the first row's (from the lines' frequency
         ratios between rows; beyond the end rows, the end row's)."""
-        rpm = np.concatenate([[1.0], np.cumprod(self.tonal_scale)])
+        rpm = rows_rpm(self.tonal_scale)
         i, w = self._bracket(duty)
         return float(rpm[i] if w is None else rpm[i] * float(self.tonal_scale[i]) ** w)
 
@@ -330,6 +330,12 @@ def _one_line(exc: BaseException) -> str:
     """An exception's message on one line (foreign messages may span several)."""
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
+
+
+def rows_rpm(tonal_scale: np.ndarray) -> np.ndarray:
+    """Each row's rpm over the first row's, shape (R,), from the lines' frequency ratios
+    between neighbouring rows (``tonal_scale``, shape (R - 1,))."""
+    return np.concatenate([[1.0], np.cumprod(tonal_scale)])
 
 
 def between_rows_mask(lo: np.ndarray, hi: np.ndarray, ratio: float, w: float) -> np.ndarray:
