@@ -114,6 +114,15 @@ def test_a_wall_that_is_not_where_the_user_says_is_a_calibration_error(quad_tabl
                             config=CENTRE)
     with pytest.raises(CalibrationError, match="outside the table"):
         learn_wall_geometry(quad_table, [(0.15, 0.9, wall_recordings[0.15], "w")], config=CENTRE)
+    with pytest.raises(CalibrationError, match="wall distance 6 m is outside 0.03-5 m"):
+        learn_wall_geometry(quad_table, [(6.0, TEST_DUTY, wall_recordings[0.5], "w")],
+                            config=CENTRE)
+    # Three walls that no source position explains: the 0.5 m one also given as 0.42 m.
+    x = wall_recordings[0.5]
+    with pytest.raises(CalibrationError, match="no source position explains these wall"):
+        learn_wall_geometry(quad_table, [(0.15, TEST_DUTY, wall_recordings[0.15], "a"),
+                                         (0.5, TEST_DUTY, x, "b"), (0.42, TEST_DUTY, x, "c")],
+                            config=CENTRE)
 
 
 def test_the_learned_geometry_survives_the_file_and_a_broken_one_is_refused(
