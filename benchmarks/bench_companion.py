@@ -9,7 +9,7 @@ Run from a checkout after ``pip install .``::
 Writes its tables, with the date, the commit and the machine, to
 ``benchmarks/results/companion.md`` (``--out FILE`` elsewhere, ``--out -`` nowhere).
 
-* **Rate and latency** (real time): the companion loop (:class:`companion.app.Companion`)
+* **Rate and latency** (real time): the companion loop (:class:`companion.process.app.Companion`)
   reads simulated microphone audio paced at real time and talks over real UDP on
   127.0.0.1 to a fake autopilot in this process (heartbeat armed, VFR_HUD at 20 Hz),
   which timestamps every DISTANCE_SENSOR it receives. Latency is that receive time
@@ -54,12 +54,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import procstat  # noqa: E402
 
-from companion.app import Companion
-from companion.audio import ArraySource
-from companion.calibrate import build_table
-from companion.config import CompanionConfig, merge
-from companion.mic import DEFAULT_QUEUE_S
-from companion.spectra import default_nfft
+from companion.process.app import Companion
+from companion.process.audio import ArraySource
+from companion.estimation.calibrate import build_table
+from companion.process.config import CompanionConfig, merge
+from companion.process.mic import DEFAULT_QUEUE_S
+from companion.estimation.spectra import default_nfft
 from mavlink_bridge import messages as m
 from mavlink_bridge.link import open_link
 from sim.acoustics import AcousticWorld, render_recording, write_wav

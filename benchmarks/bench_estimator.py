@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.calibrate import build_table
-from companion.estimator import EstimatorConfig, make_estimator
+from companion.estimation.calibrate import build_table
+from companion.estimation.estimator import EstimatorConfig, make_estimator
 from sim.acoustics import Geometry, SourceParams, render_recording, write_wav
 from sim.real import add_reflection, load_real_recording
 

@@ -46,10 +46,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import resultfile  # noqa: E402
 
-from companion.calibrate import build_table  # noqa: E402
-from companion.estimator import make_estimator  # noqa: E402
-from companion.physics import distance_from_path_difference_m, floor_path_difference_m  # noqa: E402
-from companion.vehicle import LOCAL_HEIGHT_STD_M, local_height_std_m  # noqa: E402
+from companion.estimation.calibrate import build_table  # noqa: E402
+from companion.estimation.estimator import make_estimator  # noqa: E402
+from companion.estimation.physics import distance_from_path_difference_m, floor_path_difference_m  # noqa: E402
+from companion.process.vehicle import LOCAL_HEIGHT_STD_M, local_height_std_m  # noqa: E402
 from sim.acoustics import Geometry, render_recording  # noqa: E402
 
 FS_HZ = 44100

@@ -10,7 +10,7 @@ A quadrotor (``sim.worlds``: rotors 0.04 m and 0.20 m behind the microphone, 0.0
 beside it, each its own source) is calibrated free-field (rows 0.45-0.55, 8 s each, one
 session). The estimator is told what a user would guess, the rotors' centre (0.12 m
 behind, on the axis). Wall recordings (4 s, a second session) are made at measured
-distances and learned into the table (:func:`companion.calibrate.learn_wall_geometry`):
+distances and learned into the table (:func:`companion.estimation.calibrate.learn_wall_geometry`):
 one wall, or a near and a far one. A third session, at a throttle half a row gap off
 the rows, flies at walls 0.1-1.0 m; each row gives the share of updates with a distance
 (the detection rate), the share within 5 mm, and the median signed error, before and
@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import resultfile  # noqa: E402
 from bench_detection import MIC_NOISE_DBFS, ROTOR_A, ROTOR_B  # noqa: E402
 
-from companion.calibrate import build_table, learn_wall_geometry  # noqa: E402
+from companion.estimation.calibrate import build_table, learn_wall_geometry  # noqa: E402
 from companion.errors import CalibrationError  # noqa: E402
-from companion.estimator import DefaultEstimator, EstimatorConfig  # noqa: E402
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig  # noqa: E402
 from sim.worlds import RotorLayout, Wall, compose_microphone, render_rotor_sources  # noqa: E402
 
 FS_HZ = 44100

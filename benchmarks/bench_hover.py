@@ -57,8 +57,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import resultfile  # noqa: E402
 
-from companion.calibrate import build_table  # noqa: E402
-from companion.estimator import EstimatorConfig, make_estimator  # noqa: E402
+from companion.estimation.calibrate import build_table  # noqa: E402
+from companion.estimation.estimator import EstimatorConfig, make_estimator  # noqa: E402
 from sim.acoustics import AcousticWorld, Geometry, render_recording  # noqa: E402
 from sim.hover import autopilot_reports, hover_duty  # noqa: E402
 

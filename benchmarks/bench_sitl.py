@@ -283,7 +283,7 @@ class Microphone(threading.Thread):
 
 # ------------------------------------------------------------------ one flight
 def calibrate(path: Path, seed: int) -> None:
-    from companion.calibrate import build_table
+    from companion.estimation.calibrate import build_table
     from sim.acoustics import render_recording
 
     build_table({d: render_recording(FS_HZ, 4.0, d, None, seed=seed + 100 + i)

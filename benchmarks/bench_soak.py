@@ -119,7 +119,7 @@ _cpu_s = procstat.cpu_s
 
 def make_table(path: Path, sample_rate_hz: int) -> Path:
     """The simulated vehicle's free-field table (rows 0.40-0.60, 6 s each)."""
-    from companion.calibrate import build_table
+    from companion.estimation.calibrate import build_table
     from sim.acoustics import render_recording
 
     build_table({d: render_recording(sample_rate_hz, 6.0, d, None, seed=4200 + i)
@@ -134,7 +134,7 @@ def run_soak(table_path: Path, *, sim_s: float, speed: float = 10.0,
     module docstring. Memory is sampled every ``sample_every_s`` from ``warmup_s``
     after the start (imports and the table loaded); ``progress(result, t_s)`` is called
     after each sample."""
-    from companion.table import FreeFieldTable
+    from companion.estimation.table import FreeFieldTable
 
     nfft = FreeFieldTable.load(table_path).nfft
     hop = nfft // 2
@@ -237,7 +237,7 @@ def _classify_warnings(r: SoakResult, log_path: Path) -> None:
 
 
 def table_rows(r: SoakResult) -> list[tuple[str, str, bool | None]]:
-    """(what, measured, met) rows of the README's table."""
+    """(what, measured, met) rows of the table the soak prints."""
     first, last, peak = r.rss_first_last_peak_mb
     sim_min = r.sim_s / 60.0
     return [

@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import resultfile  # noqa: E402
 
-from companion.wallhold import WallHoldConfig  # noqa: E402
+from companion.control.wallhold import WallHoldConfig  # noqa: E402
 from sim.scenario import LOST_HOLD_M, lost_limits  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,5 +1,5 @@
 """Where benchmarks write their figures: ``benchmarks/results/NAME.md``, each with the
-date, the commit and the machine it was measured on, so that the README can link to
+date, the commit and the machine it was measured on, so that the README and docs/ can link to
 figures that say how old they are instead of copying numbers that go stale."""
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
 
 
 def _config_from_args(args):
-    from companion.estimator import EstimatorConfig
+    from companion.estimation.estimator import EstimatorConfig
     return EstimatorConfig(window_s=args.window_s, temperature_c=args.temperature_c,
                            min_distance_m=args.min_distance_m, max_distance_m=args.max_distance_m,
                            source_axial_m=args.source_axial_m,
@@ -251,10 +251,10 @@ def main(argv=None) -> int:
             from sim.demo import run_demo
             return run_demo(args)
         if args.command == "run":
-            from companion.run import cmd_run
+            from companion.process.run import cmd_run
             return cmd_run(args)
         if args.command == "replay":
-            from companion.replay import cmd_replay
+            from companion.process.replay import cmd_replay
             return cmd_replay(args)
         if args.command == "sim":
             from sim.session import cmd_sim
@@ -294,10 +294,10 @@ def _height_arg(args) -> float | None:
 
 
 def cmd_calibrate(args) -> int:
-    from companion.calibrate import build_table
+    from companion.estimation.calibrate import build_table
     from companion.errors import CalibrationError
-    from companion.table import FreeFieldTable
-    from companion.wavio import read_wav
+    from companion.estimation.table import FreeFieldTable
+    from companion.process.wavio import read_wav
 
     out = Path(args.out)
     if sum((args.live, bool(args.recording), args.table is not None)) != 1:
@@ -346,9 +346,9 @@ def _learn_wall_geometry(args, table):
     """``--wall-recording`` / ``--wall-distance-m`` learned into ``table`` (or it as is)."""
     if not args.wall_recording:
         return table
-    from companion.calibrate import learn_wall_geometry
-    from companion.estimator import EstimatorConfig
-    from companion.wavio import read_wav
+    from companion.estimation.calibrate import learn_wall_geometry
+    from companion.estimation.estimator import EstimatorConfig
+    from companion.process.wavio import read_wav
 
     walls = []
     for (duty, path), distance_m in zip(args.wall_recording, args.wall_distance_m):
@@ -369,9 +369,9 @@ def _calibrate_live(args, out) -> int:
     import signal
     import threading
 
-    from companion.audio import open_audio
-    from companion.calibrate import build_table
-    from companion.live import CalibrationInterrupted, parse_duties, record_free_field
+    from companion.process.audio import open_audio
+    from companion.estimation.calibrate import build_table
+    from companion.process.live import CalibrationInterrupted, parse_duties, record_free_field
     from mavlink_bridge.link import open_link
 
     if not args.link:
@@ -412,7 +412,7 @@ def _warn_calibration_audio(path, x, fs) -> None:
     """Clipping or dropouts in a free-field recording end up in the table."""
     import numpy as np
 
-    from companion.estimator import CLIP_LEVEL, digital_silence_mask
+    from companion.estimation.estimator import CLIP_LEVEL, digital_silence_mask
 
     finite = np.isfinite(x)
     clipped = np.count_nonzero(np.abs(x[finite]) >= CLIP_LEVEL)
@@ -474,9 +474,9 @@ def _height_at(t_s: float, log_t_s, log_height_m) -> tuple[float | None, float |
 def cmd_estimate(args) -> int:
     import numpy as np
 
-    from companion.estimator import make_estimator
-    from companion.table import FreeFieldTable
-    from companion.wavio import duty_at, read_duty_log, read_height_log, read_wav
+    from companion.estimation.estimator import make_estimator
+    from companion.estimation.table import FreeFieldTable
+    from companion.process.wavio import duty_at, read_duty_log, read_height_log, read_wav
 
     config = _config_from_args(args)
     table = FreeFieldTable.load(args.calibration)
@@ -496,7 +496,7 @@ def cmd_estimate(args) -> int:
         raise UserError(f"--height-std-m {args.height_std_m:g} is outside (0, 10] m")
     heights = read_height_log(args.height_log) if args.height_log else None
     if args.plot:
-        from companion.plots import require_matplotlib
+        from companion.process.plots import require_matplotlib
         require_matplotlib()   # before the work, not after it
     est = make_estimator(args.method, table, config)
     need = max(est.nfft, int(round(config.window_s * fs)))
@@ -531,7 +531,7 @@ def cmd_estimate(args) -> int:
             estimates.extend(batch)
     out.flush()
     if args.plot:
-        from companion.plots import last_analysis, plot_estimates
+        from companion.process.plots import last_analysis, plot_estimates
         plot_estimates(args.plot, estimates, spectra=last_analysis(est),
                        title=f"{Path(args.wav).name}: {args.method} method")
         log.info("wrote %s", args.plot)

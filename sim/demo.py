@@ -32,9 +32,9 @@ def _summary(estimates, truth_m):
 
 
 def run_demo(args) -> int:
-    from companion.calibrate import build_table
+    from companion.estimation.calibrate import build_table
     from companion.errors import UserError
-    from companion.estimator import EstimatorConfig, make_estimator
+    from companion.estimation.estimator import EstimatorConfig, make_estimator
     from sim.acoustics import render_recording, write_wav
 
     if not 0.03 <= args.distance_m <= 1.8:

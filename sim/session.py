@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.errors import UserError
-from companion.vehicle import COPTER_MODES as VEHICLE_MODES
+from companion.process.vehicle import COPTER_MODES as VEHICLE_MODES
 from mavlink_bridge.messages import MAV_COMP_ID_ONBOARD_COMPUTER, MAV_SENSOR_ROTATION_PITCH_270, Received
 from sim.autopilot import MIC_GROUND_HEIGHT_M
 from sim.scenario import FLOOR_READING_MAX_AGE_S, SCENARIOS, Metrics, Scenario, metrics
@@ -204,7 +204,7 @@ def calibrate(out_dir: Path, sample_rate_hz: int, seed: int) -> Path:
     """The simulated vehicle's free-field table (the same simulated propellers and
     microphone as ``python -m sim``, no wall, hovering high in an open space: the
     floor :data:`CALIBRATION_FLOOR_M` below), written to ``out_dir/table.npz``."""
-    from companion.calibrate import build_table
+    from companion.estimation.calibrate import build_table
     from sim.acoustics import Geometry, render_recording
 
     geometry = Geometry(floor_height_m=CALIBRATION_FLOOR_M)
@@ -213,7 +213,7 @@ def calibrate(out_dir: Path, sample_rate_hz: int, seed: int) -> Path:
                   for i, d in enumerate(TABLE_DUTIES)}
     # Simulated free field is stationary: a few seconds per row are enough here (the
     # calibration's advice of 10-30 s is for real recordings).
-    calib_log = logging.getLogger("companion.calibrate")
+    calib_log = logging.getLogger("companion.estimation.calibrate")
     level = calib_log.level
     calib_log.setLevel(logging.ERROR)
     try:
@@ -248,7 +248,7 @@ def companion_config(out_dir: Path, table_path: Path, sample_rate_hz: int, co_po
     path.write_text("# companion sim: the companion's configuration for this run\n" + "".join(
         f"\n[{name}]\n" + "".join(f"{k} = {v}\n" for k, v in values.items())
         for name, values in sections.items()))
-    from companion.config import load_config
+    from companion.process.config import load_config
     load_config(path)           # a bad --set is a one-line error now, not a dead companion
     return path
 
@@ -257,7 +257,7 @@ def companion_knows(section: str, key: str) -> bool:
     """Whether the companion's configuration has ``[section] key`` (it refuses unknown keys)."""
     import dataclasses
 
-    from companion.config import CompanionConfig
+    from companion.process.config import CompanionConfig
 
     fields = {f.name: f for f in dataclasses.fields(CompanionConfig)}
     if section not in fields:
@@ -569,7 +569,7 @@ def write_outputs(session: Session, out_dir: Path, plot: bool) -> Metrics:
         {"scenario": session.scenario.name, "speed": session.speed, **asdict(result)},
         indent=2, allow_nan=True) + "\n")
     if plot:
-        from companion.plots import plot_closed_loop
+        from companion.process.plots import plot_closed_loop
         spans = [(a.t_s, a.t_s + a.duration_s, f"gust {a.value:g} m/s")
                  for a in session.scenario.of_kind("gust")]
         spans += [(a.t_s, a.t_s + a.duration_s, "noise at the mic")
@@ -691,7 +691,7 @@ def cmd_sim(args) -> int:
 def _lost_limits(config_path: Path) -> tuple[float, float]:
     """(setpoints stopped, zero velocity) limits of a lost estimate for the run's
     configuration (:func:`sim.scenario.lost_limits`)."""
-    from companion.config import load_config
+    from companion.process.config import load_config
     from sim.scenario import lost_limits
     zero_s, stop_s = lost_limits(load_config(config_path).wallhold)
     return stop_s, zero_s

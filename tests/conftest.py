@@ -37,8 +37,8 @@ import time
 import numpy as np
 import pytest
 
-from companion.calibrate import build_table
-from companion.table import FreeFieldTable
+from companion.estimation.calibrate import build_table
+from companion.estimation.table import FreeFieldTable
 from sim.acoustics import render_recording, write_wav
 
 FS_HZ = 44100

@@ -17,8 +17,8 @@ import time
 import numpy as np
 import pytest
 
-from companion.audio import (ArraySource, AudioSource, AudioStatus, NullSource,
-                             StdinSource, WavFileSource, open_audio)
+from companion.process.audio import (ArraySource, AudioSource, AudioStatus, NullSource, StdinSource,
+                                     WavFileSource, open_audio)
 from companion.errors import (AudioError, AudioLostError, AudioUnavailableError,
                               EndOfAudio, InputFileError, UserError)
 from sim.acoustics import write_wav
@@ -229,7 +229,7 @@ def test_stdin_and_null_are_mono():
                                           ("mic:USB Audio", "USB Audio"),
                                           ("mic:hw:1,0", "hw:1,0")])
 def test_mic_spec_passes_the_device_on(spec, device, monkeypatch):
-    import companion.mic
+    import companion.process.mic
 
     seen = {}
 
@@ -237,7 +237,7 @@ def test_mic_spec_passes_the_device_on(spec, device, monkeypatch):
         def __init__(self, dev, **kw):
             seen.update(device=dev, **kw)
 
-    monkeypatch.setattr(companion.mic, "MicrophoneSource", Recorder)
+    monkeypatch.setattr(companion.process.mic, "MicrophoneSource", Recorder)
     open_audio(spec, sample_rate_hz=48000, channel=2, block_frames=512)
     assert seen == {"device": device, "sample_rate_hz": 48000, "channel": 2,
                     "block_frames": 512}
@@ -266,7 +266,7 @@ WRITER = textwrap.dedent("""
 READER = textwrap.dedent("""
     import json, sys
     import numpy as np
-    from companion.audio import open_audio
+    from companion.process.audio import open_audio
     from companion.errors import EndOfAudio
     src = open_audio("stdin", sample_rate_hz=16000, block_frames=256)
     parts, short_reads = [], 0
@@ -393,7 +393,7 @@ def test_mic_without_portaudio_is_audio_unavailable(exc, text, monkeypatch):
 
 
 def test_sounddevice_is_imported_only_when_a_microphone_is_opened():
-    code = ("import sys, companion.audio, companion.mic, companion.cli; "
+    code = ("import sys, companion.process.audio, companion.process.mic, companion.cli; "
             "print('sounddevice' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout

@@ -444,8 +444,8 @@ def test_unusable_audio_gives_null_distances_and_a_warning(kind, method, clean_f
 
 
 def test_digital_silence_is_a_long_run_of_one_value_below_full_scale():
-    from companion.estimator import SILENCE_RUN_SAMPLES as n
-    from companion.estimator import digital_silence_mask
+    from companion.estimation.estimator import SILENCE_RUN_SAMPLES as n
+    from companion.estimation.estimator import digital_silence_mask
 
     x = np.random.default_rng(0).normal(scale=0.1, size=2000)
     x[100:100 + n] = 0.0                 # a run just long enough

@@ -14,8 +14,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from companion.calibrate import build_table
-from companion.estimator import DefaultEstimator, EstimatorConfig
+from companion.estimation.calibrate import build_table
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig
 from sim.acoustics import SourceParams
 from sim.worlds import RotorLayout, Wall, compose_microphone, distance_for_ratio, render_rotor_sources
 
@@ -91,7 +91,7 @@ def test_the_map_follows_the_rpm(table):
 
 def test_a_broken_clutter_map_is_a_corrupt_table(table, tmp_path):
     from companion.errors import TableError
-    from companion.table import FreeFieldTable
+    from companion.estimation.table import FreeFieldTable
 
     for bad in ({"delays_s": [[0.001]], "z_threshold": [1.0] * 5}, {"delays_s": []},
                 {"delays_s": [[0.001, 0.002]], "z_threshold": [1.0]}):
@@ -105,7 +105,7 @@ def test_a_broken_clutter_map_is_a_corrupt_table(table, tmp_path):
 def test_a_wall_on_the_edge_of_a_clutter_range_is_not_moved(table):
     """The map's factor steps between two cells of a wall's peak: the peak and its
     speed are located on the unscaled ripple power, so the distance does not move."""
-    from companion.physics import path_difference_m
+    from companion.estimation.physics import path_difference_m
 
     d = distance_for_ratio(LAYOUT, 0.85, 10 ** (-14.0 / 20.0), 0.08, 1.0)
     x = _mic(DUTY, 6.0, 12, 90, distance_m=d)

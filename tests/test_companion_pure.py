@@ -4,10 +4,10 @@ from dataclasses import replace
 
 import pytest
 
-from companion.config import CompanionConfig, SensorConfig, load_config, merge
+from companion.process.config import CompanionConfig, SensorConfig, load_config, merge
 from companion.errors import ConfigError
-from companion.policy import COVARIANCE_UNKNOWN, SensorState, classify, reading_for
-from companion.vehicle import VehicleState
+from companion.process.policy import COVARIANCE_UNKNOWN, SensorState, classify, reading_for
+from companion.process.vehicle import VehicleState
 from mavlink_bridge import messages as m
 
 SENSOR = SensorConfig(min_distance_m=0.05, max_distance_m=1.5, spinup_s=3.0)

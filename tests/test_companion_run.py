@@ -771,9 +771,9 @@ def test_wav_source_end_to_end_with_orientation_25(procs, table_44k_path, wall_w
 
 def test_policy_edges_arming_not_seen_and_no_keepalive_after_a_measurement():
     """Pure checks of the two edges the process tests above rely on."""
-    from companion.config import CompanionConfig
-    from companion.policy import SensorState, classify
-    from companion.vehicle import VehicleState
+    from companion.process.config import CompanionConfig
+    from companion.process.policy import SensorState, classify
+    from companion.process.vehicle import VehicleState
     from mavlink_bridge.messages import Received
 
     sensor = CompanionConfig().sensor

@@ -1,4 +1,4 @@
-"""What every MAVLink component answers (companion.component), the FTP server
+"""What every MAVLink component answers (companion.process.component), the FTP server
 (mavlink_bridge.ftp), the packed parameter file, parameter encodings, and frames of
 messages the dialect does not know: message by message, no sockets."""
 
@@ -8,9 +8,9 @@ import struct
 
 import pytest
 
-from companion.component import ComponentServices, software_version
-from companion.config import CompanionConfig, merge
-from companion.params import PARAMETERS, ParameterServer
+from companion.process.component import ComponentServices, software_version
+from companion.process.config import CompanionConfig, merge
+from companion.process.params import PARAMETERS, ParameterServer
 from mavlink_bridge import codec, ftp
 from mavlink_bridge import messages as m
 

@@ -1,13 +1,13 @@
-"""Wall-hold engagement (companion.engage): who may fly the vehicle, message by message."""
+"""Wall-hold engagement (companion.control.engage): who may fly the vehicle, message by message."""
 
 import math
 
 import pytest
 
-from companion.config import CompanionConfig, merge
-from companion.engage import MAV_CMD_USER_1, WallHoldSupervisor
-from companion.vehicle import VehicleState
-from companion.wallhold import HoldState, Measurement
+from companion.process.config import CompanionConfig, merge
+from companion.control.engage import MAV_CMD_USER_1, WallHoldSupervisor
+from companion.process.vehicle import VehicleState
+from companion.control.wallhold import HoldState, Measurement
 from mavlink_bridge import messages as m
 
 GUIDED, LOITER = 4, 5

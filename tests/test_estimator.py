@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from companion.calibrate import build_table
-from companion.estimator import (EstimatorConfig, PaperEstimator, RippleAnalyser, make_estimator,
-                                 quality_from_margin)
-from companion.physics import speed_of_sound_m_s
-from companion.spectra import SegmentPSD
+from companion.estimation.calibrate import build_table
+from companion.estimation.estimator import (EstimatorConfig, PaperEstimator, RippleAnalyser,
+                                            make_estimator, quality_from_margin)
+from companion.estimation.physics import speed_of_sound_m_s
+from companion.estimation.spectra import SegmentPSD
 from sim.acoustics import Geometry, SourceParams, render_recording
 
 FS = 44100
@@ -278,7 +278,7 @@ def test_segment_psd_into_is_the_psd_bins():
 
 
 def test_running_window_sum_stays_the_sum_of_its_rows():
-    from companion.estimator import _Window
+    from companion.estimation.estimator import _Window
 
     rng = np.random.default_rng(4)
     w = _Window(5, 7, running=True)
@@ -297,8 +297,8 @@ def test_running_window_sum_stays_the_sum_of_its_rows():
 
 
 def test_scalar_geometry_matches_the_array_form():
-    from companion.physics import (distance_from_path_difference_m, distance_per_path_m,
-                                   path_difference_m)
+    from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
+                                              path_difference_m)
 
     for h in (0.0, 0.05):
         for d in (0.03, 0.31, 1.7):

@@ -1,5 +1,5 @@
 """The companion under faults and load (issue #5 §2): what the earlier fault tests do
-not cover yet. The README's "Faults and what the companion does" maps every fault to
+not cover yet. docs/faults.md ("Faults and what the companion does") maps every fault to
 the test that proves it; this file holds the missing ones:
 
 * **Link** (``link_run``, one scripted run): the simulated ArduCopter (``python -m
@@ -384,9 +384,9 @@ def test_a_bang_now_and_then_is_said_at_most_every_5_s_and_costs_no_readings(tab
     every 0.8 s for 12 s. The fault lasts while the estimator's window holds the bang
     (no readings could come then anyway), the warning goes out at most every 5 s, and
     between bangs the wall is measured as it is without them."""
-    from companion.app import UNUSABLE_REPORT_S, Companion
-    from companion.audio import ArraySource
-    from companion.config import CompanionConfig, merge
+    from companion.process.app import UNUSABLE_REPORT_S, Companion
+    from companion.process.audio import ArraySource
+    from companion.process.config import CompanionConfig, merge
     from mavlink_bridge import open_link
 
     x = render_recording(FS_HZ, 16.0, 0.5, WALL_M, seed=SEED + 30)

@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from companion.errors import CompanionError, TableError
-from companion.table import FreeFieldTable
-from companion.wavio import read_wav
+from companion.estimation.table import FreeFieldTable
+from companion.process.wavio import read_wav
 
 FUZZ = settings(max_examples=200, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -93,7 +93,7 @@ def test_an_array_header_cut_inside_its_dict_is_a_corrupt_table(tmp_path):
     import struct
     import zipfile
 
-    from companion.table import _ARRAYS
+    from companion.estimation.table import _ARRAYS
 
     header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (3,"
     header += b" " * (118 - len(header)) + b"\n"

@@ -10,14 +10,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from companion.calibrate import build_table
-from companion.config import CompanionConfig, SensorConfig, merge
+from companion.estimation.calibrate import build_table
+from companion.process.config import CompanionConfig, SensorConfig, merge
 from companion.errors import ConfigError
-from companion.estimator import DefaultEstimator
-from companion.physics import (distance_from_path_difference_m, floor_path_difference_m,
-                               height_from_floor_path_m)
-from companion.policy import SensorState, floor_reading_for
-from companion.vehicle import LOCAL_HEIGHT_STD_M, VehicleState, local_height_std_m
+from companion.estimation.estimator import DefaultEstimator
+from companion.estimation.physics import (distance_from_path_difference_m, floor_path_difference_m,
+                                          height_from_floor_path_m)
+from companion.process.policy import SensorState, floor_reading_for
+from companion.process.vehicle import LOCAL_HEIGHT_STD_M, VehicleState, local_height_std_m
 from mavlink_bridge import messages as m
 from sim.acoustics import Geometry, render_recording, write_wav
 
@@ -341,7 +341,7 @@ def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table)
     wall 0.25 m ahead, the height told as a barometer would (8 % scale error): the
     floor is found on the ground, followed up (through the wall's apparent distance),
     its offset learned; in the hover both are measured, each as itself."""
-    from companion.vehicle import local_height_std_m
+    from companion.process.vehicle import local_height_std_m
 
     ground, rate, top = 0.10, 0.4, 0.5
     start_s = 1.0 + (top - ground) / rate

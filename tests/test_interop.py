@@ -23,7 +23,7 @@ from test_companion_run import START_TIMEOUT_S, free_udp_port, wait_for
 from test_peers import (SEED, SPEED, WALL_M, Run, assert_reading_at_the_wall, console,
                         mavproxy_output, needs_mavproxy, stop_sim, wait_output)
 
-from companion.params import PARAMETERS
+from companion.process.params import PARAMETERS
 from mavlink_bridge import messages as mm
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED

@@ -181,8 +181,8 @@ def calibrated(tmp_path_factory):
 # --- a successful calibration -----------------------------------------------------------
 
 def test_live_table_has_the_rows_and_finds_a_wall_within_1_cm(calibrated):
-    from companion.estimator import make_estimator
-    from companion.table import FreeFieldTable
+    from companion.estimation.estimator import make_estimator
+    from companion.estimation.table import FreeFieldTable
     from sim.acoustics import render_recording
 
     run, out = calibrated
@@ -207,8 +207,8 @@ def test_live_rows_hold_the_audio_of_their_own_throttle(calibrated, tmp_path):
     """Each row matches a table calibrated offline from the sim's audio at that
     throttle, not the motors at rest or spinning up (the audio queued in the pipe
     before each motor test is discarded)."""
-    from companion.calibrate import build_table
-    from companion.table import FreeFieldTable
+    from companion.estimation.calibrate import build_table
+    from companion.estimation.table import FreeFieldTable
     from sim.acoustics import render_recording
 
     _, out = calibrated

@@ -1,4 +1,4 @@
-"""The real microphone path: companion.mic -> sounddevice -> PortAudio -> ALSA.
+"""The real microphone path: companion.process.mic -> sounddevice -> PortAudio -> ALSA.
 
 No sound hardware is needed: ALSA's ``file`` plugin with a ``null`` slave is a real
 capture device whose samples come from a raw S16_LE file (``../shared/README.md``).
@@ -236,7 +236,7 @@ def _status(src) -> dict:
 
 
 def _scenario_capture(a):
-    from companion.mic import MicrophoneSource
+    from companion.process.mic import MicrophoneSource
 
     src = MicrophoneSource(a["device"], sample_rate_hz=FS_HZ, channel=a.get("channel"),
                            queue_blocks=a["queue_blocks"])
@@ -263,9 +263,9 @@ def _error(fn):
 
 
 def _scenario_missing(a):
-    from companion.audio import open_audio
+    from companion.process.audio import open_audio
     from companion.errors import UserError
-    from companion.mic import MicrophoneSource
+    from companion.process.mic import MicrophoneSource
 
     res = {}
     for key, dev in (("by_name", "no_such_mic"), ("by_index", 99), ("ambiguous", "sim"),
@@ -281,7 +281,7 @@ def _scenario_missing(a):
 
 
 def _scenario_overflow(a):
-    from companion.mic import MicrophoneSource
+    from companion.process.mic import MicrophoneSource
 
     src = MicrophoneSource(a["device"], sample_rate_hz=FS_HZ, queue_blocks=a["queue_blocks"])
     time.sleep(a["idle_s"])          # a consumer that does not read for a while
@@ -299,7 +299,7 @@ def _scenario_overflow(a):
 
 def _scenario_lost(a):
     from companion.errors import AudioLostError
-    from companion.mic import MicrophoneSource
+    from companion.process.mic import MicrophoneSource
 
     capture = np.fromfile(a["capture"], "<i2")
     src = MicrophoneSource(a["device"], sample_rate_hz=FS_HZ, queue_blocks=a["queue_blocks"])
@@ -337,7 +337,7 @@ def _scenario_stall(a):
     import threading
 
     from companion.errors import AudioLostError
-    from companion.mic import MicrophoneSource
+    from companion.process.mic import MicrophoneSource
 
     first = np.frombuffer(bytes.fromhex(a["first_hex"]), "<i2")
     src = MicrophoneSource(a["device"], sample_rate_hz=FS_HZ, queue_blocks=64,

@@ -9,10 +9,10 @@ from dataclasses import replace
 
 import pytest
 
-from companion import params
-from companion.config import CompanionConfig, load_config, merge
+from companion.process import params
+from companion.process.config import CompanionConfig, load_config, merge
 from companion.errors import ConfigError
-from companion.params import PARAMETERS, ParameterServer, persist, short_float
+from companion.process.params import PARAMETERS, ParameterServer, persist, short_float
 from mavlink_bridge import messages as mm
 from mavlink_bridge.codec import Encoder, Framer
 from mavlink_bridge.messages import (ParamRequestList, ParamRequestRead, ParamSet, ParamValue,
@@ -434,7 +434,7 @@ def test_persist_follows_a_symlink(tmp_path):
 
 def test_persist_real_example_config(tmp_path):
     """The installed params/companion.toml: one changed line per changed key."""
-    from companion.config import DEFAULT_CONFIG_PATH
+    from companion.process.config import DEFAULT_CONFIG_PATH
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     original = open(os.path.join(root, DEFAULT_CONFIG_PATH), encoding="utf-8").read()
     path = tmp_path / "companion.toml"

@@ -45,7 +45,7 @@ import pytest
 from gcs import MAV_CMD_USER_1, GroundStation, key_from_passphrase, mavlink
 from test_companion_run import ROOT, START_TIMEOUT_S, Proc, Tap, free_udp_port, wait_for
 
-from companion.params import PARAMETERS
+from companion.process.params import PARAMETERS
 from mavlink_bridge import messages as mm
 
 WALL_M = 0.4

@@ -4,9 +4,9 @@ simulator: a table calibrated from the first 14 s, a wall modelled into the rest
 import numpy as np
 import pytest
 
-from companion.calibrate import build_table
-from companion.estimator import DefaultEstimator, EstimatorConfig
-from companion.wavio import read_wav
+from companion.estimation.calibrate import build_table
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig
+from companion.process.wavio import read_wav
 from sim.real import add_reflection
 
 DUTY = 0.7          # the recording's throttle (all motors at 70 %)

@@ -1,12 +1,12 @@
 """Session recording (``companion run --record DIR``) and offline replay (``companion
 replay DIR``).
 
-One session is recorded with the real :class:`~companion.app.Companion` loop over a
+One session is recorded with the real :class:`~companion.process.app.Companion` loop over a
 ``sim://`` link, with a fake autopilot on the same bus (HEARTBEAT armed, VFR_HUD with a
 throttle that wanders between 0.49 and 0.51, SCALED_PRESSURE whose temperature jumps
 from 20 to 26 °C mid-run), so the recorded throttle and temperature change from block
 to block and the replay has to follow both. A test-side recorder passes everything on
-to the :class:`~companion.record.SessionRecorder` and keeps a copy to compare with.
+to the :class:`~companion.process.record.SessionRecorder` and keeps a copy to compare with.
 
 Killed runs and disk errors are real: a child process records and SIGKILLs itself, and
 another runs the loop under ``RLIMIT_FSIZE`` so that the kernel refuses the writes.
@@ -33,14 +33,14 @@ import pytest
 
 from conftest import FS_HZ, free_udp_port, stop_process
 
-from companion.app import Companion, Recorder
-from companion.audio import ArraySource
+from companion.process.app import Companion, Recorder
+from companion.process.audio import ArraySource
 from companion.cli import main
-from companion.config import CompanionConfig, merge
+from companion.process.config import CompanionConfig, merge
 from companion.errors import UserError
-from companion.record import SessionRecorder
-from companion.replay import load_session, replay
-from companion.wavio import read_wav
+from companion.process.record import SessionRecorder
+from companion.process.replay import load_session, replay
+from companion.process.wavio import read_wav
 from mavlink_bridge import messages as mm
 from mavlink_bridge import open_link
 from sim.acoustics import render_recording, write_wav
@@ -287,7 +287,7 @@ def test_messages_jsonl_holds_the_distance_sensors_sent(recorded):
 
 
 def test_replay_reproduces_the_recorded_estimates_exactly(recorded):
-    from companion.table import FreeFieldTable
+    from companion.estimation.table import FreeFieldTable
 
     session = load_session(recorded.dir)
     table = FreeFieldTable.load(recorded.dir / "table.npz")
@@ -477,8 +477,8 @@ def test_corrupt_sessions_are_one_line_errors_exit_2(case, recorded, table_22k_s
 KILLED = """
     import os, signal, sys, time
     import numpy as np
-    from companion.config import CompanionConfig
-    from companion.record import SessionRecorder
+    from companion.process.config import CompanionConfig
+    from companion.process.record import SessionRecorder
 
     table, out, n_first, n_total = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     x = (np.random.default_rng(7).standard_normal(n_total * 1024) * 0.1).astype(np.float32)
@@ -514,11 +514,11 @@ def test_a_killed_recording_keeps_a_readable_wav_up_to_the_last_header_update(
 DISK_ERROR = """
     import json, logging, os, resource, signal, sys, time
     import numpy as np
-    from companion.app import Companion
-    from companion.audio import ArraySource
-    from companion.config import CompanionConfig, merge
-    from companion.record import SessionRecorder
-    from companion.table import FreeFieldTable
+    from companion.process.app import Companion
+    from companion.process.audio import ArraySource
+    from companion.process.config import CompanionConfig, merge
+    from companion.process.record import SessionRecorder
+    from companion.estimation.table import FreeFieldTable
     from mavlink_bridge import open_link
 
     errors = []

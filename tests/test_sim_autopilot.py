@@ -412,13 +412,13 @@ def test_tcpin_reboot_drops_the_connection_and_the_client_reconnects(start_sim, 
 @pytest.fixture(scope="module")
 def hover_table():
     """Free-field table at the sim's hover throttle, same SourceParams/Geometry as the sim."""
-    from companion.calibrate import build_table
+    from companion.estimation.calibrate import build_table
     from sim.acoustics import render_recording
     return build_table({0.5: render_recording(44100, 4.0, 0.5, None, seed=81000)}, 44100)
 
 
 def test_audio_on_stdout_is_int16_pcm_with_the_wall_the_estimator_finds(start_sim, hover_table):
-    from companion.estimator import make_estimator
+    from companion.estimation.estimator import make_estimator
     fs_hz, duration_s, speed, wall_m, tol_m = 44100, 4.0, 4.0, 0.4, 0.01
     t0 = time.monotonic()
     sim, _ = start_sim("--audio-out", "-", "--arm", "--wall-m", str(wall_m), "--duration", str(duration_s),
@@ -488,7 +488,7 @@ def test_wall_profile_and_vehicle_motion_set_the_distance():
 
 
 def test_mic_noise_burst_makes_the_estimator_lose_the_wall_until_it_ends(start_sim, hover_table):
-    from companion.estimator import make_estimator
+    from companion.estimation.estimator import make_estimator
     fs_hz, wall_m = 44100, 0.4
     sim, _ = start_sim("--audio-out", "-", "--arm", "--wall-m", str(wall_m), "--duration", "7", "--speed", "6",
                        "--throttle-noise", "0", "--seed", "6", "--mic-noise", "3.5:1.5", stdout=subprocess.PIPE)

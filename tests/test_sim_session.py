@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.wallhold import WallHoldConfig
+from companion.control.wallhold import WallHoldConfig
 from sim.scenario import SCENARIOS, Action, Scenario, floor_metrics, lost_limits, metrics
 from sim.session import companion_config, companion_knows, parse_settings
 
@@ -148,9 +148,9 @@ def test_the_table_is_calibrated_hovering_high_above_a_floor(tmp_path, monkeypat
         def save(self, path):
             Path(path).write_bytes(b"table")
 
-    import companion.calibrate
+    import companion.estimation.calibrate
     monkeypatch.setattr(sim.acoustics, "render_recording", spy)
-    monkeypatch.setattr(companion.calibrate, "build_table", lambda recordings, fs: Table())
+    monkeypatch.setattr(companion.estimation.calibrate, "build_table", lambda recordings, fs: Table())
     monkeypatch.setattr(sim.session, "TABLE_SECONDS", 0.2)
     assert sim.session.calibrate(tmp_path, 22050, 0).is_file()
     assert len(seen) == len(sim.session.TABLE_DUTIES)

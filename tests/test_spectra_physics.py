@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.signal import welch
 
-from companion.physics import (distance_from_path_difference_m, path_difference_m,
-                               speed_of_sound_m_s)
-from companion.spectra import SegmentPSD, default_nfft, power_db, tonal_mask
+from companion.estimation.physics import (distance_from_path_difference_m, path_difference_m,
+                                          speed_of_sound_m_s)
+from companion.estimation.spectra import SegmentPSD, default_nfft, power_db, tonal_mask
 
 
 @pytest.mark.parametrize("fs, nfft", [(44100, 2048), (22050, 1024), (48000, 512)])

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion import table as table_module
+from companion.estimation import table as table_module
 from companion.errors import TableError, TableMismatchError
-from companion.estimator import make_estimator
-from companion.table import FORMAT_VERSION, FreeFieldTable
+from companion.estimation.estimator import make_estimator
+from companion.estimation.table import FORMAT_VERSION, FreeFieldTable
 from conftest import FS_HZ, FS_LOW_HZ, SINGLE_ROW_DUTY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -221,11 +221,9 @@ def _golden_doc_rows():
     return out
 
 
-@pytest.mark.parametrize("source", ["companion/table.py", "README.md"])
+@pytest.mark.parametrize("source", ["companion/estimation/table.py", "docs/calibration.md"])
 def test_format_documentation_matches_the_golden_description(source):
     path = ROOT / source
-    if source == "README.md" and not path.exists():
-        pytest.skip("README.md is not written yet")
     text = table_module.__doc__ if source.endswith(".py") else path.read_text()
     documented = _documented_arrays(text)
     assert documented, f"{source} has no table-format table"

@@ -2,7 +2,7 @@
 
 import pytest
 
-from companion.tracker import Detection, TrackerConfig, WallTracker
+from companion.estimation.tracker import Detection, TrackerConfig, WallTracker
 
 DT = 1024 / 44100
 

@@ -15,10 +15,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from companion.calibrate import build_table, learn_wall_geometry
+from companion.estimation.calibrate import build_table, learn_wall_geometry
 from companion.errors import CalibrationError, TableError
-from companion.estimator import DefaultEstimator, EstimatorConfig
-from companion.table import FreeFieldTable
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig
+from companion.estimation.table import FreeFieldTable
 from sim.acoustics import SourceParams, write_wav
 from sim.worlds import RotorLayout, Wall, compose_microphone, render_rotor_sources
 

@@ -18,23 +18,14 @@ import pytest
 from scipy.signal import lfilter
 
 from companion.errors import ConfigError
-from companion.wallhold import (
-    EVENT_MAX_CHARS,
-    Command,
-    HoldState,
-    Measurement,
-    WallHoldConfig,
-    WallHoldController,
-    axis_vector,
-    body_from_ned,
-    velocity_along,
-    WALLHOLD_KEYS,
-)
+from companion.control.wallhold import (EVENT_MAX_CHARS, Command, HoldState, Measurement,
+                                        WallHoldConfig, WallHoldController, axis_vector,
+                                        body_from_ned, velocity_along, WALLHOLD_KEYS)
 
 #: Gains for this file's idealized vehicle, whose disturbances add straight to its
 #: velocity (no autopilot loop rejects them): it needs a stiffer, faster controller
 #: than the product defaults, which are tuned in closed loop against the simulated
-#: ArduCopter (``companion sim --scenario bench``, README). The shipped defaults are
+#: ArduCopter (``companion sim --scenario bench``, docs/simulator.md). The shipped defaults are
 #: checked against that ArduCopter's own dynamics at the end of this file.
 TUNED = WallHoldConfig(kp_1_s=9.0, ki_1_s2=0.5, kd=2.7, max_speed_m_s=1.0, max_accel_m_s2=8.0,
                        deadband_m=0.002, integral_limit_m_s=0.2)
@@ -216,7 +207,7 @@ def test_command_changes_by_at_most_max_accel_per_second(period_s):
 
 
 def test_slowing_down_may_be_faster_than_speeding_up():
-    from companion.wallhold import BRAKE_ACCEL_FACTOR
+    from companion.control.wallhold import BRAKE_ACCEL_FACTOR
     config = replace(TUNED, max_accel_m_s2=1.0, max_speed_m_s=0.3)
     d = config.distance_m + 0.5
     ctl = holding(config, distance_m=d)
@@ -651,7 +642,7 @@ def test_dataclasses_are_frozen():
 
 # ------------------------------------------------------------------ the paper's Algorithm 2
 def test_paper_servo_is_proportional_on_the_estimate_and_keeps_the_safety_rules():
-    from companion.wallhold import PaperServoController, make_controller
+    from companion.control.wallhold import PaperServoController, make_controller
 
     config = WallHoldConfig(distance_m=0.4, controller="paper")
     ctl = make_controller(config)

@@ -31,7 +31,7 @@ card, a simulator) plug in without touching the loop::
 ``status``
     An :class:`AudioStatus` snapshot: counters since the source was opened.
 ``reopen()`` (optional)
-    Live sources that can come back (:class:`companion.mic.MicrophoneSource`) have
+    Live sources that can come back (:class:`companion.process.mic.MicrophoneSource`) have
     it: after an ``AudioLostError`` the loop calls it now and then until it stops
     raising :class:`~companion.errors.AudioUnavailableError`. For a source without
     it, ``open_audio`` again does the same.
@@ -45,7 +45,7 @@ The sources here
 ----------------
 ``open_audio(spec, ...)`` turns the ``--audio`` option into a source:
 
-* ``mic`` or ``mic:DEVICE`` -- :class:`companion.mic.MicrophoneSource`, a PortAudio
+* ``mic`` or ``mic:DEVICE`` -- :class:`companion.process.mic.MicrophoneSource`, a PortAudio
   input stream through ``sounddevice`` (imported only when a microphone is asked for,
   so that a machine without PortAudio can still replay files).
 * ``wav:PATH`` -- :class:`WavFileSource`, the file at its own sample rate, paced at
@@ -339,7 +339,7 @@ class ArraySource(BaseAudioSource):
 
 class WavFileSource(ArraySource):
     """A WAV file at its own sample rate (read whole through
-    :func:`companion.wavio.read_wav`: 8-32-bit integer or float, one ``channel``).
+    :func:`companion.process.wavio.read_wav`: 8-32-bit integer or float, one ``channel``).
 
     Paced at real time by default, as a bench replay of a recording; see
     :class:`ArraySource` for ``realtime``, ``clock`` and ``sleep``. Raises
@@ -350,7 +350,7 @@ class WavFileSource(ArraySource):
     def __init__(self, path, *, channel: int | None = None, realtime: bool = True,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep):
-        from companion.wavio import read_wav
+        from companion.process.wavio import read_wav
 
         x, rate_hz = read_wav(path, channel=channel)
         super().__init__(x, rate_hz, realtime=realtime, clock=clock, sleep=sleep,
@@ -613,7 +613,7 @@ def open_audio(spec: str, *, sample_rate_hz: float = 44100, channel: int | None 
         raise UserError(f"audio channel {channel!r}: give a whole number >= 0 "
                         "(channels count from 0)")
     if kind == "mic":
-        from companion.mic import MicrophoneSource  # imports sounddevice when used
+        from companion.process.mic import MicrophoneSource  # imports sounddevice when used
 
         device = arg.strip() or None
         if device is not None and device.isdigit():

@@ -69,7 +69,7 @@ class ComponentServices:
     ----------
     component_id : int
         Our component id.
-    params : companion.params.ParameterServer
+    params : companion.process.params.ParameterServer
         The parameters: its encoding goes into the capabilities, its table into
         ``@PARAM/param.pck``.
     heartbeat : callable

@@ -48,7 +48,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-from companion.config import SensorConfig
+from companion.process.config import SensorConfig
 
 
 class SensorState(str, Enum):

@@ -79,13 +79,13 @@ class ScaledClock:
 
 
 def cmd_run(args) -> int:
-    from companion.app import Companion
-    from companion.audio import open_audio
-    from companion.config import load_config
-    from companion.table import FreeFieldTable
+    from companion.process.app import Companion
+    from companion.process.audio import open_audio
+    from companion.process.config import load_config
+    from companion.estimation.table import FreeFieldTable
     from mavlink_bridge.link import open_link
 
-    from companion.config import DEFAULT_CONFIG_PATH
+    from companion.process.config import DEFAULT_CONFIG_PATH
     from companion.errors import UserError
 
     time_scale = getattr(args, "time_scale", 1.0)
@@ -158,7 +158,7 @@ def _session_recorder(directory, audio, config):
     """``--record DIR``: 16-bit sources (microphone, stdin) are recorded as 16-bit PCM,
     which holds their samples exactly; anything else (WAV files of any format) as
     32-bit float."""
-    from companion.record import SessionRecorder
+    from companion.process.record import SessionRecorder
 
     kind = config.audio.source.strip().partition(":")[0]
     return SessionRecorder(directory, sample_rate_hz=audio.sample_rate_hz, config=config,

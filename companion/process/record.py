@@ -1,8 +1,8 @@
 """Flight-session recording: ``companion run --record DIR``.
 
-A :class:`SessionRecorder` is the :class:`~companion.app.Recorder` that
+A :class:`SessionRecorder` is the :class:`~companion.process.app.Recorder` that
 ``companion run --record DIR`` hands to the loop. It keeps exactly what the
-estimator saw, so that ``companion replay DIR`` (:mod:`companion.replay`) can run
+estimator saw, so that ``companion replay DIR`` (:mod:`companion.process.replay`) can run
 the estimator again, offline and as fast as the CPU allows, and get the same
 estimates bit for bit -- or try another method or other settings on a real flight.
 
@@ -85,7 +85,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.app import Recorder
+from companion.process.app import Recorder
 from companion.errors import UserError
 
 log = logging.getLogger(__name__)

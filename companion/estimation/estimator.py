@@ -10,7 +10,7 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
 1. Welch PSD over the last ``window_s`` (Hann segments of ``nfft``, 50 % overlap,
    updated incrementally: one new segment per update).
 2. Reference: the table's free-field spectrum at each segment's throttle
-   (:meth:`~companion.table.FreeFieldTable.reference_db_at`: between rows, the rotor
+   (:meth:`~companion.estimation.table.FreeFieldTable.reference_db_at`: between rows, the rotor
    lines of both neighbouring rows are first moved to the current rpm, so they cancel
    instead of leaving a comb), averaged in power over the same segments.
 3. ``L = 10 log10(measured) - 10 log10(reference)`` on the band
@@ -25,8 +25,8 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
 5. Only quefrencies of walls in ``[min_distance_m, max_distance_m]`` are searched
    (liftering); the peak is refined by Gaussian interpolation.
 6. Detection when ``z`` exceeds the CFAR threshold that calibration learned from the
-   free-field recordings themselves (see :mod:`companion.calibrate`).
-7. :class:`~companion.tracker.WallTracker`: M-of-N confirmation, gating, a Kalman
+   free-field recordings themselves (see :mod:`companion.estimation.calibrate`).
+7. :class:`~companion.estimation.tracker.WallTracker`: M-of-N confirmation, gating, a Kalman
    filter over distance and speed. Inside a confirmed track's gate the spectra are
    motion-compensated (:meth:`RippleAnalyser.analyse_moving`) for a few wall speeds
    around the tracked one: a moving wall's ripple stays coherent over the window, the
@@ -35,7 +35,7 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    raised by ``ln(speeds tried)`` -- the same false-alarm rate per update. Fast walls
    (above ``fast_wall_m_s``) are followed over the last ``fast_wall_window_s`` only,
    because over a long window their path is no longer straight.
-8. ``distance = f(c * q)`` with the geometry of :mod:`companion.physics` (the source
+8. ``distance = f(c * q)`` with the geometry of :mod:`companion.estimation.physics` (the source
    position the table learned at measured wall distances, when it has one, else the
    configured one) and ``c`` from the air temperature; the reported distance is the
    update's own peak moved to the update time with the tracked speed.
@@ -43,7 +43,7 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    roughly, the floor's reflection is searched where that height puts it (the peak
    nearest to it, within ``floor_gate_sigmas``), confirmed and tracked on its own
    (``Estimate.floor_m``, the height from its delay with the geometry of
-   :func:`~companion.physics.floor_path_difference_m`); its cells are excluded from the
+   :func:`~companion.estimation.physics.floor_path_difference_m`); its cells are excluded from the
    wall's search, and a wall tracked into them gives no distance. Further reflectors (a
    second wall, a ceiling) have tracks of their own (``Estimate.others_m``).
 
@@ -64,12 +64,12 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from companion.errors import ConfigError
-from companion.physics import (distance_from_path_difference_m, distance_per_path_m,
-                               floor_path_difference_m, height_from_floor_path_m,
-                               path_difference_m, speed_of_sound_m_s)
-from companion.spectra import SegmentPSD, power_db, tonal_mask
-from companion.table import PAPER_NFFT, FreeFieldTable
-from companion.tracker import Detection, TrackerConfig, WallTracker
+from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
+                                          floor_path_difference_m, height_from_floor_path_m,
+                                          path_difference_m, speed_of_sound_m_s)
+from companion.estimation.spectra import SegmentPSD, power_db, tonal_mask
+from companion.estimation.table import PAPER_NFFT, FreeFieldTable
+from companion.estimation.tracker import Detection, TrackerConfig, WallTracker
 
 METHODS = ("default", "paper")
 #: Wall-speed hypotheses searched around the tracked speed in each update

@@ -36,12 +36,12 @@ import numpy as np
 
 from companion import __version__
 from companion.errors import CalibrationError
-from companion.estimator import DefaultEstimator, EstimatorConfig, RippleAnalyser
-from companion.physics import distance_from_path_difference_m, path_difference_m
-from companion.spectra import (SegmentPSD, default_nfft, power_db, running_median, tonal_mask,
-                               tonal_scale)
-from companion.table import (PAPER_NFFT, FreeFieldTable, between_rows_mask,
-                             reference_between_rows, rows_rpm)
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig, RippleAnalyser
+from companion.estimation.physics import distance_from_path_difference_m, path_difference_m
+from companion.estimation.spectra import (SegmentPSD, default_nfft, power_db, running_median,
+                                          tonal_mask, tonal_scale)
+from companion.estimation.table import (PAPER_NFFT, FreeFieldTable, between_rows_mask,
+                                        reference_between_rows, rows_rpm)
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
         Free-field audio (no wall) for each throttle in [0, 1].
     sample_rate_hz : float
     nfft : int, optional
-        FFT size; default :func:`companion.spectra.default_nfft`.
+        FFT size; default :func:`companion.estimation.spectra.default_nfft`.
     false_alarm : float
         Wanted fraction of no-wall updates whose peak crosses the threshold, before
         the tracker's M-of-N confirmation (which lowers it much further).
@@ -358,7 +358,7 @@ def learn_wall_geometry(table: FreeFieldTable, walls: list, *,
     microphone at a measured distance from a flat wall) gives the path difference the
     rotors really produce at that distance: the estimator's delay with the configured
     geometry, mapped back to a path. The source ``(s, h)`` of
-    :func:`~companion.physics.path_difference_m` is then fitted to those paths:
+    :func:`~companion.estimation.physics.path_difference_m` is then fitted to those paths:
 
     * one distance: ``h`` with ``s`` as configured (one equation, one unknown; a
       lateral offset is what bends the mapping, ``h = 0`` gives ``2 d`` for any ``s``);

@@ -1,7 +1,7 @@
 """Who may fly the vehicle: wall-hold engagement, its commands and its failsafes (pure).
 
 :class:`WallHoldSupervisor` sits between the pure controller
-(:class:`companion.wallhold.WallHoldController`) and the companion loop. It decides when
+(:class:`companion.control.wallhold.WallHoldController`) and the companion loop. It decides when
 the controller may send setpoints and answers the ground station's ``MAV_CMD_USER_1``;
 it does no I/O (the loop sends what it returns), so every rule below is tested alone.
 
@@ -34,8 +34,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from companion.wallhold import (Command, HoldState, Measurement, axis_vector, body_from_ned,
-                                make_controller, velocity_along)
+from companion.control.wallhold import (Command, HoldState, Measurement, axis_vector, body_from_ned,
+                                        make_controller, velocity_along)
 # The COMMAND_LONG command that engages / disengages wall-hold (re-exported for the loop).
 from mavlink_bridge.messages import MAV_CMD_USER_1  # noqa: F401
 

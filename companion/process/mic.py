@@ -41,7 +41,7 @@ from typing import Callable
 
 import numpy as np
 
-from companion.audio import BaseAudioSource, _BlockBuffer
+from companion.process.audio import BaseAudioSource, _BlockBuffer
 from companion.errors import AudioError, AudioLostError, AudioUnavailableError
 
 log = logging.getLogger(__name__)

@@ -1,13 +1,13 @@
 """The companion loop: audio source -> estimator -> policy -> MAVLink link.
 
-:class:`Companion` is a library object: give it any :class:`~companion.audio.AudioSource`
+:class:`Companion` is a library object: give it any :class:`~companion.process.audio.AudioSource`
 (microphone, WAV, stdin, a capture driver of your own) and any
 :class:`~mavlink_bridge.link.Link`, and call :meth:`Companion.run`. The clock is
 injected (``clock`` returns seconds, monotonic), so tests can drive it.
 
 One thread runs the loop: it reads one block of audio (at most 1024 frames), drains
 the link's inbound queue, feeds the estimator and sends what the policy
-(:mod:`companion.policy`) says. The link's own I/O thread owns the pymavlink
+(:mod:`companion.process.policy`) says. The link's own I/O thread owns the pymavlink
 connection; ``send`` only queues.
 """
 
@@ -22,16 +22,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from companion.component import ComponentServices
-from companion.config import CompanionConfig, merge
-from companion.engage import MAV_CMD_USER_1, WallHoldSupervisor
+from companion.process.component import ComponentServices
+from companion.process.config import CompanionConfig, merge
+from companion.control.engage import MAV_CMD_USER_1, WallHoldSupervisor
 from companion.errors import AudioError, AudioLostError, CompanionError, EndOfAudio
-from companion.estimator import make_estimator
-from companion.params import ParameterServer
-from companion.policy import SensorState, classify, floor_reading_for, reading_for
-from companion.table import FreeFieldTable
-from companion.vehicle import VehicleState
-from companion.wallhold import Measurement
+from companion.estimation.estimator import make_estimator
+from companion.process.params import ParameterServer
+from companion.process.policy import SensorState, classify, floor_reading_for, reading_for
+from companion.estimation.table import FreeFieldTable
+from companion.process.vehicle import VehicleState
+from companion.control.wallhold import Measurement
 
 log = logging.getLogger(__name__)
 
@@ -294,7 +294,7 @@ class Companion:
 
     def _on_command(self, rx, now_s: float) -> None:
         """``COMMAND_LONG`` or ``COMMAND_INT``: wall-hold's own command here, every other
-        one addressed to us by :class:`~companion.component.ComponentServices`."""
+        one addressed to us by :class:`~companion.process.component.ComponentServices`."""
         from mavlink_bridge import messages as m
 
         cmd = rx.message
@@ -398,7 +398,7 @@ class Companion:
         if self.config_path is None:
             log.info("parameter not saved: no configuration file (--config)")
             return
-        from companion.params import persist
+        from companion.process.params import persist
         try:
             persist(self.config_path, changed)
         except CompanionError as exc:
@@ -720,7 +720,7 @@ class Recorder:
         ``DefaultEstimator.set_height``) used for it."""
 
     def on_estimate(self, t_s: float, estimate) -> None:
-        """One :class:`~companion.estimator.Estimate` of the estimator."""
+        """One :class:`~companion.estimation.estimator.Estimate` of the estimator."""
 
     def on_sent(self, t_s: float, message) -> None:
         """One message (a :mod:`mavlink_bridge.messages` dataclass) handed to the link."""

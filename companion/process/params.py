@@ -30,8 +30,8 @@ expect from a component of an ArduPilot vehicle:
   MAVProxy's ``param fetch`` reads it in one go instead of waiting for its FTP request
   to time out.
 
-Every accepted value goes through :func:`companion.config.merge`, so every rule of
-:func:`companion.config.validate` and :class:`~companion.wallhold.WallHoldConfig`
+Every accepted value goes through :func:`companion.process.config.merge`, so every rule of
+:func:`companion.process.config.validate` and :class:`~companion.control.wallhold.WallHoldConfig`
 (including the cross-checks, such as the hold distance inside the sensor's range)
 applies to ground-station writes exactly as to the TOML file.
 """
@@ -53,7 +53,7 @@ import tomlkit
 from tomlkit.exceptions import TOMLKitError
 from tomlkit.items import AoT, Table
 
-from companion.config import CompanionConfig, merge
+from companion.process.config import CompanionConfig, merge
 from companion.errors import ConfigError
 from mavlink_bridge import messages as mm
 
@@ -73,7 +73,7 @@ class ParamSpec:
     param_id : str
         MAVLink id, upper case, at most :data:`PARAM_ID_MAX_CHARS` characters.
     section, key : str
-        The setting in :class:`~companion.config.CompanionConfig` (``wallhold``,
+        The setting in :class:`~companion.process.config.CompanionConfig` (``wallhold``,
         ``distance_m``).
     param_type : int
         ``MAV_PARAM_TYPE_REAL32`` or ``MAV_PARAM_TYPE_INT32``.

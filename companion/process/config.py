@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import ConfigError
-from companion.estimator import EstimatorConfig, config_from_mapping
-from companion.wallhold import WallHoldConfig
+from companion.estimation.estimator import EstimatorConfig, config_from_mapping
+from companion.control.wallhold import WallHoldConfig
 
 #: The example configuration installed with the sources.
 DEFAULT_CONFIG_PATH = Path("params/companion.toml")

@@ -10,7 +10,7 @@ import logging
 import math
 from dataclasses import dataclass
 
-from companion.config import CompanionConfig
+from companion.process.config import CompanionConfig
 from mavlink_bridge.messages import (MAV_AUTOPILOT_INVALID,
                                      MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_SAFETY_ARMED,
                                      MSG_ID_ATTITUDE as MSG_ATTITUDE,

@@ -27,7 +27,7 @@ array                     shape / dtype    meaning
                                            power ``z`` for each window
 ========================  ===============  ==============================================
 
-``meta["cfar"]["clutter"]`` (or null): the clutter map of :mod:`companion.calibrate`,
+``meta["cfar"]["clutter"]`` (or null): the clutter map of :mod:`companion.estimation.calibrate`,
 ``{"delays_s": [[lo, hi], ...], "z_threshold": [...]}``: delay ranges at the first
 row's rpm where the vehicle's own residue sits, and their threshold per CFAR window.
 
@@ -341,7 +341,7 @@ def rows_rpm(tonal_scale: np.ndarray) -> np.ndarray:
 def between_rows_mask(lo: np.ndarray, hi: np.ndarray, ratio: float, w: float) -> np.ndarray:
     """Tonal bins at fraction ``w`` of the way from a row to the next, whose lines sit
     ``ratio`` times higher: both rows' lines moved there, plus the lines they share."""
-    from companion.spectra import warp_mask
+    from companion.estimation.spectra import warp_mask
 
     return warp_mask(lo, ratio ** w) | warp_mask(hi, ratio ** (w - 1.0)) | (lo & hi)
 

@@ -1,7 +1,7 @@
 """Offline replay of a recorded flight session: ``companion replay DIR``.
 
 A session directory (``companion run --record DIR``, layout in
-:mod:`companion.record`) holds the exact samples the estimator saw, block by block,
+:mod:`companion.process.record`) holds the exact samples the estimator saw, block by block,
 with the throttle and the air temperature each block was estimated with. A replay
 feeds a fresh estimator the very same blocks -- the same boundaries, the same
 throttle, the same temperature changes at the same blocks, a new estimator where the
@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from companion.errors import InputFileError, UserError
-from companion.record import (AUDIO_FILE, BLOCK_COLUMNS, BLOCKS_FILE, ESTIMATE_COLUMNS,
-                              ESTIMATES_FILE, FORMAT, FORMAT_VERSION, SESSION_FILE, TABLE_FILE)
+from companion.process.record import (AUDIO_FILE, BLOCK_COLUMNS, BLOCKS_FILE, ESTIMATE_COLUMNS,
+                                      ESTIMATES_FILE, FORMAT, FORMAT_VERSION, SESSION_FILE,
+                                      TABLE_FILE)
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +96,7 @@ class ReplayedEstimate:
     t_s: float             # the block's recorded t_s
     frame: int             # the newest sample used, in audio.wav
     duty: float            # the block's throttle (NaN: unknown)
-    estimate: object       # companion.estimator.Estimate
+    estimate: object       # companion.estimation.estimator.Estimate
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,7 @@ def load_session(directory) -> Session:
         One line naming the file: a missing directory or ``session.json``, a
         corrupt or missing ``audio.wav`` or ``blocks.csv``, inconsistent files.
     """
-    from companion.wavio import read_wav
+    from companion.process.wavio import read_wav
 
     d = Path(directory)
     if not d.exists():
@@ -174,8 +175,8 @@ def _read_session_json(path: Path) -> dict:
 
 
 def _recorded_estimator(path: Path, info: dict):
-    from companion.estimator import METHODS, EstimatorConfig
-    from companion.tracker import TrackerConfig
+    from companion.estimation.estimator import METHODS, EstimatorConfig
+    from companion.estimation.tracker import TrackerConfig
 
     est = info["estimator"]
     method = est.get("method")
@@ -294,7 +295,7 @@ def replay(session: Session, table, method: str, settings, *,
     ReplayResult
         One :class:`ReplayedEstimate` per update, in order.
     """
-    from companion.estimator import make_estimator
+    from companion.estimation.estimator import make_estimator
 
     table.check_audio(session.sample_rate_hz)
     b = session.blocks
@@ -379,7 +380,7 @@ def write_csv(path, result: ReplayResult, recorded: list) -> None:
 
 def plot_replay(path, session: Session, result: ReplayResult, *, title: str = "") -> None:
     """PNG: replayed distance with the recorded one overlaid, quality, throttle."""
-    from companion.plots import require_matplotlib
+    from companion.process.plots import require_matplotlib
 
     require_matplotlib()
     import matplotlib.pyplot as plt
@@ -431,10 +432,10 @@ def plot_replay(path, session: Session, result: ReplayResult, *, title: str = ""
 def cmd_replay(args) -> int:
     """``companion replay DIR``: see the module docstring. Prints a summary, one item
     per line, on stdout."""
-    from companion.table import FreeFieldTable
+    from companion.estimation.table import FreeFieldTable
 
     if args.plot:
-        from companion.plots import require_matplotlib
+        from companion.process.plots import require_matplotlib
         require_matplotlib()            # before the work, not after it
     session = load_session(args.session)
     method = args.method or session.method
