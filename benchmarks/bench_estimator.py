@@ -94,6 +94,22 @@ def table_md(title, header, rows):
     return "\n".join(lines)
 
 
+def longest_gap_s(estimates):
+    """The longest time without a distance, s, from the first full window to the end
+    (the autopilot's rangefinder reads "no data" after 0.5 s of it)."""
+    t = [e.t_s for e in estimates if e.reason != "filling window"]
+    found = [e.t_s for e in estimates if e.reason != "filling window" and e.distance_m is not None]
+    if not t:
+        return float("nan")
+    return float(np.max(np.diff([t[0]] + found + [t[-1]])))
+
+
+#: The moving wall: at least this fraction of the updates must give a distance (the
+#: RMSE is scored on those only). Below the static walls' 90 %: the wall moves at up to
+#: 0.26 m/s and the tracker needs hits in a row to confirm it after each turn-around.
+MOVING_DETECTION_FLOOR = 0.6
+
+
 def run(method, table, x, duty, config):
     return make_estimator(method, table, config).process(x, duty)
 
@@ -187,11 +203,13 @@ def main(argv=None):
         for method in ("default", "paper"):
             est = run(method, tables["coarse"], moving, BETWEEN, replace(base, window_s=w))
             pool = Pool().add(est, traj)
-            rows.append([f"{w:g}", method] + pool.row())
+            gap_s = longest_gap_s(est)
+            rows.append([f"{w:g}", method] + pool.row() + [f"{gap_s:.2f}"])
             if method == "default":
                 extra[f"moving {w:g}"] = pool
+                extra[f"moving gap {w:g}"] = gap_s
     emit(table_md("Moving wall 0.25-0.75 m, 0.26 m/s peak (coarse table, throttle 0.525)",
-                  ["window s", "method"] + HEAD, rows))
+                  ["window s", "method"] + HEAD + ["longest gap s"], rows))
 
     # ---------------------------------------------------------------- temperature
     log("temperature")
@@ -316,8 +334,12 @@ def main(argv=None):
     real = extra.get("real 0.5")
     upd = extra["update default"]
     checks += [
-        ("Moving wall 0.25-0.75 m, 0.26 m/s: RMSE <= 15 mm (0.25 s window)",
-         f"{mv_rmse:.1f} mm ({100 * mv.n_dist / mv.n:.0f} % of updates)", mv_rmse <= 15),
+        ("Moving wall 0.25-0.75 m, 0.26 m/s: RMSE <= 15 mm (0.25 s window; of the updates "
+         "with a distance)", f"{mv_rmse:.1f} mm", mv_rmse <= 15),
+        (f"  ... >= {100 * MOVING_DETECTION_FLOOR:.0f} % of updates give a distance "
+         "(longest time without one beside it)",
+         f"{100 * mv.n_dist / mv.n:.1f} % (longest gap {extra['moving gap 0.25']:.2f} s)",
+         mv.n_dist / mv.n >= MOVING_DETECTION_FLOOR),
         ("Real motor noise + modelled wall 0.15-0.45 m: median <= 5 mm (0.5 s)",
          "-" if real is None else f"{real.median_mm:.2f} mm", real is not None and real.median_mm <= 5),
         ("Air at 30 °C with --temperature-c 30: the 0.10-0.50 m target holds",
