@@ -17,10 +17,13 @@ pipe and the companion stops at the end of its stdin. Measured:
   once it has ``nfft``; the updates expected from the audio the simulator wrote
   against the count in the companion's final log line (``N updates: ...``);
 * **unhandled exceptions**: ``Traceback`` / ``internal error`` in the companion's stderr;
-* **audio overflows**: the companion's ``audio overflow`` warnings (a stdin pipe has
-  back-pressure instead of overflows: a companion too slow to read holds the writer
-  up), and whether the simulator's audio fell behind its clock (its rendering takes
-  about a core at 10x: on a busy machine it can);
+* **whether the simulator's audio fell behind its clock**: a stdin pipe has
+  back-pressure instead of overflows (a companion too slow to read holds the writer up,
+  nothing is lost, so "missed updates" says nothing about keeping up in real time and
+  there is no overflow to count); the simulator's rendering takes about a core at 10x,
+  so on a busy machine it falls behind by itself too. Keeping up in real time is
+  measured by ``bench_companion.py``'s long run, through a source that drops what is
+  read late;
 * the companion's other warnings while it flew (from its first reading to 2 s before
   the end of the audio; its ``--log-file`` has the timestamps): audio stalls, stale
   throttle, autopilot lost. At 10x they are 10 times as sensitive as in real time (a
@@ -240,14 +243,21 @@ def table_rows(r: SoakResult) -> list[tuple[str, str, bool | None]]:
     """(what, measured, met) rows of the table the soak prints."""
     first, last, peak = r.rss_first_last_peak_mb
     sim_min = r.sim_s / 60.0
+    # No row claims real-time capability: the audio goes through a pipe, which holds
+    # the simulator up when the companion is late (nothing is dropped, so "missed
+    # updates" is a count of the updates made for the audio written, and a pipe cannot
+    # overflow). A slow companion shows as the simulator's audio late on its clock and
+    # as stalls and staleness, which also come from the machine: reported, not scored.
+    # bench_companion's long run measures keeping up, through a source that drops.
     return [
         (f"Soak, {sim_min:.0f} min simulated at {r.speed:g}x ({r.sample_rate_hz / 1000:g} kHz) "
-         f"in {r.wall_s:.0f} s: missed updates",
+         f"in {r.wall_s:.0f} s: updates not made for the audio written (a pipe: the writer "
+         "waits, nothing is dropped; not a real-time figure)",
          f"{r.missed_updates} of {r.expected_updates}", r.missed_updates == 0),
         ("  ... unhandled exceptions (Traceback / internal error)", str(r.tracebacks),
          r.tracebacks == 0),
-        ("  ... audio overflows", str(r.audio_overflows), r.audio_overflows == 0),
-        ("  ... the simulator's audio late on its clock (its rendering: ~95 % of a core)",
+        ("  ... the simulator's audio late on its clock (a late companion holds the pipe "
+         "up; so does the simulator's own rendering, ~95 % of a core)",
          "yes" if r.sim_audio_behind else "no", None),
         ("  ... warnings while flying: audio stalls / stale throttle / autopilot lost",
          " / ".join(str(r.mid_run.get(w, 0)) for w in ("audio stalled", "throttle unknown or stale",

@@ -257,7 +257,10 @@ def test_lost_estimate_without_coasting_brakes_at_once_then_stops():
     outs = run(sup, vehicle, 2.0, 5.0, measured=False)
     sent = [(t, o.setpoint.vx_m_s) for t, o in outs if o.setpoint is not None]
     zero = [t for t, v in sent if v == 0.0]
-    assert zero and zero[0] - last_good <= 0.5
+    # Braking starts lost_timeout_s after the last estimate (within a step of the loop,
+    # 23 ms), not after coasting: the hold went on until then.
+    assert zero and w.lost_timeout_s - 0.03 <= zero[0] - last_good <= w.lost_timeout_s + 0.03
+    assert all(v > 0.0 for t, v in sent if t < zero[0])
     assert sent[-1][0] - last_good <= w.lost_timeout_s + w.brake_s + 1.0 / w.rate_hz + 0.03
     assert all(v == 0.0 for t, v in sent if t >= zero[0])
 

@@ -142,13 +142,24 @@ def test_moving_wall_is_tracked(table):
     assert np.median(v) == pytest.approx(speed, abs=0.05)
 
 
-def test_motion_compensation_at_zero_speed_matches_the_plain_spectrum(table):
+def test_motion_compensation_at_zero_speed_has_the_plain_spectrums_shape(table):
+    """The motion-compensated spectrum (from the segments' power ratios) for a still
+    wall is the plain one (from their mean dB difference) up to a scale: the same cell
+    for the peak, a correlation over every cell of 0.999 here (>= 0.99 asserted), the
+    peak of the same height within 25 % (0.88 of it here). Compensated for 0.2 m/s,
+    the same still wall's spectrum is another one (a correlation near 0)."""
     est = make_estimator("default", table)
     est.process(rec(1.0, BETWEEN, 0.35, 17), BETWEEN)
     meas_db, ref_db, valid = est.spectra()
     z, trend = est.analyser.analyse(meas_db - ref_db, valid, return_trend=True)
-    zm = est._moving_z(trend, valid, [0.0], 0.35, est.n_segments, 0, z.size)[0]
-    assert abs(int(np.argmax(zm)) - int(np.argmax(z))) <= 1
+    zm, moved = est._moving_z(trend, valid, [0.0, 0.2], 0.35, est.n_segments, 0, z.size)
+    assert zm.shape == z.shape
+    assert int(np.argmax(zm)) == int(np.argmax(z))
+    assert np.corrcoef(z, zm)[0, 1] >= 0.99
+    assert zm.max() == pytest.approx(z.max(), rel=0.25)
+    scale = float(zm @ z / (z @ z))
+    assert np.max(np.abs(zm - scale * z)) <= 0.05 * z.max()
+    assert abs(np.corrcoef(z, moved)[0, 1]) < 0.5
 
 
 @pytest.mark.parametrize("temperature_c", [0.0, 35.0])

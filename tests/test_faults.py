@@ -208,7 +208,10 @@ def test_peer_gone_and_back_through_the_relay(link_run):
     stale = [m for _, m, *_ in gcs.received(mm.StatusText, run.t_pause, run.t_resume)
              if "throttle" in m.text]
     assert stale and stale[0].severity <= mm.MAV_SEVERITY_WARNING
-    assert "ACW: autopilot back" in texts_of(gcs.received(mm.StatusText, run.t_resume))
+    assert stale[0].text == "ACW: throttle unknown or stale: no readings", stale[0].text
+    back = [t for t, m, *_ in gcs.received(mm.StatusText, run.t_resume)
+            if m.text == "ACW: autopilot back"]
+    assert back, texts_of(gcs.received(mm.StatusText, run.t_resume))
     # The autopilot sees readings again, at the wall, soon after the peer is back.
     assert run.t_back is not None and run.t_back - run.t_resume < 4.0, run.stderr[-3000:]
     print(f"\npeer gone {run.t_resume - run.t_pause:.1f} s: readings at the autopilot again "
@@ -379,15 +382,52 @@ def test_the_fault_clears_when_the_audio_is_usable_again(audio_run):
     assert beats and set(beats) == {mm.MAV_STATE_ACTIVE}, beats
 
 
+def drive_companion(table, source) -> list:
+    """The companion loop in process on a driven clock (one audio block per step) and a
+    ``sim://`` link, against an armed autopilot (heartbeat 1 Hz, VFR_HUD 50 % at 20 Hz);
+    returns ``(t_s, message)`` of everything the autopilot heard, until the source's
+    audio is all read."""
+    from companion.process.app import Companion
+    from companion.process.config import CompanionConfig, merge
+    from mavlink_bridge import open_link
+
+    name = f"sim://driven-{time.monotonic_ns()}"
+    now = [0.0]
+    cfg = merge(CompanionConfig(), {"link": {"url": name}, "audio": {"source": "stdin"}})
+    comp_link = open_link(name, source_system=1, source_component=191)
+    ap = open_link(name, source_system=1, source_component=1)
+    comp = Companion(cfg, table, source, comp_link, clock=lambda: now[0])
+    heard, next_hb, next_hud = [], 0.0, 0.0
+    try:
+        while comp.stats.audio_frames < source.n_frames:
+            if now[0] >= next_hb:
+                ap.send(mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                     mm.MAV_MODE_FLAG_SAFETY_ARMED, 0, mm.MAV_STATE_ACTIVE))
+                next_hb += 1.0
+            if now[0] >= next_hud:
+                ap.send(mm.VfrHud(0.0, 0.0, 0, 50, 0.0, 0.0))
+                next_hud += 0.05
+            comp.step()
+            now[0] += 1024 / FS_HZ
+            while (rx := ap.recv(timeout_s=0)) is not None:
+                heard.append((now[0], rx.message))
+    finally:
+        comp_link.close()
+        ap.close()
+    return heard
+
+
+#: The rate limit of the "audio overflow" and unusable-audio STATUSTEXTs
+#: (docs/faults.md: "at most every 5 s"), s.
+REPORT_EVERY_S = 5.0
+
+
 def test_a_bang_now_and_then_is_said_at_most_every_5_s_and_costs_no_readings(table_44k):
     """In process (the loop on a driven clock, a ``sim://`` link): a 30 ms clipped bang
     every 0.8 s for 12 s. The fault lasts while the estimator's window holds the bang
     (no readings could come then anyway), the warning goes out at most every 5 s, and
     between bangs the wall is measured as it is without them."""
-    from companion.process.app import UNUSABLE_REPORT_S, Companion
     from companion.process.audio import ArraySource
-    from companion.process.config import CompanionConfig, merge
-    from mavlink_bridge import open_link
 
     x = render_recording(FS_HZ, 16.0, 0.5, WALL_M, seed=SEED + 30)
     bangs_s = np.arange(3.0, 15.0, 0.8)
@@ -397,36 +437,13 @@ def test_a_bang_now_and_then_is_said_at_most_every_5_s_and_costs_no_readings(tab
         banged[i:i + int(0.03 * FS_HZ)] = np.clip(40.0 * x[i:i + int(0.03 * FS_HZ)], -1.0, 1.0)
 
     def run(samples):
-        name = f"sim://bangs-{time.monotonic_ns()}"
-        now = [0.0]
-        cfg = merge(CompanionConfig(), {"link": {"url": name}, "audio": {"source": "stdin"}})
-        comp_link = open_link(name, source_system=1, source_component=191)
-        ap = open_link(name, source_system=1, source_component=1)
-        comp = Companion(cfg, table_44k, ArraySource(samples, FS_HZ), comp_link,
-                         clock=lambda: now[0])
-        heard, next_hb, next_hud = [], 0.0, 0.0
-        try:
-            while comp.stats.audio_frames < samples.size:
-                if now[0] >= next_hb:
-                    ap.send(mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                         mm.MAV_MODE_FLAG_SAFETY_ARMED, 0, mm.MAV_STATE_ACTIVE))
-                    next_hb += 1.0
-                if now[0] >= next_hud:
-                    ap.send(mm.VfrHud(0.0, 0.0, 0, 50, 0.0, 0.0))
-                    next_hud += 0.05
-                comp.step()
-                now[0] += 1024 / FS_HZ
-                while (rx := ap.recv(timeout_s=0)) is not None:
-                    heard.append((now[0], rx.message))
-        finally:
-            comp_link.close()
-            ap.close()
-        return heard
+        return drive_companion(table_44k, ArraySource(samples, FS_HZ))
 
     clean, noisy = run(x), run(banged)
     texts = [(t, m.text) for t, m in noisy if isinstance(m, mm.StatusText)]
     said = [t for t, text in texts if text == "ACW: audio clipped: no readings"]
-    assert 2 <= len(said) <= 1 + (bangs_s[-1] - bangs_s[0]) / UNUSABLE_REPORT_S, texts
+    assert 2 <= len(said) <= 1 + (bangs_s[-1] - bangs_s[0]) / REPORT_EVERY_S, texts
+    assert min(np.diff(said)) >= REPORT_EVERY_S - 1e-6, said
     assert len([1 for _, text in texts if text == "ACW: audio usable again"]) <= len(said)
     # Readings between the bangs, once the window (0.5 s) no longer holds the last one:
     # as many as the clean run had there.
@@ -442,6 +459,39 @@ def test_a_bang_now_and_then_is_said_at_most_every_5_s_and_costs_no_readings(tab
     assert len(between(noisy)) >= 0.9 * len(between(clean)) > 50
     assert all(abs(m.current_distance_cm - 100 * WALL_M) <= 1 for _, m in noisy
                if isinstance(m, mm.DistanceSensor))
+
+
+def test_overflows_are_said_at_most_every_5_s_with_the_count_since_the_last(table_44k):
+    """A device that overruns all the time (a block lost every 0.2 s for 14 s): one
+    "audio overflow: N block(s) lost" at most every 5 s, the counts adding up to what
+    the device lost, the first as soon as it happens."""
+    from companion.process.audio import ArraySource
+
+    class Overrunning(ArraySource):
+        """Counts a lost block every ``every_s`` of audio read between 1 and 15 s."""
+
+        def _status_fields(self):
+            overflows, underruns, healthy, detail = super()._status_fields()
+            t_s = min(self._pos / FS_HZ, 15.0)
+            lost = 0 if t_s < 1.0 else int((t_s - 1.0) / 0.2) + 1
+            return overflows + lost, underruns, healthy, detail
+
+    x = render_recording(FS_HZ, 18.0, 0.5, WALL_M, seed=SEED + 31)
+    heard = drive_companion(table_44k, Overrunning(x, FS_HZ))
+    said = [(t, m.text, m.severity) for t, m in heard if isinstance(m, mm.StatusText)
+            and "overflow" in m.text]
+    times = [t for t, _, _ in said]
+    counts = [int(re.fullmatch(r"ACW: audio overflow: (\d+) block\(s\) lost", text).group(1))
+              for _, text, _ in said]
+    assert all(severity <= mm.MAV_SEVERITY_WARNING for _, _, severity in said)
+    assert times[0] < 1.1, said                           # the first at once
+    assert min(np.diff(times)) >= REPORT_EVERY_S - 1e-6, said
+    # 1, 6, 11 s, and the rest of the burst (it ends at 15 s) at 16 s.
+    assert 3 <= len(said) <= 1 + int(np.ceil(14.0 / REPORT_EVERY_S)), said
+    assert sum(counts) == int(14.0 / 0.2) + 1, counts     # every lost block, once
+    # Readings went on meanwhile (the blocks the device lost are not the loop's).
+    readings = [t for t, m in heard if isinstance(m, mm.DistanceSensor) and in_range(m)]
+    assert len(readings) > 0.5 * 14.0 * UPDATE_RATE_HZ
 
 
 # ======================================================================= files
@@ -540,9 +590,11 @@ SOAK_SPEED = 10.0
 def test_soak_40_simulated_seconds_at_10x(table_22k_single_path, tmp_path):
     """40 s of flight at 10x (22.05 kHz) through the real processes: every update
     the audio allows is made, no exception, memory flat, a clean stop at the end of
-    the audio. (Timing faults at 10x on a loaded machine, such as a late heartbeat,
-    are the machine's, not the companion's: the benchmark reports them, the test
-    does not assert them.)"""
+    the audio. The audio goes through a pipe, which holds the simulator up when the
+    companion is late: no update is lost that way, so this is no real-time check (and
+    a pipe cannot overflow). (Timing faults at 10x on a loaded machine, such as a late
+    heartbeat, are the machine's, not the companion's: the benchmark reports them, the
+    test does not assert them.)"""
     bench = _bench_soak()
     r = bench.run_soak(table_22k_single_path, sim_s=SOAK_SIM_S, speed=SOAK_SPEED,
                        sample_rate_hz=22050, workdir=tmp_path, sample_every_s=0.5, warmup_s=2.5)
@@ -556,7 +608,6 @@ def test_soak_40_simulated_seconds_at_10x(table_22k_single_path, tmp_path):
     print(f"\nsoak {SOAK_SIM_S:g} s at {SOAK_SPEED:g}x in {r.wall_s:.1f} s: {r.final_line}; RSS "
           f"{first:.1f} / {last:.1f} / {peak:.1f} MB; {r.staleness_episodes} staleness episodes, "
           f"warnings while flying {r.mid_run}")
-    assert r.audio_overflows == 0
     assert len(r.rss_mb) >= 4
     assert last <= first + 5.0, r.rss_mb
 

@@ -343,6 +343,52 @@ def test_tcp_link_loss_and_reconnect():
         server.close()
 
 
+def test_tcp_reconnect_backs_off_1_2_4_5_5_s(monkeypatch):
+    """The retries after a lost connection: 1 s after the loss, then 2, 4, 5, 5 ... s
+    apart (the last delay repeats). Run with the delays scaled by 0.3 (the sequence
+    is the module's); each retry comes no earlier than its delay and not much later."""
+    import mavlink_bridge.link as link_module
+
+    assert link_module.RECONNECT_DELAYS_S == (1.0, 2.0, 4.0, 5.0)
+    scale = 0.3
+    monkeypatch.setattr(link_module, "RECONNECT_DELAYS_S",
+                        tuple(scale * d for d in link_module.RECONNECT_DELAYS_S))
+    server = open_link("tcpin:127.0.0.1:0", source_system=1, source_component=1)
+    port = server.local_address[1]
+    client = open_link(f"tcp:127.0.0.1:{port}", source_system=42)
+    attempts = []
+    transport = client._transport
+    connect = transport.open
+
+    def counted_open():
+        attempts.append(time.monotonic())
+        return connect()
+
+    transport.open = counted_open
+    try:
+        client.send(Heartbeat(18, 8, 0, 0, 4))
+        assert server.recv(timeout_s=RECV_TIMEOUT_S) is not None
+        server.close()                                   # refused from now on
+        assert _wait_for(lambda: not client.connected, timeout_s=3.0)
+        t_lost = time.monotonic()
+        assert _wait_for(lambda: len(attempts) >= 5, timeout_s=10.0), attempts
+        gaps = [b - a for a, b in zip(attempts, attempts[1:5])]
+        expected = [scale * d for d in (2.0, 4.0, 5.0, 5.0)]
+        # The first 1 s (scaled) after the loss (seen here a little after it happened).
+        assert attempts[0] - t_lost <= scale * 1.0 + 0.4, attempts[0] - t_lost
+        # Never early; late by no more than a loaded machine's wake-up.
+        for gap, want in zip(gaps, expected):
+            assert want - 0.01 <= gap <= want + 0.4, (gaps, expected)
+        # Back: the next retry connects.
+        n = len(attempts)
+        server = open_link(f"tcpin:127.0.0.1:{port}", source_system=1, source_component=1)
+        assert _wait_for(lambda: client.connected, timeout_s=scale * 5.0 + 2.0)
+        assert len(attempts) in (n + 1, n + 2) and client.stats.reconnects == 1
+    finally:
+        client.close()
+        server.close()
+
+
 def test_tcpin_accepts_a_new_client_after_the_first_leaves():
     with open_link("tcpin:127.0.0.1:0", source_system=1) as server:
         port = server.local_address[1]

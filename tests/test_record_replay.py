@@ -103,6 +103,7 @@ class Tee(Recorder):
         self.inner = inner
         self.first_t_s = None
         self.blocks, self.estimates, self.sent = [], [], []
+        self.order = []           # ("estimate", Estimate) and ("sent", message), as called
 
     def _t(self, t_s):
         if self.first_t_s is None:
@@ -116,11 +117,13 @@ class Tee(Recorder):
     def on_estimate(self, t_s, estimate):
         self._t(t_s)
         self.estimates.append((t_s, estimate))
+        self.order.append(("estimate", estimate))
         self.inner.on_estimate(t_s, estimate)
 
     def on_sent(self, t_s, message):
         self._t(t_s)
         self.sent.append((t_s, message))
+        self.order.append(("sent", message))
         self.inner.on_sent(t_s, message)
 
     def close(self):
@@ -283,6 +286,24 @@ def test_messages_jsonl_holds_the_distance_sensors_sent(recorded):
                    for f in ds]
 
 
+def test_each_reading_carries_its_estimates_distance_and_quality(recorded):
+    """docs/mavlink.md: ``signal_quality`` 2-100 from the estimate's quality (its
+    0-100 clamped: 1 would be MAVLink's "invalid"), ``current_distance`` in cm."""
+    readings, latest = [], None
+    for kind, item in recorded.tee.order:
+        if kind == "estimate":
+            latest = item
+        elif isinstance(item, mm.DistanceSensor) and item.signal_quality != 1:
+            readings.append((item, latest))
+    assert len(readings) > 50
+    for ds, e in readings:
+        assert e is not None and e.distance_m is not None
+        assert ds.signal_quality == min(100, max(2, e.quality)), (ds, e)
+        assert abs(ds.current_distance_cm - 100 * e.distance_m) <= 0.5 + 1e-9, (ds, e)
+    # The qualities are the estimates' own, not one constant.
+    assert len({ds.signal_quality for ds, _ in readings}) > 1
+
+
 # ------------------------------------------------------------------ replay
 
 
@@ -298,7 +319,9 @@ def test_replay_reproduces_the_recorded_estimates_exactly(recorded):
         assert (u.estimate.t_s, u.estimate.distance_m, u.estimate.quality, u.estimate.std_m,
                 u.estimate.reason, u.estimate.velocity_m_s) == \
             (e.t_s, e.distance_m, e.quality, e.std_m, e.reason, e.velocity_m_s)
-    assert result.speed_factor > 5
+    # Faster than real time (about 8x on an idle 2-core machine; on a loaded one the
+    # figure halves, so the margin).
+    assert result.speed_factor > 2
 
 
 def test_replay_command_csv_plot_and_summary(recorded, tmp_path, capsys):

@@ -375,8 +375,17 @@ def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     braked = fly(config, odometry=False, **kw)
     states = {c.state for c in fused.commands if 4.3 <= c.t_s < 5.4}
     if wall_m_s:
-        # A wall moving at 0.1 m/s: no prediction, the old failsafe.
+        # A wall moving at 0.1 m/s: no prediction, the old failsafe: zero velocity
+        # lost_timeout_s after the last estimate (within one update), never coasting.
         assert states <= {HoldState.BRAKING, HoldState.SUSPENDED}, states
+        last_estimate_s = max(t for t in np.arange(0.0, 3.9, 1.0 / ESTIMATE_HZ) + LATENCY_S
+                              if t < 3.9) - LATENCY_S
+        braking = [c for c in fused.commands if c.t_s > 3.9 and c.state is HoldState.BRAKING]
+        assert braking and braking[0].velocity_m_s == 0.0
+        late_s = braking[0].t_s - last_estimate_s
+        assert config.lost_timeout_s <= late_s <= config.lost_timeout_s + 1.0 / config.rate_hz \
+            + 1e-6, late_s
+        assert not [c for c in fused.commands if c.state is HoldState.COASTING]
         return
     assert states == {HoldState.COASTING}, states
     assert "estimate lost: holding on odometry" in all_events(fused.commands)
