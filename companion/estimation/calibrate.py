@@ -36,22 +36,31 @@ import numpy as np
 
 from companion import __version__
 from companion.errors import CalibrationError
-from companion.estimation.estimator import DefaultEstimator, EstimatorConfig, RippleAnalyser
+from companion.estimation.estimator import (DefaultEstimator, EstimatorConfig, RippleAnalyser,
+                                           segments_in_window)
 from companion.estimation.physics import distance_from_path_difference_m, path_difference_m
-from companion.estimation.spectra import (SegmentPSD, default_nfft, power_db, running_median,
-                                          tonal_mask, tonal_scale)
+from companion.estimation.spectra import (TONAL_MEDIAN_BINS, SegmentPSD, default_nfft, power_db,
+                                          running_median, tonal_mask, tonal_scale)
 from companion.estimation.table import (PAPER_NFFT, FreeFieldTable, between_rows_mask,
                                         reference_between_rows, rows_rpm)
 
 log = logging.getLogger(__name__)
 
+#: The windows a detection threshold is learned for, s (the estimator interpolates
+#: between them), and the fewest no-wall windows a threshold is fitted from.
 CFAR_WINDOWS_S = (0.1, 0.25, 0.5, 1.0, 2.0)
 MIN_WINDOWS_FOR_FIT = 8
+#: A fitted threshold is never below this fraction of the noise-only theory (few, low
+#: maxima must not make the detector more sensitive than noise allows), and with too
+#: few windows to fit it is this many times the theory (fitted ones run 1.5-2.5 times).
+THEORY_FLOOR_FRACTION = 0.5
+FALLBACK_THEORY_FACTOR = 2.0
 #: Shortest free-field recording accepted per throttle, s: a shorter one leaves its
 #: own noise in the table as a fixed pattern that no threshold can tell from a wall.
 MIN_SECONDS = 3.0
+#: A row's own lines: bins this far above the running median of the row (lower than
+#: the estimator's live prominence: a row averages seconds, its lines stand clear).
 ROW_TONAL_PROMINENCE_DB = 2.0
-MEDIAN_BINS = 21
 EULER_GAMMA = 0.5772156649015329
 #: The level gate is this many times the largest level change calibration met.
 LEVEL_CHANGE_MARGIN = 1.5
@@ -137,7 +146,7 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     mask = tonal_mask(spectra, ROW_TONAL_PROMINENCE_DB)
     # Everything above the running median is tonal excess (weak lines included, which
     # the mask misses but which would still leave a comb between rows).
-    broadband = np.minimum(spectra, running_median(spectra, MEDIAN_BINS))
+    broadband = np.minimum(spectra, running_median(spectra, TONAL_MEDIAN_BINS))
     scale = np.array([tonal_scale(spectra[i], spectra[i + 1], psd.freqs_hz)
                       for i in range(len(duties) - 1)])
     analyser = RippleAnalyser(psd.freqs_hz, config)
@@ -175,7 +184,6 @@ def _learn_level_change(frames, band, nfft: int, fs: float) -> list:
     wander by several dB where simulated ones do not, so the gate is learned from the
     vehicle as the CFAR threshold is.
     """
-    hop = nfft // 2
     levels = []
     for f in frames:
         rows = f[:, band]
@@ -183,7 +191,7 @@ def _learn_level_change(frames, band, nfft: int, fs: float) -> list:
         levels.append(10.0 * np.log10(np.maximum(ratio.mean(axis=1), 1e-30)))
     out = []
     for window_s in CFAR_WINDOWS_S:
-        k = max(1, 1 + (int(round(window_s * fs)) - nfft) // hop)
+        k = segments_in_window(window_s, fs, nfft)
         ranges = [np.ptp(np.lib.stride_tricks.sliding_window_view(lv, k), axis=1)
                   for lv in levels if lv.size >= k]
         ranges = np.concatenate(ranges) if ranges else np.zeros(0)
@@ -254,7 +262,6 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
                       false_alarm, config):
     band = analyser.band
     theory = math.log(analyser.n_cells / (analyser.config.zero_pad * false_alarm))
-    hop = nfft // 2
     # Each row's rpm relative to the first row's (the lines' common frequency ratio).
     rpm = rows_rpm(scale)
     # The masks the estimator will use: on a row, that row's lines; between rows
@@ -270,7 +277,7 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
         between[i] = (ref[band], lines[band])
     cases = []
     for window_s in CFAR_WINDOWS_S:
-        k = max(1, 1 + (int(round(window_s * fs)) - nfft) // hop)
+        k = segments_in_window(window_s, fs, nfft)
         per_window = []
         for i, f in enumerate(frames):
             total = f.sum(axis=0)
@@ -290,7 +297,8 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
                     per_window.append((analyser.analyse(meas_db[band] - ref_db, valid),
                                        float(rpm[i])))
         cases.append(per_window)
-    clutter = _clutter_cells(cases, analyser.j_min, analyser.n_cells, false_alarm, theory * 0.5)
+    clutter = _clutter_cells(cases, analyser.j_min, analyser.n_cells, false_alarm,
+                             THEORY_FLOOR_FRACTION * theory)
     thresholds, clutter_thresholds, info = _fit_thresholds(cases, clutter, analyser.j_min,
                                                            false_alarm, theory)
     if clutter.any() and all(c <= CLUTTER_USEFUL * t for c, t in zip(clutter_thresholds,
@@ -324,12 +332,13 @@ def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, 
                 cluttered.append(float(z[hit].max()) if hit.any() else 0.0)
             # Two regions, each at half the false-alarm rate: their union has it.
             p_each = false_alarm / 2.0 if clutter.any() else false_alarm
-            thr = _gumbel_threshold(np.array(plain), p_each, theory * 0.5)
+            thr = _gumbel_threshold(np.array(plain), p_each, THEORY_FLOOR_FRACTION * theory)
             # The clutter's own fit, its excess over the common threshold widened by a
             # margin: the residue depends on where between two rows the throttle is, and
             # calibration sees only the rows' own throttles.
             if clutter.any():
-                fit = _gumbel_threshold(np.array(cluttered), p_each, theory * 0.5)
+                fit = _gumbel_threshold(np.array(cluttered), p_each,
+                                        THEORY_FLOOR_FRACTION * theory)
                 clutter_thresholds.append(thr + CLUTTER_MARGIN * max(fit - thr, 0.0))
             else:
                 clutter_thresholds.append(thr)
@@ -339,7 +348,7 @@ def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, 
             # Too few windows to fit: the noise-only value is far too low for real
             # residue (fitted thresholds run 1.5-2.5 times it), so be conservative:
             # twice the theory, and never below a threshold fitted for a shorter window.
-            thr = max([2.0 * theory] + thresholds)
+            thr = max([FALLBACK_THEORY_FACTOR * theory] + thresholds)
             clutter_thresholds.append(max([thr] + clutter_thresholds))
             info.append({"window_s": window_s, "n": len(per_window), "fit": "fallback"})
             log.warning("free-field recordings too short to learn the threshold for a %.2f s "

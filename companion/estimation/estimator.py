@@ -67,7 +67,7 @@ from companion.errors import ConfigError
 from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
                                           floor_path_difference_m, height_from_floor_path_m,
                                           path_difference_m, speed_of_sound_m_s)
-from companion.estimation.spectra import SegmentPSD, power_db, tonal_mask
+from companion.estimation.spectra import TONAL_CONTEXT_BINS, SegmentPSD, power_db, tonal_mask
 from companion.estimation.table import PAPER_NFFT, FreeFieldTable
 from companion.estimation.tracker import Detection, TrackerConfig, WallTracker
 
@@ -80,6 +80,22 @@ N_SPEEDS_WIDE = 9
 #: While a wall is tracked, the whole distance range is searched for other walls
 #: every this many updates only (the gate is searched in every update).
 FULL_SEARCH_EVERY = 4
+#: A still wall tracked without a miss has its gate searched in the plain spectrum in
+#: one update of this many (a tenth of the cost of the motion search), in the motion-
+#: compensated spectra in the others (which keep measuring its speed).
+PLAIN_SEARCH_EVERY = 2
+#: Neighbouring wall-speed hypotheses lie this fraction of the speed resolution apart
+#: (overlapping, so a wall between two loses little of its peak).
+SPEED_STEP_OF_RESOLUTION = 0.7
+#: A threshold lowered for a small gate never goes below this fraction of the full
+#: search's (a gate of a few cells would otherwise accept noise peaks).
+GATE_THRESHOLD_FLOOR = 0.5
+#: The band ends below this fraction of the Nyquist frequency: sound cards' anti-alias
+#: filters roll off above it, and the ripple there is the filter's, not the wall's.
+BAND_TOP_OF_NYQUIST = 0.93
+#: The farthest distance searched keeps its delay below this fraction of the largest
+#: delay the FFT resolves (beyond it the ripple's peak wraps around).
+MAX_DELAY_OF_NYQUIST = 0.9
 #: Below this speed a tracked wall counts as still (see ``DefaultEstimator._update``).
 SLOW_WALL_M_S = 0.01
 #: Distance at which a rate hint is turned into a rate of the extra path when no wall
@@ -269,7 +285,7 @@ class RippleAnalyser:
         self.config = config
         df = float(freqs_hz[1] - freqs_hz[0])
         nyquist = float(freqs_hz[-1])
-        f_hi = min(config.max_frequency_hz, 0.93 * nyquist)
+        f_hi = min(config.max_frequency_hz, BAND_TOP_OF_NYQUIST * nyquist)
         self.band = np.flatnonzero((freqs_hz >= config.min_frequency_hz) & (freqs_hz <= f_hi))
         if self.band.size < 16:
             raise ConfigError("estimator frequency band holds fewer than 16 bins")
@@ -318,8 +334,9 @@ class RippleAnalyser:
         q_lo = float(path_difference_m(cfg.min_distance_m, *geo)) / c_m_s
         q_hi = float(path_difference_m(cfg.max_distance_m, *geo)) / c_m_s
         q_nyq = 1.0 / (2.0 * self.df_hz)
-        if q_hi > 0.9 * q_nyq:
-            max_m = float(distance_from_path_difference_m(0.9 * q_nyq * c_m_s, *geo))
+        if q_hi > MAX_DELAY_OF_NYQUIST * q_nyq:
+            max_m = float(distance_from_path_difference_m(MAX_DELAY_OF_NYQUIST * q_nyq * c_m_s,
+                                                          *geo))
             raise ConfigError(f"estimator.max_distance_m = {cfg.max_distance_m} is beyond the "
                               f"reach of this FFT size ({max_m:.2f} m)")
         self.j_min = max(2, int(math.floor(q_lo / self.dq_s)))
@@ -936,8 +953,9 @@ class DefaultEstimator(StreamingEstimator):
         self.analyser = RippleAnalyser(table.freqs_hz, config)
         band = self.analyser.band
         self._band = band
-        self._lo = max(0, band[0] - 12)
-        self._hi = min(table.freqs_hz.size, band[-1] + 13)
+        # The spectra are kept over the band and the bins its tonal mask looks at.
+        self._lo = max(0, band[0] - TONAL_CONTEXT_BINS)
+        self._hi = min(table.freqs_hz.size, band[-1] + TONAL_CONTEXT_BINS + 1)
         self.n_segments = segments_in_window(config.window_s, self.sample_rate_hz, self.nfft)
         width = self._hi - self._lo
         # Running sums: the measured rows change in every update, the reference rows
@@ -1194,11 +1212,10 @@ class DefaultEstimator(StreamingEstimator):
                 valid is self.analyser.all_valid or valid.any()):
             return self._nothing(t_s, "silent audio")
         v = self.tracker.velocity_m_s
-        # A still wall tracked without a miss: every other update its gate is searched
-        # in the plain spectrum, which costs a tenth of the motion search (its speed is
-        # still measured in the other updates).
+        # A still wall tracked without a miss: its gate in the plain spectrum now and
+        # then (PLAIN_SEARCH_EVERY), which costs a tenth of the motion search.
         plain = (v is not None and abs(v) < SLOW_WALL_M_S and not self._missed
-                 and self._n_gated % 2 == 1)
+                 and self._n_gated % PLAIN_SEARCH_EVERY == PLAIN_SEARCH_EVERY - 1)
         full = (not self.tracker.confirmed or plain
                 or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)
         # A hinted search replaces the plain spectrum (see _decide): do not compute it,
@@ -1265,76 +1282,133 @@ class DefaultEstimator(StreamingEstimator):
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
                 plain: bool = False) -> Estimate:
+        """One update's estimate from its ``z`` (the plain spectrum's, or None when only
+        the gate is searched): the tracked wall's gate first, then the floor and what
+        it hides, then the rest of the range for a new wall, then the tracks."""
         an = self.analyser
         thr = self.threshold_z
-        gated = other = None
-        velocity = None
-        hint = self._rate_hint_m_s
         z_plain = z
         if self._hinted_search():
             # No track while the vehicle moves: look for the wall in the spectrum moved
             # at the vehicle's own speed, over the short window (it may accelerate).
-            z = self._moving_z(trend, valid, [hint], HINT_NOMINAL_M, self._n_fast, 0,
-                               an.n_cells)[0]
+            z = self._moving_z(trend, valid, [self._rate_hint_m_s], HINT_NOMINAL_M,
+                               self._n_fast, 0, an.n_cells)[0]
             thr = self._thr_fast
-        n_cells = an.n_cells
         gate = self.tracker.gate(t_s, self.lag_s, an.std_of(1.0, thr))
-        lo = hi = None
+        gated = velocity = lo = hi = None
         if gate is not None:
-            centre, half = gate
-            v = self.tracker.velocity_m_s
-            # Inside a track, search the gate in motion-compensated spectra for a few
-            # wall speeds around the tracked one: this keeps a moving wall's ripple
-            # coherent, measures the wall at the update time, and measures its speed.
-            # A fast wall also accelerates: over a long window its path is no longer
-            # straight, so fast walls are followed over the shorter moving window.
-            fast = abs(v) > self.config.fast_wall_m_s and self._n_fast < self.n_segments
-            self._n_gated += 1
-            n_seg = self._n_fast if fast else self.n_segments
-            step = 0.7 * (self._vstep_fast if fast else self.velocity_step_m_s)
-            # After a miss the wall may have changed speed: search wider.
-            n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
-            speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
-            hint = self._rate_hint_m_s
-            if hint is not None and not plain and abs(hint - v) > step * (n_speeds // 2):
-                speeds = np.concatenate([speeds, hint + step * np.arange(-1, 2, dtype=float)])
-            if plain:
-                speeds = np.zeros(1)     # the plain spectrum: no motion compensation
-            now = centre + v * self.lag_s
-            lo = max(0, int(math.floor(an.cell_of_distance(now - half))))
-            hi = min(n_cells, int(math.ceil(an.cell_of_distance(now + half))) + 1)
-            if hi > lo:
-                zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now,
-                                                                   n_seg, lo, hi)
-                # Same false-alarm rate over fewer cells: lower the threshold by
-                # ln(cells ratio); the speed hypotheses are more cells, raise it by ln(V).
-                base = self._thr_fast if fast else thr
-                thr_gate = max(base - math.log(n_cells / (hi - lo)) + math.log(len(speeds)),
-                               0.5 * base)
-                peaks = an.peaks_in(zv, lo, self._gain)
-                heights = [p[1] for p in peaks]
-                # The first of the highest, as np.argmax (Python floats from here on:
-                # the same operations without a numpy call each).
-                i = max(range(len(heights)), key=heights.__getitem__)
-                if heights[i] >= thr_gate:
-                    sp = speeds.tolist()
-                    dv = 0.0
-                    if 0 < i < len(sp) - 1 and math.isclose(
-                            sp[i + 1] - sp[i], step) and math.isclose(sp[i] - sp[i - 1], step):
-                        a, b, c = (math.log(h) for h in heights[i - 1:i + 2])
-                        den = a - 2 * b + c
-                        if den < 0:
-                            dv = min(max(0.5 * (a - c) / den, -0.5), 0.5)
-                    velocity = None if plain else float(sp[i] + dv * step)
-                    det = self._detection(peaks[i], thr_gate)
-                    # Back to the measurement model z = d - v_true * lag: the
-                    # compensated peak is the wall now, given the speed used.
-                    gated = Detection(det.distance_m - sp[i] * self.lag_s, det.std_m,
-                                      det.z, det.threshold_z)
+            gated, velocity, lo, hi = self._search_gate(gate, z, trend, valid, thr, plain)
         # The floor: its own search and track. Its cells are no wall's: a wall tracked
         # into them gives no distance, and no wall is found there.
         floor, excl = self._floor(t_s, z_plain, trend, valid,
                                   None if lo is None or hi <= lo else (lo, hi))
+        gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
+        if z is not None and floor_cells:
+            z = z.copy()
+            for c_lo, c_hi in floor_cells:
+                z[c_lo:c_hi] = 0.0
+        best = an.peak(z, gain=self._gain) if z is not None else (0.0, 0.0)
+        other = None
+        if best[1] >= thr:
+            det = self._detection(best, thr)
+            if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
+                if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
+                    other = det
+        self._missed = gate is not None and gated is None
+        tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
+                                      velocity_std_m_s=self.velocity_step_m_s / 4.0)
+        fl = {} if floor is None else dict(floor_m=floor[0], floor_std_m=floor[1],
+                                           floor_quality=floor[2])
+        busy = floor_cells + ([(lo, hi)] if lo is not None else [])
+        fl["others_m"] = self._others(t_s, z_plain, thr, busy)
+        if tracked is None:
+            reason = "wall and floor at the same apparent distance" if same \
+                else "no wall detected"
+            return Estimate(t_s, None, 0, reason=reason, z=best[1], **fl)
+        # The track's job is gating, confirmation and the wall's speed; the distance
+        # itself is this update's own peak moved to the update time with that speed
+        # (the filtered position lags a moving wall and is no better for a still one).
+        d = gated.distance_m + self.lag_s * self.tracker.velocity_m_s
+        std = tracked[1]
+        return Estimate(t_s, d, quality_from_margin(gated.z, gated.threshold_z), std_m=std,
+                        z=gated.z, measured_m=gated.distance_m,
+                        velocity_m_s=self.tracker.velocity_m_s, **fl)
+
+    def _search_gate(self, gate: tuple[float, float], z, trend, valid, thr: float,
+                     plain: bool):
+        """Search the tracked wall's ``gate`` ``(centre_m, half_m)``.
+
+        Inside a track the gate is searched in motion-compensated spectra for a few
+        wall speeds around the tracked one: this keeps a moving wall's ripple coherent,
+        measures the wall at the update time, and measures its speed. A fast wall also
+        accelerates: over a long window its path is no longer straight, so fast walls
+        are followed over the shorter moving window. With ``plain`` the gate is searched
+        in the plain spectrum ``z`` instead (no speed is measured).
+
+        Returns
+        -------
+        (Detection or None, float or None, int, int)
+            The wall found in the gate (its distance at the measurement model's time),
+            its speed (m/s, None with ``plain``), and the gate's cells ``lo:hi``.
+        """
+        an = self.analyser
+        centre, half = gate
+        v = self.tracker.velocity_m_s
+        fast = abs(v) > self.config.fast_wall_m_s and self._n_fast < self.n_segments
+        self._n_gated += 1
+        n_seg = self._n_fast if fast else self.n_segments
+        step = SPEED_STEP_OF_RESOLUTION * (self._vstep_fast if fast else self.velocity_step_m_s)
+        # After a miss the wall may have changed speed: search wider.
+        n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
+        speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
+        hint = self._rate_hint_m_s
+        if hint is not None and not plain and abs(hint - v) > step * (n_speeds // 2):
+            speeds = np.concatenate([speeds, hint + step * np.arange(-1, 2, dtype=float)])
+        if plain:
+            speeds = np.zeros(1)     # the plain spectrum: no motion compensation
+        now = centre + v * self.lag_s
+        lo = max(0, int(math.floor(an.cell_of_distance(now - half))))
+        hi = min(an.n_cells, int(math.ceil(an.cell_of_distance(now + half))) + 1)
+        if hi <= lo:
+            return None, None, lo, hi
+        zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now, n_seg, lo, hi)
+        # The same false-alarm rate over fewer cells and more speed hypotheses.
+        thr_gate = self._gate_threshold(self._thr_fast if fast else thr, hi - lo, len(speeds))
+        peaks = an.peaks_in(zv, lo, self._gain)
+        heights = [p[1] for p in peaks]
+        # The first of the highest, as np.argmax (Python floats from here on: the same
+        # operations without a numpy call each).
+        i = max(range(len(heights)), key=heights.__getitem__)
+        if heights[i] < thr_gate:
+            return None, None, lo, hi
+        sp = speeds.tolist()
+        dv = 0.0
+        if 0 < i < len(sp) - 1 and math.isclose(sp[i + 1] - sp[i], step) \
+                and math.isclose(sp[i] - sp[i - 1], step):
+            # The speed between hypotheses: a parabola through the log heights.
+            a, b, c = (math.log(h) for h in heights[i - 1:i + 2])
+            den = a - 2 * b + c
+            if den < 0:
+                dv = min(max(0.5 * (a - c) / den, -0.5), 0.5)
+        velocity = None if plain else float(sp[i] + dv * step)
+        det = self._detection(peaks[i], thr_gate)
+        # Back to the measurement model z = d - v_true * lag: the compensated peak is
+        # the wall now, given the speed used.
+        return (Detection(det.distance_m - sp[i] * self.lag_s, det.std_m, det.z,
+                          det.threshold_z), velocity, lo, hi)
+
+    def _off_the_floor(self, t_s: float, gated, z_plain, excl):
+        """Drop a gated wall that is really the floor: in the floor's cells ``excl``
+        (while the floor is tracked), at the floor's double reflection (wall, then
+        floor), or in the calibration floor's trace.
+
+        Returns
+        -------
+        (Detection or None, bool, list of (int, int))
+            The wall kept, whether it was dropped as the floor (for the reason), and
+            every cell range that is the floor's (no new wall is looked for there).
+        """
+        an = self.analyser
         same = False
         if gated is not None and excl is not None and self.floor_tracker.confirmed \
                 and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1]:
@@ -1350,37 +1424,7 @@ class DefaultEstimator(StreamingEstimator):
                 and cal[0] <= an.cell_of_distance(gated.distance_m) < cal[1]:
             gated = None             # a track drawn into the calibration floor's trace
         image_cells = [self._cells(d, IMAGE_TOLERANCE_M) for d in images]
-        if z is not None and (excl is not None or cal is not None or images):
-            z = z.copy()
-            for cells in (excl, cal, *image_cells):
-                if cells is not None:
-                    z[cells[0]:cells[1]] = 0.0
-        best = an.peak(z, gain=self._gain) if z is not None else (0.0, 0.0)
-        if best[1] >= thr:
-            det = self._detection(best, thr)
-            if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
-                if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
-                    other = det
-        self._missed = gate is not None and gated is None
-        tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
-                                      velocity_std_m_s=self.velocity_step_m_s / 4.0)
-        fl = {} if floor is None else dict(floor_m=floor[0], floor_std_m=floor[1],
-                                           floor_quality=floor[2])
-        busy = [c for c in (excl, cal, *image_cells, (lo, hi) if lo is not None else None)
-                if c is not None]
-        fl["others_m"] = self._others(t_s, z_plain, thr, busy)
-        if tracked is None:
-            reason = "wall and floor at the same apparent distance" if same \
-                else "no wall detected"
-            return Estimate(t_s, None, 0, reason=reason, z=best[1], **fl)
-        # The track's job is gating, confirmation and the wall's speed; the distance
-        # itself is this update's own peak moved to the update time with that speed
-        # (the filtered position lags a moving wall and is no better for a still one).
-        d = gated.distance_m + self.lag_s * self.tracker.velocity_m_s
-        std = tracked[1]
-        return Estimate(t_s, d, quality_from_margin(gated.z, gated.threshold_z), std_m=std,
-                        z=gated.z, measured_m=gated.distance_m,
-                        velocity_m_s=self.tracker.velocity_m_s, **fl)
+        return gated, same, [c for c in (excl, cal, *image_cells) if c is not None]
 
     def _others(self, t_s: float, z_plain, thr: float, busy: list) -> tuple:
         """Track further reflectors (a second wall, a ceiling ...), each with its own
@@ -1512,7 +1556,7 @@ class DefaultEstimator(StreamingEstimator):
             # Climbing or descending: spectra moved at a few speeds around the height's
             # own rate (or the track's, without a height), as many as its error needs
             # (a barometer's climb rate is a few per cent off).
-            step = 0.7 * self.velocity_step_m_s
+            step = SPEED_STEP_OF_RESOLUTION * self.velocity_step_m_s
             k = 1 if prior is None else min(FLOOR_MAX_SPEED_STEPS, max(1, math.ceil(
                 (FLOOR_RATE_ERROR * abs(v) + 0.5 * step) / step)))
             speeds = [v + step * j for j in range(-k, k + 1)]
@@ -1662,7 +1706,8 @@ class DefaultEstimator(StreamingEstimator):
     def _gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
         """The threshold over ``n`` cells and ``n_speeds`` speeds for the false-alarm
         rate per update of ``thr`` over all cells."""
-        return max(thr - math.log(self.analyser.n_cells / n) + math.log(n_speeds), 0.5 * thr)
+        return max(thr - math.log(self.analyser.n_cells / n) + math.log(n_speeds),
+                   GATE_THRESHOLD_FLOOR * thr)
 
     def _tops(self, row: np.ndarray, thr: float) -> list:
         """Local maxima of ``row`` at or above ``thr``, one per reflector (maxima closer

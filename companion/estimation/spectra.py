@@ -136,8 +136,18 @@ def power_db(psd: np.ndarray) -> np.ndarray:
     return 10.0 * np.log10(np.maximum(psd, 1e-30))
 
 
-def tonal_mask(spectrum_db: np.ndarray, prominence_db: float = 6.0, median_bins: int = 21,
-               halfwidth_bins: int = 2) -> np.ndarray:
+#: The running median a tonal line must stand above spans this many bins (wide against a
+#: line's Hann main lobe, narrow against the reflection ripple's period).
+TONAL_MEDIAN_BINS = 21
+#: A tonal line's mask is widened by this many bins each side (the Hann main lobe).
+TONAL_HALFWIDTH_BINS = 2
+#: Bins beyond a band's edges that the tonal mask of its edge bins depends on.
+TONAL_CONTEXT_BINS = TONAL_MEDIAN_BINS // 2 + TONAL_HALFWIDTH_BINS
+
+
+def tonal_mask(spectrum_db: np.ndarray, prominence_db: float = 6.0,
+               median_bins: int = TONAL_MEDIAN_BINS,
+               halfwidth_bins: int = TONAL_HALFWIDTH_BINS) -> np.ndarray:
     """Bins that belong to narrow tonal peaks (blade-pass and motor lines, PWM whine).
 
     A bin is tonal when it stands ``prominence_db`` above the running median of the
