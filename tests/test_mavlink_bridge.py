@@ -16,6 +16,8 @@ import time
 
 import pytest
 
+from conftest import wait_for
+
 from companion.errors import LinkClosedError, LinkError, LinkOpenError, UserError
 from mavlink_bridge import messages as mm
 from mavlink_bridge import open_link
@@ -63,15 +65,6 @@ SAMPLES = [
     ParamRequestList(1, 1),
     Other("MESSAGE_INTERVAL", {"message_id": 74, "interval_us": 50000}),
 ]
-
-
-def _wait_for(predicate, timeout_s: float = RECV_TIMEOUT_S, step_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step_s)
-    return predicate()
 
 
 def _recv_matching(link, predicate, timeout_s: float = RECV_TIMEOUT_S):
@@ -207,7 +200,7 @@ def test_close_wakes_a_blocked_recv():
 def test_udpin_drops_until_it_has_a_peer():
     with open_link("udpin:127.0.0.1:0", source_system=1) as a:
         a.send(Heartbeat(2, 3, 0, 0, 3))
-        assert _wait_for(lambda: a.stats.send_dropped == 1)
+        assert wait_for(lambda: a.stats.send_dropped == 1, RECV_TIMEOUT_S)
         assert a.stats.sent == 0 and not a.connected
 
 
@@ -284,7 +277,7 @@ def test_io_thread_survives_garbage_and_truncated_frames():
             assert stats.bad_frames > datagrams            # at least one per datagram of junk
             # The thread still answers: the peer learned from the garbage gets our frames.
             a.send(Heartbeat(2, 3, 0, 0, 3))
-            assert _wait_for(lambda: a.stats.sent >= 1)
+            assert wait_for(lambda: a.stats.sent >= 1, RECV_TIMEOUT_S)
         finally:
             tx.close()
 
@@ -326,12 +319,12 @@ def test_tcp_link_loss_and_reconnect():
         assert server.recv(timeout_s=RECV_TIMEOUT_S) is not None
         assert client.connected
         server.close()
-        assert _wait_for(lambda: not client.connected, timeout_s=3.0)
+        assert wait_for(lambda: not client.connected, 3.0)
         client.send(Heartbeat(18, 8, 0, 0, 4))           # while down: dropped, not queued
-        assert _wait_for(lambda: client.stats.send_dropped >= 1)
+        assert wait_for(lambda: client.stats.send_dropped >= 1, RECV_TIMEOUT_S)
         server = open_link(f"tcpin:127.0.0.1:{port}", source_system=1, source_component=1)
         # First retry 1 s after the loss.
-        assert _wait_for(lambda: client.connected, timeout_s=4.0)
+        assert wait_for(lambda: client.connected, 4.0)
         assert client.stats.reconnects == 1
         client.send(StatusText(mm.MAV_SEVERITY_INFO, "back"))
         r = server.recv(timeout_s=RECV_TIMEOUT_S)
@@ -369,9 +362,9 @@ def test_tcp_reconnect_backs_off_1_2_4_5_5_s(monkeypatch):
         client.send(Heartbeat(18, 8, 0, 0, 4))
         assert server.recv(timeout_s=RECV_TIMEOUT_S) is not None
         server.close()                                   # refused from now on
-        assert _wait_for(lambda: not client.connected, timeout_s=3.0)
+        assert wait_for(lambda: not client.connected, 3.0)
         t_lost = time.monotonic()
-        assert _wait_for(lambda: len(attempts) >= 5, timeout_s=10.0), attempts
+        assert wait_for(lambda: len(attempts) >= 5, 10.0), attempts
         gaps = [b - a for a, b in zip(attempts, attempts[1:5])]
         expected = [scale * d for d in (2.0, 4.0, 5.0, 5.0)]
         # The first 1 s (scaled) after the loss (seen here a little after it happened).
@@ -382,7 +375,7 @@ def test_tcp_reconnect_backs_off_1_2_4_5_5_s(monkeypatch):
         # Back: the next retry connects.
         n = len(attempts)
         server = open_link(f"tcpin:127.0.0.1:{port}", source_system=1, source_component=1)
-        assert _wait_for(lambda: client.connected, timeout_s=scale * 5.0 + 2.0)
+        assert wait_for(lambda: client.connected, scale * 5.0 + 2.0)
         assert len(attempts) in (n + 1, n + 2) and client.stats.reconnects == 1
     finally:
         client.close()
@@ -399,7 +392,7 @@ def test_tcpin_accepts_a_new_client_after_the_first_leaves():
                 assert r is not None and r.system_id == 10 + n
                 server.send(Heartbeat(2, 3, 0, 0, 3))
                 assert client.recv(timeout_s=RECV_TIMEOUT_S) is not None
-            assert _wait_for(lambda: not server.connected)
+            assert wait_for(lambda: not server.connected, RECV_TIMEOUT_S)
         assert server.stats.reconnects == 1
 
 
@@ -459,7 +452,7 @@ def test_send_queue_drops_oldest_when_full():
         n = link_module.SEND_QUEUE_FRAMES * 4
         for i in range(n):
             a.send(Heartbeat(2, 3, 0, i, 3))
-        assert _wait_for(lambda: a.stats.send_dropped == n)
+        assert wait_for(lambda: a.stats.send_dropped == n, RECV_TIMEOUT_S)
 
 
 def test_mavlink1_frames_are_decoded():

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import FS_HZ, free_udp_port, stop_process
+from conftest import FS_HZ, free_udp_port, stop_process, wait_for
 
 from companion.process.app import Companion, Recorder
 from companion.process.audio import ArraySource
@@ -128,15 +128,6 @@ class Tee(Recorder):
 
     def close(self):
         self.inner.close()
-
-
-def wait_for(predicate, timeout_s: float):
-    deadline = time.monotonic() + timeout_s
-    while not (value := predicate()):
-        if time.monotonic() > deadline:
-            return value
-        time.sleep(0.02)
-    return value
 
 
 def read_csv(path: Path) -> list[dict]:
