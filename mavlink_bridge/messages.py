@@ -181,6 +181,13 @@ MAV_PARAM_TYPE_REAL32 = 9
 COPTER_MODE_STABILIZE = 0
 COPTER_MODE_GUIDED = 4
 COPTER_MODE_LOITER = 5
+#: ArduCopter's custom modes by number: the one table of their names, for the
+#: companion's logs and STATUSTEXT and for the simulator's autopilot and ground station.
+COPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
+                6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 16: "POSHOLD",
+                17: "BRAKE", 18: "THROW", 20: "GUIDED_NOGPS", 21: "SMART_RTL"}
+#: The same table by name.
+COPTER_MODE_BY_NAME = {name: number for number, name in COPTER_MODES.items()}
 
 #: Longest ``STATUSTEXT`` text in one message, bytes (longer text is truncated).
 STATUSTEXT_MAX_BYTES = 50

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from companion.process.config import CompanionConfig
-from mavlink_bridge.messages import (MAV_AUTOPILOT_INVALID,
+from mavlink_bridge.messages import (COPTER_MODE_GUIDED, COPTER_MODES, MAV_AUTOPILOT_INVALID,
                                      MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_SAFETY_ARMED,
                                      MSG_ID_ATTITUDE as MSG_ATTITUDE,
                                      MSG_ID_ESC_STATUS as MSG_ESC_STATUS,
@@ -53,14 +53,8 @@ HEIGHT_STD_PER_M = 0.10
 GROUND_HEIGHT_STD_M = 0.02
 #: DISTANCE_SENSOR orientation of a downward rangefinder (MAV_SENSOR_ROTATION_PITCH_270).
 ORIENTATION_DOWN = 25
-#: ArduCopter's GUIDED custom mode.
-COPTER_MODE_GUIDED = 4
 #: PX4's OFFBOARD main mode (custom_mode bits 16-23, see px4_custom_mode.h).
 PX4_MAIN_MODE_OFFBOARD = 6
-#: ArduCopter's custom modes by number (for logs and STATUSTEXT).
-COPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
-                6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 16: "POSHOLD",
-                17: "BRAKE", 18: "THROW", 20: "GUIDED_NOGPS", 21: "SMART_RTL"}
 PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
                   7: "STABILIZED", 8: "RATTITUDE"}
 
