@@ -534,8 +534,8 @@ def wind_step_sitl(binary: str, defaults: str, workdir: Path) -> tuple[np.ndarra
 
 def simulated_autopilot_params():
     """The ``DynamicsParams`` the simulated ArduCopter (``python -m sim``) flies with."""
-    from sim.autopilot import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S,
-                               ARDUCOPTER_VELOCITY_LOOP)
+    from sim.autopilot_config import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S,
+                                      ARDUCOPTER_VELOCITY_LOOP)
     from sim.dynamics import DynamicsParams
 
     return DynamicsParams(drag_n_per_m_s=ARDUCOPTER_DRAG_N_PER_M_S,

@@ -51,9 +51,9 @@ from pathlib import Path
 import numpy as np
 
 from companion.errors import UserError
-from companion.process.vehicle import COPTER_MODES as VEHICLE_MODES
-from mavlink_bridge.messages import MAV_COMP_ID_ONBOARD_COMPUTER, MAV_SENSOR_ROTATION_PITCH_270, Received
-from sim.autopilot import MIC_GROUND_HEIGHT_M
+from mavlink_bridge.messages import (COPTER_MODE_BY_NAME, COPTER_MODE_GUIDED, COPTER_MODES,
+                                     MAV_COMP_ID_ONBOARD_COMPUTER, MAV_SENSOR_ROTATION_PITCH_270, Received)
+from sim.autopilot_config import MIC_GROUND_HEIGHT_M
 from sim.scenario import FLOOR_READING_MAX_AGE_S, SCENARIOS, Metrics, Scenario, metrics
 
 log = logging.getLogger(__name__)
@@ -71,8 +71,6 @@ CALIBRATION_FLOOR_M = 3.0
 #: companion's configuration has that key (an older companion refuses unknown keys);
 #: ``--set sensor.report_floor=false`` turns it off for a run.
 REPORT_FLOOR = True
-#: ArduCopter's custom modes by name (the companion's own table, turned round).
-COPTER_MODES = {name: number for number, name in VEHICLE_MODES.items()}
 #: A refused or unanswered ground-station command is sent again this often, s (sim).
 RETRY_S = 0.5
 #: ... for at most this long, s (sim).
@@ -416,7 +414,7 @@ class Session:
             elif name == "Heartbeat" and (rx.system_id, rx.component_id) == AUTOPILOT:
                 if msg.custom_mode != self._mode:
                     if self._mode is not None:
-                        lg.events.append((now, "mode_seen", VEHICLE_MODES.get(msg.custom_mode, f"mode {msg.custom_mode}")))
+                        lg.events.append((now, "mode_seen", COPTER_MODES.get(msg.custom_mode, f"mode {msg.custom_mode}")))
                     self._mode = msg.custom_mode
             elif name == "ServoOutputRaw":
                 pwm = [p for p in msg.servo_raw_us[:4] if p > 0]
@@ -479,7 +477,7 @@ class Session:
             msg, target, label = self._command_for(a)
             self._pending.append(_Pending(a, label, target, msg, now, now))
             self.log.events.append((now, "action", label))
-        if self._set_m == self._set_m and self._mode != COPTER_MODES["GUIDED"]:
+        if self._set_m == self._set_m and self._mode != COPTER_MODE_GUIDED:
             self._set_m = math.nan          # the companion disengaged with the mode change
         for p in self._pending:
             if p.done or now < p.next_s:
@@ -497,7 +495,7 @@ class Session:
         from mavlink_bridge import messages as m
 
         if a.kind == "mode":
-            mode = COPTER_MODES[str(a.value)]
+            mode = COPTER_MODE_BY_NAME[str(a.value)]
             return (m.CommandLong(target_system=1, target_component=1,
                                   command=m.MAV_CMD_DO_SET_MODE,
                                   params=(1.0, float(mode), 0, 0, 0, 0, 0)), AUTOPILOT,

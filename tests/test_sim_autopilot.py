@@ -457,7 +457,8 @@ def test_closing_the_audio_pipe_stops_the_sim_cleanly(start_sim):
 
 def test_in_process_over_a_sim_link_with_an_audio_sink():
     import threading
-    from sim.autopilot import AutopilotConfig, SimAutopilot
+    from sim.autopilot import SimAutopilot
+    from sim.autopilot_config import AutopilotConfig
     chunks = []
     config = AutopilotConfig(link_url="sim://inproc-autopilot", arm_at_start=True, wall_m=0.5,
                              duration_s=1.0, speed=5.0, sample_rate_hz=22050)
@@ -475,7 +476,8 @@ def test_in_process_over_a_sim_link_with_an_audio_sink():
 
 
 def test_wall_profile_and_vehicle_motion_set_the_distance():
-    from sim.autopilot import AutopilotConfig, Vehicle
+    from sim.autopilot_config import AutopilotConfig
+    from sim.vehicle import Vehicle
     v = Vehicle(AutopilotConfig(wall_profile=((0.0, 1.0), (10.0, 0.5))), 22000.0, 0.5, 0.015)
     assert np.allclose(v.wall_distance_m(np.array([0.0, 5.0, 20.0])), [1.0, 0.75, 0.5])
     v.position_m[0] = 0.2
@@ -513,7 +515,8 @@ def test_mic_noise_burst_makes_the_estimator_lose_the_wall_until_it_ends(start_s
 
 
 def test_the_dynamics_duty_factor_reaches_the_motors_and_the_wall_distance():
-    from sim.autopilot import AutopilotConfig, Vehicle
+    from sim.autopilot_config import AutopilotConfig
+    from sim.vehicle import Vehicle
     # A brisk acceleration limit (2.5 m/s²) so that the thrust's rise is well above 1 %.
     v = Vehicle(AutopilotConfig(wall_m=2.0, throttle_noise=0.0, spin_up_s=0.0,
                                 accel_max_m_s2=2.5), 22000.0, 0.5, 0.0)
@@ -531,3 +534,98 @@ def test_the_dynamics_duty_factor_reaches_the_motors_and_the_wall_distance():
     t = np.array([12.5, 12.7, 12.9])
     x, _, _ = v.dynamics.sample(t)
     assert np.allclose(v.wall_distance_m(t), 2.0 - x) and x[2] > x[0] > 0
+
+
+# ------------------------------------------- the autopilot's parts, each on its own
+
+
+def _reading(time_boot_ms: int, distance_cm: int = 120, orientation: int = mm.MAV_SENSOR_ROTATION_NONE):
+    return DistanceSensor(time_boot_ms, 20, 600, distance_cm, mm.MAV_DISTANCE_SENSOR_ULTRASOUND, 0,
+                          orientation, 0)
+
+
+def test_distance_sensors_time_out_after_500_ms_and_keep_the_forward_obstacle():
+    from sim.sensors import DistanceSensors
+    s = DistanceSensors()
+    assert s.proximity_problem() == "PRX1: No Data" and s.forward_obstacle_m() is None
+    s.handle(1.0, _reading(1000))
+    s.handle(1.05, _reading(1000))                                    # no new timestamp: ignored
+    s.handle(1.1, _reading(1100, distance_cm=900))                    # out of range: alive, no obstacle
+    assert s.forward_obstacle_m() is None and s.proximity_problem() is None
+    s.handle(1.2, _reading(1200))
+    assert s.forward_obstacle_m() == pytest.approx(1.2)
+    assert s.check(1.6) == []
+    assert s.check(1.75) == ["PRX1: No Data"] and s.proximity_problem() == "PRX1: No Data"
+    s.handle(2.0, _reading(2000))
+    report = s.report()
+    assert (report["received"], report["in_range"], report["out_of_range"], report["repeated_timestamp"]) == \
+        (5, 3, 1, 1)
+    assert report["sensors"][0]["staleness_episodes"] == [
+        {"last_reading_s": 1.2, "stale_at_s": 1.75, "stale_after_s": 0.55, "recovered_at_s": 2.0}]
+
+
+def _parts(**config):
+    """Vehicle, sensors, telemetry and command handler without a link: what they send is listed."""
+    from sim.autopilot_config import AutopilotConfig
+    from sim.clock import SimClock
+    from sim.commands import CommandHandler
+    from sim.sensors import DistanceSensors
+    from sim.telemetry import Telemetry
+    from sim.vehicle import Vehicle
+    cfg = AutopilotConfig(throttle_noise=0.0, **config)
+    vehicle = Vehicle(cfg, 22000.0, 0.5, 0.0)
+    telemetry = Telemetry(cfg, vehicle)
+    sent, texts, reboots = [], [], []
+    handler = CommandHandler(cfg, SimClock(), vehicle, DistanceSensors(), telemetry, send=sent.append,
+                             statustext=lambda severity, text: texts.append(text), reboot_at=reboots.append)
+    return handler, sent, texts, reboots
+
+
+def _received(message):
+    return mm.Received(message, GCS_SYSTEM, GCS_COMPONENT, 0.0)
+
+
+def _command(command: int, *params: float):
+    return _received(CommandLong(1, 1, command, 0, tuple(float(p) for p in params) + (0.0,) * (7 - len(params))))
+
+
+def test_telemetry_streams_only_what_was_requested_and_forgets_it_on_a_reboot():
+    handler, sent, _, _ = _parts()
+    telemetry = handler.telemetry
+    assert [type(m).__name__ for m in telemetry.streams_due(0.0)] == ["Heartbeat"]
+    handler.handle(0.1, _command(mm.MAV_CMD_SET_MESSAGE_INTERVAL, mm.MSG_ID_VFR_HUD, 200000))
+    assert isinstance(sent[-1], CommandAck) and sent[-1].result == mm.MAV_RESULT_ACCEPTED
+    assert [type(m).__name__ for m in telemetry.streams_due(0.1)] == ["VfrHud"]
+    assert telemetry.streams_due(0.2) == []
+    assert [type(m).__name__ for m in telemetry.streams_due(0.3)] == ["VfrHud"]
+    assert telemetry.intervals_us()["VFR_HUD"] == 200000 and telemetry.time_boot_ms(2.5) == 2500
+    telemetry.reboot(2.0)
+    assert telemetry.intervals_us()["VFR_HUD"] == -1 and telemetry.time_boot_ms(2.5) == 500
+    assert [type(m).__name__ for m in telemetry.streams_due(2.0)] == ["Heartbeat"]
+
+
+def test_commands_arm_set_modes_and_take_velocity_targets_only_armed_in_guided():
+    handler, sent, texts, reboots = _parts()
+    vehicle = handler.vehicle
+    handler.handle(0.1, _command(mm.MAV_CMD_DO_MOTOR_TEST, 1, mm.MOTOR_TEST_THROTTLE_PERCENT, 20, 1.0, 0))
+    handler.handle(0.2, _command(mm.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert sent[-1].result == mm.MAV_RESULT_TEMPORARILY_REJECTED and texts[-1] == "Arm: motor test running"
+    handler.handle(0.3, _received(SetMode(1, mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mm.COPTER_MODE_GUIDED)))
+    assert sent[-1].command == mm.MSG_ID_SET_MODE and vehicle.mode == mm.COPTER_MODE_GUIDED
+    target = _received(SetPositionTargetLocalNed(0, 1, 1, mm.MAV_FRAME_BODY_OFFSET_NED, 0x05C7,
+                                                 0, 0, 0, 0.3, 0, 0, 0, 0, 0, 0.0, 0.0))
+    handler.handle(0.4, target)                                       # not armed: ignored
+    assert handler.setpoints["ignored_not_guided"] == 1 and handler.guided_targets == 0
+    handler.handle(1.5, _command(mm.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert sent[-1].result == mm.MAV_RESULT_ACCEPTED and vehicle.armed
+    handler.handle(1.6, target)
+    assert handler.guided_targets == 1 and vehicle.target_velocity_m_s[0] == pytest.approx(0.3)
+    handler.handle(1.7, _command(mm.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1))
+    assert sent[-1].result == mm.MAV_RESULT_FAILED and texts[-1] == "Reboot: disarm first" and not reboots
+    handler.handle(1.8, _command(mm.MAV_CMD_COMPONENT_ARM_DISARM, 0))
+    handler.handle(1.9, _command(mm.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1))
+    assert sent[-1].result == mm.MAV_RESULT_ACCEPTED and reboots == [pytest.approx(1.95)]
+    handler.rc_mode_switch(2.0, mm.COPTER_MODE_LOITER)
+    assert isinstance(sent[-1], Heartbeat) and sent[-1].custom_mode == mm.COPTER_MODE_LOITER
+    assert [(m["mode"], m["by"]) for m in handler.mode_changes] == [("GUIDED", "command"), ("LOITER", "rc")]
+    assert handler.messages_received == 9 and len(handler.commands) == 7

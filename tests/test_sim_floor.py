@@ -209,7 +209,8 @@ def test_without_a_target_altitude_the_height_is_held_as_before():
 
 
 def vehicle(**config):
-    from sim.autopilot import AutopilotConfig, Vehicle
+    from sim.autopilot_config import AutopilotConfig
+    from sim.vehicle import Vehicle
     return Vehicle(AutopilotConfig(throttle_noise=0.0, **config), 22000.0, 0.5, 0.0)
 
 
@@ -246,7 +247,8 @@ def test_the_vehicle_takes_off_follows_the_height_script_and_lands():
 def test_the_audio_writer_renders_the_floor_at_the_vehicles_height():
     """The simulator's audio path (Vehicle + AudioWriter + AcousticWorld): with and without
     the floor, same seed and motion; the floor's ripple is at the height of the moment."""
-    from sim.autopilot import AudioWriter, SimClock
+    from sim.audio_out import AudioWriter
+    from sim.clock import SimClock
 
     v = vehicle(spin_up_s=0.5)
     v.arm(0.0)

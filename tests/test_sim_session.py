@@ -81,7 +81,8 @@ def test_scenarios_name_the_world_for_the_simulator():
 def test_every_scenario_engages_after_the_take_off():
     """Armed at 1 s, the vehicle is off the ground from 2 s and at 1 m (within 2 cm) ~4.5 s
     later: wall-hold comes after that, and the world's events keep their order."""
-    from sim.autopilot import AutopilotConfig, Vehicle
+    from sim.autopilot_config import AutopilotConfig
+    from sim.vehicle import Vehicle
 
     v = Vehicle(AutopilotConfig(throttle_noise=0.0), 22000.0, 0.5, 0.0)
     v.arm(1.0)
