@@ -57,10 +57,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import resultfile  # noqa: E402
 
 from companion.estimation.calibrate import build_table  # noqa: E402
-from companion.estimation.estimator import (DefaultEstimator, EstimatorConfig, RippleAnalyser, #
-                                            noqa: E402 make_estimator, segments_in_window)
+from companion.estimation.estimator import (DefaultEstimator, EstimatorConfig, RippleAnalyser,  # noqa: E402
+                                            make_estimator, segments_in_window)
+from companion.estimation.physics import speed_of_sound_m_s  # noqa: E402
 from companion.estimation.spectra import hann_periodic  # noqa: E402
-from sim.acoustics import Geometry, SourceParams, image_path_gain_delay, speed_of_sound_m_s  # noqa: E402
+from sim.acoustics import Geometry, SourceParams, image_path_gain_delay  # noqa: E402
 from sim.real import add_reflection, load_real_recording  # noqa: E402
 from sim.worlds import (RotorLayout, Wall, compose_microphone, distance_for_ratio,  # noqa: E402
                         lowpass_reflection, reflection_ratio, render_rotor_sources, rotor_paths)

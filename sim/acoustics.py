@@ -65,11 +65,12 @@ import scipy.io.wavfile
 import scipy.signal
 import scipy.special
 
+from companion.estimation.physics import speed_of_sound_m_s
+
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "SPEED_OF_SOUND_20C_M_S",
-    "speed_of_sound_m_s",
     "SourceParams",
     "Geometry",
     "MotorPropSource",
@@ -85,25 +86,8 @@ __all__ = [
 ]
 
 
-def speed_of_sound_m_s(temperature_c: float) -> float:
-    """Speed of sound in dry air, ``c = 331.3 * sqrt(1 + T / 273.15)``.
-
-    Parameters
-    ----------
-    temperature_c : float
-        Air temperature, °C (above -273.15).
-
-    Returns
-    -------
-    float
-        Speed of sound, m/s.
-    """
-    if not temperature_c > -273.15:
-        raise ValueError(f"temperature_c={temperature_c} is at or below absolute zero")
-    return 331.3 * math.sqrt(1.0 + temperature_c / 273.15)
-
-
-#: Speed of sound at 20 °C, m/s (343.2).
+#: Speed of sound at 20 °C, m/s (343.2; the estimator's formula,
+#: :func:`companion.estimation.physics.speed_of_sound_m_s`).
 SPEED_OF_SOUND_20C_M_S = speed_of_sound_m_s(20.0)
 
 #: Length of the fractional-delay interpolation kernel (even). The kernel needs

@@ -19,7 +19,8 @@ from os import PathLike
 import numpy as np
 import scipy.io.wavfile
 
-from sim.acoustics import Geometry, fractional_delay, image_path_gain_delay, speed_of_sound_m_s
+from companion.estimation.physics import speed_of_sound_m_s
+from sim.acoustics import Geometry, fractional_delay, image_path_gain_delay
 
 logger = logging.getLogger(__name__)
 

@@ -54,8 +54,8 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
-from sim.acoustics import (Geometry, MotorPropSource, SourceParams, fractional_delay,
-                           speed_of_sound_m_s)
+from companion.estimation.physics import speed_of_sound_m_s
+from sim.acoustics import Geometry, MotorPropSource, SourceParams, fractional_delay
 
 __all__ = ["PWM_TOLERANCE", "RotorLayout", "Wall", "rotor_paths", "reflection_ratio",
            "distance_for_ratio", "rotor_rpm_factors", "render_rotor_sources",

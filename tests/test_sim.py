@@ -13,6 +13,7 @@ import pytest
 import scipy.io.wavfile
 import scipy.signal
 
+from companion.estimation.physics import speed_of_sound_m_s
 from sim.acoustics import (
     SPEED_OF_SOUND_20C_M_S,
     AcousticWorld,
@@ -21,7 +22,6 @@ from sim.acoustics import (
     SourceParams,
     fractional_delay,
     render_recording,
-    speed_of_sound_m_s,
     write_wav,
 )
 from sim.real import add_reflection, load_real_recording
