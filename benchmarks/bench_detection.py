@@ -19,8 +19,11 @@ ratios out of reach are skipped), it
    puts the wall at each ``d`` in turn (the same rotor noise for every ``a``: the curve
    is not a sequence of independent draws);
 3. renders held-out no-wall audio (a third session) half a row gap off the rows;
-4. runs both methods at windows 0.25 / 0.5 / 1 s and scores every update (the updates
-   while the first window fills are not counted): the share within 5 mm of the true
+4. runs both methods at windows 0.25 / 0.5 / 1 s and the adaptive one (the default
+   method at 0.5 s with ``adaptive_window_s`` 1.5 s; the paper's method, which has no
+   adaptive window, at 1.5 s beside it) and scores every update (the updates while the
+   first, configured window fills are not counted, so the adaptive column includes the
+   second the long window needs to fill): the share within 5 mm of the true
    distance, the share confidently wrong (a distance off by more than 5 cm) among all
    updates and among those with a distance, the share with any distance, and on the
    no-wall audio the share with a distance (the no-wall rate).
@@ -72,7 +75,10 @@ BASE_DUTY = 0.5
 WITHIN_M = 0.005
 WRONG_M = 0.05
 METHODS = ("default", "paper")
-WINDOWS_S = (0.25, 0.5, 1.0)
+#: The adaptive window's long window, s; in the tables and the plot it stands for the
+#: default method with ``adaptive_window_s`` (0.5 s otherwise) and the paper's at 1.5 s.
+ADAPTIVE_S = 1.5
+WINDOWS_S = (0.25, 0.5, 1.0, ADAPTIVE_S)
 A_LEVELS_DB = (-10.0, -12.0, -14.0, -16.0, -18.0, -20.0, -22.0, -24.0, -26.0, -27.0, -28.0, -30.0, -32.0)
 A_LEVELS_QUICK_DB = (-14.0, -20.0, -24.0, -27.0, -30.0)
 MIN_WALL_M, MAX_WALL_M = 0.08, 1.0
@@ -335,11 +341,21 @@ class Score:
                 "bias_mm": 1000 * float(np.median(self.errors_m)) if self.errors_m else float("nan")}
 
 
+def window_label(w: float) -> str:
+    return "adaptive (0.5 s, 1.5 s when steady)" if w == ADAPTIVE_S else f"{w:g} s"
+
+
+def window_config(cfg: EstimatorConfig, method: str, w: float) -> EstimatorConfig:
+    if method == "default" and w == ADAPTIVE_S:
+        return replace(cfg, window_s=0.5, adaptive_window_s=ADAPTIVE_S)
+    return replace(cfg, window_s=w)
+
+
 def run_methods(table, cfg, x, duty, truth_m, windows) -> dict:
     out = {}
     for method in METHODS:
         for w in windows:
-            est = make_estimator(method, table, replace(cfg, window_s=w))
+            est = make_estimator(method, table, window_config(cfg, method, w))
             out[(method, w)] = Score().add(est.process(x, duty), truth_m)
     return out
 
@@ -404,7 +420,7 @@ def run_real(quick: bool, log) -> list:
     x, fs = load_real_recording(REAL_WAV)
     cal, test = x[: int(14 * fs)], x[int(16 * fs):]
     walls = (0.10, 0.30, 0.60) if quick else (0.10, 0.20, 0.30, 0.40, 0.50, 0.60)
-    windows = (0.5,) if quick else (0.5, 1.0)
+    windows = (0.5,) if quick else (0.5, 1.0, ADAPTIVE_S)
     # Geometry(0.05, 0.8) of the issue read as source 0.05 m behind, R = 0.8 (a
     # lateral offset of 0.8 m is not a drone); and the default geometry.
     geometries = (("s 0.05, R 0.80", Geometry(source_axial_m=0.05, reflection_coefficient=0.8)),
@@ -470,7 +486,7 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
         "centre, s 0.12, h 0). Distances are scored against the microphone-to-wall distance.\n")
 
     for w in windows:
-        parts.append(f"\n## Sensitivity, window {w:g} s\n")
+        parts.append(f"\n## Sensitivity, window {window_label(w)}\n")
         table_rows = []
         for a_db in a_levels:
             th = [t for t in theory if t["window_s"] == w and t["a_db"] == a_db]
@@ -508,7 +524,8 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
             med.append(_pct(float(np.median([x["rate"] for x in nowall if x["method"] == method
                                              and x["window_s"] == w]))))
     nw_rows.append(med)
-    parts.append(_md_table(["world"] + [f"{m} {w:g} s" for m in METHODS for w in windows], nw_rows))
+    parts.append(_md_table(["world"] + [f"{m} {window_label(w)}" for m in METHODS for w in windows],
+                           nw_rows))
 
     parts.append("\n## Within 5 mm by world (window 0.5 s)\n")
     w = 0.5 if 0.5 in windows else windows[0]
@@ -532,7 +549,7 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
         rr = []
         for x in real:
             rr.append([x["geometry"], "none" if x["d_m"] is None else f"{x['d_m']:.2f}",
-                       "-" if x["a_db"] != x["a_db"] else f"{x['a_db']:.1f}", x["method"], f"{x['window_s']:g}",
+                       "-" if x["a_db"] != x["a_db"] else f"{x['a_db']:.1f}", x["method"], window_label(x["window_s"]),
                        _pct(x["with_distance"]), "-" if x["d_m"] is None else _pct(x["within"]),
                        "-" if x["d_m"] is None else _pct(x["wrong"]),
                        "-" if x["d_m"] is None else _pct(x["wrong_of_reported"]),
@@ -566,7 +583,7 @@ def plot(rows, theory, world_list, a_levels, windows, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colours = {0.25: "tab:orange", 0.5: "tab:blue", 1.0: "tab:green"}
+    colours = {0.25: "tab:orange", 0.5: "tab:blue", 1.0: "tab:green", ADAPTIVE_S: "tab:purple"}
     fig, axes = plt.subplots(2, 3, figsize=(16, 9.5), sharex=True)
     a_arr = np.array(sorted(a_levels))
     for mi, method in enumerate(METHODS):
@@ -581,7 +598,8 @@ def plot(rows, theory, world_list, a_levels, windows, path: Path) -> None:
                         med.append(100 * np.median(v))
                         lo.append(100 * np.min(v))
                         hi.append(100 * np.max(v))
-                ax.plot(xs, med, "-o", ms=3, color=colours[w], label=f"{w:g} s window: median over worlds")
+                ax.plot(xs, med, "-o", ms=3, color=colours[w],
+                        label=f"{window_label(w)}: median over worlds")
                 ax.fill_between(xs, lo, hi, color=colours[w], alpha=0.12)
                 if key == "within":
                     tx, ty = [], []
@@ -591,7 +609,7 @@ def plot(rows, theory, world_list, a_levels, windows, path: Path) -> None:
                             tx.append(a_db)
                             ty.append(100 * np.median(v))
                     ax.plot(tx, ty, "--", color=colours[w], lw=1.5,
-                            label=f"{w:g} s: theory, P(one update's peak > threshold)")
+                            label=f"{w:g} s: theory, P(one update's peak > threshold)")  # noqa: E501
             ax.set_ylim(-3, 103)
             ax.grid(alpha=0.3)
             ax.set_ylabel("share of updates (%)")

@@ -157,6 +157,10 @@ class EstimatorConfig:
     fast_wall_window_s: float = 0.25
     floor_height_std_m: float = 0.10
     floor_gate_sigmas: float = 1.5
+    #: The adaptive window (``companion.estimation.adaptive``): while the wall and the
+    #: vehicle are steady, a wall the configured window cannot see yet is looked for
+    #: over this longer window too, s; 0 turns it off.
+    adaptive_window_s: float = 0.0
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
     def __post_init__(self):
@@ -176,6 +180,10 @@ class EstimatorConfig:
             "max_level_offset_db": 0.0 < self.max_level_offset_db <= 60.0,
             "floor_height_std_m": 0.0 < self.floor_height_std_m <= 10.0,
             "floor_gate_sigmas": 0.5 <= self.floor_gate_sigmas <= 10.0,
+            # Longer than the window itself, and within the windows calibration learns
+            # a threshold for (2 s).
+            "adaptive_window_s": self.adaptive_window_s == 0.0
+            or self.window_s < self.adaptive_window_s <= 2.0,
         }
         for key, ok in checks.items():
             if not ok:
@@ -1793,6 +1801,9 @@ def make_estimator(method: str, table: FreeFieldTable, config: EstimatorConfig =
                    t0_s: float = 0.0) -> StreamingEstimator:
     """Estimator by name: ``"default"`` or ``"paper"``."""
     if method == "default":
+        if config.adaptive_window_s > 0.0:
+            from companion.estimation.adaptive import AdaptiveEstimator
+            return AdaptiveEstimator(table, config, t0_s)
         return DefaultEstimator(table, config, t0_s)
     if method == "paper":
         return PaperEstimator(table, config, t0_s)

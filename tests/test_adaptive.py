@@ -1,0 +1,79 @@
+"""The adaptive window (``companion/estimation/adaptive.py``): a steady wall the
+configured window cannot see is found over the long one; while anything moves the
+configured window's estimates are reported unchanged."""
+
+from __future__ import annotations
+
+import pytest
+
+from companion.errors import ConfigError
+from companion.estimation.adaptive import AdaptiveEstimator
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig, make_estimator
+from conftest import BETWEEN_ROWS_DUTY, FS_HZ, simulate
+from sim.acoustics import Geometry
+
+ADAPTIVE = EstimatorConfig(adaptive_window_s=1.5)
+#: A weak wall: R 0.25 at 0.5 m with the source 0.15 m behind the microphone,
+#: a = R s / (s + 2 d) = -30.7 dB.
+WEAK = Geometry(reflection_coefficient=0.25)
+WALL_M = 0.5
+
+
+def shares(estimates, truth_m, after_s=2.0):
+    """(within 5 mm, off by more than 5 cm) shares of the updates after ``after_s``."""
+    out = [e for e in estimates if e.t_s > after_s]
+    within = sum(e.distance_m is not None and abs(e.distance_m - truth_m) <= 0.005 for e in out)
+    wrong = sum(e.distance_m is not None and abs(e.distance_m - truth_m) > 0.05 for e in out)
+    return within / len(out), wrong / len(out)
+
+
+@pytest.fixture(scope="module")
+def weak_wall():
+    return simulate(FS_HZ, 5.0, BETWEEN_ROWS_DUTY, WALL_M, seed=77, geometry=WEAK)
+
+
+def test_make_estimator_gives_the_adaptive_one_when_asked(table_44k):
+    assert isinstance(make_estimator("default", table_44k, ADAPTIVE), AdaptiveEstimator)
+    assert isinstance(make_estimator("default", table_44k, EstimatorConfig()), DefaultEstimator)
+
+
+def test_a_steady_wall_the_configured_window_misses_is_found_over_the_long_window(table_44k,
+                                                                                  weak_wall):
+    short = make_estimator("default", table_44k, EstimatorConfig())
+    adaptive = make_estimator("default", table_44k, ADAPTIVE)
+    within_short, _ = shares(short.process(weak_wall, BETWEEN_ROWS_DUTY), WALL_M)
+    within, wrong = shares(adaptive.process(weak_wall, BETWEEN_ROWS_DUTY), WALL_M)
+    assert within_short < 0.2
+    assert within >= 0.9 and wrong == 0.0
+    assert adaptive.n_long > 0
+
+
+def test_while_the_vehicle_moves_the_configured_window_is_reported_unchanged(table_44k,
+                                                                             weak_wall):
+    """A rate hint above STEADY_M_S: every estimate is the configured window's, field
+    for field (the long window smears a moving scene)."""
+    x = simulate(FS_HZ, 3.0, BETWEEN_ROWS_DUTY, 0.3, seed=78)
+    short = DefaultEstimator(table_44k, EstimatorConfig())
+    adaptive = make_estimator("default", table_44k, ADAPTIVE)
+    got, want = [], []
+    for i in range(0, x.size, 2048):
+        for est, out in ((short, want), (adaptive, got)):
+            est.set_rate_hint(0.2)
+            out += est.process(x[i:i + 2048], BETWEEN_ROWS_DUTY)
+    assert len(got) == len(want) > 100
+    assert got == want
+    assert adaptive.n_long == 0
+
+
+def test_no_wall_stays_no_wall(table_44k):
+    x = simulate(FS_HZ, 6.0, BETWEEN_ROWS_DUTY, None, seed=79)
+    out = [e for e in make_estimator("default", table_44k, ADAPTIVE).process(x, BETWEEN_ROWS_DUTY)
+           if e.reason != "filling window"]
+    assert sum(e.distance_m is not None for e in out) <= 0.01 * len(out)
+
+
+@pytest.mark.parametrize("window_s, adaptive_s", [(0.5, 0.5), (0.5, 0.3), (0.5, 2.5)])
+def test_an_adaptive_window_not_longer_than_the_window_or_beyond_2_s_is_refused(window_s,
+                                                                               adaptive_s):
+    with pytest.raises(ConfigError, match="adaptive_window_s"):
+        EstimatorConfig(window_s=window_s, adaptive_window_s=adaptive_s)
