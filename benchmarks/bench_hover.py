@@ -45,6 +45,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import math
+from dataclasses import replace
 import sys
 import time
 from collections import Counter
@@ -77,7 +78,8 @@ SKIP_S = 1.0
 #: (seed, report rate Hz, latency s) of the flights.
 FLIGHTS = ((1, 10.0, 0.20), (2, 15.0, 0.10), (3, 20.0, 0.05))
 FLIGHTS_QUICK = ((1, 10.0, 0.10),)
-METHODS = ("default", "paper")
+#: "adaptive" is the default method with the adaptive window (adaptive_window_s 1.5 s).
+METHODS = ("default", "adaptive", "paper")
 WRONG_BINS_M = (0.03, 0.06, 0.09, 0.12, 0.2, 0.25, 0.35, 0.5, 1.0, 2.0)
 
 
@@ -105,7 +107,10 @@ def app_duty(n: int, rep_t: np.ndarray, rep_v: np.ndarray) -> np.ndarray:
 
 
 def run_estimator(method: str, table, audio: np.ndarray, duty: np.ndarray) -> list:
-    est = make_estimator(method, table, CONFIG)
+    if method == "adaptive":
+        est = make_estimator("default", table, replace(CONFIG, adaptive_window_s=1.5))
+    else:
+        est = make_estimator(method, table, CONFIG)
     out = []
     for start in range(0, audio.size, BLOCK_FRAMES):
         out += est.process(audio[start:start + BLOCK_FRAMES], duty[start:start + BLOCK_FRAMES])
