@@ -21,6 +21,7 @@ import json
 import math
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import textwrap
@@ -599,6 +600,12 @@ def test_run_record_then_replay_end_to_end(table_44k_path, tmp_path):
                            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, env=_env())
     try:
+        # The companion runs for a fixed 3.2 s: start it once the simulator speaks (its
+        # start-up, scipy's import above all, takes seconds on a loaded machine).
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("127.0.0.1", port))
+            probe.settimeout(30.0)
+            probe.recvfrom(4096)
         run = subprocess.run([sys.executable, "-m", "companion", "run", "--record", str(session),
                               "--audio", f"wav:{wav}", "--link", f"udpin:127.0.0.1:{port}",
                               "--calibration", str(table_44k_path), "--duration-s", "3.2"],
