@@ -341,8 +341,16 @@ class Score:
                 "bias_mm": 1000 * float(np.median(self.errors_m)) if self.errors_m else float("nan")}
 
 
-def window_label(w: float) -> str:
-    return "adaptive (0.5 s, 1.5 s when steady)" if w == ADAPTIVE_S else f"{w:g} s"
+def window_label(w: float, method: str | None = None) -> str:
+    """The column's name: the adaptive window is the default method's (0.5 s, 1.5 s
+    when steady); the paper's method has none and runs at 1.5 s there."""
+    if w != ADAPTIVE_S:
+        return f"{w:g} s"
+    if method == "paper":
+        return f"{w:g} s"
+    if method == "default":
+        return "adaptive (0.5 s, 1.5 s when steady)"
+    return "adaptive (default: 0.5 s, 1.5 s when steady; paper: 1.5 s)"
 
 
 def window_config(cfg: EstimatorConfig, method: str, w: float) -> EstimatorConfig:
@@ -524,7 +532,7 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
             med.append(_pct(float(np.median([x["rate"] for x in nowall if x["method"] == method
                                              and x["window_s"] == w]))))
     nw_rows.append(med)
-    parts.append(_md_table(["world"] + [f"{m} {window_label(w)}" for m in METHODS for w in windows],
+    parts.append(_md_table(["world"] + [f"{m} {window_label(w, m)}" for m in METHODS for w in windows],
                            nw_rows))
 
     parts.append("\n## Within 5 mm by world (window 0.5 s)\n")
@@ -549,7 +557,7 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
         rr = []
         for x in real:
             rr.append([x["geometry"], "none" if x["d_m"] is None else f"{x['d_m']:.2f}",
-                       "-" if x["a_db"] != x["a_db"] else f"{x['a_db']:.1f}", x["method"], window_label(x["window_s"]),
+                       "-" if x["a_db"] != x["a_db"] else f"{x['a_db']:.1f}", x["method"], window_label(x["window_s"], x["method"]),
                        _pct(x["with_distance"]), "-" if x["d_m"] is None else _pct(x["within"]),
                        "-" if x["d_m"] is None else _pct(x["wrong"]),
                        "-" if x["d_m"] is None else _pct(x["wrong_of_reported"]),
@@ -599,7 +607,7 @@ def plot(rows, theory, world_list, a_levels, windows, path: Path) -> None:
                         lo.append(100 * np.min(v))
                         hi.append(100 * np.max(v))
                 ax.plot(xs, med, "-o", ms=3, color=colours[w],
-                        label=f"{window_label(w)}: median over worlds")
+                        label=f"{window_label(w, method)}: median over worlds")
                 ax.fill_between(xs, lo, hi, color=colours[w], alpha=0.12)
                 if key == "within":
                     tx, ty = [], []
