@@ -119,7 +119,14 @@ SCENARIOS: dict[str, Scenario] = {
 STEP_FROM_M, STEP_TO_M = 0.6, 0.35
 STEP_BAND_M = 0.02
 HOLD_WINDOW_S = 20.0
+#: The wall-hold targets (issue #4), one home for the report and the benchmark: the step
+#: settles within STEP_BAND_M in this long, overshoots at most this, the hold's RMS
+#: error in turbulence, the closest the 3 m/s gust may push, the setpoint rate.
+STEP_SETTLE_MAX_S = 3.0
+STEP_OVERSHOOT_MAX_M = 0.03
+HOLD_RMS_MAX_M = 0.01
 GUST_MIN_M = 0.15
+SETPOINT_RATE_MIN_HZ = 10.0
 #: While the estimate is lost the hold goes on on odometry: within this of the set distance.
 LOST_HOLD_M = 0.02
 #: The floor detection rate counts the times the vehicle is this far above the ground, m.
@@ -161,15 +168,17 @@ class Metrics:
         def f(v, unit, scale=1.0, digits=2):
             return "-" if v is None else f"{v * scale:.{digits}f} {unit}"
         out = [
-            ("step 0.6 -> 0.35 m: within ±2 cm after", f(self.step_settle_s, "s"), "<= 3 s",
-             None if self.step_settle_s is None else self.step_settle_s <= 3.0),
-            ("step overshoot", f(self.step_overshoot_m, "cm", 100, 1), "<= 3 cm",
-             None if self.step_overshoot_m is None else self.step_overshoot_m <= 0.03),
+            ("step 0.6 -> 0.35 m: within ±2 cm after", f(self.step_settle_s, "s"),
+             f"<= {STEP_SETTLE_MAX_S:g} s",
+             None if self.step_settle_s is None else self.step_settle_s <= STEP_SETTLE_MAX_S),
+            ("step overshoot", f(self.step_overshoot_m, "cm", 100, 1),
+             f"<= {STEP_OVERSHOOT_MAX_M * 100:g} cm",
+             None if self.step_overshoot_m is None else self.step_overshoot_m <= STEP_OVERSHOOT_MAX_M),
             (f"hold: RMS distance error over {HOLD_WINDOW_S:g} s in turbulence",
-             f(self.hold_rms_m, "cm", 100, 2), "<= 1 cm",
-             None if self.hold_rms_m is None else self.hold_rms_m <= 0.01),
+             f(self.hold_rms_m, "cm", 100, 2), f"<= {HOLD_RMS_MAX_M * 100:g} cm",
+             None if self.hold_rms_m is None else self.hold_rms_m <= HOLD_RMS_MAX_M),
             ("3 m/s wind toward the wall for 3 s: closest distance",
-             f(self.gust_min_distance_m, "m", 1, 3), ">= 0.15 m",
+             f(self.gust_min_distance_m, "m", 1, 3), f">= {GUST_MIN_M:g} m",
              None if self.gust_min_distance_m is None else self.gust_min_distance_m >= GUST_MIN_M),
             ("estimate lost: held on odometry within ±2 cm (worst error)",
              f(self.lost_hold_error_m, "cm", 100, 1), "<= 2 cm",
@@ -184,8 +193,9 @@ class Metrics:
              "-" if self.setpoints_after_mode_change is None else str(self.setpoints_after_mode_change),
              "0", None if self.setpoints_after_mode_change is None
              else self.setpoints_after_mode_change == 0),
-            ("setpoint rate while holding", f(self.setpoint_rate_hz, "Hz", 1, 1), ">= 10 Hz",
-             None if self.setpoint_rate_hz is None else self.setpoint_rate_hz >= 10.0),
+            ("setpoint rate while holding", f(self.setpoint_rate_hz, "Hz", 1, 1),
+             f">= {SETPOINT_RATE_MIN_HZ:g} Hz",
+             None if self.setpoint_rate_hz is None else self.setpoint_rate_hz >= SETPOINT_RATE_MIN_HZ),
             # The floor (the companion's ACW_FLOOR estimates): measured, no target yet.
             ("floor: median |reading - true height|", f(self.floor_median_abs_error_m, "cm", 100, 1),
              "-", None),

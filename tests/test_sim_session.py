@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from companion.control.wallhold import WallHoldConfig
-from sim.scenario import SCENARIOS, Action, Scenario, floor_metrics, lost_limits, metrics
+from sim.scenario import (GUST_MIN_M, LOST_HOLD_M, SCENARIOS, SETPOINT_RATE_MIN_HZ, Action, Scenario,
+                          floor_metrics, lost_limits, metrics)
 from sim.session import companion_config, companion_knows, parse_settings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,14 +180,14 @@ def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_
                  "table.npz", "companion.toml", "sim-report.json"):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
-    assert m["gust_min_distance_m"] >= 0.15
+    assert m["gust_min_distance_m"] >= GUST_MIN_M
     # The 4 s noise burst: held on odometry (coast_s 2 s), then braking, then stopped.
     zero_limit_s, stop_limit_s = lost_limits(WallHoldConfig())
     assert 1.0 <= m["lost_zero_after_s"] <= zero_limit_s
-    assert m["lost_hold_error_m"] <= 0.02
+    assert m["lost_hold_error_m"] <= LOST_HOLD_M
     assert m["lost_stop_after_s"] <= stop_limit_s + 0.05
     assert m["setpoints_after_mode_change"] == 0
-    assert m["setpoint_rate_hz"] >= 10.0
+    assert m["setpoint_rate_hz"] >= SETPOINT_RATE_MIN_HZ
     rows = list(csv.DictReader(open(out / "run.csv")))
     t = np.array([float(r["t_s"]) for r in rows])
     true_m = np.array([float(r["true_distance_m"]) for r in rows])
