@@ -26,9 +26,11 @@ from companion.control.wallhold import (EVENT_MAX_CHARS, Command, HoldState, Mea
 #: velocity (no autopilot loop rejects them): it needs a stiffer, faster controller
 #: than the product defaults, which are tuned in closed loop against the simulated
 #: ArduCopter (``companion sim --scenario bench``, docs/simulator.md). The shipped defaults are
-#: checked against that ArduCopter's own dynamics at the end of this file.
+#: checked against that ArduCopter's own dynamics at the end of this file. The
+#: disturbance rejection is off here: this vehicle has no velocity loop for it to model
+#: (its own tests below use a vehicle that has one).
 TUNED = WallHoldConfig(kp_1_s=9.0, ki_1_s2=0.5, kd=2.7, max_speed_m_s=1.0, max_accel_m_s2=8.0,
-                       deadband_m=0.002, integral_limit_m_s=0.2)
+                       deadband_m=0.002, integral_limit_m_s=0.2, kdist=0.0)
 PERIOD_S = 1.0 / TUNED.rate_hz
 LATENCY_S = 0.05
 ESTIMATE_HZ = 43.0
@@ -729,10 +731,11 @@ def test_shipped_defaults_step_settles_on_the_copter():
 
 
 def test_shipped_defaults_keep_their_distance_in_a_3_m_s_wind_on_the_copter():
-    t, d = fly_copter(WallHoldConfig(distance_m=0.35), start_m=0.35, seconds=10.0, seed=2,
+    t, d = fly_copter(WallHoldConfig(distance_m=0.35), start_m=0.35, seconds=14.0, seed=2,
                       gusts=((3.0, 3.0, 3.0),))
-    assert 0.15 <= d.min() < 0.30               # pushed, and kept off the wall
-    assert abs(d[-1] - 0.35) < 0.01
+    assert 0.25 <= d.min() < 0.33               # pushed, and kept off the wall
+    # back after the gust and its rebound (the autopilot's wound-up integrator)
+    assert np.sqrt(np.mean((d[t >= 10.0] - 0.35) ** 2)) < 0.01
 
 
 def test_shipped_defaults_hold_within_1_cm_rms_in_turbulence_on_the_copter():

@@ -37,6 +37,11 @@ class WallHoldConfig:
         Derivative gain on the measured rate of the distance, (m/s) per (m/s).
     ff : float
         Feed-forward gain of the wall's own velocity (1: follow a moving wall).
+    kdist : float
+        Disturbance rejection: (m/s) commanded against each m/s of the vehicle's
+        velocity toward the wall that its own setpoints do not explain (the measured
+        velocity minus the autopilot's modelled answer to the setpoints sent: a gust),
+        (m/s) per (m/s); 0: off.
     max_speed_m_s : float
         Largest commanded speed along the axis, m/s.
     max_accel_m_s2 : float
@@ -70,15 +75,21 @@ class WallHoldConfig:
     min_safe_m: float = 0.2
     # Tuned on ArduCopter 4.7 SITL (benchmarks/bench_sitl.py): kp 4 / kd 1 oscillated
     # there at +-15 cm (its velocity loop lags ~0.3 s); kp 1.5 / kd 0.3 settles in
-    # 1.5 s and holds within 0.6 cm RMS.
+    # 1.5 s.
     kp_1_s: float = 1.5
     ki_1_s2: float = 0.5
     kd: float = 0.3
     ff: float = 1.0
+    # Against a gust: 3 m/s toward the wall pushed ArduCopter SITL 14 cm closer with
+    # kdist 0, 8-9 cm with 1.2 (benchmarks/results/sitl-arducopter.md).
+    kdist: float = 1.2
     max_speed_m_s: float = 0.3
     max_accel_m_s2: float = 1.0
     deadband_m: float = 0.002
-    integral_limit_m_s: float = 0.2
+    # 0.2 let the integral wind up on the approach (ArduCopter's position target
+    # integrates the setpoints already): an overshoot and a slow return that took
+    # the hold RMS over 0.5 cm there.
+    integral_limit_m_s: float = 0.05
     lost_timeout_s: float = 0.3
     coast_s: float = 2.0
     coast_std_m: float = 0.02
@@ -94,6 +105,7 @@ class WallHoldConfig:
             "ki_1_s2": 0.0 <= self.ki_1_s2 <= 20.0,
             "kd": 0.0 <= self.kd <= 20.0,
             "ff": 0.0 <= self.ff <= 2.0,
+            "kdist": 0.0 <= self.kdist <= 5.0,
             "max_speed_m_s": 0.0 < self.max_speed_m_s <= 5.0,
             "max_accel_m_s2": 0.0 < self.max_accel_m_s2 <= 20.0,
             "deadband_m": 0.0 <= self.deadband_m <= 0.5,
@@ -149,6 +161,11 @@ ODOMETRY_DRIFT_M_S = 0.01
 #: ... and only a wall the filter sees as still (slower than this, m/s): a moving wall
 #: cannot be predicted for seconds.
 STILL_WALL_M_S = 0.05
+#: The vehicle's velocity is corrected by its slow offset from the rate of its own
+#: position (see ``WallHoldController._debiased``): the offset's time constant, s, and
+#: its largest size, m/s.
+VELOCITY_BIAS_TAU_S = 2.0
+VELOCITY_BIAS_MAX_M_S = 0.05
 
 #: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
 _AXES = {
@@ -160,6 +177,17 @@ _AXES = {
     25: (0.0, 0.0, 1.0),     # PITCH_270: down
 }
 
+
+#: The autopilot's velocity answer to a setpoint, as the disturbance rejection
+#: (``kdist``) models it: a dead time (s) and a first-order lag (s), fitted to
+#: ArduCopter 4.7 SITL's 0.3 m/s step (benchmarks/results/sitl-wind.md: 7 % at 0.25 s,
+#: 44 % at 0.5 s, 82 % at 1 s).
+RESPONSE_DELAY_S = 0.15
+RESPONSE_TAU_S = 0.35
+#: ... and answers only what the model leaves unexplained beyond this, m/s: a steady
+#: hold leaves ~0.01 m/s unexplained on ArduCopter SITL, a 3 m/s gust ~0.2 m/s; a
+#: small-signal gain there made the hold ring.
+DISTURBANCE_DEADBAND_M_S = 0.03
 
 #: Slowing the commanded velocity toward zero may be this many times faster than
 #: ``max_accel_m_s2`` (speeding up is never).
@@ -215,6 +243,8 @@ class Command:
         Distance minus set distance (before the deadband), m; None when not holding.
     p_m_s, i_m_s, d_m_s, ff_m_s : float
         Proportional, integral, derivative and feed-forward terms, m/s.
+    dist_m_s : float
+        Disturbance rejection term (``kdist``), m/s.
     saturated : bool
         The speed limit, the acceleration (slew) limit or the safety clamp changed the
         sum of the terms.
@@ -231,6 +261,7 @@ class Command:
     d_m_s: float = 0.0
     ff_m_s: float = 0.0
     saturated: bool = False
+    dist_m_s: float = 0.0
     events: tuple[str, ...] = ()
 
 
@@ -257,6 +288,8 @@ class WallHoldController:
     The law works from measurements only, so that a setpoint the autopilot does not
     execute (avoidance overriding it) does no harm::
 
+        v_vehicle = the measured velocity less its slow offset from the rate of the
+                measured position (VELOCITY_BIAS_TAU_S), when positions are given
         d     = the estimate carried from its time to now with the vehicle's measured
                 displacement since (latency compensation)
         e     = deadband(d - d_ref)                continuous: 0 inside +-deadband_m
@@ -267,9 +300,13 @@ class WallHoldController:
         d     = kd * (w - v_vehicle)               d(distance)/dt now, without the
                                                    rate's noise and latency
         ff    = ff * w
+        g     = -kdist * deadband(v_vehicle - v_model, DISTURBANCE_DEADBAND_M_S)
+                v_model: the modelled answer to the setpoints sent (RESPONSE_DELAY_S,
+                RESPONSE_TAU_S); what they do not explain is a push (a gust). While g
+                pushes away from the wall, ff only may too (never toward it)
         i     = clip(ki_1_s2 * integral(e dt))     not while saturated toward e, nor
                 while the vehicle does not follow, nor while |p| > integral_limit_m_s
-        cmd   = slew(clip(p + i + d + ff, max_speed_m_s), max_accel_m_s2)
+        cmd   = slew(clip(p + i + d + ff + g, max_speed_m_s), max_accel_m_s2)
         cmd   = min(cmd, 0) when d < min_safe_m    never toward a wall that is too close
 
     Without a vehicle velocity it falls back to the plain law: d = kd * rate, no
@@ -309,6 +346,15 @@ class WallHoldController:
         self._wall_t_s: float | None = None
         # The vehicle's position along the axis at the last update (None: unknown).
         self._position_m: float | None = None
+        # The modelled velocity answer to the setpoints sent (disturbance rejection):
+        # (t_s, m/s) of the recent commands, the model's velocity and its time.
+        self._sent: deque[tuple[float, float]] = deque(maxlen=64)
+        self._model_m_s: float | None = None
+        self._model_t_s: float | None = None
+        # The vehicle velocity's slow offset from its position's rate (m/s), and the
+        # last (t_s, position m) it was updated from.
+        self._bias_m_s = 0.0
+        self._bias_sample: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ settings
     @property
@@ -393,6 +439,10 @@ class WallHoldController:
         self._too_close = False
         self._commands.clear()
         self._commands.append((now_s, self._command_m_s))
+        self._sent.clear()
+        self._sent.append((now_s, self._command_m_s))
+        self._model_m_s = _finite(start_m_s)
+        self._model_t_s = now_s
 
     def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
         """Start holding ``distance_m`` (None: the one in use).
@@ -469,8 +519,10 @@ class WallHoldController:
         """
         cfg = self._config
         self._measurement = measurement
-        velocity = self._velocity_m_s = _finite(vehicle_velocity_m_s)
-        self._remember(now_s, velocity, measurement, _finite(vehicle_position_m))
+        self._velocity_m_s = _finite(vehicle_velocity_m_s)
+        position = _finite(vehicle_position_m)
+        velocity = self._debiased(now_s, self._velocity_m_s, position)
+        self._remember(now_s, velocity, measurement, position)
         if self._state is HoldState.OFF:
             self._t_s = now_s
             return Command(now_s, self._state, None)
@@ -521,6 +573,28 @@ class WallHoldController:
         return self._control(now_s, measurement, velocity, events)
 
     # ------------------------------------------------------------------ internals
+    def _debiased(self, now_s: float, velocity: float | None,
+                  position: float | None) -> float | None:
+        """The vehicle's velocity less its slow offset from the rate of its position.
+
+        An EKF's velocity can sit a few cm/s off the derivative of its own position for
+        seconds (ArduCopter SITL: -2 cm/s through a 10 s hover, run after run of a
+        different size): fused into the wall's velocity it reads as a wall that creeps,
+        and the feed-forward and the derivative follow it. The offset is the low-pass
+        (:data:`VELOCITY_BIAS_TAU_S`) of velocity minus position rate, at most
+        :data:`VELOCITY_BIAS_MAX_M_S`; without positions the velocity is used as it is."""
+        last = self._bias_sample
+        if velocity is None or position is None:
+            self._bias_sample = None
+            return velocity
+        self._bias_sample = (now_s, position)
+        if last is not None and 0.0 < now_s - last[0] <= MAX_DT_S:
+            dt_s = now_s - last[0]
+            slip = velocity - (position - last[1]) / dt_s
+            self._bias_m_s += (1.0 - math.exp(-dt_s / VELOCITY_BIAS_TAU_S)) * (slip - self._bias_m_s)
+            self._bias_m_s = _clip(self._bias_m_s, VELOCITY_BIAS_MAX_M_S)
+        return velocity - self._bias_m_s
+
     def _remember(self, now_s: float, velocity: float | None,
                   measurement: Measurement | None, position: float | None = None) -> None:
         """Keep the vehicle's motion (from positions when known, else dead-reckoned from
@@ -632,13 +706,15 @@ class WallHoldController:
         d = cfg.kd * rate_now if rate_now is not None else 0.0
         ff = cfg.ff * wall_rate if wall_rate is not None else 0.0
 
-        # Does the vehicle follow the setpoints? (avoidance may override them)
-        if velocity is not None:
+        # Does the vehicle follow the setpoints? (avoidance may override them) The
+        # autopilot's velocity loop runs on its own (biased) velocity: compare that.
+        raw = self._velocity_m_s if velocity is not None else None
+        if raw is not None:
             while len(self._commands) > 1 and self._commands[1][0] <= now_s - NOT_FOLLOWED_S:
                 self._commands.popleft()     # keep the last command older than the window
             commands = np.array([c for _, c in self._commands])
             tolerance = np.maximum(NOT_FOLLOWED_MIN_M_S, NOT_FOLLOWED_FRACTION * np.abs(commands))
-            if not np.min(commands - tolerance) <= velocity <= np.max(commands + tolerance):
+            if not np.min(commands - tolerance) <= raw <= np.max(commands + tolerance):
                 if self._mismatch_t_s is None:
                     self._mismatch_t_s = now_s
                 if now_s - self._mismatch_t_s > NOT_FOLLOWED_S and not self._not_followed:
@@ -648,11 +724,19 @@ class WallHoldController:
                 self._mismatch_t_s = None
                 self._not_followed = False
 
+        g = self._disturbance(now_s, velocity)
+
         nearest_m = min(distance_m, float(m.distance_m))
         too_close = nearest_m < cfg.min_safe_m
         if too_close and not self._too_close:
             events.append(_event(f"too close ({nearest_m:.2f} m): moving away only"))
         self._too_close = too_close
+
+        if g < 0.0:
+            # Pushed toward the wall: the estimate's rate lags the push, so the fused
+            # wall velocity reads as a wall that recedes; following it would steer
+            # toward the wall while the vehicle is blown at it.
+            ff = min(ff, 0.0)
 
         def limited(total: float) -> float:
             out = _clip(total, cfg.max_speed_m_s)
@@ -668,7 +752,7 @@ class WallHoldController:
             return min(out, 0.0) if too_close else out
 
         integral = min(self._integral_m_s, 0.0) if too_close else self._integral_m_s
-        total = p + integral + d + ff
+        total = p + integral + d + ff + g
         out = limited(total)
         # Conditional integration: not while the output is held back in the direction
         # the error pushes, nor while the vehicle ignores the setpoints, nor while the
@@ -679,15 +763,42 @@ class WallHoldController:
             integral = _clip(integral + cfg.ki_1_s2 * e_m * dt_s, cfg.integral_limit_m_s)
             if too_close:
                 integral = min(integral, 0.0)
-            total = p + integral + d + ff
+            total = p + integral + d + ff + g
             out = limited(total)
         self._integral_m_s = integral
         self._command_m_s = out
         self._commands.append((now_s, out))
+        self._sent.append((now_s, out))
         return Command(now_s, state, out, error_m=error_m, p_m_s=p,
-                       i_m_s=integral, d_m_s=d, ff_m_s=ff,
+                       i_m_s=integral, d_m_s=d, ff_m_s=ff, dist_m_s=g,
                        saturated=not math.isclose(out, total, abs_tol=1e-12),
                        events=tuple(events))
+
+    def _disturbance(self, now_s: float, velocity: float | None) -> float:
+        """The disturbance rejection term, m/s: ``-kdist`` times the vehicle's velocity
+        that the setpoints sent do not explain (the measured velocity minus a model of
+        the autopilot's answer to them: :data:`RESPONSE_DELAY_S` dead time, then a
+        first-order lag of :data:`RESPONSE_TAU_S`). A gust pushes the vehicle toward the
+        wall before the distance has changed much: this answers the push itself, as
+        the autopilot's own velocity loop does, only harder. Nothing (and the model
+        restarts from the measured velocity) without a velocity or while the vehicle
+        does not follow the setpoints (avoidance overriding them is no gust to fight)."""
+        cfg = self._config
+        if velocity is None or self._not_followed or cfg.kdist == 0.0:
+            self._model_m_s, self._model_t_s = velocity, now_s
+            return 0.0
+        if self._model_m_s is None or self._model_t_s is None or now_s < self._model_t_s:
+            self._model_m_s, self._model_t_s = velocity, now_s
+        # The setpoint in effect at now - delay (the latest sent no later than that).
+        while len(self._sent) > 1 and self._sent[1][0] <= now_s - RESPONSE_DELAY_S:
+            self._sent.popleft()
+        sent = self._sent[0][1] if self._sent else 0.0
+        dt_s = float(np.clip(now_s - self._model_t_s, 0.0, MAX_DT_S))
+        self._model_m_s += (1.0 - math.exp(-dt_s / RESPONSE_TAU_S)) * (sent - self._model_m_s)
+        self._model_t_s = now_s
+        unexplained = velocity - self._model_m_s
+        push = math.copysign(max(abs(unexplained) - DISTURBANCE_DEADBAND_M_S, 0.0), unexplained)
+        return _clip(-cfg.kdist * push, cfg.max_speed_m_s)
 
 
 class PaperServoController(WallHoldController):
