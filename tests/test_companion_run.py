@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from autopilot import FakeAutopilot, copter_heartbeat
 from conftest import free_udp_port, stop_process, wait_for  # noqa: F401 (re-exported)
 
 from mavlink_bridge import messages as mm
-from mavlink_bridge import open_link
 from mavlink_bridge.codec import Encoder, Framer
 from sim.acoustics import render_recording, write_wav
 
@@ -156,77 +156,6 @@ def assert_strictly_increasing_boot_ms(readings) -> None:
 
 
 # ------------------------------------------------------------- test-side MAVLink
-
-
-def copter_heartbeat(armed: bool) -> mm.Heartbeat:
-    """An ArduCopter HEARTBEAT in STABILIZE."""
-    base = mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mm.MAV_MODE_FLAG_STABILIZE_ENABLED
-    if armed:
-        base |= mm.MAV_MODE_FLAG_SAFETY_ARMED
-    return mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA, base, 0,
-                        mm.MAV_STATE_ACTIVE if armed else mm.MAV_STATE_STANDBY)
-
-
-class FakeAutopilot(threading.Thread):
-    """An ArduCopter-like peer: HEARTBEAT at 1 Hz, VFR_HUD at 20 Hz (``send_vfr``), a
-    COMMAND_ACK for every command; records what it receives as (t_s, message, sysid,
-    compid) with ``t_s`` the monotonic time of decoding."""
-
-    def __init__(self, port: int, system_id: int, armed: bool = True, throttle_pct: int = 50,
-                 send_vfr: bool = True):
-        super().__init__(name=f"fake-autopilot-{system_id}", daemon=True)
-        self.link = open_link(f"udpout:127.0.0.1:{port}", source_system=system_id,
-                              source_component=1)
-        self.system_id = system_id
-        self.armed = armed
-        self.throttle_pct = throttle_pct
-        self.send_vfr = send_vfr
-        self.last_vfr_s: float | None = None
-        self._received: list = []
-        self._lock = threading.Lock()
-        self._halt = threading.Event()
-
-    def heartbeat(self) -> mm.Heartbeat:
-        return copter_heartbeat(self.armed)
-
-    def run(self) -> None:
-        next_hb = next_vfr = time.monotonic()
-        while not self._halt.is_set():
-            now = time.monotonic()
-            if now >= next_hb:
-                self.link.send(self.heartbeat())
-                next_hb += 1.0
-            if not self.send_vfr:
-                next_vfr = now
-            elif now >= next_vfr:
-                self.link.send(mm.VfrHud(0.0, 0.0, 0, self.throttle_pct, 0.0, 0.0))
-                self.last_vfr_s = time.monotonic()
-                next_vfr += 0.05
-            r = self.link.recv(timeout_s=0.005)
-            while r is not None:
-                with self._lock:
-                    self._received.append((r.time_s, r.message, r.system_id, r.component_id))
-                if isinstance(r.message, mm.CommandLong):
-                    self.link.send(mm.CommandAck(r.message.command, mm.MAV_RESULT_ACCEPTED,
-                                                 r.system_id, r.component_id))
-                r = self.link.recv(timeout_s=0)
-
-    def stop_vfr(self) -> float:
-        """Stop VFR_HUD; returns when the last one was sent."""
-        self.send_vfr = False
-        time.sleep(0.06)               # let the loop see it
-        return self.last_vfr_s
-
-    def received(self, kind=None, since_s: float = -math.inf, until_s: float = math.inf) -> list:
-        with self._lock:
-            rows = list(self._received)
-        return [row for row in rows if since_s <= row[0] < until_s
-                and (kind is None or isinstance(row[1], kind))]
-
-    def close(self) -> None:
-        self._halt.set()
-        self.join(2.0)
-        self.link.close()
 
 
 class Tap(threading.Thread):

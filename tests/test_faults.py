@@ -37,8 +37,9 @@ import numpy as np
 import pytest
 
 from relay import LossyRelay
-from test_companion_run import (FS_HZ, ROOT, START_TIMEOUT_S, AudioFeeder, FakeAutopilot, Proc,
-                                Tap, _env, free_udp_port, in_range, wait_for)
+from autopilot import FakeAutopilot
+from test_companion_run import (FS_HZ, ROOT, START_TIMEOUT_S, AudioFeeder, Proc, Tap, _env,
+                                free_udp_port, in_range, wait_for)
 
 from mavlink_bridge import messages as mm
 from sim.acoustics import render_recording

@@ -25,13 +25,13 @@ import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from autopilot import FakeAutopilot
 from conftest import FS_HZ, free_udp_port, stop_process, wait_for
 
 from companion.process.app import Companion, Recorder
@@ -60,41 +60,30 @@ TOL_M = 0.02
 # ------------------------------------------------------------------ helpers
 
 
-class FakeAutopilot(threading.Thread):
-    """On a ``sim://`` bus: HEARTBEAT (armed) at 1 Hz, VFR_HUD at 20 Hz with the
-    throttle stepping 49/50/51 %, SCALED_PRESSURE at 5 Hz; keeps what it receives."""
+class PressureAutopilot(FakeAutopilot):
+    """On a ``sim://`` bus: armed, the VFR_HUD throttle stepping 49/50/51 %, and
+    SCALED_PRESSURE at 5 Hz whose temperature goes from 20 to ``WARM_C`` after
+    ``WARM_AFTER_S`` (so the recorded throttle and temperature change)."""
 
     def __init__(self, url: str):
-        super().__init__(name="fake-autopilot", daemon=True)
-        self.link = open_link(url, source_system=1, source_component=1)
-        self.received: list = []
-        self._halt = threading.Event()
+        super().__init__(url)
+        self._k = 0
+        self._next_temp_s = self.t0
 
-    def run(self) -> None:
-        t0 = time.monotonic()
-        k = 0
-        next_hb = next_temp = t0
-        while not self._halt.is_set():
-            now = time.monotonic()
-            if now >= next_hb:
-                self.link.send(mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                            mm.MAV_MODE_FLAG_SAFETY_ARMED, 0, mm.MAV_STATE_ACTIVE))
-                next_hb += 1.0
-            if now >= next_temp:
-                temp = 20.0 if now - t0 < WARM_AFTER_S else WARM_C
-                self.link.send(mm.ScaledPressure(int((now - t0) * 1000), 1013.0, 0.0, temp))
-                next_temp += 0.2
-            self.link.send(mm.VfrHud(0.0, 0.0, 0, 49 + k % 3, 0.0, 0.0))
-            k += 1
-            r = self.link.recv(timeout_s=0.05)
-            while r is not None:
-                self.received.append(r.message)
-                r = self.link.recv(timeout_s=0)
+    def heartbeat(self) -> mm.Heartbeat:
+        return mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                            mm.MAV_MODE_FLAG_SAFETY_ARMED, 0, mm.MAV_STATE_ACTIVE)
 
-    def close(self) -> None:
-        self._halt.set()
-        self.join(2.0)
-        self.link.close()
+    def throttle_pct_now(self, now_s: float) -> int:
+        self._k += 1
+        return 49 + self._k % 3
+
+    def extra_messages(self, now_s: float) -> list:
+        if now_s < self._next_temp_s:
+            return []
+        self._next_temp_s += 0.2
+        temp = 20.0 if now_s - self.t0 < WARM_AFTER_S else WARM_C
+        return [mm.ScaledPressure(int((now_s - self.t0) * 1000), 1013.0, 0.0, temp)]
 
 
 class Tee(Recorder):
@@ -174,7 +163,7 @@ def recorded(table_44k, table_44k_path, tmp_path_factory):
     config = merge(CompanionConfig(), {"link": {"url": url},
                                        "temperature": {"source": "scaled_pressure"},
                                        "estimation": {"calibration": str(table_44k_path)}})
-    ap = FakeAutopilot(url)
+    ap = PressureAutopilot(url)
     link = open_link(url, source_system=1, source_component=191)
     ap.start()
     try:
@@ -188,12 +177,11 @@ def recorded(table_44k, table_44k_path, tmp_path_factory):
         run.tee.close()
         run.stats = companion.stats
         n_sent = sum(isinstance(m, mm.DistanceSensor) for _, m in run.tee.sent)
-        wait_for(lambda: sum(isinstance(m, mm.DistanceSensor) for m in ap.received) >= n_sent,
-                 3.0)
+        wait_for(lambda: len(ap.received(mm.DistanceSensor)) >= n_sent, 3.0)
     finally:
         link.close()
         ap.close()
-    run.received = [m for m in ap.received if isinstance(m, mm.DistanceSensor)]
+    run.received = [h.message for h in ap.received(mm.DistanceSensor)]
     run.table_path = table_44k_path
     return run
 

@@ -35,16 +35,16 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from autopilot import FakeAutopilot as SharedAutopilot, Heard
 from conftest import stop_process
 
 from mavlink_bridge import messages as mm
-from mavlink_bridge import open_link
 
 ROOT = Path(__file__).resolve().parents[1]
 FS_HZ = 44100
@@ -197,76 +197,26 @@ class FifoMic:
 
 # --- the autopilot on the other end of the link --------------------------------------------
 
-@dataclass
-class Heard:
-    t_s: float
-    message: object
+class FakeAutopilot(SharedAutopilot):
+    """An armed ArduCopter (system 1, component 1) in STABILIZE on a ``udpin`` link (the
+    companion connects to :attr:`port`), with ``SYSTEM_TIME`` at 1 Hz besides the
+    shared fake's heartbeats, throttle and acks; running once made."""
 
+    def __init__(self):
+        super().__init__("udpin:127.0.0.1:0", throttle_pct=int(round(100 * DUTY)))
+        self._next_time_s = self.t0
+        self.start()
 
-@dataclass
-class FakeAutopilot:
-    """An armed ArduCopter (system 1, component 1) on a ``udpin`` link: heartbeats at
-    1 Hz, ``VFR_HUD`` (throttle) at 20 Hz, ``SYSTEM_TIME`` at 1 Hz, a ``COMMAND_ACK``
-    for every command; keeps every message the companion sends, with its arrival time."""
+    def heartbeat(self) -> mm.Heartbeat:
+        base = mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mm.MAV_MODE_FLAG_SAFETY_ARMED
+        return mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
+                            mm.COPTER_MODE_STABILIZE, mm.MAV_STATE_ACTIVE)
 
-    throttle_pct: int = int(round(100 * DUTY))
-    heard: list = field(default_factory=list)
-
-    def __post_init__(self):
-        self.link = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1)
-        self.port = self.link.local_address[1]
-        self.t0 = time.monotonic()
-        self._quit = threading.Event()
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._run, name="fake-autopilot", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        next_hb = next_hud = time.monotonic()
-        while not self._quit.is_set():
-            now = time.monotonic()
-            if now >= next_hb:
-                next_hb += 1.0
-                base = mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mm.MAV_MODE_FLAG_SAFETY_ARMED
-                self.link.send(mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                            base, mm.COPTER_MODE_STABILIZE, mm.MAV_STATE_ACTIVE))
-                self.link.send(mm.SystemTime(int(time.time() * 1e6), int((now - self.t0) * 1000)))
-            if now >= next_hud:
-                next_hud += 0.05
-                self.link.send(mm.VfrHud(0.0, 0.0, 0, self.throttle_pct, 0.0, 0.0))
-            rx = self.link.recv(timeout_s=0.01)
-            while rx is not None:
-                with self._lock:
-                    self.heard.append(Heard(time.monotonic(), rx.message))
-                if isinstance(rx.message, mm.CommandLong):
-                    self.link.send(mm.CommandAck(rx.message.command, mm.MAV_RESULT_ACCEPTED,
-                                                 rx.system_id, rx.component_id))
-                rx = self.link.recv(timeout_s=0)
-
-    def messages(self, kind=None, since_s: float = 0.0, until_s: float = float("inf")) -> list:
-        with self._lock:
-            heard = list(self.heard)
-        return [h for h in heard if since_s <= h.t_s < until_s
-                and (kind is None or isinstance(h.message, kind))]
-
-    def wait_for(self, predicate, timeout_s: float, since_s: float = 0.0, kind=None):
-        """The first message (``Heard``) after ``since_s`` that matches, or None."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            for h in self.messages(kind, since_s):
-                if predicate(h.message):
-                    return h
-            if time.monotonic() >= deadline:
-                return None
-            time.sleep(0.02)
-
-    def status_texts(self, since_s: float = 0.0) -> list[tuple[float, str]]:
-        return [(h.t_s, h.message.text) for h in self.messages(mm.StatusText, since_s)]
-
-    def close(self) -> None:
-        self._quit.set()
-        self._thread.join(5.0)
-        self.link.close()
+    def extra_messages(self, now_s: float) -> list:
+        if now_s < self._next_time_s:
+            return []
+        self._next_time_s += 1.0
+        return [mm.SystemTime(int(time.time() * 1e6), int((now_s - self.t0) * 1000))]
 
 
 def _is_statustext(word: str):
