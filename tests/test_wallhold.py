@@ -18,6 +18,7 @@ import pytest
 from scipy.signal import lfilter
 
 from companion.errors import ConfigError
+from companion.control import wallhold as wh
 from companion.control.wallhold import (EVENT_MAX_CHARS, Command, HoldState, Measurement,
                                         WallHoldConfig, WallHoldController, axis_vector,
                                         body_from_ned, velocity_along, WALLHOLD_KEYS)
@@ -294,6 +295,94 @@ def test_avoidance_backing_away_does_not_wind_up():
     assert flight.after(overridden[1]).min() >= d_ref_m - overshoot_tol_m
     settled_tol_m = 0.01
     assert np.all(np.abs(flight.after(overridden[1] + 3.0) - d_ref_m) < settled_tol_m)
+
+
+# ------------------------------------------------------- disturbance rejection
+def _push(config, seconds, velocity_of, *, t0_s=0.0, position=True):
+    """Updates at the set distance (no error, a still wall: only a push can command
+    anything) with the vehicle's velocity ``velocity_of(t, previous command)``; its
+    position integrates that velocity. Returns the commands."""
+    ctl = holding(config)
+    out, previous, x = [], 0.0, 0.0
+    for i in range(1, int(round(seconds / PERIOD_S)) + 1):
+        t = t0_s + i * PERIOD_S
+        v = velocity_of(t, previous)
+        x += v * PERIOD_S
+        cmd = ctl.update(t, Measurement(t, config.distance_m, 0.0), v, None,
+                         x if position else None)
+        previous = cmd.velocity_m_s
+        out.append(cmd)
+    return out
+
+
+def test_a_push_the_setpoints_do_not_explain_is_answered_away_from_the_wall():
+    # Zero setpoints, yet the vehicle moves toward the wall at 0.1 m/s (the distance
+    # is held fixed here, so only kdist acts): -kdist * (0.1 - the 0.03 m/s deadband),
+    # more as the setpoints away from the wall go unheeded.
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=0.0, kdist=1.0)
+    cmds = _push(config, 0.5, lambda t, c: 0.1, position=False)
+    # Before the setpoints can have acted (the model's dead time) ...
+    assert cmds[0].dist_m_s == pytest.approx(-(0.1 - wh.DISTURBANCE_DEADBAND_M_S), abs=1e-6)
+    assert cmds[0].velocity_m_s < -0.05
+    # ... and harder once they should have moved it away and did not.
+    assert cmds[-1].dist_m_s < cmds[0].dist_m_s
+    # ... and nothing with kdist = 0.
+    cmds = _push(replace(config, kdist=0.0), 0.5, lambda t, c: 0.1, position=False)
+    assert all(c.velocity_m_s == 0.0 and c.dist_m_s == 0.0 for c in cmds)
+
+
+def test_a_vehicle_that_follows_its_setpoints_is_no_disturbance():
+    # The vehicle answers the setpoints as the model does (its delay and lag) while P
+    # steps it toward the wall: what it does is explained, the term stays 0.
+    config = replace(TUNED, ki_1_s2=0.0, kd=0.0, ff=0.0, kdist=1.0, max_accel_m_s2=1.0)
+    ctl = holding(config, distance_m=config.distance_m + 0.1)
+    sent, v, moved = [], 0.0, 0.0
+    lag = -math.expm1(-PERIOD_S / wh.RESPONSE_TAU_S)
+    for i in range(1, 60):
+        t = i * PERIOD_S
+        old = [c for ts, c in sent if ts <= t - wh.RESPONSE_DELAY_S]
+        v += lag * ((old[-1] if old else 0.0) - v)
+        moved += v * PERIOD_S
+        cmd = ctl.update(t, Measurement(t, config.distance_m + 0.1 - moved, -v), v, None, moved)
+        sent.append((t, cmd.velocity_m_s))
+        assert cmd.dist_m_s == 0.0
+    assert moved > 0.02                        # it did move
+
+
+def test_a_small_unexplained_velocity_is_inside_the_deadband():
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=0.0, kdist=2.0)
+    cmds = _push(config, 1.0, lambda t, c: 0.8 * wh.DISTURBANCE_DEADBAND_M_S, position=False)
+    assert all(c.dist_m_s == 0.0 for c in cmds)
+
+
+def test_the_feed_forward_never_steers_toward_the_wall_while_pushed_at_it():
+    # A push toward the wall with a rate that says the wall recedes (a rate lagging
+    # the push looks just like that): the feed-forward may not add toward the wall.
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=1.0, kdist=1.0)
+    ctl = holding(config)
+    for i in range(1, 20):
+        t = i * PERIOD_S
+        cmd = ctl.update(t, Measurement(t, config.distance_m, 0.0), 0.15)
+    assert cmd.dist_m_s < 0.0 and cmd.ff_m_s <= 0.0 and cmd.velocity_m_s < 0.0
+
+
+def test_a_velocity_offset_from_the_position_rate_is_not_read_as_a_moving_wall():
+    # The vehicle stands still (its position does not change) but its reported velocity
+    # is 2 cm/s away from the wall, as ArduCopter SITL's EKF velocity was: without the
+    # correction the fused wall velocity (rate + velocity) creeps at -2 cm/s and the
+    # feed-forward follows it.
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=1.0, kdist=0.0)
+
+    def run(position):
+        ctl = holding(config)
+        for i in range(1, int(12.0 / PERIOD_S)):
+            t = i * PERIOD_S
+            cmd = ctl.update(t, Measurement(t, config.distance_m, 0.0), -0.02, None,
+                             0.0 if position else None)
+        return cmd
+
+    assert run(position=False).ff_m_s == pytest.approx(-0.02, abs=0.005)
+    assert abs(run(position=True).ff_m_s) < 0.003
 
 
 # ------------------------------------------------------------------ safety
