@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import resultfile  # noqa: E402
 
 from companion.estimation.calibrate import build_table  # noqa: E402
-from companion.estimation.estimator import make_estimator  # noqa: E402
+from companion.estimation.estimator import EstimatorConfig, make_estimator  # noqa: E402
 from companion.estimation.physics import distance_from_path_difference_m, floor_path_difference_m  # noqa: E402
 from companion.process.vehicle import LOCAL_HEIGHT_STD_M, local_height_std_m  # noqa: E402
 from sim.acoustics import Geometry, render_recording  # noqa: E402
@@ -72,6 +72,8 @@ CLIMB_M_S = 0.4
 FOUND_M = 0.01
 WRONG_M = 0.02
 FLOOR_RANGE_M = (0.2, 1.5)
+#: The methods flown: "adaptive" is the default method with the adaptive window.
+METHODS = ("default", "adaptive", "paper")
 
 
 @dataclass
@@ -114,7 +116,9 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) 
     floor_arg = height if start_s > 0 else None
     x = render_recording(FS_HZ, start_s + FLIGHT_SECONDS, TEST_DUTY, wall_m, geometry=geo,
                          seed=1000 * seed + 7, floor_height_m=floor_arg).astype(np.float32)
-    est = make_estimator(method, tab)
+    # "adaptive": the default method with the adaptive window (adaptive_window_s 1.5 s).
+    est = make_estimator("default", tab, EstimatorConfig(adaptive_window_s=1.5)) \
+        if method == "adaptive" else make_estimator(method, tab)
     out = []
     for i in range(0, x.size, BLOCK):
         if floor_m is not None and hasattr(est, "set_height"):
@@ -148,7 +152,7 @@ def pct(v) -> str:
 
 def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> str:
     lines = []
-    for method in ("default", "paper"):
+    for method in METHODS:
         rs = [r for r in runs if r.method == method and r.floor_m is not None]
         ph = np.mean([r.phantom for r in rs])
         ph_none = np.mean([r.phantom for r in rs if r.wall_m is None])
@@ -190,9 +194,10 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
     lines.append("Floor estimates (default method), all walls and seeds together:")
     lines.append("")
     lines.append("| floor H, m | floor R | updates with a floor | median error | "
-                 "a wall with the same ripple, no floor: found |")
-    lines.append("|---|---|---|---|---|")
-    in_range = []
+                 "a wall with the same ripple, no floor: found | adaptive window: updates with "
+                 "a floor | adaptive: median error |")
+    lines.append("|---|---|---|---|---|---|---|")
+    in_range, in_range_a = [], []
     for h in sorted({r.floor_m for r in runs if r.floor_m is not None}):
         for fr in sorted({r.floor_r for r in runs if r.floor_m is not None}):
             rs = [r for r in runs if r.method == "default" and r.floor_m == h and r.floor_r == fr]
@@ -203,15 +208,26 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
             err = float(np.median(errs)) if errs else float("nan")
             if FLOOR_RANGE_M[0] <= h <= FLOOR_RANGE_M[1] and fr >= 0.9:
                 in_range.append((rate, err))
+            ra = [r for r in runs if r.method == "adaptive" and r.floor_m == h and r.floor_r == fr]
+            rate_a = float(np.mean([r.floor_rate for r in ra])) if ra else float("nan")
+            errs_a = [r.floor_err_m for r in ra if not np.isnan(r.floor_err_m)]
+            err_a = float(np.median(errs_a)) if errs_a else float("nan")
+            if FLOOR_RANGE_M[0] <= h <= FLOOR_RANGE_M[1] and fr >= 0.9 and ra:
+                in_range_a.append(rate_a)
             lines.append(f"| {h} | {fr} | {pct(rate)} | "
                          f"{'–' if np.isnan(err) else f'{1000 * err:.1f} mm'} | "
-                         f"{pct(same_wall[h]) if fr >= 0.9 else ''} |")
+                         f"{pct(same_wall[h]) if fr >= 0.9 else ''} | "
+                         f"{pct(rate_a) if ra else '–'} | "
+                         f"{'–' if np.isnan(err_a) else f'{1000 * err_a:.1f} mm'} |")
     lines.append("")
     if in_range:
         lines.append(f"- Floors 0.2-1.5 m reflecting as a wall does (R 0.9): worst detection "
                      f"{pct(min(r for r, _ in in_range))}, worst median error "
                      f"{1000 * np.nanmax([e for _, e in in_range]):.1f} mm "
                      "(targets: >= 90 %, <= 10 mm)")
+    if in_range_a:
+        lines.append(f"- The same with the adaptive window: worst detection "
+                     f"{pct(min(in_range_a))}")
     lines.append("")
     lines.append(f"{len(runs)} flights of {FLIGHT_SECONDS:g} s, {'quick' if quick else 'full'} "
                  f"grid, {elapsed_s:.0f} s.")
@@ -244,7 +260,7 @@ def main(argv=None) -> int:
                     runs.append(fly(tab, "default", None, 0.0, w, seed))
                 for h in grid["floors"]:
                     for fr in grid["floor_r"]:
-                        for method in ("default", "paper"):
+                        for method in METHODS:
                             runs.append(fly(tab, method, h, fr, w, seed, takeoff=takeoff))
             print(f"{'take-off' if takeoff else 'in flight'}: seed {seed} done, "
                   f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)

@@ -77,3 +77,39 @@ def test_an_adaptive_window_not_longer_than_the_window_or_beyond_2_s_is_refused(
                                                                                adaptive_s):
     with pytest.raises(ConfigError, match="adaptive_window_s"):
         EstimatorConfig(window_s=window_s, adaptive_window_s=adaptive_s)
+
+
+def test_a_steady_floor_the_configured_window_misses_is_found_over_the_long_window(table_44k):
+    """A floor 1 m below reflecting 0.5, the height told still: the 0.5 s window finds
+    it in under half the updates, the adaptive one in nearly all, within 1 cm, and
+    neither reads it as a wall."""
+    height_m = 1.0
+    x = simulate(FS_HZ, 5.0, BETWEEN_ROWS_DUTY, None, seed=81,
+                 geometry=Geometry(floor_height_m=height_m, floor_reflection_coefficient=0.5))
+    found = {}
+    for name, config in (("short", EstimatorConfig()), ("adaptive", ADAPTIVE)):
+        est = make_estimator("default", table_44k, config)
+        out = []
+        for i in range(0, x.size, 4096):
+            est.set_height(height_m, 0.05, 0.0)
+            out += est.process(x[i:i + 4096], BETWEEN_ROWS_DUTY)
+        out = [e for e in out if e.t_s > 2.0]
+        assert all(e.distance_m is None for e in out)
+        found[name] = sum(e.floor_m is not None and abs(e.floor_m - height_m) <= 0.01
+                          for e in out) / len(out)
+    assert found["short"] < 0.5 and found["adaptive"] >= 0.9
+
+
+def test_a_climbing_vehicle_gets_the_configured_windows_floor(table_44k):
+    """The height's rate above STEADY_M_S: the floor is the configured window's."""
+    x = simulate(FS_HZ, 3.0, BETWEEN_ROWS_DUTY, None, seed=82,
+                 geometry=Geometry(floor_height_m=0.8, floor_reflection_coefficient=0.9))
+    short = DefaultEstimator(table_44k, EstimatorConfig())
+    adaptive = make_estimator("default", table_44k, ADAPTIVE)
+    got, want = [], []
+    for i in range(0, x.size, 4096):
+        for est, out in ((short, want), (adaptive, got)):
+            est.set_height(0.8, 0.05, 0.3)
+            out += est.process(x[i:i + 4096], BETWEEN_ROWS_DUTY)
+    assert [e.floor_m for e in got] == [e.floor_m for e in want]
+    assert adaptive.n_long_floor == 0

@@ -12,10 +12,16 @@ estimate, unless
 - the configured window has no distance, or one within ``AGREE_M`` of the long
   window's, and
 - the long window has a confirmed distance whose track is still (below ``STEADY_M_S``),
-  and the vehicle is still by its own velocity (the rate hint; no hint counts as still),
+  and the vehicle has been still for the whole long window: neither its velocity toward
+  the wall (the rate hint) nor its climb rate (the height's rate) reached
+  ``STEADY_M_S`` in it (no hint and no height count as still; a climb moves the floor,
+  whose smeared trace over a long window could read as a wall),
 
 and then the long window's (more precise, and present where the short one is not).
-Each window keeps its own threshold, learned at calibration for its length; a wall the
+The floor (``floor_m``, with a height given) is chosen the same way on its own: the
+long window's while the vehicle has been still for the whole long window and the
+configured window has no floor or one within ``AGREE_M``. Each
+window keeps its own threshold, learned at calibration for its length; a reflector the
 two disagree about is the configured window's. Pure array code, like the estimator.
 """
 
@@ -53,9 +59,14 @@ class AdaptiveEstimator:
         self.nfft = self.short.nfft
         self.sample_rate_hz = self.short.sample_rate_hz
         self.threshold_z = self.short.threshold_z
-        self._hint_m_s: float | None = None
-        #: Updates so far that reported the long window's estimate (diagnostics).
+        #: The latest rate hint or climb rate says the vehicle moves; the newest update
+        #: time at which it did (s).
+        self._hint_moving = False
+        self._climbing = False
+        self._moved_t_s = -math.inf
+        #: Updates so far that reported the long window's wall, and its floor (diagnostics).
         self.n_long = 0
+        self.n_long_floor = 0
 
     # The plots of ``companion estimate --plot`` show the configured window.
     @property
@@ -73,12 +84,14 @@ class AdaptiveEstimator:
     def set_rate_hint(self, rate_m_s: float | None) -> None:
         """As :meth:`DefaultEstimator.set_rate_hint`; it also tells whether the vehicle
         is still."""
-        self._hint_m_s = None if rate_m_s is None or not math.isfinite(rate_m_s) \
-            else float(rate_m_s)
+        self._hint_moving = _moving(rate_m_s)
         self.short.set_rate_hint(rate_m_s)
         self.long.set_rate_hint(rate_m_s)
 
     def set_height(self, height_m, std_m=None, rate_m_s=None) -> None:
+        """As :meth:`DefaultEstimator.set_height`; the rate also tells whether the
+        floor is steady."""
+        self._climbing = height_m is not None and _moving(rate_m_s)
         self.short.set_height(height_m, std_m, rate_m_s)
         self.long.set_height(height_m, std_m, rate_m_s)
 
@@ -90,17 +103,45 @@ class AdaptiveEstimator:
         """As :meth:`DefaultEstimator.process`: one estimate per hop of new samples."""
         short = self.short.process(x, duty)
         long = self.long.process(x, duty)
+        out = []
         # Both windows update at the same hops.
-        return [self._pick(s, l) for s, l in zip(short, long, strict=True)]
+        for s, l in zip(short, long, strict=True):
+            if self._hint_moving or self._climbing:
+                self._moved_t_s = s.t_s
+            out.append(self._pick(s, l))
+        return out
+
+    def _still(self, t_s: float) -> bool:
+        """The vehicle has been still for the whole long window at update ``t_s``."""
+        return t_s - self._moved_t_s >= self.config.adaptive_window_s
 
     def _pick(self, s: Estimate, l: Estimate) -> Estimate:
+        out = self._pick_wall(s, l)
+        if self._long_floor(out, l):
+            self.n_long_floor += 1
+            out = replace(out, floor_m=l.floor_m, floor_std_m=l.floor_std_m,
+                          floor_quality=l.floor_quality)
+        return out
+
+    def _pick_wall(self, s: Estimate, l: Estimate) -> Estimate:
         if l.distance_m is None:
             return s
         if s.distance_m is not None and abs(s.distance_m - l.distance_m) > AGREE_M:
             return s
-        still_vehicle = self._hint_m_s is None or abs(self._hint_m_s) < STEADY_M_S
         still_wall = l.velocity_m_s is None or abs(l.velocity_m_s) < STEADY_M_S
-        if not (still_vehicle and still_wall):
+        if not (self._still(s.t_s) and still_wall):
             return s
         self.n_long += 1
         return l
+
+    def _long_floor(self, out: Estimate, l: Estimate) -> bool:
+        """Report the long window's floor instead of ``out``'s."""
+        if l.floor_m is None or out is l:
+            return False
+        if out.floor_m is not None and abs(out.floor_m - l.floor_m) > AGREE_M:
+            return False
+        return self._still(out.t_s)
+
+
+def _moving(rate_m_s: float | None) -> bool:
+    return rate_m_s is not None and math.isfinite(rate_m_s) and abs(rate_m_s) >= STEADY_M_S
