@@ -27,7 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import resultfile  # noqa: E402
 
 from companion.control.wallhold import WallHoldConfig  # noqa: E402
-from sim.scenario import LOST_HOLD_M, lost_limits  # noqa: E402
+from sim.scenario import (GUST_MIN_M, HOLD_RMS_MAX_M, HOLD_WINDOW_S, LOST_HOLD_M,  # noqa: E402
+                          SETPOINT_RATE_MIN_HZ, STEP_OVERSHOOT_MAX_M, STEP_SETTLE_MAX_S,
+                          lost_limits)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,13 +38,14 @@ def targets() -> list:
     """(metrics key, label, unit scale, unit, worst is max?, limit, limit text)."""
     zero_s, stop_s = lost_limits(WallHoldConfig())
     return [
-        ("step_settle_s", "step 0.6 -> 0.35 m: within ±2 cm after", 1.0, "s", True, 3.0,
-         "<= 3 s"),
-        ("step_overshoot_m", "step overshoot", 100.0, "cm", True, 0.03, "<= 3 cm"),
-        ("hold_rms_m", "hold: RMS distance error over 20 s in turbulence", 100.0, "cm", True,
-         0.01, "<= 1 cm"),
+        ("step_settle_s", "step 0.6 -> 0.35 m: within ±2 cm after", 1.0, "s", True,
+         STEP_SETTLE_MAX_S, f"<= {STEP_SETTLE_MAX_S:g} s"),
+        ("step_overshoot_m", "step overshoot", 100.0, "cm", True, STEP_OVERSHOOT_MAX_M,
+         f"<= {STEP_OVERSHOOT_MAX_M * 100:g} cm"),
+        ("hold_rms_m", f"hold: RMS distance error over {HOLD_WINDOW_S:g} s in turbulence", 100.0,
+         "cm", True, HOLD_RMS_MAX_M, f"<= {HOLD_RMS_MAX_M * 100:g} cm"),
         ("gust_min_distance_m", "3 m/s wind toward the wall for 3 s: closest distance", 1.0, "m",
-         False, 0.15, ">= 0.15 m"),
+         False, GUST_MIN_M, f">= {GUST_MIN_M:g} m"),
         ("lost_hold_error_m", "estimate lost: worst error while held on odometry", 100.0, "cm",
          True, LOST_HOLD_M, f"<= {LOST_HOLD_M * 100:g} cm"),
         ("lost_zero_after_s", "estimate lost: zero velocity commanded after", 1.0, "s", True,
@@ -51,8 +54,8 @@ def targets() -> list:
          f"<= {stop_s:.2f} s (coast_s + brake_s + one period)"),
         ("setpoints_after_mode_change", "mode change: setpoints after the companion saw it",
          1.0, "", True, 0, "0"),
-        ("setpoint_rate_hz", "setpoint rate while holding", 1.0, "Hz", False, 10.0,
-         ">= 10 Hz"),
+        ("setpoint_rate_hz", "setpoint rate while holding", 1.0, "Hz", False,
+         SETPOINT_RATE_MIN_HZ, f">= {SETPOINT_RATE_MIN_HZ:g} Hz"),
     ]
 
 

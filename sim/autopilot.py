@@ -173,8 +173,6 @@ from sim.audio_out import AudioWriter, open_audio_sink, silence_stdout
 from sim.autopilot_config import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S, COMPONENT_ID,
                                   DEFAULT_LINK, MIC_GROUND_HEIGHT_M, MODE_BY_NAME, SYSTEM_ID, TAKEOFF_M,
                                   AutopilotConfig)
-# tests/test_wallhold.py flies these from here (its import line is not this change's to move).
-from sim.autopilot_config import ARDUCOPTER_VELOCITY_LOOP  # noqa: F401
 from sim.clock import SimClock
 from sim.commands import CommandHandler
 from sim.sensors import DistanceSensors

@@ -772,11 +772,11 @@ def test_controller_names_are_checked():
 def fly_copter(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
                set_distance=(), gusts=(), turbulence_m_s: float = 0.0):
     """The shipped controller against the simulated ArduCopter's dynamics (its velocity
-    and position loops fitted to ArduCopter 4.7 SITL, ``sim.autopilot``): estimates of
+    and position loops fitted to ArduCopter 4.7 SITL, ``sim.autopilot_config``): estimates of
     the true distance 50 ms late with 1 mm noise, the EKF's position and velocity.
     Returns ``(t_s, distance_m)`` at the controller's rate."""
-    from sim.autopilot import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S,
-                               ARDUCOPTER_VELOCITY_LOOP)
+    from sim.autopilot_config import (ARDUCOPTER_ACCEL_MAX_M_S2, ARDUCOPTER_DRAG_N_PER_M_S,
+                                      ARDUCOPTER_VELOCITY_LOOP)
     from sim.dynamics import DynamicsParams, Gust, MultirotorDynamics
 
     params = DynamicsParams(drag_n_per_m_s=ARDUCOPTER_DRAG_N_PER_M_S,
