@@ -113,3 +113,21 @@ def test_a_climbing_vehicle_gets_the_configured_windows_floor(table_44k):
             out += est.process(x[i:i + 4096], BETWEEN_ROWS_DUTY)
     assert [e.floor_m for e in got] == [e.floor_m for e in want]
     assert adaptive.n_long_floor == 0
+
+
+def test_the_floor_is_chosen_apart_from_the_wall(table_44k):
+    """The long window's wall with the configured window's floor (and the reverse): one
+    window's missing floor never hides the other's."""
+    from companion.estimation.estimator import Estimate
+
+    adaptive = make_estimator("default", table_44k, ADAPTIVE)
+    short = Estimate(t_s=5.0, distance_m=None, quality=0, floor_m=0.80, floor_std_m=0.003,
+                     floor_quality=60)
+    long = Estimate(t_s=5.0, distance_m=0.50, quality=70, std_m=0.002, velocity_m_s=0.0)
+    out = adaptive._pick(short, long)
+    assert (out.distance_m, out.floor_m, out.floor_quality) == (0.50, 0.80, 60)
+    short = Estimate(t_s=5.0, distance_m=0.30, quality=70, std_m=0.002, velocity_m_s=0.0)
+    long = Estimate(t_s=5.0, distance_m=None, quality=0, floor_m=0.81, floor_std_m=0.002,
+                    floor_quality=80)
+    out = adaptive._pick(short, long)
+    assert (out.distance_m, out.floor_m, out.floor_quality) == (0.30, 0.81, 80)

@@ -116,12 +116,15 @@ class AdaptiveEstimator:
         return t_s - self._moved_t_s >= self.config.adaptive_window_s
 
     def _pick(self, s: Estimate, l: Estimate) -> Estimate:
-        out = self._pick_wall(s, l)
-        if self._long_floor(out, l):
+        wall = self._pick_wall(s, l)
+        # The floor is chosen on its own: the wall's estimate may be the other window's.
+        floor = l if self._long_floor(s, l) else s
+        if floor is l:
             self.n_long_floor += 1
-            out = replace(out, floor_m=l.floor_m, floor_std_m=l.floor_std_m,
-                          floor_quality=l.floor_quality)
-        return out
+        if floor is wall:
+            return wall
+        return replace(wall, floor_m=floor.floor_m, floor_std_m=floor.floor_std_m,
+                       floor_quality=floor.floor_quality)
 
     def _pick_wall(self, s: Estimate, l: Estimate) -> Estimate:
         if l.distance_m is None:
@@ -134,13 +137,13 @@ class AdaptiveEstimator:
         self.n_long += 1
         return l
 
-    def _long_floor(self, out: Estimate, l: Estimate) -> bool:
-        """Report the long window's floor instead of ``out``'s."""
-        if l.floor_m is None or out is l:
+    def _long_floor(self, s: Estimate, l: Estimate) -> bool:
+        """Report the long window's floor instead of the configured window's ``s``."""
+        if l.floor_m is None:
             return False
-        if out.floor_m is not None and abs(out.floor_m - l.floor_m) > AGREE_M:
+        if s.floor_m is not None and abs(s.floor_m - l.floor_m) > AGREE_M:
             return False
-        return self._still(out.t_s)
+        return self._still(s.t_s)
 
 
 def _moving(rate_m_s: float | None) -> bool:
