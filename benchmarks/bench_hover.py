@@ -158,7 +158,7 @@ def diagnose(table, audio: np.ndarray, duty_app: np.ndarray, duty_true: np.ndarr
         sl = slice(start, start + hop)
         ea = est_a.process(audio[sl], duty_app[sl])
         et = est_t.process(audio[sl], duty_true[sl])
-        if not ea or not et or not est_a._meas.full or not est_t._meas.full:
+        if not ea or not et or not est_a.window_full or not est_t.window_full:
             continue
         e = ea[-1]
         if e.t_s < SKIP_S:
@@ -273,7 +273,7 @@ def bump_test(table, seed: int) -> list:
     diffs = []
     for start in range(0, audio.size, est.hop):
         out = est.process(audio[start:start + est.hop], duty[start:start + est.hop])
-        if out and est._meas.full and out[-1].t_s >= SKIP_S:
+        if out and est.window_full and out[-1].t_s >= SKIP_S:
             m, r, _ = est.spectra()
             diffs.append(m - r)
     diffs = diffs[::4]

@@ -74,8 +74,8 @@ class AdaptiveEstimator:
         return self.short.analyser
 
     @property
-    def _meas(self):
-        return self.short._meas
+    def window_full(self) -> bool:
+        return self.short.window_full
 
     def spectra(self):
         """The configured window's ``(measured_db, reference_db, valid)``."""

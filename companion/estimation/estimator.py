@@ -1144,6 +1144,11 @@ class DefaultEstimator(StreamingEstimator):
             self._mask_cache = (key, mask[self._band])
         return self._mask_cache[1]
 
+    @property
+    def window_full(self) -> bool:
+        """The averaging window holds a whole window of segments."""
+        return self._meas.full
+
     def spectra(self):
         """Current ``(measured_db, reference_db, valid)`` on the band bins (for plots).
 

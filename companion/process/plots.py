@@ -96,7 +96,7 @@ def plot_estimates(path, estimates, *, title: str = "", spectra=None, truth_m=No
 def last_analysis(estimator):
     """``spectra`` for :func:`plot_estimates` from a default-method estimator, or None."""
     spectra = getattr(estimator, "spectra", None)
-    if spectra is None or not estimator._meas.full:
+    if spectra is None or not estimator.window_full:
         return None
     meas_db, ref_db, valid = spectra()
     an = estimator.analyser
