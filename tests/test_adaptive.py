@@ -131,3 +131,28 @@ def test_the_floor_is_chosen_apart_from_the_wall(table_44k):
                     floor_quality=80)
     out = adaptive._pick(short, long)
     assert (out.distance_m, out.floor_m, out.floor_quality) == (0.30, 0.81, 80)
+
+
+
+def test_the_long_window_searches_still_walls_only_and_reports_its_own_peak(table_44k,
+                                                                            weak_wall,
+                                                                            monkeypatch):
+    """The long window never runs the motion search (most of an update's cost, and
+    not needed for the still walls it is used for), and its distance is its peak's,
+    not moved by the track's noisy speed times its long lag."""
+    adaptive = make_estimator("default", table_44k, ADAPTIVE)
+    assert adaptive.long.still_only and not adaptive.short.still_only
+    calls = []
+    original = adaptive.long.analyser.analyse_moving
+    monkeypatch.setattr(adaptive.long.analyser, "analyse_moving",
+                        lambda *a, **kw: calls.append(1) or original(*a, **kw))
+    assert shares(adaptive.process(weak_wall, BETWEEN_ROWS_DUTY), WALL_M)[0] >= 0.9
+    assert adaptive.n_long > 0 and not calls
+
+    long_window = DefaultEstimator(table_44k, EstimatorConfig(window_s=1.5), still_only=True)
+    found = [e for e in long_window.process(weak_wall, BETWEEN_ROWS_DUTY)
+             if e.distance_m is not None]
+    assert len(found) > 50
+    assert all(e.distance_m == e.measured_m for e in found)
+    within, wrong = shares(found, WALL_M, after_s=0.0)
+    assert within >= 0.95 and wrong == 0.0

@@ -22,7 +22,9 @@ The floor (``floor_m``, with a height given) is chosen the same way on its own: 
 long window's while the vehicle has been still for the whole long window and the
 configured window has no floor or one within ``AGREE_M``. Each
 window keeps its own threshold, learned at calibration for its length; a reflector the
-two disagree about is the configured window's. Pure array code, like the estimator.
+two disagree about is the configured window's. The long window looks for still walls
+only (``DefaultEstimator(still_only=True)``): no motion search, which would be most of
+its cost, and its distance is its own peak's. Pure array code, like the estimator.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ class AdaptiveEstimator:
         self.config = config
         self.short = DefaultEstimator(table, replace(config, adaptive_window_s=0.0), t0_s)
         self.long = DefaultEstimator(table, replace(config, window_s=config.adaptive_window_s,
-                                                    adaptive_window_s=0.0), t0_s)
+                                                    adaptive_window_s=0.0), t0_s,
+                                     still_only=True)
         self.hop = self.short.hop
         self.nfft = self.short.nfft
         self.sample_rate_hz = self.short.sample_rate_hz

@@ -947,12 +947,21 @@ class DefaultEstimator(StreamingEstimator):
     config : EstimatorConfig
     t0_s : float
         Time of the first sample, s.
+    still_only : bool
+        Look for still walls only: the tracked wall's gate is always searched in the
+        plain spectrum, never in motion-compensated ones, and no search follows a rate
+        hint. For the adaptive window's long window, which is used only while the wall
+        and the vehicle are still: there the plain spectrum's peak is the higher (the
+        compensated ones trade up to a quarter of it for the speed they measure), its
+        gate threshold the lower (one hypothesis, not several speeds), and the motion
+        search, most of an update's cost, is not needed.
     """
 
     def __init__(self, table: FreeFieldTable, config: EstimatorConfig = EstimatorConfig(),
-                 t0_s: float = 0.0):
+                 t0_s: float = 0.0, *, still_only: bool = False):
         super().__init__(table.sample_rate_hz, table.nfft, t0_s)
         self.table = table
+        self.still_only = still_only
         # A source position measured at known wall distances beats a guessed one.
         if table.wall_geometry is not None:
             s_m, h_m = table.wall_geometry
@@ -1227,8 +1236,9 @@ class DefaultEstimator(StreamingEstimator):
         v = self.tracker.velocity_m_s
         # A still wall tracked without a miss: its gate in the plain spectrum now and
         # then (PLAIN_SEARCH_EVERY), which costs a tenth of the motion search.
-        plain = (v is not None and abs(v) < SLOW_WALL_M_S and not self._missed
-                 and self._n_gated % PLAIN_SEARCH_EVERY == PLAIN_SEARCH_EVERY - 1)
+        plain = self.still_only or (
+            v is not None and abs(v) < SLOW_WALL_M_S and not self._missed
+            and self._n_gated % PLAIN_SEARCH_EVERY == PLAIN_SEARCH_EVERY - 1)
         full = (not self.tracker.confirmed or plain
                 or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)
         # A hinted search replaces the plain spectrum (see _decide): do not compute it,
@@ -1271,7 +1281,7 @@ class DefaultEstimator(StreamingEstimator):
         moved at the hinted speed instead of the plain one."""
         hint = self._rate_hint_m_s
         return (hint is not None and abs(hint) > self.config.fast_wall_m_s
-                and not self.tracker.confirmed)
+                and not self.tracker.confirmed and not self.still_only)
 
     def _detection(self, pk, threshold):
         delay_s, zp = pk
@@ -1341,7 +1351,10 @@ class DefaultEstimator(StreamingEstimator):
         # The track's job is gating, confirmation and the wall's speed; the distance
         # itself is this update's own peak moved to the update time with that speed
         # (the filtered position lags a moving wall and is no better for a still one).
-        d = gated.distance_m + self.lag_s * self.tracker.velocity_m_s
+        # A still-only window measures no speed: the track's, from its positions alone,
+        # is too noisy to move a long window's peak by (its lag is most of a second).
+        d = gated.distance_m if self.still_only \
+            else gated.distance_m + self.lag_s * self.tracker.velocity_m_s
         std = tracked[1]
         return Estimate(t_s, d, quality_from_margin(gated.z, gated.threshold_z), std_m=std,
                         z=gated.z, measured_m=gated.distance_m,
