@@ -348,7 +348,7 @@ def window_label(w: float, method: str | None = None) -> str:
         return f"{w:g} s"
     if method == "paper":
         return f"{w:g} s"
-    if method == "default":
+    if method in ("default", BANDS):
         return "adaptive (0.5 s, 1.5 s when steady)"
     return "adaptive (default: 0.5 s, 1.5 s when steady; paper: 1.5 s)"
 
@@ -359,12 +359,22 @@ def window_config(cfg: EstimatorConfig, method: str, w: float) -> EstimatorConfi
     return replace(cfg, window_s=w)
 
 
+#: The low bands (``estimation.sub_bands``), scored apart: ("bands", 0.5) is the
+#: default method at 0.5 s with them, ("bands", ADAPTIVE_S) the adaptive window with them.
+BANDS = "bands"
+
+
 def run_methods(table, cfg, x, duty, truth_m, windows) -> dict:
     out = {}
     for method in METHODS:
         for w in windows:
             est = make_estimator(method, table, window_config(cfg, method, w))
             out[(method, w)] = Score().add(est.process(x, duty), truth_m)
+    for w in (0.5, ADAPTIVE_S):
+        if w in windows:
+            est = make_estimator("default", table, replace(window_config(cfg, "default", w),
+                                                           sub_bands=True))
+            out[(BANDS, w)] = Score().add(est.process(x, duty), truth_m)
     return out
 
 
@@ -535,6 +545,8 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
     parts.append(_md_table(["world"] + [f"{m} {window_label(w, m)}" for m in METHODS for w in windows],
                            nw_rows))
 
+    parts.append(_bands_section(rows, nowall, real, world_list, a_levels))
+
     parts.append("\n## Within 5 mm by world (window 0.5 s)\n")
     w = 0.5 if 0.5 in windows else windows[0]
     for method in METHODS:
@@ -569,6 +581,55 @@ def summarise(rows, theory, nowall, real, world_list, a_levels, windows, elapsed
                      "upper bound on false reports.\n")
     parts.append(f"\n({'quick' if quick else 'full'} mode, {elapsed_s / 60:.1f} min; figure: "
                  "[`docs/detection.png`](../../docs/detection.png))\n")
+    return "\n".join(parts)
+
+
+def _bands_section(rows, nowall, real, world_list, a_levels) -> str:
+    """The low bands (``estimation.sub_bands``) beside the whole band, 0.5 s and adaptive."""
+    parts = ["\n## Low bands (`estimation.sub_bands = true`)\n",
+             "The default method with the low bands (0.3-8 kHz and 0.3-5 kHz beside the whole band, "
+             "each with thresholds learned at calibration; `companion/estimation/bands.py`) against "
+             "the whole band alone, at 0.5 s and with the adaptive window. Within 5 mm (% of updates) "
+             "per world; the last columns are the no-wall rate.\n"]
+    for w in (0.5, ADAPTIVE_S):
+        if not any(x["method"] == BANDS and x["window_s"] == w for x in rows):
+            continue
+        parts.append(f"\n### Window {window_label(w)}: whole band / with the low bands\n")
+        table_rows = []
+        for wd in world_list:
+            r = [wd.name]
+            for a_db in a_levels:
+                cell = []
+                for method in ("default", BANDS):
+                    sel = [x for x in rows if x["world"] == wd.name and x["method"] == method
+                           and x["window_s"] == w and x["a_db"] == a_db]
+                    cell.append(f"{100 * sel[0]['within']:.0f}" if sel else "")
+                r.append(" / ".join(cell) if any(cell) else "")
+            for method in ("default", BANDS):
+                sel = [x for x in nowall if x["world"] == wd.name and x["method"] == method
+                       and x["window_s"] == w]
+                r.append(_pct(sel[0]["rate"]) if sel else "-")
+            table_rows.append(r)
+        med = ["**median**"]
+        for a_db in a_levels:
+            cell = []
+            for method in ("default", BANDS):
+                sel = [x for x in rows if x["method"] == method and x["window_s"] == w
+                       and x["a_db"] == a_db]
+                cell.append(f"{100 * float(np.median([x['within'] for x in sel])):.0f}" if sel else "")
+            med.append(" / ".join(cell) if any(cell) else "")
+        for method in ("default", BANDS):
+            med.append(_pct(float(np.median([x["rate"] for x in nowall if x["method"] == method
+                                             and x["window_s"] == w]))))
+        table_rows.append(med)
+        parts.append(_md_table(["world \\ a dB"] + [f"{a:g}" for a in a_levels]
+                               + ["no wall, whole band", "no wall, low bands"], table_rows))
+        wrong = [x["wrong_of_reported"] for x in rows if x["method"] == BANDS
+                 and x["window_s"] == w and x["wrong_of_reported"] == x["wrong_of_reported"]]
+        if wrong:
+            parts.append(f"\nConfidently wrong (> 5 cm) with the low bands: at most "
+                         f"{100 * max(wrong):.1f} % of the reported distances in any world and a "
+                         f"(median {100 * float(np.median(wrong)):.1f} %).\n")
     return "\n".join(parts)
 
 

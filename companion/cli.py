@@ -87,6 +87,9 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--adaptive-window-s", type=float, default=0.0, metavar="S",
                    help="also integrate over S seconds while the wall and vehicle are steady "
                         "(e.g. 1.5; default 0: off)")
+    g.add_argument("--sub-bands", action="store_true",
+                   help="also look for a wall that reflects only the lows, in the low bands "
+                        "the table has thresholds for (soft walls, curtains)")
     g.add_argument("--temperature-c", type=float, default=20.0,
                    help="air temperature for the speed of sound, °C (default 20)")
     g.add_argument("--min-distance-m", type=float, default=0.03)
@@ -100,7 +103,7 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
 def _config_from_args(args):
     from companion.estimation.estimator import EstimatorConfig
     return EstimatorConfig(window_s=args.window_s, adaptive_window_s=args.adaptive_window_s,
-                           temperature_c=args.temperature_c,
+                           sub_bands=args.sub_bands, temperature_c=args.temperature_c,
                            min_distance_m=args.min_distance_m, max_distance_m=args.max_distance_m,
                            source_axial_m=args.source_axial_m,
                            source_lateral_m=args.source_lateral_m)

@@ -36,6 +36,7 @@ import numpy as np
 
 from companion import __version__
 from companion.errors import CalibrationError
+from companion.estimation.bands import band_config
 from companion.estimation.estimator import (DefaultEstimator, EstimatorConfig, RippleAnalyser,
                                            segments_in_window)
 from companion.estimation.physics import distance_from_path_difference_m, path_difference_m
@@ -76,6 +77,23 @@ MIN_CLUTTER_CASES = 50
 #: A clutter map is kept only if some window's clutter threshold is this much above
 #: the quiet cells'.
 CLUTTER_USEFUL = 1.1
+#: The low bands' tops, Hz; a band is kept only below this fraction of the whole
+#: band's top (closer, it sees what the whole band sees) and at least this wide, Hz.
+#: 8 and 5 kHz: a wall that reflects only below 8 kHz at -19 dB is found within 5 mm in
+#: 95 % of updates over 0.3-8 kHz (32 % over the whole band), one below 4 kHz in 31 %
+#: over 0.3-5 kHz (14 % over 0.3-4 kHz: too few ripple periods).
+SUB_BAND_TOPS_HZ = (8000.0, 5000.0)
+#: The rotor lines' comb (see _with_line_comb): the delays where a row's
+#: tonal excess ripples at least this fraction of its strongest, and their threshold
+#: over the band's.
+LINE_COMB_FRACTION = 0.5
+LINE_COMB_FACTOR = 1.5
+#: A row has rotor lines when its tonal excess reaches this in its top 1 % of bins, dB
+#: (a row of broadband noise alone: about 0.5 dB, its Welch estimate's own scatter;
+#: the simulated rotors: 3-9 dB).
+LINE_COMB_MIN_DB = 2.0
+SUB_BAND_OF_TOP = 0.7
+SUB_BAND_MIN_HZ = 2500.0
 #: Wall calibration: the averaging window, s (the vehicle is still), the share of its
 #: updates that must find the wall, and how far from the measured distance it may be
 #: found (a wrong geometry moves it by centimetres; more is a wrong distance or wall).
@@ -161,6 +179,24 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
             "detrend_degree": config.detrend_degree, "zero_pad": config.zero_pad,
             "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info,
             "clutter": clutter}
+    # The low bands: a wall that reflects only the lows (soft walls, curtains, foliage)
+    # leaves its ripple there alone, and fitted over the whole band it drowns in the
+    # noise of the bins it is absent from. Each band's null differs (fewer bins, other
+    # lines): its thresholds are learned here as the whole band's are.
+    bands = []
+    for top_hz in sub_band_tops_hz(config, psd.freqs_hz):
+        cfg_b = band_config(config, top_hz)
+        an_b = RippleAnalyser(psd.freqs_hz, cfg_b)
+        _, thr_b, info_b, clutter_b = _learn_thresholds(
+            frames, duties, spectra, broadband, mask, scale, an_b, sample_rate_hz, nfft,
+            false_alarm, cfg_b)
+        clutter_b = _with_line_comb(clutter_b, spectra, broadband, scale, an_b, thr_b)
+        bands.append({"max_frequency_hz": top_hz, "n_cells": an_b.n_cells,
+                      "z_threshold": [round(float(t), 4) for t in thr_b],
+                      "level_change_db": _learn_level_change(frames, an_b.band, nfft,
+                                                             sample_rate_hz),
+                      "windows": info_b, "clutter": clutter_b})
+    cfar["bands"] = bands
     meta = {"created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "software": f"companion {__version__}", "sources": list(sources or [])}
     if calibration_height_m is not None:
@@ -171,6 +207,81 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
         n_segments=np.array([f.shape[0] for f in frames], dtype=np.int64),
         cfar_window_s=np.array(windows), cfar_z_threshold=np.array(thresholds), cfar=cfar,
         meta=meta)
+
+
+def sub_band_tops_hz(config: EstimatorConfig, freqs_hz: np.ndarray) -> list[float]:
+    """The tops of the low bands (from ``config.min_frequency_hz``) that calibration
+    learns thresholds for and the estimator searches with ``sub_bands``, Hz: those of
+    :data:`SUB_BAND_TOPS_HZ` well inside the whole band (below
+    :data:`SUB_BAND_OF_TOP` of its top) and wide enough (:data:`SUB_BAND_MIN_HZ`)."""
+    top = float(freqs_hz[RippleAnalyser(freqs_hz, config).band[-1]])
+    return [f for f in SUB_BAND_TOPS_HZ
+            if f <= SUB_BAND_OF_TOP * top and f - config.min_frequency_hz >= SUB_BAND_MIN_HZ]
+
+
+def _with_line_comb(clutter, spectra, broadband, scale, analyser, thresholds):
+    """The clutter map ``clutter`` (None: none) with the rotor lines' comb added (for
+    the low bands: the lines are strongest in the lows; in the whole band the comb's
+    1.5 times threshold cost walls at its delays more than it saved, e.g. a four-rotor
+    vehicle's wall at 1.0 m, whose apparent distance sat in it).
+
+    The rotor lines sit at multiples of the blade-pass frequency; the dB difference
+    carries their residue wherever a flight's line pattern (each rotor's rpm, their
+    beating) differs from the table's, and a comb at spacing ``f`` in frequency is a
+    peak at delay ``1 / f``: a wall at ``c / (2 f)``. Calibration's own windows share
+    the table's pattern and do not show it; a flight on another day does (in the
+    simulator's sessions it crossed a low band's threshold by up to 1.3 times, at
+    0.25 m). Where the comb sits is learned here from the table itself: the delays
+    where each row's tonal excess (``spectra - broadband``) has its strongest ripple
+    (:data:`LINE_COMB_FRACTION` of the row's largest) and every multiple of them,
+    widened by :data:`CLUTTER_WIDEN_CELLS` (and a cell more per multiple), moved to the
+    first row's rpm as the clutter map is;
+    rows without lines (:data:`LINE_COMB_MIN_DB`) add nothing. Their threshold is
+    :data:`LINE_COMB_FACTOR` times the band's (or the learned clutter threshold, if
+    higher)."""
+    an = analyser
+    rpm = rows_rpm(scale)
+    cells: set[int] = set()
+    for r in range(len(spectra)):
+        excess = (spectra[r] - broadband[r])[an.band]
+        if np.quantile(excess, 0.99) < LINE_COMB_MIN_DB:
+            continue        # no lines to speak of: the excess is the estimate's own noise
+        z = an.analyse(excess, an.all_valid)
+        if not np.isfinite(z).all() or z.max() <= 0.0:
+            continue
+        strong = z >= LINE_COMB_FRACTION * z.max()
+        # Each run of strong cells is one tooth of a comb, at its highest cell; a comb
+        # of lines at spacing f has teeth at every multiple of 1 / f, and a flight's
+        # residue can show a multiple the table's own excess hardly does.
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], strong.astype(int), [0]])))
+        j_last = an.j_min + z.size - 1
+        for a, b in zip(edges[::2], edges[1::2]):
+            j0 = an.j_min + a + int(np.argmax(z[a:b]))
+            for k in range(1, j_last // j0 + 1):
+                j = int(round(k * j0 * rpm[r]))
+                w = CLUTTER_WIDEN_CELLS + k - 1     # a far tooth is smeared by rpm jitter
+                cells.update(range(j - w, j + w + 1))
+    if not cells:
+        return clutter
+    ranges = [] if clutter is None else [list(map(float, r)) for r in clutter["delays_s"]]
+    js = sorted(cells)
+    start = prev = js[0]
+    for j in js[1:] + [None]:
+        if j is not None and j == prev + 1:
+            prev = j
+            continue
+        ranges.append([round((start - 0.5) * an.dq_s, 8), round((prev + 0.5) * an.dq_s, 8)])
+        if j is not None:
+            start = prev = j
+    merged: list[list[float]] = []
+    for lo, hi in sorted(ranges):
+        if merged and lo <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], hi)
+        else:
+            merged.append([lo, hi])
+    comb = [LINE_COMB_FACTOR * float(t) for t in thresholds]
+    thr = comb if clutter is None else [max(a, float(b)) for a, b in zip(comb, clutter["z_threshold"])]
+    return {"delays_s": merged, "z_threshold": [round(t, 4) for t in thr]}
 
 
 def _learn_level_change(frames, band, nfft: int, fs: float) -> list:

@@ -57,19 +57,22 @@ ripple's signal-to-noise ratio, and the reported ``std_m`` falls with it.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from companion.errors import ConfigError
+from companion.errors import ConfigError, TableError
 from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
                                           floor_path_difference_m, height_from_floor_path_m,
                                           path_difference_m, speed_of_sound_m_s)
 from companion.estimation.spectra import TONAL_CONTEXT_BINS, SegmentPSD, power_db, tonal_mask
 from companion.estimation.table import PAPER_NFFT, FreeFieldTable
 from companion.estimation.tracker import Detection, TrackerConfig, WallTracker
+
+log = logging.getLogger(__name__)
 
 METHODS = ("default", "paper")
 #: Wall-speed hypotheses searched around the tracked speed in each update
@@ -161,6 +164,9 @@ class EstimatorConfig:
     #: vehicle are steady, a wall the configured window cannot see yet is looked for
     #: over this longer window too, s; 0 turns it off.
     adaptive_window_s: float = 0.0
+    #: The low bands (``companion.estimation.bands``): also look for a wall that
+    #: reflects only the low frequencies, in each low band the table has thresholds for.
+    sub_bands: bool = False
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
     def __post_init__(self):
@@ -1817,12 +1823,30 @@ class PaperEstimator(StreamingEstimator):
 
 def make_estimator(method: str, table: FreeFieldTable, config: EstimatorConfig = EstimatorConfig(),
                    t0_s: float = 0.0) -> StreamingEstimator:
-    """Estimator by name: ``"default"`` or ``"paper"``."""
+    """Estimator by name: ``"default"`` or ``"paper"``.
+
+    Raises
+    ------
+    TableError
+        ``config.sub_bands`` with a table made before low bands were learned.
+    """
     if method == "default":
         if config.adaptive_window_s > 0.0:
             from companion.estimation.adaptive import AdaptiveEstimator
-            return AdaptiveEstimator(table, config, t0_s)
-        return DefaultEstimator(table, config, t0_s)
+            main = AdaptiveEstimator(table, replace(config, sub_bands=False), t0_s)
+        else:
+            main = DefaultEstimator(table, replace(config, sub_bands=False), t0_s)
+        if not config.sub_bands:
+            return main
+        if "bands" not in table.cfar:
+            raise TableError("the calibration table has no low-band thresholds "
+                             "(estimation.sub_bands): calibrate again")
+        if not table.sub_bands_hz:
+            log.info("estimation.sub_bands: the band at this sample rate is too narrow "
+                     "for low bands; the whole band only")
+            return main
+        from companion.estimation.bands import BandEstimator
+        return BandEstimator(main, table, config, t0_s)
     if method == "paper":
         return PaperEstimator(table, config, t0_s)
     raise ConfigError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")

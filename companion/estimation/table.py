@@ -31,6 +31,11 @@ array                     shape / dtype    meaning
 ``{"delays_s": [[lo, hi], ...], "z_threshold": [...]}``: delay ranges at the first
 row's rpm where the vehicle's own residue sits, and their threshold per CFAR window.
 
+``meta["cfar"]["bands"]`` (optional, a list): for each low band (from ``min_frequency_hz`` up
+to ``max_frequency_hz``), ``{"max_frequency_hz", "n_cells", "z_threshold": [...],
+"level_change_db": [...], "windows": [...], "clutter"}``: its own thresholds per CFAR
+window, learned as the whole band's are (``sub_bands`` in the estimator settings).
+
 ``meta["wall_geometry"]`` (optional, ``companion calibrate --wall-distance-m``): the
 effective source position learned from recordings at measured wall distances,
 ``{"source_axial_m", "source_lateral_m", "walls": [...]}``; the estimator maps delays to
@@ -43,6 +48,7 @@ raises :class:`~companion.errors.TableMismatchError` otherwise.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import secrets
@@ -125,6 +131,16 @@ class FreeFieldTable:
                     raise ValueError
             except (TypeError, KeyError, ValueError):
                 problems.append("cfar.clutter is not a clutter map")
+        bands = self.cfar.get("bands") if isinstance(self.cfar, dict) else None
+        if bands:
+            try:
+                for b in bands:
+                    thr = np.asarray(b["z_threshold"], dtype=float)
+                    if not (float(b["max_frequency_hz"]) > 0.0 and int(b["n_cells"]) > 0
+                            and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr))):
+                        raise ValueError
+            except (TypeError, KeyError, ValueError):
+                problems.append("cfar.bands are not low-band thresholds")
         if problems:
             raise TableError("invalid free-field table: " + "; ".join(problems))
         for name in _ARRAYS:
@@ -222,6 +238,27 @@ class FreeFieldTable:
             return None
         thr = float(np.interp(np.log(window_s), np.log(self.cfar_window_s), c["z_threshold"]))
         return [tuple(r) for r in c["delays_s"]], thr
+
+    @property
+    def sub_bands_hz(self) -> tuple[float, ...]:
+        """Tops of the low bands calibration learned thresholds for, Hz (empty for tables
+        made before, or too narrow to have any)."""
+        bands = self.cfar.get("bands") or ()
+        return tuple(float(b["max_frequency_hz"]) for b in bands)
+
+    def for_band(self, max_frequency_hz: float) -> "FreeFieldTable":
+        """This table with the thresholds, level gate and clutter map learned for the low
+        band up to ``max_frequency_hz`` (one of :attr:`sub_bands_hz`): what an estimator
+        over that band detects against. The spectra are the same arrays."""
+        for b in self.cfar.get("bands") or ():
+            if float(b["max_frequency_hz"]) == float(max_frequency_hz):
+                cfar = {**self.cfar, "bands": [], "max_frequency_hz": float(max_frequency_hz),
+                        **{k: b.get(k) for k in ("n_cells", "level_change_db", "windows",
+                                                 "clutter")}}
+                return dataclasses.replace(self, cfar_z_threshold=np.asarray(
+                    b["z_threshold"], dtype=float), cfar=cfar)
+        raise TableError(f"the table has no thresholds for the band up to {max_frequency_hz:g} Hz "
+                         "(calibrate again to use sub_bands)")
 
     @property
     def wall_geometry(self) -> tuple[float, float] | None:
