@@ -115,6 +115,24 @@ def test_a_hard_wall_is_reported_as_the_whole_band_alone_reports_it(table):
             assert b.distance_m is not None and abs(b.distance_m - w.distance_m) <= SAME_WALL_M
 
 
+def test_the_low_bands_rest_while_the_whole_band_holds_a_plain_wall(table):
+    """A hard wall 0.15 m ahead (-10 dB): the whole band's peak stands far above its
+    threshold, the low bands search nothing (they could not win) and the estimates
+    are the whole band's; once the wall is gone they search again."""
+    near = _mic(3.0, TEST_DUTY, Wall(0.85), 0.15, session=7, seed=70)
+    est = make_estimator("default", table, SUB)
+    out = []
+    for i in range(0, near.size, 4096):
+        out += est.process(near[i:i + 4096], TEST_DUTY)
+    assert not any(b.searching for b in est.bands)
+    assert shares(out, 0.15)[0] >= 0.9
+    assert sum(est.n_band) == 0
+    gone = _mic(1.0, TEST_DUTY, None, None, session=7, seed=80)
+    for i in range(0, gone.size, 4096):
+        est.process(gone[i:i + 4096], TEST_DUTY)
+    assert all(b.searching for b in est.bands)
+
+
 def _estimate(distance_m, z, reason=None):
     return Estimate(1.0, distance_m, 0 if distance_m is None else 50, z=z, reason=reason,
                     floor_m=0.9, floor_std_m=0.01, floor_quality=40, others_m=(1.4,))

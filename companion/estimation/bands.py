@@ -38,6 +38,9 @@ MIN_CELLS = 2.0
 #: wall, measured where its ripple is); farther, it is another reflector, and the whole
 #: band, with its finer resolution and all its bins, is believed.
 SAME_WALL_M = 0.03
+#: The whole band's wall is plain at this many times its threshold: a low band's
+#: estimate of it would not stand higher (a hard wall's ripple is over the whole band).
+IDLE_MARGIN = 3.0
 
 
 def band_config(config: EstimatorConfig, max_frequency_hz: float) -> EstimatorConfig:
@@ -82,6 +85,8 @@ class BandEstimator:
         self.threshold_z = main.threshold_z
         #: Updates so far that reported each low band's wall (diagnostics).
         self.n_band = [0] * len(self.bands)
+        #: The whole band held a plain wall through the last block.
+        self._strong = False
 
     @property
     def analyser(self):
@@ -108,8 +113,20 @@ class BandEstimator:
             est.set_temperature_c(temperature_c)
 
     def process(self, x: np.ndarray, duty) -> list[Estimate]:
-        """As :meth:`DefaultEstimator.process`: one estimate per hop of new samples."""
+        """As :meth:`DefaultEstimator.process`: one estimate per hop of new samples.
+
+        While the whole band holds a plain wall (every update of this block and of the
+        one before at least :data:`IDLE_MARGIN` times its threshold), the
+        low bands only keep their windows filled and search nothing: they could not
+        win, and searching would triple the CPU. They search again from the next block
+        on; their tracks then confirm anew, as after any gap."""
         main = self.main.process(x, duty)
+        strong = bool(main) and all(
+            m.distance_m is not None and m.z >= IDLE_MARGIN * self.main.threshold_z
+            for m in main)
+        for est in self.bands:
+            est.searching = not (self._strong and strong)
+        self._strong = strong
         per_band = [est.process(x, duty) for est in self.bands]
         # Every estimator updates at the same hops.
         return [self._pick(m, list(bs)) for m, *bs in zip(main, *per_band, strict=True)]

@@ -75,6 +75,8 @@ from companion.estimation.tracker import Detection, TrackerConfig, WallTracker
 log = logging.getLogger(__name__)
 
 METHODS = ("default", "paper")
+#: The reason of an update whose estimator was told not to search (DefaultEstimator.searching).
+NOT_SEARCHED = "not searched"
 #: Wall-speed hypotheses searched around the tracked speed in each update
 #: (more for a fast wall, whose speed changes faster).
 N_SPEEDS = 3
@@ -968,6 +970,9 @@ class DefaultEstimator(StreamingEstimator):
         super().__init__(table.sample_rate_hz, table.nfft, t0_s)
         self.table = table
         self.still_only = still_only
+        #: False: the segments go into the window, but no wall is looked for (the
+        #: update's reason is :data:`NOT_SEARCHED`; the tracks age as in a gap).
+        self.searching = True
         # A source position measured at known wall distances beats a guessed one.
         if table.wall_geometry is not None:
             s_m, h_m = table.wall_geometry
@@ -1233,6 +1238,8 @@ class DefaultEstimator(StreamingEstimator):
                 reason = "sound level changing fast"
             elif abs(float(np.add.reduce(level)) / level.size) > self.config.max_level_offset_db:
                 reason = "sound level off the table"
+        if reason is None and not self.searching:
+            reason = NOT_SEARCHED
         if reason is not None:
             return self._nothing(t_s, reason)
         meas_db, ref_db, valid = self.spectra()
