@@ -38,14 +38,28 @@ What one run does (real time, ~1.5 min):
   (``MAV_CMD_DO_SET_MODE`` custom main mode 6), 5 s to fly in to 0.30 m, 20 s of hold,
   HOLD (AUTO.LOITER: main mode 4, sub mode 3), 3 s more to count setpoints.
 
-PX4's estimate of its own motion is poor in SIH flight: in AUTO.LOITER the vehicle really
-wanders about ±0.5 m at up to 0.5 m/s; once airborne its EKF heading drifts 10-35° from
-SIH's true heading within half a minute (its log shows the magnetometer fused and
-consistent), and its EKF velocity is off from the truth by 0.1-0.4 m/s RMS, at times
-0.8 m/s for seconds, while its EKF position stays within ~0.3 m. PX4 flies its velocity
-setpoints on that EKF velocity, so the hold meets a vehicle that moves by itself, and a
-vehicle told to back away may fly on through the (virtual) wall: a negative closest
-distance. Every distance scored is the TRUE one, and so is the heading (the companion
+PX4's estimate of its own motion is poor in SIH flight, and it is PX4's, not this
+machine's: PX4 SIH alone (no companion, no audio, nothing else running), hovering in
+AUTO.LOITER and then 30 s in OFFBOARD on zero-velocity setpoints from the ground station,
+had its EKF north velocity 0.16 m/s RMS off SIH's truth (0.15 with two busy loops
+competing for the 2 cores) and its EKF heading drifting 7° (3°) while the true heading
+changed ~1°; the vehicle truly wandered 1.4 m (2.2 m) told to stand still. Its EKF
+position stays within ~0.25 m of the truth (GPS-held: its rate is within ~5 cm/s of the
+truth's), but its velocity wanders 0.1-0.4 m/s off for seconds, and PX4 flies velocity
+setpoints on that velocity. So the hold meets a vehicle that moves by itself: the
+wall-hold measures that bias against the acoustic distance (the wall's apparent
+velocity in the odometry's frame) and compensates it (``wallhold.ff_limit_m_s``). Where
+the CPU does show: a companion that falls behind real time reads its audio late
+(the pipe holds ~1.5 s), the estimates lag the truth by up to ~1 s without knowing it,
+and the hold oscillates (one such run during development: 26 estimates/s instead of
+43, lagging 0.8 s); the "confident estimates per second" row shows it.
+
+The wall-hold set-up for PX4 (:data:`WALLHOLD_SETTINGS`, :data:`PX4_PARAMS`, applied
+before ``--set`` / ``--px4-param NAME=VALUE``): ``wallhold.velocity_offset_max_m_s = 0``
+(the velocity's offset from the position's rate is the bias to compensate, not to take
+out), and ``MPC_XY_VEL_P_ACC`` 4.0 (PARAM_SET before arming): PX4's default 1.8 follows a
+velocity setpoint with a ~0.7 s lag, and the hold then swings by several cm.
+Every distance scored is the TRUE one, and so is the heading (the companion
 commands a yaw rate of 0; the vehicle hardly turns while PX4's EKF heading drifts: that
 figure is reported too). Scores per run: OFFBOARD kept until the HOLD command, the hold
 RMS over the 20 s, the closest distance to the wall while in OFFBOARD, the setpoint
@@ -93,6 +107,15 @@ CALM_M_S = 0.05
 PLACE_TIMEOUT_S = 4.0
 PLACE_DRIFT_M = 0.15
 PLACE_ATTEMPTS = 6
+#: The wall-hold set-up for PX4 (docs/wallhold.md), applied before --set / --px4-param:
+#: PX4 flies velocity setpoints on its EKF velocity, so the velocity's offset from its
+#: GPS-held position's rate is the bias the hold compensates and is left in
+#: (ArduCopter's default 0.05 m/s takes it out) ...
+WALLHOLD_SETTINGS = ["wallhold.velocity_offset_max_m_s=0"]
+#: ... and PX4's multicopter velocity loop, at its default MPC_XY_VEL_P_ACC 1.8, follows
+#: a setpoint with a ~0.7 s lag (ArduCopter's: 0.15 s dead time + 0.35 s): 4.0 makes
+#: it ~0.15 s + 0.33 s, what the wall-hold defaults were tuned against.
+PX4_PARAMS = {"MPC_XY_VEL_P_ACC": 4.0}
 INSTANCE = int(os.environ.get("PX4_INSTANCE", "0"))
 GCS_PORT, ONBOARD_PORT, SIH_PORT = 18570 + INSTANCE, 14580 + INSTANCE, 19450 + INSTANCE
 HOST = "127.0.0.1"
@@ -207,6 +230,7 @@ class GroundStation(threading.Thread):
         self.acks: list = []                 # (t, command, result)
         self.ekf: list = []                  # (t, x m, vx m/s, z m)
         self.yaw: list = []                  # (t, EKF yaw rad)
+        self.params: dict = {}               # PARAM_VALUE answers: name -> value
         self._halt = threading.Event()
 
     @staticmethod
@@ -264,6 +288,8 @@ class GroundStation(threading.Thread):
             return
         if isinstance(msg, mm.CommandAck):
             self.acks.append((now, msg.command, msg.result))
+        elif isinstance(msg, mm.ParamValue) and compid == 1:
+            self.params[msg.param_id] = msg.param_value
         elif isinstance(msg, mm.StatusText):
             self.texts.append((now, f"{compid}: {msg.text.strip()}"))
         elif compid != 1:
@@ -286,6 +312,17 @@ class GroundStation(threading.Thread):
                 return acks[0][2]
             time.sleep(0.02)
         return None
+
+    def set_params(self, params: dict, timeout_s: float = 5.0) -> None:
+        """PARAM_SET each of ``params`` (REAL32) on PX4 until its PARAM_VALUE says so."""
+        for name, value in params.items():
+            t0 = time.monotonic()
+            while abs(self.params.get(name, math.nan) - value) > 1e-6 or \
+                    math.isnan(self.params.get(name, math.nan)):
+                if time.monotonic() - t0 > timeout_s:
+                    raise RuntimeError(f"PX4 did not take {name} = {value}")
+                self.send(mm.ParamSet(self.system_id, 1, name, float(value), 9))
+                time.sleep(0.3)
 
     def request_streams(self) -> None:
         """The streams this script reads, at the rates it needs; the GCS link's other
@@ -389,7 +426,7 @@ def set_mode(gcs: GroundStation, main: int, sub: int = 0) -> int | None:
     return gcs.command(mm.MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub))
 
 
-def fly(build: Path, workdir: Path, seed: int, settings: dict) -> dict:
+def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict) -> dict:
     table = workdir / "table.npz"
     calibrate(table, seed)
     config = workdir / "companion.toml"
@@ -425,6 +462,7 @@ def fly(build: Path, workdir: Path, seed: int, settings: dict) -> dict:
             raise RuntimeError("no heartbeat from PX4 on its GCS link in 30 s")
         sysid = gcs.system_id
         gcs.request_streams()
+        gcs.set_params(px4_params)
         if not wait_until(lambda: truth.state.north, 20.0):
             raise RuntimeError("no HIL_STATE_QUATERNION from SIH in 20 s")
         if not wait_until(lambda: (sysid, 191) in router.ids(), 20.0):
@@ -665,6 +703,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a setting of the companion's configuration (as companion sim --set)")
+    ap.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a PX4 parameter set (PARAM_SET, REAL32) before arming")
     ap.add_argument("--keep", metavar="DIR",
                     help="keep each run's logs, run.csv (true and EKF distance, estimates, "
                          "setpoints) and events.csv in DIR/runN")
@@ -678,14 +718,18 @@ def main() -> int:
         return 0
     build = Path(build)
     from sim.session import parse_settings
-    settings = parse_settings(args.set)
+    settings = parse_settings(WALLHOLD_SETTINGS + args.set)
+    px4_params = dict(PX4_PARAMS)
+    for item in args.px4_param:
+        name, _, value = item.partition("=")
+        px4_params[name.strip()] = float(value)
     results, t0 = [], time.perf_counter()
     for seed in range(1, args.runs + 1):
         with tempfile.TemporaryDirectory(prefix="acw-px4-") as tmp:
             workdir = Path(args.keep) / f"run{seed}" if args.keep else Path(tmp)
             workdir.mkdir(parents=True, exist_ok=True)
             try:
-                results.append(fly(build, workdir, seed, settings))
+                results.append(fly(build, workdir, seed, settings, px4_params))
             except RuntimeError as exc:
                 print(f"bench_sitl_px4: run {seed} failed: {exc}", file=sys.stderr)
                 return 1
@@ -694,7 +738,9 @@ def main() -> int:
             f"system id {results[0]['system_id']}), the companion on PX4's onboard link "
             f"through a UDP router, a virtual wall {START_M} m north of the hover after "
             f"take-off (2.5 m), `MAV_CMD_USER_1` {HOLD_M} m, OFFBOARD for "
-            f"{SETTLE_S:g} s + {HOLD_S:g} s, then HOLD; settings {args.set or 'the defaults'}; "
+            f"{SETTLE_S:g} s + {HOLD_S:g} s, then HOLD; companion settings "
+            f"{WALLHOLD_SETTINGS + args.set}, PX4 parameters {px4_params} (the wall-hold "
+            f"set-up for PX4, docs/wallhold.md; the rest defaults); "
             f"{time.perf_counter() - t0:.0f} s in all. Distances are SIH's true ones (the "
             "audio follows them; a negative distance is a flight through the virtual wall). "
             "PX4's EKF heading and velocity drift from SIH's truth in flight, and PX4 flies "

@@ -81,7 +81,7 @@ def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
         set_distance: tuple[tuple[float, float], ...] = (), disturbance=_zero,
         wall=_zero, override=lambda t_s: None, tau_s: float = 0.5,
         velocity_delay_s: float = 0.0, dropout=(math.inf, math.inf),
-        odometry: bool = False) -> Flight:
+        odometry: bool = False, odometry_bias=_zero) -> Flight:
     """Closed loop: engaged at t = 0 (BRAKING until the first estimate).
 
     ``disturbance(t)`` and ``wall(t)`` are velocities (m/s, toward the wall / the wall
@@ -89,6 +89,9 @@ def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
     setpoint (avoidance), or None. No estimate arrives within ``dropout`` (t0, t1);
     ``odometry``: the controller is also given the vehicle's position along the axis
     (its true displacement, as an EKF's local position, with 1 mm noise).
+    ``odometry_bias(t)`` (m/s) is added to the velocity the controller is given, and
+    the autopilot flies on that biased velocity (PX4 on its EKF velocity): the vehicle
+    truly moves at what it believes less the bias; the position stays true (GPS-held).
     """
     rng = np.random.default_rng(seed)
     vehicle = FirstOrderVehicle(start_m, tau_s=tau_s)
@@ -106,9 +109,9 @@ def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
     measurement, setpoint, commands = None, None, []
     moved_m = 0.0                 # the vehicle's true displacement toward the wall
     for k in range(n):
-        g, w = disturbance(t[k]), wall(t[k])
+        g, w, bias = disturbance(t[k]), wall(t[k]), odometry_bias(t[k])
         distance[k] = vehicle.distance_m
-        velocity[k] = vehicle.own_m_s + g
+        velocity[k] = vehicle.own_m_s + g - bias
         rate[k] = w - velocity[k]
         if k:
             moved_m += velocity[k - 1] * SIM_DT_S
@@ -123,12 +126,13 @@ def fly(config: WallHoldConfig, *, start_m: float, seconds: float, seed: int,
             while changes and changes[0][0] <= t[k]:
                 controller.set_distance(changes.pop(0)[1])
             position = moved_m + rng.normal(0.0, 0.001) if odometry else None
-            command = controller.update(t[k], measurement, velocity[max(k - velocity_lag, 0)],
+            command = controller.update(t[k], measurement,
+                                        velocity[max(k - velocity_lag, 0)] + bias,
                                         None, position)
             commands.append(command)
             setpoint = command.velocity_m_s
         flown = override(t[k])
-        vehicle.step(setpoint if flown is None else flown, SIM_DT_S, g, w)
+        vehicle.step(setpoint if flown is None else flown, SIM_DT_S, g - bias, w)
     return Flight(t, distance, commands)
 
 
@@ -357,13 +361,39 @@ def test_a_small_unexplained_velocity_is_inside_the_deadband():
 
 def test_the_feed_forward_never_steers_toward_the_wall_while_pushed_at_it():
     # A push toward the wall with a rate that says the wall recedes (a rate lagging
-    # the push looks just like that): the feed-forward may not add toward the wall.
+    # the push looks just like that): the feed-forward may not add toward the wall
+    # beyond what it was when the push began (here 0: a still wall, a true odometry).
+    # (Once the commands explain the velocity the push is over: a velocity that the
+    # acoustic rate never shows is then an odometry bias, and followed.)
     config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=1.0, kdist=1.0)
     ctl = holding(config)
-    for i in range(1, 20):
+    pushed = []
+    for i in range(1, 40):
         t = i * PERIOD_S
-        cmd = ctl.update(t, Measurement(t, config.distance_m, 0.0), 0.15)
-    assert cmd.dist_m_s < 0.0 and cmd.ff_m_s <= 0.0 and cmd.velocity_m_s < 0.0
+        velocity = 0.15 if t > 1.0 else 0.0
+        cmd = ctl.update(t, Measurement(t, config.distance_m, 0.0), velocity)
+        if t > 1.0 and cmd.dist_m_s < 0.0 and len(pushed) == i - 21:
+            pushed.append(cmd)
+    assert len(pushed) >= 3 and pushed[0].t_s < 1.0 + 1.5 * PERIOD_S
+    assert all(c.ff_m_s <= 0.0 and c.velocity_m_s < 0.0 for c in pushed)
+
+
+def test_a_push_keeps_the_odometry_bias_compensated():
+    # The feed-forward compensates an odometry bias of 0.2 m/s (the wall's apparent
+    # velocity); a push toward the wall then keeps it (not 0): only its growth is cut.
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=1.0, kdist=1.0)
+    ctl = holding(config)
+    pushed = []
+    for i in range(1, 60):
+        t = i * PERIOD_S
+        velocity = 0.2 + (0.15 if t > 2.0 else 0.0)
+        cmd = ctl.update(t, Measurement(t, config.distance_m, 0.0), velocity)
+        if t <= 2.0:
+            before = cmd.ff_m_s
+        elif cmd.dist_m_s < 0.0 and len(pushed) == i - 41:
+            pushed.append(cmd)           # the push's first, uninterrupted updates
+    assert before > 0.15 and len(pushed) >= 3
+    assert all(0.5 * before <= c.ff_m_s <= before + 0.005 for c in pushed)
 
 
 def test_a_velocity_offset_from_the_position_rate_is_not_read_as_a_moving_wall():
@@ -455,8 +485,10 @@ def test_lost_estimate_brakes_then_stops_setpoints(after_loss):
 def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     """The shipped defaults, 1.5 s without an estimate while a 0.2 m/s disturbance
     pushes toward the wall for 1 s: on the wall position fused with the vehicle's
-    position the controller pushes back, where braking lets it drift. A moving wall
-    cannot be predicted: then it brakes as before."""
+    odometry the controller pushes back, where braking lets it drift. A wall that
+    moves (as an odometry bias does) is carried on with its velocity while the fused
+    distance's uncertainty, grown by that velocity's, allows: a shorter coast, then
+    braking."""
     config = WallHoldConfig(distance_m=0.4)
     push = lambda t_s: 0.2 if 4.0 <= t_s < 5.0 else 0.0      # noqa: E731
     wall = lambda t_s: wall_m_s                               # noqa: E731
@@ -466,17 +498,18 @@ def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     braked = fly(config, odometry=False, **kw)
     states = {c.state for c in fused.commands if 4.3 <= c.t_s < 5.4}
     if wall_m_s:
-        # A wall moving at 0.1 m/s: no prediction, the old failsafe: zero velocity
-        # lost_timeout_s after the last estimate (within one update), never coasting.
-        assert states <= {HoldState.BRAKING, HoldState.SUSPENDED}, states
-        last_estimate_s = max(t for t in np.arange(0.0, 3.9, 1.0 / ESTIMATE_HZ) + LATENCY_S
-                              if t < 3.9) - LATENCY_S
+        # A wall moving at 0.1 m/s: predicted with its velocity, the fused distance is
+        # the true one within a few mm while coasting; its velocity's uncertainty ends
+        # the coast before coast_s, then zero velocity.
+        coasting = [c for c in fused.commands if c.state is HoldState.COASTING]
+        assert coasting and HoldState.BRAKING in states, states
+        for c in coasting:
+            true_m = fused.distance_m[int(round(c.t_s / SIM_DT_S))]
+            assert abs(config.distance_m + c.error_m - true_m) < 0.01, (c.t_s, c.error_m)
         braking = [c for c in fused.commands if c.t_s > 3.9 and c.state is HoldState.BRAKING]
-        assert braking and braking[0].velocity_m_s == 0.0
-        late_s = braking[0].t_s - last_estimate_s
-        assert config.lost_timeout_s <= late_s <= config.lost_timeout_s + 1.0 / config.rate_hz \
-            + 1e-6, late_s
-        assert not [c for c in fused.commands if c.state is HoldState.COASTING]
+        assert braking[0].velocity_m_s == 0.0
+        assert braking[0].events == ("odometry no longer trusted: braking",)
+        assert braking[0].t_s < 3.9 + config.coast_s
         return
     assert states == {HoldState.COASTING}, states
     assert "estimate lost: holding on odometry" in all_events(fused.commands)
@@ -493,6 +526,42 @@ def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     assert closest_fused > 0.25
     # Braking only at the start, before the first estimate; never in the dropout.
     assert not [c for c in fused.commands if c.state is HoldState.BRAKING and c.t_s > 1.0]
+
+
+@pytest.mark.parametrize("bias_m_s", [0.4, -0.4])
+def test_an_odometry_velocity_bias_is_compensated(bias_m_s):
+    """An autopilot that flies its setpoints on a velocity 0.4 m/s off the truth (PX4
+    SIH's EKF velocity, benchmarks/results/sitl-px4.md), its position held true: the
+    wall's apparent velocity in the odometry's frame is that bias, and the feed-forward
+    (within ff_limit_m_s, beyond max_speed_m_s) tells the vehicle to stand still. With
+    the feed-forward limited to max_speed_m_s (as before) the hold cannot. The
+    velocity's offset from the position's rate is left in (velocity_offset_max_m_s 0,
+    as for PX4): with ArduCopter's 0.05 the last 5 cm/s of the bias are the integral's
+    and P's (2 cm RMS here)."""
+    bias = lambda t_s: bias_m_s if t_s >= 4.0 else 0.0       # noqa: E731
+    kw = dict(start_m=0.4, seconds=12.0, seed=3, odometry=True, odometry_bias=bias)
+    config = WallHoldConfig(distance_m=0.4, velocity_offset_max_m_s=0.0)
+    flight = fly(config, **kw)
+    assert np.sqrt(np.mean((flight.after(7.0) - 0.4) ** 2)) < 0.008
+    assert flight.after(4.0).min() > 0.15        # a 0.4 m/s step of the bias
+    assert max(abs(c.ff_m_s) for c in flight.commands if c.t_s > 7.0) > 0.38
+    clipped = fly(replace(config, ff_limit_m_s=0.3), **kw)
+    assert np.sqrt(np.mean((clipped.after(7.0) - 0.4) ** 2)) > 0.05
+
+
+def test_closing_while_backing_off_backs_away_harder():
+    """The vehicle drifts toward the wall at 0.25 m/s beyond what it is told (an odometry
+    bias beyond the feed-forward's limit, here ff_limit_m_s 0.1): closer than the set
+    distance, the acoustic rate says it closes while the command backs away, so the
+    command backs away harder than the closing speed asked for may (down to
+    -(max_speed_m_s + ff_limit_m_s)), and the drift is stopped."""
+    config = WallHoldConfig(distance_m=0.4, ff_limit_m_s=0.1)
+    bias = lambda t_s: -0.25 if t_s >= 3.0 else 0.0          # noqa: E731 (toward the wall)
+    flight = fly(config, start_m=0.4, seconds=8.0, seed=2, odometry=True, odometry_bias=bias)
+    assert "closing while backing off: away harder" in all_events(flight.commands)
+    lowest = min(c.velocity_m_s for c in flight.commands)
+    assert -config.max_speed_m_s - config.ff_limit_m_s - 1e-9 <= lowest < -0.35
+    assert flight.after(3.0).min() > 0.25
 
 
 def test_fault_brakes_at_once_and_names_the_fault():

@@ -180,7 +180,7 @@ class WallHoldSupervisor:
             if self._pre_stream(now_s, vehicle) and self._due(now_s, False):
                 return HoldOutput(Setpoint(0.0, 0.0, 0.0), None, tuple(texts))
             return HoldOutput(None, None, tuple(texts))
-        toward = self.velocity_toward(now_s, vehicle)
+        toward = self.measured_velocity_toward(now_s, vehicle)
         cmd = self.controller.update(now_s, measurement, toward, fault,
                                      self.position_toward(now_s, vehicle))
         texts += [(t, cmd.state is not HoldState.HOLDING) for t in cmd.events]
@@ -237,6 +237,16 @@ class WallHoldSupervisor:
         return self._along_m
 
     def velocity_toward(self, now_s: float, vehicle) -> float | None:
+        """The vehicle's velocity toward a still wall along the sensor axis (m/s), as the
+        estimator's rate hint wants it: the measured one less the odometry's velocity
+        bias that wall-hold measures against the acoustic distance while it holds
+        (:meth:`WallHoldController.velocity_offset_m_s`; PX4 SIH's EKF velocity is
+        0.1-0.4 m/s off the truth, and a hint that far off widens the estimator's
+        search); None when unknown or stale."""
+        toward = self.measured_velocity_toward(now_s, vehicle)
+        return None if toward is None else toward - self.controller.velocity_offset_m_s()
+
+    def measured_velocity_toward(self, now_s: float, vehicle) -> float | None:
         """The vehicle's velocity toward the wall along the sensor axis (m/s), from
         ``LOCAL_POSITION_NED`` and ``ATTITUDE``; None when either is unknown or stale."""
         ned = vehicle.velocity_ned_m_s(now_s)

@@ -43,7 +43,21 @@ class WallHoldConfig:
         velocity minus the autopilot's modelled answer to the setpoints sent: a gust),
         (m/s) per (m/s); 0: off.
     max_speed_m_s : float
-        Largest commanded speed along the axis, m/s.
+        Largest closing speed the controller asks for along the axis (the sum of the
+        terms other than the feed-forward), m/s: how fast the estimator follows a
+        changing distance.
+    ff_limit_m_s : float
+        Largest feed-forward, m/s: the wall's apparent velocity in the odometry's frame,
+        which is the wall's own motion plus the odometry's velocity bias (what the
+        autopilot must be told to stand still relative to the wall when its velocity
+        estimate is off the truth). The command is at most ``max_speed_m_s +
+        ff_limit_m_s``.
+    velocity_offset_max_m_s : float
+        Largest slow offset of the measured velocity from the rate of the measured
+        position that is taken out of the velocity, m/s. ArduCopter flies its
+        setpoints on a position target and its EKF velocity sat ~2 cm/s off its
+        position's rate: 0.05. PX4 flies them on its EKF velocity, whose offset from
+        its GPS-held position is the very bias the hold must compensate: 0 there.
     max_accel_m_s2 : float
         Largest change of the commanded velocity per second, m/s².
     deadband_m : float
@@ -84,6 +98,10 @@ class WallHoldConfig:
     # kdist 0, 8-9 cm with 1.2 (benchmarks/results/sitl-arducopter.md).
     kdist: float = 1.2
     max_speed_m_s: float = 0.3
+    # PX4 SIH's EKF velocity wanders 0.1-0.6 m/s off the truth for seconds
+    # (benchmarks/results/sitl-px4.md); 0.3 (max_speed_m_s) could not compensate it.
+    ff_limit_m_s: float = 1.0
+    velocity_offset_max_m_s: float = 0.05
     max_accel_m_s2: float = 1.0
     deadband_m: float = 0.002
     # 0.2 let the integral wind up on the approach (ArduCopter's position target
@@ -107,6 +125,8 @@ class WallHoldConfig:
             "ff": 0.0 <= self.ff <= 2.0,
             "kdist": 0.0 <= self.kdist <= 5.0,
             "max_speed_m_s": 0.0 < self.max_speed_m_s <= 5.0,
+            "ff_limit_m_s": 0.0 <= self.ff_limit_m_s <= 5.0,
+            "velocity_offset_max_m_s": 0.0 <= self.velocity_offset_max_m_s <= 1.0,
             "max_accel_m_s2": 0.0 < self.max_accel_m_s2 <= 20.0,
             "deadband_m": 0.0 <= self.deadband_m <= 0.5,
             "integral_limit_m_s": 0.0 <= self.integral_limit_m_s <= 5.0,
@@ -144,8 +164,12 @@ MAX_DT_S = 0.2
 PREDICT_MAX_S = 0.5
 #: The wall's own motion is tracked by a constant-velocity Kalman filter on its position
 #: in a frame that moves with the vehicle's dead-reckoned displacement (distance +
-#: vehicle displacement), helped by the estimate's rate + the vehicle's velocity. These
-#: are its assumptions: how fast a wall changes speed (m/s²), ...
+#: vehicle displacement), helped by the estimate's rate + the vehicle's velocity. Its
+#: velocity is the wall's APPARENT velocity in the odometry's frame: the wall's own
+#: motion plus the odometry's velocity bias (for a still wall it is that bias, which the
+#: acoustic distance, true along the axis, measures). These are its assumptions: how
+#: fast that changes (m/s²; a wall changing speed, or PX4 SIH's EKF velocity error
+#: wandering), ...
 WALL_ACCEL_STD_M_S2 = 0.3
 #: ... the noise of one distance estimate (m), ...
 DISTANCE_STD_M = 0.003
@@ -158,14 +182,23 @@ WALL_JUMP_M = 0.05
 #: from the truth, m per s (its EKF position was within 1 cm RMS of the truth over a
 #: 40 s ArduCopter SITL flight; 1 cm/s is a pessimistic rate for seconds of coasting).
 ODOMETRY_DRIFT_M_S = 0.01
-#: ... and only a wall the filter sees as still (slower than this, m/s): a moving wall
-#: cannot be predicted for seconds.
+#: A wall that looks still (its apparent velocity slower than this, m/s) is taken as
+#: still while coasting: predicted with zero velocity, as a still wall and an odometry
+#: without bias are (ArduCopter). Faster, the apparent velocity is carried on
+#: (an odometry bias, PX4) and its uncertainty grows the coast's standard deviation
+#: with the time since the last estimate, which ends the coast sooner.
 STILL_WALL_M_S = 0.05
+#: Closing-speed check: the distance shrinking faster than this (the acoustic rate
+#: alone, m/s) for CLOSING_S (s), closer than the set distance, while the command
+#: already backs away, means the odometry's bias outruns its compensation: the command
+#: then backs away harder at max_accel_m_s2 each second, up to max_speed_m_s +
+#: ff_limit_m_s, until the closing stops.
+CLOSING_M_S = 0.1
+CLOSING_S = 0.2
 #: The vehicle's velocity is corrected by its slow offset from the rate of its own
-#: position (see ``WallHoldController._debiased``): the offset's time constant, s, and
-#: its largest size, m/s.
+#: position (see ``WallHoldController._debiased``): the offset's time constant, s (its
+#: largest size is ``velocity_offset_max_m_s``).
 VELOCITY_BIAS_TAU_S = 2.0
-VELOCITY_BIAS_MAX_M_S = 0.05
 
 #: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
 _AXES = {
@@ -293,8 +326,9 @@ class WallHoldController:
         d     = the estimate carried from its time to now with the vehicle's measured
                 displacement since (latency compensation)
         e     = deadband(d - d_ref)                continuous: 0 inside +-deadband_m
-        w     = the wall's own velocity: a Kalman filter on distance + vehicle
-                displacement, with rate + vehicle velocity (clip +-max_speed_m_s);
+        w     = the wall's apparent velocity in the odometry's frame (its own motion
+                + the odometry's velocity bias): a Kalman filter on distance + vehicle
+                displacement, with rate + vehicle velocity (clip +-ff_limit_m_s);
                 0 (a still wall) when the estimate has no rate
         p     = kp_1_s * e
         d     = kd * (w - v_vehicle)               d(distance)/dt now, without the
@@ -303,10 +337,18 @@ class WallHoldController:
         g     = -kdist * deadband(v_vehicle - v_model, DISTURBANCE_DEADBAND_M_S)
                 v_model: the modelled answer to the setpoints sent (RESPONSE_DELAY_S,
                 RESPONSE_TAU_S); what they do not explain is a push (a gust). While g
-                pushes away from the wall, ff only may too (never toward it)
+                pushes away from the wall, ff may not grow toward it beyond what it
+                was when the push began (and 0)
         i     = clip(ki_1_s2 * integral(e dt))     not while saturated toward e, nor
                 while the vehicle does not follow, nor while |p| > integral_limit_m_s
-        cmd   = slew(clip(p + i + d + ff + g, max_speed_m_s), max_accel_m_s2)
+        cmd   = slew(clip(p + i + d + g, max_speed_m_s) + ff, max_accel_m_s2)
+                the closing speed asked for is limited, the apparent wall velocity
+                (a bias the autopilot's own velocity loop would fly on) is followed
+                on top of it
+        cmd   = backs away harder (slewing on, down to -(max_speed_m_s +
+                ff_limit_m_s)) while the acoustic rate says the distance shrinks
+                faster than CLOSING_M_S for CLOSING_S, closer than d_ref, while the
+                command already backs away
         cmd   = min(cmd, 0) when d < min_safe_m    never toward a wall that is too close
 
     Without a vehicle velocity it falls back to the plain law: d = kd * rate, no
@@ -336,6 +378,14 @@ class WallHoldController:
         self._mismatch_t_s: float | None = None
         self._not_followed = False
         self._too_close = False
+        # Closing-speed check: since when the distance shrinks while backing away (s),
+        # and whether the command backs away harder because of it.
+        self._closing_t_s: float | None = None
+        self._backing_off = False
+        # The feed-forward of the previous update (m/s), and the most it may be while a
+        # push toward the wall lasts (None: no push).
+        self._ff_m_s = 0.0
+        self._ff_push_m_s: float | None = None
         self._commands: deque[tuple[float, float]] = deque(maxlen=64)   # (t_s, m/s)
         # (t_s, velocity m/s, displacement toward the wall m) of the recent updates, to
         # line the vehicle's motion up with the estimates' (older) times,
@@ -425,6 +475,16 @@ class WallHoldController:
             raise ConfigError(f"wallhold.distance_m = {distance_m!r}: {reason}")
         self._distance_m = float(distance_m)
 
+    def velocity_offset_m_s(self) -> float:
+        """How much the measured velocity toward the wall exceeds the vehicle's velocity
+        relative to the wall, m/s, as the hold sees it: the velocity's slow offset from
+        its position's rate plus the wall's apparent velocity in the odometry's frame
+        (the odometry's bias, or a moving wall's own velocity: either way the measured
+        velocity less this is what changes the distance). 0 when not holding."""
+        if self._state not in (HoldState.HOLDING, HoldState.COASTING) or self._wall_x is None:
+            return 0.0
+        return self._bias_m_s + _clip(self._wall_x[1], self._config.ff_limit_m_s)
+
     # ------------------------------------------------------------------ engage
     def _fresh(self, now_s: float, measurement: Measurement | None) -> bool:
         return (measurement is not None and _finite(measurement.distance_m) is not None
@@ -432,11 +492,16 @@ class WallHoldController:
 
     def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
         self._t_s = now_s
-        self._command_m_s = _clip(start_m_s or 0.0, self._config.max_speed_m_s)
+        self._command_m_s = _clip(start_m_s or 0.0, self._config.max_speed_m_s
+                                  + self._config.ff_limit_m_s)
         self._integral_m_s = 0.0
         self._mismatch_t_s = None
         self._not_followed = False
         self._too_close = False
+        self._closing_t_s = None
+        self._backing_off = False
+        self._ff_m_s = 0.0
+        self._ff_push_m_s = None
         self._commands.clear()
         self._commands.append((now_s, self._command_m_s))
         self._sent.clear()
@@ -509,9 +574,9 @@ class WallHoldController:
         vehicle_position_m : float or None
             The vehicle's position along the sensor axis from the autopilot's local
             position (m, positive toward the wall, any origin that stays put); None when
-            unknown. With it the vehicle's motion comes from positions rather than from
-            integrated velocities, and the hold goes on through a dropout of the
-            estimate (:attr:`HoldState.COASTING`).
+            unknown. With it the velocity is corrected by its slow offset from the
+            position's rate, and the hold goes on through a dropout of the estimate
+            (:attr:`HoldState.COASTING`).
 
         Returns
         -------
@@ -582,7 +647,7 @@ class WallHoldController:
         different size): fused into the wall's velocity it reads as a wall that creeps,
         and the feed-forward and the derivative follow it. The offset is the low-pass
         (:data:`VELOCITY_BIAS_TAU_S`) of velocity minus position rate, at most
-        :data:`VELOCITY_BIAS_MAX_M_S`; without positions the velocity is used as it is."""
+        ``velocity_offset_max_m_s``; without positions the velocity is used as it is."""
         last = self._bias_sample
         if velocity is None or position is None:
             self._bias_sample = None
@@ -592,13 +657,21 @@ class WallHoldController:
             dt_s = now_s - last[0]
             slip = velocity - (position - last[1]) / dt_s
             self._bias_m_s += (1.0 - math.exp(-dt_s / VELOCITY_BIAS_TAU_S)) * (slip - self._bias_m_s)
-            self._bias_m_s = _clip(self._bias_m_s, VELOCITY_BIAS_MAX_M_S)
+            self._bias_m_s = _clip(self._bias_m_s, self._config.velocity_offset_max_m_s)
         return velocity - self._bias_m_s
 
     def _remember(self, now_s: float, velocity: float | None,
                   measurement: Measurement | None, position: float | None = None) -> None:
-        """Keep the vehicle's motion (from positions when known, else dead-reckoned from
-        velocities) and the wall filter current."""
+        """Keep the vehicle's motion and the wall filter current.
+
+        The motion is the integral of the (debiased) velocity, not the autopilot's
+        position: the frame the wall is tracked in must be the one the autopilot flies
+        its setpoints on, so that the wall's apparent velocity in it is the offset the
+        setpoints need. PX4 flies them on its EKF velocity, which wanders 0.1-0.3 m/s
+        off its own GPS-held position's rate (SIH: the position within ~5 cm/s of the
+        truth's rate, the velocity not); ArduCopter flies them on a position target,
+        and its velocity less the slow offset from its position's rate
+        (:meth:`_debiased`) is that position's rate."""
         cfg = self._config
         keep_s = PREDICT_MAX_S + cfg.lost_timeout_s + cfg.coast_s + 1.0
         if velocity is None or (self._history and self._history[-1][0] > now_s):
@@ -612,10 +685,7 @@ class WallHoldController:
             self._history.popleft()
         if self._history:
             t0, v0, x0 = self._history[-1]
-            if position is not None and self._position_m is not None:
-                x = x0 + position - self._position_m      # the autopilot's own position
-            else:
-                x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
+            x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
         else:
             x = 0.0
         self._position_m = position
@@ -631,13 +701,22 @@ class WallHoldController:
         or a standard deviation above ``coast_std_m``."""
         cfg = self._config
         if (self._position_m is None or self._wall_x is None or not self._history
-                or self._wall_t_s is None or abs(self._wall_x[1]) > STILL_WALL_M_S):
+                or self._wall_t_s is None or abs(self._wall_x[1]) > cfg.ff_limit_m_s):
             return None
         gap_s = now_s - self._wall_t_s
-        std_m = math.sqrt(max(self._wall_p[0, 0], 0.0) + (ODOMETRY_DRIFT_M_S * gap_s) ** 2)
+        var_m2 = max(self._wall_p[0, 0], 0.0) + (ODOMETRY_DRIFT_M_S * gap_s) ** 2
+        if abs(self._wall_x[1]) <= STILL_WALL_M_S:
+            wall_m, rate_m_s = float(self._wall_x[0]), None      # a still wall
+        else:
+            # The odometry's bias (or the wall's motion) carried on: the wall moves in
+            # the odometry's frame, and what its velocity is unsure of grows with time.
+            wall_m = float(self._wall_x[0] + self._wall_x[1] * gap_s)
+            var_m2 += 2.0 * self._wall_p[0, 1] * gap_s + self._wall_p[1, 1] * gap_s ** 2
+            rate_m_s = float(self._wall_x[1]) - self._history[-1][1]
+        std_m = math.sqrt(max(var_m2, 0.0))
         if not 0.0 <= gap_s <= cfg.coast_s or std_m > cfg.coast_std_m:
             return None
-        return Measurement(now_s, float(self._wall_x[0]) - self._history[-1][2], None)
+        return Measurement(now_s, wall_m - self._history[-1][2], rate_m_s)
 
     def _vehicle_at(self, t_s: float) -> tuple[float, float]:
         """(velocity m/s, displacement m) of the vehicle at ``t_s`` (held at the ends)."""
@@ -664,7 +743,8 @@ class WallHoldController:
         if x is None:
             # A still wall until the estimates show otherwise.
             x = np.array([position, 0.0])
-            p = np.diag([DISTANCE_STD_M ** 2, self._config.max_speed_m_s ** 2])
+            speed_m_s = max(self._config.max_speed_m_s, self._config.ff_limit_m_s)
+            p = np.diag([DISTANCE_STD_M ** 2, speed_m_s ** 2])
         z, h, r = [position], [[1.0, 0.0]], [DISTANCE_STD_M ** 2]
         if rate is not None:
             # The rate describes m.t_s: add the vehicle's velocity of that moment, not
@@ -687,8 +767,9 @@ class WallHoldController:
         age_s = float(np.clip(now_s - m.t_s, 0.0, PREDICT_MAX_S))
         distance_m = float(m.distance_m)
         if velocity is not None and self._wall_x is not None:
-            # The wall's own velocity; with no rate given, a still wall is assumed.
-            wall_rate = _clip(self._wall_x[1], cfg.max_speed_m_s) if rate is not None else 0.0
+            # The wall's apparent velocity (its own + the odometry's bias); with no rate
+            # given, a still wall is assumed.
+            wall_rate = _clip(self._wall_x[1], cfg.ff_limit_m_s) if rate is not None else 0.0
             moved_m = self._history[-1][2] - self._vehicle_at(now_s - age_s)[1]
             distance_m += wall_rate * age_s - moved_m
             # d(distance)/dt now: the estimate's rate without its noise and latency.
@@ -724,7 +805,10 @@ class WallHoldController:
                 self._mismatch_t_s = None
                 self._not_followed = False
 
-        g = self._disturbance(now_s, velocity)
+        # The model is of the autopilot's answer, which it gives in its own velocity (the
+        # measured one, not the one corrected by its offset from the position's rate: that
+        # correction would read as a push on an odometry that is biased).
+        g = self._disturbance(now_s, raw)
 
         nearest_m = min(distance_m, float(m.distance_m))
         too_close = nearest_m < cfg.min_safe_m
@@ -734,14 +818,39 @@ class WallHoldController:
 
         if g < 0.0:
             # Pushed toward the wall: the estimate's rate lags the push, so the fused
-            # wall velocity reads as a wall that recedes; following it would steer
-            # toward the wall while the vehicle is blown at it.
-            ff = min(ff, 0.0)
+            # wall velocity reads as a wall that recedes; following it further would
+            # steer toward the wall while the vehicle is blown at it. What it was before
+            # the push (an odometry bias being compensated) stays.
+            if self._ff_push_m_s is None:
+                self._ff_push_m_s = max(self._ff_m_s, 0.0)
+            ff = min(ff, self._ff_push_m_s)
+        else:
+            self._ff_push_m_s = None
+        self._ff_m_s = ff
 
-        def limited(total: float) -> float:
-            out = _clip(total, cfg.max_speed_m_s)
+        # Closing-speed check, on the acoustic rate alone (the odometry is what is in
+        # doubt): closer than the set distance and still closing while told to back
+        # away, the vehicle does not do what it is told in the wall's frame.
+        closing = (state is HoldState.HOLDING and rate is not None and rate < -CLOSING_M_S
+                   and error_m < 0.0 and self._command_m_s <= 0.0)
+        if not closing:
+            self._closing_t_s = None
+        elif self._closing_t_s is None:
+            self._closing_t_s = now_s
+        harder = self._closing_t_s is not None and now_s - self._closing_t_s >= CLOSING_S
+        if harder and not self._backing_off:
+            events.append("closing while backing off: away harder")
+        self._backing_off = harder
+
+        def limited(closing: float) -> tuple[float, float]:
+            """(command, the sum of the terms) for the closing terms."""
+            # The closing speed asked for is limited (what the estimator follows), the
+            # apparent wall velocity followed on top of it within its own limit.
+            out = _clip(closing, cfg.max_speed_m_s) + ff
             step = cfg.max_accel_m_s2 * dt_s
             prev = self._command_m_s
+            if harder:
+                out = min(out, max(prev - step, -(cfg.max_speed_m_s + cfg.ff_limit_m_s)))
             # Slowing down (toward zero, not through it) may go faster: a late stop
             # near a wall costs more than a brisk one, and the autopilot limits its own
             # deceleration anyway.
@@ -749,11 +858,10 @@ class WallHoldController:
             if slowing:
                 step *= BRAKE_ACCEL_FACTOR
             out = float(np.clip(out, prev - step, prev + step))
-            return min(out, 0.0) if too_close else out
+            return (min(out, 0.0) if too_close else out), closing + ff
 
         integral = min(self._integral_m_s, 0.0) if too_close else self._integral_m_s
-        total = p + integral + d + ff + g
-        out = limited(total)
+        out, total = limited(p + integral + d + g)
         # Conditional integration: not while the output is held back in the direction
         # the error pushes, nor while the vehicle ignores the setpoints, nor while the
         # error is so large that P alone exceeds what I may add (a step of the set
@@ -763,8 +871,7 @@ class WallHoldController:
             integral = _clip(integral + cfg.ki_1_s2 * e_m * dt_s, cfg.integral_limit_m_s)
             if too_close:
                 integral = min(integral, 0.0)
-            total = p + integral + d + ff + g
-            out = limited(total)
+            out, total = limited(p + integral + d + g)
         self._integral_m_s = integral
         self._command_m_s = out
         self._commands.append((now_s, out))
