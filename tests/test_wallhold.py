@@ -534,13 +534,12 @@ def test_an_odometry_velocity_bias_is_compensated(bias_m_s):
     SIH's EKF velocity, benchmarks/results/sitl-px4.md), its position held true: the
     wall's apparent velocity in the odometry's frame is that bias, and the feed-forward
     (within ff_limit_m_s, beyond max_speed_m_s) tells the vehicle to stand still. With
-    the feed-forward limited to max_speed_m_s (as before) the hold cannot. The
-    velocity's offset from the position's rate is left in (velocity_offset_max_m_s 0,
-    as for PX4): with ArduCopter's 0.05 the last 5 cm/s of the bias are the integral's
-    and P's (2 cm RMS here)."""
+    the feed-forward limited to max_speed_m_s (as before) the hold cannot. This is
+    odometry "velocity" (PX4's set-up): the wall tracked in the frame of the velocity
+    the autopilot flies on, whose offset from the position's rate is left in."""
     bias = lambda t_s: bias_m_s if t_s >= 4.0 else 0.0       # noqa: E731
     kw = dict(start_m=0.4, seconds=12.0, seed=3, odometry=True, odometry_bias=bias)
-    config = WallHoldConfig(distance_m=0.4, velocity_offset_max_m_s=0.0)
+    config = WallHoldConfig(distance_m=0.4, odometry="velocity")
     flight = fly(config, **kw)
     assert np.sqrt(np.mean((flight.after(7.0) - 0.4) ** 2)) < 0.008
     assert flight.after(4.0).min() > 0.15        # a 0.4 m/s step of the bias
@@ -555,7 +554,7 @@ def test_closing_while_backing_off_backs_away_harder():
     distance, the acoustic rate says it closes while the command backs away, so the
     command backs away harder than the closing speed asked for may (down to
     -(max_speed_m_s + ff_limit_m_s)), and the drift is stopped."""
-    config = WallHoldConfig(distance_m=0.4, ff_limit_m_s=0.1)
+    config = WallHoldConfig(distance_m=0.4, ff_limit_m_s=0.1, odometry="velocity")
     bias = lambda t_s: -0.25 if t_s >= 3.0 else 0.0          # noqa: E731 (toward the wall)
     flight = fly(config, start_m=0.4, seconds=8.0, seed=2, odometry=True, odometry_bias=bias)
     assert "closing while backing off: away harder" in all_events(flight.commands)

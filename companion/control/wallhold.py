@@ -47,17 +47,22 @@ class WallHoldConfig:
         terms other than the feed-forward), m/s: how fast the estimator follows a
         changing distance.
     ff_limit_m_s : float
-        Largest feed-forward, m/s: the wall's apparent velocity in the odometry's frame,
-        which is the wall's own motion plus the odometry's velocity bias (what the
-        autopilot must be told to stand still relative to the wall when its velocity
-        estimate is off the truth). The command is at most ``max_speed_m_s +
-        ff_limit_m_s``.
-    velocity_offset_max_m_s : float
-        Largest slow offset of the measured velocity from the rate of the measured
-        position that is taken out of the velocity, m/s. ArduCopter flies its
-        setpoints on a position target and its EKF velocity sat ~2 cm/s off its
-        position's rate: 0.05. PX4 flies them on its EKF velocity, whose offset from
-        its GPS-held position is the very bias the hold must compensate: 0 there.
+        With ``odometry = "velocity"``: the largest feed-forward, m/s, of the wall's
+        apparent velocity in the odometry's frame, which is the wall's own motion plus
+        the odometry's velocity bias (what the autopilot must be told to stand still
+        relative to the wall when the velocity it flies on is off the truth): the
+        closing terms are limited to ``max_speed_m_s``, the feed-forward to this, the
+        command to their sum. With ``"position"`` the whole command stays within
+        ``max_speed_m_s`` (a position-held odometry has no such bias).
+    odometry : str
+        What the autopilot flies velocity setpoints on, and so the frame the wall is
+        tracked in. ``"position"``: a position target that integrates them, on its EKF
+        position (ArduCopter's GUIDED); the wall is tracked against the local position
+        and the velocity's slow offset from the position's rate (ArduCopter SITL:
+        ~2 cm/s) is taken out. ``"velocity"``: its EKF velocity (PX4's OFFBOARD); the
+        wall is tracked against that velocity integrated, as it is, since its offset
+        from the (GPS-held) position is the very bias the hold must compensate (PX4
+        SIH: 0.1-0.4 m/s).
     max_accel_m_s2 : float
         Largest change of the commanded velocity per second, m/s².
     deadband_m : float
@@ -101,7 +106,7 @@ class WallHoldConfig:
     # PX4 SIH's EKF velocity wanders 0.1-0.6 m/s off the truth for seconds
     # (benchmarks/results/sitl-px4.md); 0.3 (max_speed_m_s) could not compensate it.
     ff_limit_m_s: float = 1.0
-    velocity_offset_max_m_s: float = 0.05
+    odometry: str = "position"
     max_accel_m_s2: float = 1.0
     deadband_m: float = 0.002
     # 0.2 let the integral wind up on the approach (ArduCopter's position target
@@ -126,7 +131,7 @@ class WallHoldConfig:
             "kdist": 0.0 <= self.kdist <= 5.0,
             "max_speed_m_s": 0.0 < self.max_speed_m_s <= 5.0,
             "ff_limit_m_s": 0.0 <= self.ff_limit_m_s <= 5.0,
-            "velocity_offset_max_m_s": 0.0 <= self.velocity_offset_max_m_s <= 1.0,
+            "odometry": self.odometry in ODOMETRIES,
             "max_accel_m_s2": 0.0 < self.max_accel_m_s2 <= 20.0,
             "deadband_m": 0.0 <= self.deadband_m <= 0.5,
             "integral_limit_m_s": 0.0 <= self.integral_limit_m_s <= 5.0,
@@ -145,6 +150,8 @@ class WallHoldConfig:
 WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
 #: The controllers ``wallhold.controller`` names (see :func:`make_controller`).
 CONTROLLERS = ("default", "paper")
+#: What ``wallhold.odometry`` may say the autopilot flies its setpoints on.
+ODOMETRIES = ("position", "velocity")
 
 #: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
 EVENT_MAX_CHARS = 45
@@ -196,9 +203,10 @@ STILL_WALL_M_S = 0.05
 CLOSING_M_S = 0.1
 CLOSING_S = 0.2
 #: The vehicle's velocity is corrected by its slow offset from the rate of its own
-#: position (see ``WallHoldController._debiased``): the offset's time constant, s (its
-#: largest size is ``velocity_offset_max_m_s``).
+#: position (see ``WallHoldController._debiased``): the offset's time constant, s, and
+#: its largest size, m/s.
 VELOCITY_BIAS_TAU_S = 2.0
+VELOCITY_BIAS_MAX_M_S = 0.05
 
 #: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
 _AXES = {
@@ -328,7 +336,8 @@ class WallHoldController:
         e     = deadband(d - d_ref)                continuous: 0 inside +-deadband_m
         w     = the wall's apparent velocity in the odometry's frame (its own motion
                 + the odometry's velocity bias): a Kalman filter on distance + vehicle
-                displacement, with rate + vehicle velocity (clip +-ff_limit_m_s);
+                displacement, with rate + vehicle velocity (clip +-ff_limit_m_s,
+                with odometry "position" +-max_speed_m_s);
                 0 (a still wall) when the estimate has no rate
         p     = kp_1_s * e
         d     = kd * (w - v_vehicle)               d(distance)/dt now, without the
@@ -342,11 +351,12 @@ class WallHoldController:
         i     = clip(ki_1_s2 * integral(e dt))     not while saturated toward e, nor
                 while the vehicle does not follow, nor while |p| > integral_limit_m_s
         cmd   = slew(clip(p + i + d + g, max_speed_m_s) + ff, max_accel_m_s2)
-                the closing speed asked for is limited, the apparent wall velocity
-                (a bias the autopilot's own velocity loop would fly on) is followed
-                on top of it
-        cmd   = backs away harder (slewing on, down to -(max_speed_m_s +
-                ff_limit_m_s)) while the acoustic rate says the distance shrinks
+                with odometry "velocity": the closing speed asked for is limited,
+                the apparent wall velocity (a bias the autopilot's own velocity
+                loop flies on) is followed on top of it;
+                slew(clip(p + i + d + ff + g, max_speed_m_s), ...) with "position"
+        cmd   = backs away harder (slewing on, down to -(max_speed_m_s + the ff
+                limit)) while the acoustic rate says the distance shrinks
                 faster than CLOSING_M_S for CLOSING_S, closer than d_ref, while the
                 command already backs away
         cmd   = min(cmd, 0) when d < min_safe_m    never toward a wall that is too close
@@ -483,7 +493,7 @@ class WallHoldController:
         velocity less this is what changes the distance). 0 when not holding."""
         if self._state not in (HoldState.HOLDING, HoldState.COASTING) or self._wall_x is None:
             return 0.0
-        return self._bias_m_s + _clip(self._wall_x[1], self._config.ff_limit_m_s)
+        return self._bias_m_s + _clip(self._wall_x[1], self._ff_limit_m_s())
 
     # ------------------------------------------------------------------ engage
     def _fresh(self, now_s: float, measurement: Measurement | None) -> bool:
@@ -493,7 +503,7 @@ class WallHoldController:
     def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
         self._t_s = now_s
         self._command_m_s = _clip(start_m_s or 0.0, self._config.max_speed_m_s
-                                  + self._config.ff_limit_m_s)
+                                  + self._ff_limit_m_s())
         self._integral_m_s = 0.0
         self._mismatch_t_s = None
         self._not_followed = False
@@ -638,6 +648,11 @@ class WallHoldController:
         return self._control(now_s, measurement, velocity, events)
 
     # ------------------------------------------------------------------ internals
+    def _ff_limit_m_s(self) -> float:
+        """The feed-forward's limit in use, m/s (see ``WallHoldConfig.ff_limit_m_s``)."""
+        cfg = self._config
+        return cfg.ff_limit_m_s if cfg.odometry == "velocity" else cfg.max_speed_m_s
+
     def _debiased(self, now_s: float, velocity: float | None,
                   position: float | None) -> float | None:
         """The vehicle's velocity less its slow offset from the rate of its position.
@@ -647,9 +662,11 @@ class WallHoldController:
         different size): fused into the wall's velocity it reads as a wall that creeps,
         and the feed-forward and the derivative follow it. The offset is the low-pass
         (:data:`VELOCITY_BIAS_TAU_S`) of velocity minus position rate, at most
-        ``velocity_offset_max_m_s``; without positions the velocity is used as it is."""
+        :data:`VELOCITY_BIAS_MAX_M_S`; without positions, or with ``odometry =
+        "velocity"`` (that offset is the bias the hold compensates), the velocity is
+        used as it is."""
         last = self._bias_sample
-        if velocity is None or position is None:
+        if velocity is None or position is None or self._config.odometry == "velocity":
             self._bias_sample = None
             return velocity
         self._bias_sample = (now_s, position)
@@ -657,21 +674,19 @@ class WallHoldController:
             dt_s = now_s - last[0]
             slip = velocity - (position - last[1]) / dt_s
             self._bias_m_s += (1.0 - math.exp(-dt_s / VELOCITY_BIAS_TAU_S)) * (slip - self._bias_m_s)
-            self._bias_m_s = _clip(self._bias_m_s, self._config.velocity_offset_max_m_s)
+            self._bias_m_s = _clip(self._bias_m_s, VELOCITY_BIAS_MAX_M_S)
         return velocity - self._bias_m_s
 
     def _remember(self, now_s: float, velocity: float | None,
                   measurement: Measurement | None, position: float | None = None) -> None:
         """Keep the vehicle's motion and the wall filter current.
 
-        The motion is the integral of the (debiased) velocity, not the autopilot's
-        position: the frame the wall is tracked in must be the one the autopilot flies
-        its setpoints on, so that the wall's apparent velocity in it is the offset the
-        setpoints need. PX4 flies them on its EKF velocity, which wanders 0.1-0.3 m/s
-        off its own GPS-held position's rate (SIH: the position within ~5 cm/s of the
-        truth's rate, the velocity not); ArduCopter flies them on a position target,
-        and its velocity less the slow offset from its position's rate
-        (:meth:`_debiased`) is that position's rate."""
+        The frame the wall is tracked in must be the one the autopilot flies its
+        setpoints on, so that the wall's apparent velocity in it is the offset the
+        setpoints need (``odometry``): the autopilot's position when it flies a
+        position target (ArduCopter), else (or without positions) its velocity
+        integrated (PX4 flies on its EKF velocity, which wanders 0.1-0.4 m/s off its
+        own GPS-held position's rate in SIH)."""
         cfg = self._config
         keep_s = PREDICT_MAX_S + cfg.lost_timeout_s + cfg.coast_s + 1.0
         if velocity is None or (self._history and self._history[-1][0] > now_s):
@@ -685,7 +700,11 @@ class WallHoldController:
             self._history.popleft()
         if self._history:
             t0, v0, x0 = self._history[-1]
-            x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
+            if cfg.odometry == "position" and position is not None \
+                    and self._position_m is not None:
+                x = x0 + position - self._position_m      # the autopilot's own position
+            else:
+                x = x0 + 0.5 * (v0 + velocity) * (now_s - t0)
         else:
             x = 0.0
         self._position_m = position
@@ -701,7 +720,7 @@ class WallHoldController:
         or a standard deviation above ``coast_std_m``."""
         cfg = self._config
         if (self._position_m is None or self._wall_x is None or not self._history
-                or self._wall_t_s is None or abs(self._wall_x[1]) > cfg.ff_limit_m_s):
+                or self._wall_t_s is None or abs(self._wall_x[1]) > self._ff_limit_m_s()):
             return None
         gap_s = now_s - self._wall_t_s
         var_m2 = max(self._wall_p[0, 0], 0.0) + (ODOMETRY_DRIFT_M_S * gap_s) ** 2
@@ -743,8 +762,7 @@ class WallHoldController:
         if x is None:
             # A still wall until the estimates show otherwise.
             x = np.array([position, 0.0])
-            speed_m_s = max(self._config.max_speed_m_s, self._config.ff_limit_m_s)
-            p = np.diag([DISTANCE_STD_M ** 2, speed_m_s ** 2])
+            p = np.diag([DISTANCE_STD_M ** 2, self._config.max_speed_m_s ** 2])
         z, h, r = [position], [[1.0, 0.0]], [DISTANCE_STD_M ** 2]
         if rate is not None:
             # The rate describes m.t_s: add the vehicle's velocity of that moment, not
@@ -769,7 +787,7 @@ class WallHoldController:
         if velocity is not None and self._wall_x is not None:
             # The wall's apparent velocity (its own + the odometry's bias); with no rate
             # given, a still wall is assumed.
-            wall_rate = _clip(self._wall_x[1], cfg.ff_limit_m_s) if rate is not None else 0.0
+            wall_rate = _clip(self._wall_x[1], self._ff_limit_m_s()) if rate is not None else 0.0
             moved_m = self._history[-1][2] - self._vehicle_at(now_s - age_s)[1]
             distance_m += wall_rate * age_s - moved_m
             # d(distance)/dt now: the estimate's rate without its noise and latency.
@@ -805,10 +823,7 @@ class WallHoldController:
                 self._mismatch_t_s = None
                 self._not_followed = False
 
-        # The model is of the autopilot's answer, which it gives in its own velocity (the
-        # measured one, not the one corrected by its offset from the position's rate: that
-        # correction would read as a push on an odometry that is biased).
-        g = self._disturbance(now_s, raw)
+        g = self._disturbance(now_s, velocity)
 
         nearest_m = min(distance_m, float(m.distance_m))
         too_close = nearest_m < cfg.min_safe_m
@@ -846,11 +861,12 @@ class WallHoldController:
             """(command, the sum of the terms) for the closing terms."""
             # The closing speed asked for is limited (what the estimator follows), the
             # apparent wall velocity followed on top of it within its own limit.
-            out = _clip(closing, cfg.max_speed_m_s) + ff
+            out = _clip(closing, cfg.max_speed_m_s) + ff if cfg.odometry == "velocity" \
+                else _clip(closing + ff, cfg.max_speed_m_s)
             step = cfg.max_accel_m_s2 * dt_s
             prev = self._command_m_s
             if harder:
-                out = min(out, max(prev - step, -(cfg.max_speed_m_s + cfg.ff_limit_m_s)))
+                out = min(out, max(prev - step, -(cfg.max_speed_m_s + self._ff_limit_m_s())))
             # Slowing down (toward zero, not through it) may go faster: a late stop
             # near a wall costs more than a brisk one, and the autopilot limits its own
             # deceleration anyway.
