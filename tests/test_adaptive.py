@@ -4,6 +4,9 @@ configured window's estimates are reported unchanged."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import numpy as np
 import pytest
 
 from companion.errors import ConfigError
@@ -156,3 +159,24 @@ def test_the_long_window_searches_still_walls_only_and_reports_its_own_peak(tabl
     assert all(e.distance_m == e.measured_m for e in found)
     within, wrong = shares(found, WALL_M, after_s=0.0)
     assert within >= 0.95 and wrong == 0.0
+
+
+def test_the_long_window_follows_a_track_only_where_it_would_also_start_one(table_44k):
+    """Its gate keeps the full threshold (a lower gate threshold let the vehicle's own
+    residue, integrated over 1.5 s, be followed as a wall), and the clutter map's cells
+    are searched by the configured window only."""
+    adaptive = make_estimator("default", table_44k, ADAPTIVE)
+    long, short = adaptive.long, adaptive.short
+    thr = long.threshold_z
+    assert long._gate_threshold(thr, 5, 1) == thr
+    assert short._gate_threshold(short.threshold_z, 5, 1) < short.threshold_z
+    # A table whose clutter map covers 1-2 ms at every window.
+    n = table_44k.cfar_window_s.size
+    cluttered = replace(table_44k, cfar={**table_44k.cfar, "clutter": {
+        "delays_s": [[0.001, 0.002]], "z_threshold": [99.0] * n}})
+    adaptive = make_estimator("default", cluttered, ADAPTIVE)
+    long_gain = adaptive.long._cell_gain(0.5)
+    short_gain = adaptive.short._cell_gain(0.5)
+    hit = short_gain < 1.0
+    assert hit.any() and np.array_equal(hit, long_gain < 1.0)
+    assert long_gain[hit].max() < 1e-3 < short_gain[hit].min()

@@ -1276,7 +1276,13 @@ class DefaultEstimator(StreamingEstimator):
             hit = np.zeros(an.n_cells, dtype=bool)
             for lo, hi in self._clutter[0]:
                 hit |= (nu_s >= lo) & (nu_s <= hi)
-            self._gain_cache = (key, np.where(hit, self._clutter[1], 1.0) if hit.any() else None)
+            # A still-only (long) window integrates the vehicle's own residue there as
+            # coherently as a wall's ripple, beyond what calibration's few long windows
+            # show: it searches nothing in the clutter, which stays the configured
+            # window's.
+            # (A tiny factor, not 0: the peak refinement divides by it.)
+            inside = 1e-6 if self.still_only else self._clutter[1]
+            self._gain_cache = (key, np.where(hit, inside, 1.0) if hit.any() else None)
         return self._gain_cache[1]
 
     def _floor_prior_search(self) -> bool:
@@ -1744,7 +1750,14 @@ class DefaultEstimator(StreamingEstimator):
 
     def _gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
         """The threshold over ``n`` cells and ``n_speeds`` speeds for the false-alarm
-        rate per update of ``thr`` over all cells."""
+        rate per update of ``thr`` over all cells. A still-only (long) window keeps
+        ``thr`` in its gate: it integrates the vehicle's own residue (the rotor lines'
+        comb between rows) nearly as coherently as a wall's ripple, and a gate's lower
+        threshold let that residue, once it crossed ``thr`` a few times, be followed
+        as a wall (1.5 s window, no wall: 2-4 % of updates at 0.33 m in the default
+        simulated vehicle)."""
+        if self.still_only:
+            return thr
         return max(thr - math.log(self.analyser.n_cells / n) + math.log(n_speeds),
                    GATE_THRESHOLD_FLOOR * thr)
 
