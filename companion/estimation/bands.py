@@ -15,7 +15,10 @@ own estimator's threshold (the main one on a tie), with the main estimate's floo
 other reflectors; when the main estimate has no distance for
 any other reason than "no wall detected" (a fault, a gate, the wall-floor coincidence),
 it stands. Each band's threshold is learned for it at calibration, so each adds about
-the false-alarm rate the whole band has. Pure array code.
+the false-alarm rate the whole band has; the rotor lines, strongest in the lows, get a
+clutter map of their own there (``calibrate._with_line_comb``). While the whole band
+holds a plain wall the low bands search nothing (:meth:`BandEstimator.process`): each
+would cost as much CPU as the whole band. Pure array code.
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ class BandEstimator:
     def __init__(self, main, table: FreeFieldTable, config: EstimatorConfig, t0_s: float = 0.0):
         self.main = main
         self.config = config
-        # Widest first: the first low band with a wall wins.
+        # Widest first: on an equal margin the widest band (the finest resolution) wins.
         tops = sorted(table.sub_bands_hz, reverse=True)
         self.bands = [DefaultEstimator(table.for_band(top), band_config(config, top), t0_s)
                       for top in tops]
