@@ -165,11 +165,26 @@ def test_the_long_window_follows_a_track_only_where_it_would_also_start_one(tabl
     """Its gate keeps the full threshold (a lower gate threshold let the vehicle's own
     residue, integrated over 1.5 s, be followed as a wall), and the clutter map's cells
     are searched by the configured window only."""
+    x = simulate(FS_HZ, 3.0, BETWEEN_ROWS_DUTY, WALL_M, seed=80)
     adaptive = make_estimator("default", table_44k, ADAPTIVE)
-    long, short = adaptive.long, adaptive.short
-    thr = long.threshold_z
-    assert long._gate_threshold(thr, 5, 1) == thr
-    assert short._gate_threshold(short.threshold_z, 5, 1) < short.threshold_z
+    gates = {"short": [], "long": []}
+
+    def recorded(search, found):
+        def wrapper(*args, **kwargs):
+            out = search(*args, **kwargs)
+            found.append(out[0])
+            return out
+        return wrapper
+
+    for name, found in gates.items():
+        est = getattr(adaptive, name)
+        est._search_gate = recorded(est._search_gate, found)
+    adaptive.process(x, BETWEEN_ROWS_DUTY)
+    long_found = [d for d in gates["long"] if d is not None]
+    short_found = [d for d in gates["short"] if d is not None]
+    assert long_found and short_found
+    assert all(d.threshold_z == adaptive.long.threshold_z for d in long_found)
+    assert all(d.threshold_z < adaptive.short.threshold_z for d in short_found)
     # A table whose clutter map covers 1-2 ms at every window.
     n = table_44k.cfar_window_s.size
     cluttered = replace(table_44k, cfar={**table_44k.cfar, "clutter": {

@@ -1418,7 +1418,14 @@ class DefaultEstimator(StreamingEstimator):
             return None, None, lo, hi
         zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now, n_seg, lo, hi)
         # The same false-alarm rate over fewer cells and more speed hypotheses.
-        thr_gate = self._gate_threshold(self._thr_fast if fast else thr, hi - lo, len(speeds))
+        # A still-only (long) window keeps ``thr`` in its wall's gate: it integrates the
+        # vehicle's own residue (the rotor lines' comb between rows) nearly as coherently
+        # as a wall's ripple, and the lower gate threshold let that residue, once it had
+        # crossed ``thr`` a few times, be followed as a wall (1.5 s window, no wall: 2-4 %
+        # of updates at 0.33 m in the default simulated vehicle). The floor's search,
+        # placed by the given height and not by what was heard, keeps its own.
+        thr_gate = thr if self.still_only else self._gate_threshold(
+            self._thr_fast if fast else thr, hi - lo, len(speeds))
         peaks = an.peaks_in(zv, lo, self._gain)
         heights = [p[1] for p in peaks]
         # The first of the highest, as np.argmax (Python floats from here on: the same
@@ -1750,14 +1757,7 @@ class DefaultEstimator(StreamingEstimator):
 
     def _gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
         """The threshold over ``n`` cells and ``n_speeds`` speeds for the false-alarm
-        rate per update of ``thr`` over all cells. A still-only (long) window keeps
-        ``thr`` in its gate: it integrates the vehicle's own residue (the rotor lines'
-        comb between rows) nearly as coherently as a wall's ripple, and a gate's lower
-        threshold let that residue, once it crossed ``thr`` a few times, be followed
-        as a wall (1.5 s window, no wall: 2-4 % of updates at 0.33 m in the default
-        simulated vehicle)."""
-        if self.still_only:
-            return thr
+        rate per update of ``thr`` over all cells."""
         return max(thr - math.log(self.analyser.n_cells / n) + math.log(n_speeds),
                    GATE_THRESHOLD_FLOOR * thr)
 
