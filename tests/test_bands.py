@@ -197,7 +197,12 @@ def test_a_table_from_before_the_low_bands_says_calibrate_again(table, tmp_path,
     assert len(lines) == 1 and "calibrate again" in lines[0] and "Traceback" not in r.stderr
 
 
-def test_corrupt_low_band_thresholds_are_a_table_error(table):
-    bad = dict(table.cfar, bands=[{"max_frequency_hz": 5000.0, "n_cells": 10, "z_threshold": [1.0]}])
+@pytest.mark.parametrize("band", [
+    {"max_frequency_hz": 5000.0, "n_cells": 10, "z_threshold": [1.0]},
+    {"max_frequency_hz": 5000.0, "n_cells": 10, "z_threshold": [15.0] * 5,
+     "clutter": {"delays_s": [0.001], "z_threshold": [20.0] * 5}},
+    "not a band",
+])
+def test_corrupt_low_band_thresholds_are_a_table_error(table, band):
     with pytest.raises(TableError, match="low-band"):
-        replace(table, cfar=bad)
+        replace(table, cfar=dict(table.cfar, bands=[band]))

@@ -83,6 +83,8 @@ CLUTTER_USEFUL = 1.1
 #: 95 % of updates over 0.3-8 kHz (32 % over the whole band), one below 4 kHz in 31 %
 #: over 0.3-5 kHz (14 % over 0.3-4 kHz: too few ripple periods).
 SUB_BAND_TOPS_HZ = (8000.0, 5000.0)
+SUB_BAND_OF_TOP = 0.7
+SUB_BAND_MIN_HZ = 2500.0
 #: The rotor lines' comb (see _with_line_comb): the delays where a row's
 #: tonal excess ripples at least this fraction of its strongest, and their threshold
 #: over the band's.
@@ -92,8 +94,6 @@ LINE_COMB_FACTOR = 1.5
 #: (a row of broadband noise alone: about 0.5 dB, its Welch estimate's own scatter;
 #: the simulated rotors: 3-9 dB).
 LINE_COMB_MIN_DB = 2.0
-SUB_BAND_OF_TOP = 0.7
-SUB_BAND_MIN_HZ = 2500.0
 #: Wall calibration: the averaging window, s (the vehicle is still), the share of its
 #: updates that must find the wall, and how far from the measured distance it may be
 #: found (a wrong geometry moves it by centimetres; more is a wrong distance or wall).

@@ -960,9 +960,10 @@ class DefaultEstimator(StreamingEstimator):
         plain spectrum, never in motion-compensated ones, and no search follows a rate
         hint. For the adaptive window's long window, which is used only while the wall
         and the vehicle are still: there the plain spectrum's peak is the higher (the
-        compensated ones trade up to a quarter of it for the speed they measure), its
-        gate threshold the lower (one hypothesis, not several speeds), and the motion
-        search, most of an update's cost, is not needed.
+        compensated ones trade up to a quarter of it for the speed they measure), and
+        the motion search, most of an update's cost, is not needed. Its wall's gate
+        keeps the full threshold, and the clutter map's cells are not searched (see
+        ``_search_gate`` and ``_cell_gain``).
     """
 
     def __init__(self, table: FreeFieldTable, config: EstimatorConfig = EstimatorConfig(),

@@ -122,29 +122,32 @@ class FreeFieldTable:
             except (TypeError, KeyError, ValueError):
                 problems.append("wall_geometry is not a source position in metres")
         clutter = self.cfar.get("clutter") if isinstance(self.cfar, dict) else None
-        if clutter is not None:
-            try:
-                ranges = np.asarray(clutter["delays_s"], dtype=float)
-                thr = np.asarray(clutter["z_threshold"], dtype=float)
-                if not (ranges.ndim == 2 and ranges.shape[1] == 2 and np.all(np.isfinite(ranges))
-                        and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr))):
-                    raise ValueError
-            except (TypeError, KeyError, ValueError):
-                problems.append("cfar.clutter is not a clutter map")
+        if clutter is not None and not self._is_clutter_map(clutter):
+            problems.append("cfar.clutter is not a clutter map")
         bands = self.cfar.get("bands") if isinstance(self.cfar, dict) else None
         if bands:
             try:
                 for b in bands:
                     thr = np.asarray(b["z_threshold"], dtype=float)
                     if not (float(b["max_frequency_hz"]) > 0.0 and int(b["n_cells"]) > 0
-                            and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr))):
+                            and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr))
+                            and (b.get("clutter") is None or self._is_clutter_map(b["clutter"]))):
                         raise ValueError
-            except (TypeError, KeyError, ValueError):
+            except (TypeError, KeyError, ValueError, AttributeError):
                 problems.append("cfar.bands are not low-band thresholds")
         if problems:
             raise TableError("invalid free-field table: " + "; ".join(problems))
         for name in _ARRAYS:
             getattr(self, name).setflags(write=False)
+
+    def _is_clutter_map(self, clutter) -> bool:
+        try:
+            ranges = np.asarray(clutter["delays_s"], dtype=float)
+            thr = np.asarray(clutter["z_threshold"], dtype=float)
+        except (TypeError, KeyError, ValueError):
+            return False
+        return bool(ranges.ndim == 2 and ranges.shape[1] == 2 and np.all(np.isfinite(ranges))
+                    and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr)))
 
     # ------------------------------------------------------------------ lookup
     @property
