@@ -380,8 +380,10 @@ def test_the_feed_forward_never_steers_toward_the_wall_while_pushed_at_it():
 
 def test_a_push_keeps_the_odometry_bias_compensated():
     # The feed-forward compensates an odometry bias of 0.2 m/s (the wall's apparent
-    # velocity); a push toward the wall then keeps it (not 0): only its growth is cut.
-    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=1.0, kdist=1.0)
+    # velocity, odometry "velocity"); a push toward the wall then keeps it (not 0):
+    # only its growth is cut.
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=1.0, kdist=1.0,
+                     odometry="velocity")
     ctl = holding(config)
     pushed = []
     for i in range(1, 60):

@@ -195,7 +195,7 @@ ODOMETRY_DRIFT_M_S = 0.01
 #: (an odometry bias, PX4) and its uncertainty grows the coast's standard deviation
 #: with the time since the last estimate, which ends the coast sooner.
 STILL_WALL_M_S = 0.05
-#: Closing-speed check: the distance shrinking faster than this (the acoustic rate
+#: Closing-speed check (odometry "velocity"): the distance shrinking faster than this (the acoustic rate
 #: alone, m/s) for CLOSING_S (s), closer than the set distance, while the command
 #: already backs away, means the odometry's bias outruns its compensation: the command
 #: then backs away harder at max_accel_m_s2 each second, up to max_speed_m_s +
@@ -347,7 +347,7 @@ class WallHoldController:
                 v_model: the modelled answer to the setpoints sent (RESPONSE_DELAY_S,
                 RESPONSE_TAU_S); what they do not explain is a push (a gust). While g
                 pushes away from the wall, ff may not grow toward it beyond what it
-                was when the push began (and 0)
+                was when the push began (and 0; with odometry "position": 0)
         i     = clip(ki_1_s2 * integral(e dt))     not while saturated toward e, nor
                 while the vehicle does not follow, nor while |p| > integral_limit_m_s
         cmd   = slew(clip(p + i + d + g, max_speed_m_s) + ff, max_accel_m_s2)
@@ -355,10 +355,10 @@ class WallHoldController:
                 the apparent wall velocity (a bias the autopilot's own velocity
                 loop flies on) is followed on top of it;
                 slew(clip(p + i + d + ff + g, max_speed_m_s), ...) with "position"
-        cmd   = backs away harder (slewing on, down to -(max_speed_m_s + the ff
-                limit)) while the acoustic rate says the distance shrinks
-                faster than CLOSING_M_S for CLOSING_S, closer than d_ref, while the
-                command already backs away
+        cmd   = with odometry "velocity": backs away harder (slewing on, down to
+                -(max_speed_m_s + ff_limit_m_s)) while the acoustic rate says the
+                distance shrinks faster than CLOSING_M_S for CLOSING_S, closer than
+                d_ref, while the command already backs away
         cmd   = min(cmd, 0) when d < min_safe_m    never toward a wall that is too close
 
     Without a vehicle velocity it falls back to the plain law: d = kd * rate, no
@@ -490,8 +490,10 @@ class WallHoldController:
         relative to the wall, m/s, as the hold sees it: the velocity's slow offset from
         its position's rate plus the wall's apparent velocity in the odometry's frame
         (the odometry's bias, or a moving wall's own velocity: either way the measured
-        velocity less this is what changes the distance). 0 when not holding."""
-        if self._state not in (HoldState.HOLDING, HoldState.COASTING) or self._wall_x is None:
+        velocity less this is what changes the distance). 0 when not holding, and with
+        odometry "position" (its velocity is the vehicle's to ~2 cm/s)."""
+        if self._state not in (HoldState.HOLDING, HoldState.COASTING) or self._wall_x is None \
+                or self._config.odometry != "velocity":
             return 0.0
         return self._bias_m_s + _clip(self._wall_x[1], self._ff_limit_m_s())
 
@@ -837,7 +839,9 @@ class WallHoldController:
             # steer toward the wall while the vehicle is blown at it. What it was before
             # the push (an odometry bias being compensated) stays.
             if self._ff_push_m_s is None:
-                self._ff_push_m_s = max(self._ff_m_s, 0.0)
+                # (A position-held odometry has no bias to keep: never toward the wall.)
+                self._ff_push_m_s = max(self._ff_m_s, 0.0) if cfg.odometry == "velocity" \
+                    else 0.0
             ff = min(ff, self._ff_push_m_s)
         else:
             self._ff_push_m_s = None
@@ -846,7 +850,11 @@ class WallHoldController:
         # Closing-speed check, on the acoustic rate alone (the odometry is what is in
         # doubt): closer than the set distance and still closing while told to back
         # away, the vehicle does not do what it is told in the wall's frame.
-        closing = (state is HoldState.HOLDING and rate is not None and rate < -CLOSING_M_S
+        # Only for an odometry whose bias is compensated (odometry "velocity"): a vehicle
+        # that flies a position target does what it is told, and on ArduCopter SITL the
+        # check only added a rebound to the approach's overshoot.
+        closing = (cfg.odometry == "velocity" and state is HoldState.HOLDING
+                   and rate is not None and rate < -CLOSING_M_S
                    and error_m < 0.0 and self._command_m_s <= 0.0)
         if not closing:
             self._closing_t_s = None
