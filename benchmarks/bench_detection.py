@@ -594,7 +594,7 @@ def _bands_section(rows, nowall, real, world_list, a_levels) -> str:
     for w in (0.5, ADAPTIVE_S):
         if not any(x["method"] == BANDS and x["window_s"] == w for x in rows):
             continue
-        parts.append(f"\n### Window {window_label(w)}: whole band / with the low bands\n")
+        parts.append(f"\n### Window {window_label(w, BANDS)}: whole band / with the low bands\n")
         table_rows = []
         for wd in world_list:
             r = [wd.name]
@@ -624,13 +624,31 @@ def _bands_section(rows, nowall, real, world_list, a_levels) -> str:
         table_rows.append(med)
         parts.append(_md_table(["world \\ a dB"] + [f"{a:g}" for a in a_levels]
                                + ["no wall, whole band", "no wall, low bands"], table_rows))
-        wrong = [x["wrong_of_reported"] for x in rows if x["method"] == BANDS
-                 and x["window_s"] == w and x["wrong_of_reported"] == x["wrong_of_reported"]]
-        if wrong:
-            parts.append(f"\nConfidently wrong (> 5 cm) with the low bands: at most "
-                         f"{100 * max(wrong):.1f} % of the reported distances in any world and a "
-                         f"(median {100 * float(np.median(wrong)):.1f} %).\n")
+        parts.append(_wrong_line(rows, w))
     return "\n".join(parts)
+
+
+def _wrong_line(rows, w) -> str:
+    """Where the low bands are confidently wrong (> 5 cm) most often, beside the whole
+    band alone in the same world and a."""
+    def key(x):
+        return (x["world"], x["a_db"])
+    whole = {key(x): x for x in rows if x["method"] == "default" and x["window_s"] == w}
+    cases = sorted(((x["wrong"], x) for x in rows if x["method"] == BANDS and x["window_s"] == w),
+                   key=lambda t: t[0], reverse=True)
+    if not cases or cases[0][0] == 0.0:
+        return "\nConfidently wrong (> 5 cm) with the low bands: none, in every world and a.\n"
+    lines = ["\nConfidently wrong (> 5 cm) with the low bands, the worst worlds and a (% of "
+             "updates; of the reported distances in brackets; the whole band alone after the "
+             "slash):\n"]
+    for share, x in cases[:3]:
+        if share == 0.0:
+            break
+        y = whole.get(key(x))
+        alone = "-" if y is None else f"{100 * y['wrong']:.1f} % ({_pct(y['wrong_of_reported'])})"
+        lines.append(f"- {x['world']}, a {x['a_db']:g} dB (wall {x['d_m']:.2f} m): "
+                     f"{100 * share:.1f} % ({_pct(x['wrong_of_reported'])}) / {alone}")
+    return "\n".join(lines) + "\n"
 
 
 def _reach(rows, name) -> str:
