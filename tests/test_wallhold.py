@@ -487,10 +487,8 @@ def test_lost_estimate_brakes_then_stops_setpoints(after_loss):
 def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     """The shipped defaults, 1.5 s without an estimate while a 0.2 m/s disturbance
     pushes toward the wall for 1 s: on the wall position fused with the vehicle's
-    odometry the controller pushes back, where braking lets it drift. A wall that
-    moves (as an odometry bias does) is carried on with its velocity while the fused
-    distance's uncertainty, grown by that velocity's, allows: a shorter coast, then
-    braking."""
+    position the controller pushes back, where braking lets it drift. A moving wall
+    cannot be predicted: then it brakes as before."""
     config = WallHoldConfig(distance_m=0.4)
     push = lambda t_s: 0.2 if 4.0 <= t_s < 5.0 else 0.0      # noqa: E731
     wall = lambda t_s: wall_m_s                               # noqa: E731
@@ -500,18 +498,17 @@ def test_a_dropout_is_held_on_odometry_through_a_push_toward_the_wall(wall_m_s):
     braked = fly(config, odometry=False, **kw)
     states = {c.state for c in fused.commands if 4.3 <= c.t_s < 5.4}
     if wall_m_s:
-        # A wall moving at 0.1 m/s: predicted with its velocity, the fused distance is
-        # the true one within a few mm while coasting; its velocity's uncertainty ends
-        # the coast before coast_s, then zero velocity.
-        coasting = [c for c in fused.commands if c.state is HoldState.COASTING]
-        assert coasting and HoldState.BRAKING in states, states
-        for c in coasting:
-            true_m = fused.distance_m[int(round(c.t_s / SIM_DT_S))]
-            assert abs(config.distance_m + c.error_m - true_m) < 0.01, (c.t_s, c.error_m)
+        # A wall moving at 0.1 m/s: no prediction, the old failsafe: zero velocity
+        # lost_timeout_s after the last estimate (within one update), never coasting.
+        assert states <= {HoldState.BRAKING, HoldState.SUSPENDED}, states
+        last_estimate_s = max(t for t in np.arange(0.0, 3.9, 1.0 / ESTIMATE_HZ) + LATENCY_S
+                              if t < 3.9) - LATENCY_S
         braking = [c for c in fused.commands if c.t_s > 3.9 and c.state is HoldState.BRAKING]
-        assert braking[0].velocity_m_s == 0.0
-        assert braking[0].events == ("odometry no longer trusted: braking",)
-        assert braking[0].t_s < 3.9 + config.coast_s
+        assert braking and braking[0].velocity_m_s == 0.0
+        late_s = braking[0].t_s - last_estimate_s
+        assert config.lost_timeout_s <= late_s <= config.lost_timeout_s + 1.0 / config.rate_hz \
+            + 1e-6, late_s
+        assert not [c for c in fused.commands if c.state is HoldState.COASTING]
         return
     assert states == {HoldState.COASTING}, states
     assert "estimate lost: holding on odometry" in all_events(fused.commands)
@@ -563,6 +560,29 @@ def test_closing_while_backing_off_backs_away_harder():
     lowest = min(c.velocity_m_s for c in flight.commands)
     assert -config.max_speed_m_s - config.ff_limit_m_s - 1e-9 <= lowest < -0.35
     assert flight.after(3.0).min() > 0.25
+
+
+def test_a_dropout_is_held_on_a_biased_odometry():
+    """Odometry "velocity" (PX4), its velocity 0.2 m/s off the truth: the wall's
+    apparent velocity (that bias) is carried on through a 1.5 s dropout while the fused
+    distance's uncertainty, grown by that velocity's, allows; the fused distance is the
+    true one within a few mm meanwhile; then zero velocity before coast_s."""
+    config = WallHoldConfig(distance_m=0.4, odometry="velocity")
+    bias = lambda t_s: 0.2                                    # noqa: E731
+    flight = fly(config, start_m=0.4, seconds=7.0, seed=5, dropout=(3.9, 5.4), odometry=True,
+                 odometry_bias=bias)
+    coasting = [c for c in flight.commands if c.state is HoldState.COASTING]
+    assert coasting and "estimate lost: holding on odometry" in all_events(flight.commands)
+    for c in coasting:
+        true_m = flight.distance_m[int(round(c.t_s / SIM_DT_S))]
+        assert abs(config.distance_m + c.error_m - true_m) < 0.01, (c.t_s, c.error_m)
+    braking = [c for c in flight.commands if c.t_s > 3.9 and c.state is HoldState.BRAKING]
+    assert braking[0].velocity_m_s == 0.0
+    assert braking[0].events == ("odometry no longer trusted: braking",)
+    assert braking[0].t_s < 3.9 + config.coast_s
+    # The coast kept the bias compensated: the vehicle stayed put until it braked.
+    window = (flight.t_s >= 3.9) & (flight.t_s < braking[0].t_s)
+    assert np.abs(flight.distance_m[window] - 0.4).max() < 0.01
 
 
 def test_fault_brakes_at_once_and_names_the_fault():

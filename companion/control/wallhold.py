@@ -191,9 +191,10 @@ WALL_JUMP_M = 0.05
 ODOMETRY_DRIFT_M_S = 0.01
 #: A wall that looks still (its apparent velocity slower than this, m/s) is taken as
 #: still while coasting: predicted with zero velocity, as a still wall and an odometry
-#: without bias are (ArduCopter). Faster, the apparent velocity is carried on
-#: (an odometry bias, PX4) and its uncertainty grows the coast's standard deviation
-#: with the time since the last estimate, which ends the coast sooner.
+#: without bias are (ArduCopter). Faster: with odometry "position" a moving wall, which
+#: is not coasted on; with "velocity" the apparent velocity is carried on (that
+#: odometry's bias, PX4) and its uncertainty grows the coast's standard deviation with
+#: the time since the last estimate, which ends the coast sooner.
 STILL_WALL_M_S = 0.05
 #: Closing-speed check (odometry "velocity"): the distance shrinking faster than this (the acoustic rate
 #: alone, m/s) for CLOSING_S (s), closer than the set distance, while the command
@@ -721,8 +722,12 @@ class WallHoldController:
         no wall filter, a moving wall, longer than ``coast_s`` since the last estimate,
         or a standard deviation above ``coast_std_m``."""
         cfg = self._config
+        # A wall that moves in a position-held odometry's frame (odometry "position")
+        # moves: it cannot be predicted for seconds. In a velocity odometry's frame its
+        # apparent velocity is mostly that velocity's bias, carried on below.
+        fastest_m_s = cfg.ff_limit_m_s if cfg.odometry == "velocity" else STILL_WALL_M_S
         if (self._position_m is None or self._wall_x is None or not self._history
-                or self._wall_t_s is None or abs(self._wall_x[1]) > self._ff_limit_m_s()):
+                or self._wall_t_s is None or abs(self._wall_x[1]) > fastest_m_s):
             return None
         gap_s = now_s - self._wall_t_s
         var_m2 = max(self._wall_p[0, 0], 0.0) + (ODOMETRY_DRIFT_M_S * gap_s) ** 2
