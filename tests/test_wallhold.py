@@ -712,7 +712,8 @@ def test_set_config_keeps_state_and_applies_new_limits():
     ("kp_1_s", -1.0), ("ki_1_s2", 21.0), ("kd", -0.5), ("ff", 3.0),
     ("max_speed_m_s", 0.0), ("max_accel_m_s2", 0.0), ("deadband_m", 0.6),
     ("integral_limit_m_s", -0.1), ("lost_timeout_s", 0.0), ("brake_s", 11.0),
-    ("rate_hz", 5.0),
+    ("rate_hz", 5.0), ("ff_limit_m_s", -0.1), ("ff_limit_m_s", 6.0),
+    ("odometry", "gps"),
 ])
 def test_config_validation_names_the_key(key, value):
     assert key in WALLHOLD_KEYS

@@ -239,10 +239,10 @@ class WallHoldSupervisor:
     def velocity_toward(self, now_s: float, vehicle) -> float | None:
         """The vehicle's velocity toward a still wall along the sensor axis (m/s), as the
         estimator's rate hint wants it: the measured one less the odometry's velocity
-        bias that wall-hold measures against the acoustic distance while it holds
-        (:meth:`WallHoldController.velocity_offset_m_s`; PX4 SIH's EKF velocity is
-        0.1-0.4 m/s off the truth, and a hint that far off widens the estimator's
-        search); None when unknown or stale."""
+        bias that wall-hold measures against the acoustic distance while it holds with
+        ``wallhold.odometry = "velocity"`` (:meth:`WallHoldController.velocity_offset_m_s`;
+        PX4 SIH's EKF velocity is 0.1-0.4 m/s off the truth, and a hint that far off
+        widens the estimator's search); None when unknown or stale."""
         toward = self.measured_velocity_toward(now_s, vehicle)
         return None if toward is None else toward - self.controller.velocity_offset_m_s()
 
