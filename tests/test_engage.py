@@ -287,3 +287,26 @@ def test_autopilot_lost_disengages(setup):
 def test_user1_constant_is_mavlinks():
     assert MAV_CMD_USER_1 == m.MAV_CMD_USER_1 == 31010
     assert math.isfinite(CompanionConfig().wallhold.distance_m)
+
+
+@pytest.mark.parametrize("autopilot, given, used", [
+    (m.MAV_AUTOPILOT_ARDUPILOTMEGA, "auto", "position"),
+    (m.MAV_AUTOPILOT_PX4, "auto", "velocity"),
+    (m.MAV_AUTOPILOT_PX4, "position", "position"),
+    (m.MAV_AUTOPILOT_ARDUPILOTMEGA, "velocity", "velocity"),
+])
+def test_odometry_auto_follows_the_autopilot_the_heartbeat_names(autopilot, given, used):
+    """PX4 OFFBOARD flies velocity setpoints on its EKF velocity, ArduCopter GUIDED on a
+    position target: "auto" (the default) takes the heartbeat's word; a setting given
+    is kept."""
+    cfg = config(odometry=given) if given != "auto" else config()
+    assert cfg.wallhold.odometry == given
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, autopilot=autopilot, mode=PX4_OFFBOARD
+              if autopilot == m.MAV_AUTOPILOT_PX4 else GUIDED)
+    sup = WallHoldSupervisor(cfg)
+    sup.step(0.0, vehicle, None, None)
+    assert sup.controller.config.odometry == used
+    # A new configuration (a PARAM_SET) keeps the resolution.
+    sup.set_config(cfg)
+    assert sup.controller.config.odometry == used

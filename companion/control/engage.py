@@ -32,7 +32,7 @@ Rules (the autopilot keeps authority)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from companion.control.wallhold import (Command, HoldState, Measurement, axis_vector, body_from_ned,
                                         make_controller, velocity_along)
@@ -87,7 +87,9 @@ class WallHoldSupervisor:
 
     def __init__(self, config):
         self.config = config
-        self.controller = make_controller(config.wallhold)
+        #: What ``wallhold.odometry = "auto"`` resolved to for the autopilot last heard.
+        self._odometry = "position"
+        self.controller = make_controller(self._resolved(config.wallhold))
         #: A standing request: engage when the vehicle is next armed in GUIDED/OFFBOARD.
         self.requested = bool(config.wallhold.engage)
         self._next_setpoint_s = -math.inf
@@ -102,7 +104,23 @@ class WallHoldSupervisor:
     def set_config(self, config) -> None:
         """New settings (a PARAM_SET, a new set distance): the controller keeps its state."""
         self.config = config
-        self.controller.set_config(config.wallhold)      # adopts a changed set distance
+        self.controller.set_config(self._resolved(config.wallhold))  # adopts a changed set distance
+
+    def _resolved(self, wallhold):
+        """``wallhold`` with ``odometry = "auto"`` made what the autopilot flies its
+        velocity setpoints on (:meth:`_follow_autopilot`)."""
+        if wallhold.odometry != "auto":
+            return wallhold
+        return replace(wallhold, odometry=self._odometry)
+
+    def _follow_autopilot(self, vehicle) -> None:
+        """``odometry = "auto"``: PX4's OFFBOARD flies velocity setpoints on its EKF
+        velocity, ArduCopter's GUIDED on a position target (docs/wallhold.md); the
+        heartbeat says which autopilot this is."""
+        want = "velocity" if vehicle.is_px4 else "position"
+        if want != self._odometry:
+            self._odometry = want
+            self.controller.set_config(self._resolved(self.config.wallhold))
 
     @property
     def engaged(self) -> bool:
@@ -166,6 +184,7 @@ class WallHoldSupervisor:
              fault: str | None) -> HoldOutput:
         """Engage/disengage from the vehicle's state, run the controller, time setpoints."""
         texts: list[tuple[str, bool]] = []
+        self._follow_autopilot(vehicle)
         allowed = vehicle.autopilot_known(now_s) and vehicle.in_offboard_control()
         if self.engaged and not allowed:
             why = ("autopilot lost" if not vehicle.autopilot_known(now_s) else

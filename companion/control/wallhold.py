@@ -56,7 +56,10 @@ class WallHoldConfig:
         ``max_speed_m_s`` (a position-held odometry has no such bias).
     odometry : str
         What the autopilot flies velocity setpoints on, and so the frame the wall is
-        tracked in. ``"position"``: a position target that integrates them, on its EKF
+        tracked in. ``"auto"`` (the default): ``"velocity"`` when the autopilot's
+        heartbeat says PX4, else ``"position"`` (the wall-hold supervisor,
+        :class:`companion.control.engage.WallHoldSupervisor`, resolves it; this
+        controller alone treats it as ``"position"``). ``"position"``: a position target that integrates them, on its EKF
         position (ArduCopter's GUIDED); the wall is tracked against the local position
         and the velocity's slow offset from the position's rate (ArduCopter SITL:
         ~2 cm/s) is taken out. ``"velocity"``: its EKF velocity (PX4's OFFBOARD); the
@@ -106,7 +109,7 @@ class WallHoldConfig:
     # PX4 SIH's EKF velocity wanders 0.1-0.6 m/s off the truth for seconds
     # (benchmarks/results/sitl-px4.md); 0.3 (max_speed_m_s) could not compensate it.
     ff_limit_m_s: float = 1.0
-    odometry: str = "position"
+    odometry: str = "auto"
     max_accel_m_s2: float = 1.0
     deadband_m: float = 0.002
     # 0.2 let the integral wind up on the approach (ArduCopter's position target
@@ -151,7 +154,7 @@ WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
 #: The controllers ``wallhold.controller`` names (see :func:`make_controller`).
 CONTROLLERS = ("default", "paper")
 #: What ``wallhold.odometry`` may say the autopilot flies its setpoints on.
-ODOMETRIES = ("position", "velocity")
+ODOMETRIES = ("auto", "position", "velocity")
 
 #: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
 EVENT_MAX_CHARS = 45
