@@ -59,8 +59,9 @@ class WallHoldConfig:
         tracked in. ``"auto"`` (the default): ``"velocity"`` when the autopilot's
         heartbeat says PX4, else ``"position"`` (the wall-hold supervisor,
         :class:`companion.control.engage.WallHoldSupervisor`, resolves it; this
-        controller alone treats it as ``"position"``). ``"position"``: a position target that integrates them, on its EKF
-        position (ArduCopter's GUIDED); the wall is tracked against the local position
+        controller alone treats it as ``"position"``). ``"position"``: a position
+        target that integrates them, on its EKF position (ArduCopter's GUIDED); the
+        wall is tracked against the local position
         and the velocity's slow offset from the position's rate (ArduCopter SITL:
         ~2 cm/s) is taken out. ``"velocity"``: its EKF velocity (PX4's OFFBOARD); the
         wall is tracked against that velocity integrated, as it is, since its offset
