@@ -18,7 +18,8 @@ ratios out of reach are skipped), it
 2. renders one test flight (another session: other rpm pattern, jitter and noise) and
    puts the wall at each ``d`` in turn (the same rotor noise for every ``a``: the curve
    is not a sequence of independent draws);
-3. renders held-out no-wall audio (a third session) half a row gap off the rows;
+3. renders held-out no-wall audio (a third session, :data:`NOWALL_S` long) half a row
+   gap off the rows;
 4. runs both methods at windows 0.25 / 0.5 / 1 s and the adaptive one (the default
    method at 0.5 s with ``adaptive_window_s`` 1.5 s; the paper's method, which has no
    adaptive window, at 1.5 s beside it) and scores every update (the updates while the
@@ -82,6 +83,10 @@ WINDOWS_S = (0.25, 0.5, 1.0, ADAPTIVE_S)
 A_LEVELS_DB = (-10.0, -12.0, -14.0, -16.0, -18.0, -20.0, -22.0, -24.0, -26.0, -27.0, -28.0, -30.0, -32.0)
 A_LEVELS_QUICK_DB = (-14.0, -20.0, -24.0, -27.0, -30.0)
 MIN_WALL_M, MAX_WALL_M = 0.08, 1.0
+#: Held-out no-wall audio per world, s: long enough for a 1.5 s window's own phantoms
+#: (the vehicle's residue integrated until it crosses, then followed) to show; with
+#: 8 s they did not, while a 60 s hover showed them (bench_hover.py).
+NOWALL_S = 30.0
 ROOT = Path(__file__).resolve().parents[1]
 REAL_WAV = ROOT.parent / "shared" / "data" / "allMotors_70_mic1.wav"
 PNG = ROOT / "docs" / "detection.png"
@@ -752,7 +757,7 @@ def main(argv=None):
     world_list = worlds(quick)
     a_levels = A_LEVELS_QUICK_DB if quick else A_LEVELS_DB
     windows = WINDOWS_S
-    seconds = {"cal": 4.0, "test": 3.0, "nowall": 4.0} if quick else {"cal": 6.0, "test": 5.0, "nowall": 8.0}
+    seconds = {"cal": 4.0, "test": 3.0, "nowall": 4.0} if quick else {"cal": 6.0, "test": 5.0, "nowall": NOWALL_S}
     rows, theory, nowall = [], [], []
     for i, wd in enumerate(world_list):
         r, t, n = run_world(wd, i, a_levels, windows, seconds, log)
