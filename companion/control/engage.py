@@ -31,6 +31,7 @@ Rules (the autopilot keeps authority)
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
 
@@ -38,6 +39,8 @@ from companion.control.wallhold import (Command, HoldState, Measurement, axis_ve
                                         make_controller, velocity_along)
 # The COMMAND_LONG command that engages / disengages wall-hold (re-exported for the loop).
 from mavlink_bridge.messages import MAV_CMD_USER_1  # noqa: F401
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -121,6 +124,10 @@ class WallHoldSupervisor:
         if want != self._odometry:
             self._odometry = want
             self.controller.set_config(self._resolved(self.config.wallhold))
+            if self.config.wallhold.odometry == "auto":
+                log.info("wall-hold: PX4 flies velocity setpoints on its EKF velocity: "
+                         "odometry \"velocity\"" if want == "velocity" else
+                         "wall-hold: odometry \"position\"")
 
     @property
     def engaged(self) -> bool:
