@@ -2,7 +2,7 @@
 
 Run from a checkout after ``pip install .[plot]``::
 
-    nice -n 10 python benchmarks/bench_detection.py            # full grid, ~20 min on one core
+    nice -n 10 python benchmarks/bench_detection.py            # full grid, ~10 min on one core
     nice -n 10 python benchmarks/bench_detection.py --quick    # 3 worlds, a few minutes
 
 For every world of a grid (rotor model, source position, wall reflection coefficient
