@@ -55,9 +55,11 @@ and the hold oscillates (one such run during development: 26 estimates/s instead
 43, lagging 0.8 s); the "confident estimates per second" row shows it.
 
 The wall-hold set-up for PX4 (:data:`WALLHOLD_SETTINGS`, :data:`PX4_PARAMS`, applied
-before ``--set`` / ``--px4-param NAME=VALUE``): ``wallhold.odometry = "velocity"`` (PX4
-flies its setpoints on its EKF velocity: the wall is tracked in that frame, and the
-velocity's offset from the GPS-held position is the bias to compensate), and ``MPC_XY_VEL_P_ACC`` 4.0 (PARAM_SET before arming): PX4's default 1.8 follows a
+before ``--set`` / ``--px4-param NAME=VALUE``): the companion's defaults, whose
+``wallhold.odometry = "auto"`` becomes ``"velocity"`` on PX4's heartbeat (PX4 flies
+its setpoints on its EKF velocity: the wall is tracked in that frame, and the
+velocity's offset from the GPS-held position is the bias to compensate), and
+``MPC_XY_VEL_P_ACC`` 4.0 (PARAM_SET before arming): PX4's default 1.8 follows a
 velocity setpoint with a ~0.7 s lag, and the hold then swings by several cm.
 Every distance scored is the TRUE one, and so is the heading (the companion
 commands a yaw rate of 0; the vehicle hardly turns while PX4's EKF heading drifts: that
@@ -108,10 +110,9 @@ PLACE_TIMEOUT_S = 4.0
 PLACE_DRIFT_M = 0.15
 PLACE_ATTEMPTS = 6
 #: The wall-hold set-up for PX4 (docs/wallhold.md), applied before --set / --px4-param:
-#: PX4 flies velocity setpoints on its EKF velocity (not on a position target, as
-#: ArduCopter does), so the wall is tracked in that velocity's frame and its bias
-#: compensated ...
-WALLHOLD_SETTINGS = ["wallhold.odometry=velocity"]
+#: none beyond the defaults (odometry "auto" finds PX4, which flies velocity setpoints
+#: on its EKF velocity, not on a position target as ArduCopter does) ...
+WALLHOLD_SETTINGS: list[str] = []
 #: ... and PX4's multicopter velocity loop, at its default MPC_XY_VEL_P_ACC 1.8, follows
 #: a setpoint with a ~0.7 s lag (ArduCopter's: 0.15 s dead time + 0.35 s): 4.0 makes
 #: it ~0.15 s + 0.33 s, what the wall-hold defaults were tuned against.
