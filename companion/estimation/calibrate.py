@@ -233,7 +233,8 @@ def _with_line_comb(clutter, spectra, broadband, scale, analyser, thresholds):
     simulator's sessions it crossed a low band's threshold by up to 1.3 times, at
     0.25 m). Where the comb sits is learned here from the table itself: the delays
     where each row's tonal excess (``spectra - broadband``) has its strongest ripple
-    (:data:`LINE_COMB_FRACTION` of the row's largest) and every multiple of them,
+    (:data:`LINE_COMB_FRACTION` of the row's largest: every such cell, and every
+    multiple of each run's highest),
     widened by :data:`CLUTTER_WIDEN_CELLS` (and a cell more per multiple), moved to the
     first row's rpm as the clutter map is;
     rows without lines (:data:`LINE_COMB_MIN_DB`) add nothing. Their threshold is
@@ -256,6 +257,12 @@ def _with_line_comb(clutter, spectra, broadband, scale, analyser, thresholds):
         edges = np.flatnonzero(np.diff(np.concatenate([[0], strong.astype(int), [0]])))
         j_last = an.j_min + z.size - 1
         for a, b in zip(edges[::2], edges[1::2]):
+            # The run itself (a real motor's excess ripples broadly, not as one clean
+            # comb: on the shared recording one run spans 0.5-2.3 ms) ...
+            lo = int(round((an.j_min + a) * rpm[r])) - CLUTTER_WIDEN_CELLS
+            hi = int(round((an.j_min + b - 1) * rpm[r])) + CLUTTER_WIDEN_CELLS
+            cells.update(range(lo, hi + 1))
+            # ... and the multiples of its highest cell.
             j0 = an.j_min + a + int(np.argmax(z[a:b]))
             for k in range(1, j_last // j0 + 1):
                 j = int(round(k * j0 * rpm[r]))
