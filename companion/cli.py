@@ -388,10 +388,12 @@ def _calibrate_live(args, out) -> int:
         raise UserError(f"--seconds {args.seconds}: expected 1-590 (a motor test lasts at "
                         "most 600 s)")
     # SIGTERM and SIGHUP (a closed terminal) must stop the motors like Ctrl-C does: as
-    # KeyboardInterrupt they unwind through the motor-stop in record_free_field.
+    # KeyboardInterrupt they unwind through the motor-stop in record_free_field. SIGINT
+    # too, explicitly: a process started in the background by a shell inherits SIGINT
+    # ignored, and a `kill -INT` must still stop the motors (as `companion run` stops).
     previous = {}
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGHUP):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             previous[sig] = signal.signal(sig, signal.default_int_handler)
     try:
         with open_link(args.link, source_system=1, source_component=191) as link, \
