@@ -193,10 +193,14 @@ def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_
     true_m = np.array([float(r["true_distance_m"]) for r in rows])
     assert t[-1] > 33.0 and true_m[0] == pytest.approx(0.8, abs=0.01)
     # The height: on the ground (microphone 0.1 m above the floor), 1 m up, 0.5 m up.
-    height = np.array([float(r["true_height_m"]) for r in rows])
-    assert height[0] == pytest.approx(0.10, abs=1e-3)
-    assert np.all(np.abs(height[(t > 10.0) & (t < 16.0)] - 1.10) < 0.01)
-    assert np.all(np.abs(height[(t > 21.0) & (t < 32.0)] - 0.60) < 0.01)
+    # An empty cell is a slot before the simulator's height was known (run.csv's
+    # convention for anything unknown); nearly every slot has one.
+    height = np.array([float(r["true_height_m"] or "nan") for r in rows])
+    known = np.isfinite(height)
+    assert known.mean() > 0.95
+    assert height[known][0] == pytest.approx(0.10, abs=1e-3)
+    assert np.all(np.abs(height[known & (t > 10.0) & (t < 16.0)] - 1.10) < 0.01)
+    assert np.all(np.abs(height[known & (t > 21.0) & (t < 32.0)] - 0.60) < 0.01)
     assert "floor_m" in rows[0]
     assert "floor_median_abs_error_m" in m and "floor_detection_rate" in m
     # Holding 0.3 m from 18 s to the gust: the vehicle is there, and the estimate agrees.
