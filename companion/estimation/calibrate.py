@@ -184,7 +184,7 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     # noise of the bins it is absent from. Each band's null differs (fewer bins, other
     # lines): its thresholds are learned here as the whole band's are.
     bands = []
-    for top_hz in sub_band_tops_hz(config, psd.freqs_hz):
+    for top_hz in sub_band_tops_hz(config, analyser):
         cfg_b = band_config(config, top_hz)
         an_b = RippleAnalyser(psd.freqs_hz, cfg_b)
         _, thr_b, info_b, clutter_b = _learn_thresholds(
@@ -209,12 +209,13 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
         meta=meta)
 
 
-def sub_band_tops_hz(config: EstimatorConfig, freqs_hz: np.ndarray) -> list[float]:
+def sub_band_tops_hz(config: EstimatorConfig, analyser: RippleAnalyser) -> list[float]:
     """The tops of the low bands (from ``config.min_frequency_hz``) that calibration
     learns thresholds for and the estimator searches with ``sub_bands``, Hz: those of
     :data:`SUB_BAND_TOPS_HZ` well inside the whole band (below
-    :data:`SUB_BAND_OF_TOP` of its top) and wide enough (:data:`SUB_BAND_MIN_HZ`)."""
-    top = float(freqs_hz[RippleAnalyser(freqs_hz, config).band[-1]])
+    :data:`SUB_BAND_OF_TOP` of its top, ``analyser`` being the whole band's) and wide
+    enough (:data:`SUB_BAND_MIN_HZ`)."""
+    top = float(analyser.freqs_hz[-1])      # its frequencies are the band's
     return [f for f in SUB_BAND_TOPS_HZ
             if f <= SUB_BAND_OF_TOP * top and f - config.min_frequency_hz >= SUB_BAND_MIN_HZ]
 
