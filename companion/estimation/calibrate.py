@@ -178,7 +178,8 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
             "min_frequency_hz": config.min_frequency_hz, "max_frequency_hz": config.max_frequency_hz,
             "detrend_degree": config.detrend_degree, "zero_pad": config.zero_pad,
             "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info,
-            "clutter": clutter}
+            "clutter": clutter,
+            "line_comb_s": line_comb_delays_s(spectra, broadband, scale, analyser)}
     # The low bands: a wall that reflects only the lows (soft walls, curtains, foliage)
     # leaves its ripple there alone, and fitted over the whole band it drowns in the
     # noise of the bins it is absent from. Each band's null differs (fewer bins, other
@@ -190,8 +191,9 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
         _, thr_b, info_b, clutter_b = _learn_thresholds(
             frames, duties, spectra, broadband, mask, scale, an_b, sample_rate_hz, nfft,
             false_alarm, cfg_b)
-        clutter_b = _with_line_comb(clutter_b, spectra, broadband, scale, an_b, thr_b)
-        bands.append({"max_frequency_hz": top_hz, "n_cells": an_b.n_cells,
+        comb_b = line_comb_delays_s(spectra, broadband, scale, an_b)
+        clutter_b = _with_line_comb(clutter_b, comb_b, thr_b)
+        bands.append({"max_frequency_hz": top_hz, "n_cells": an_b.n_cells, "line_comb_s": comb_b,
                       "z_threshold": [round(float(t), 4) for t in thr_b],
                       "level_change_db": _learn_level_change(frames, an_b.band, nfft,
                                                              sample_rate_hz),
@@ -220,27 +222,21 @@ def sub_band_tops_hz(config: EstimatorConfig, analyser: RippleAnalyser) -> list[
             if f <= SUB_BAND_OF_TOP * top and f - config.min_frequency_hz >= SUB_BAND_MIN_HZ]
 
 
-def _with_line_comb(clutter, spectra, broadband, scale, analyser, thresholds):
-    """The clutter map ``clutter`` (None: none) with the rotor lines' comb added (for
-    the low bands: the lines are strongest in the lows; in the whole band the comb's
-    1.5 times threshold cost walls at its delays more than it saved, e.g. a four-rotor
-    vehicle's wall at 1.0 m, whose apparent distance sat in it).
+def line_comb_delays_s(spectra, broadband, scale, analyser) -> list[list[float]] | None:
+    """Delay ranges where the rotor lines' comb can sit, at the first row's rpm, s.
 
     The rotor lines sit at multiples of the blade-pass frequency; the dB difference
     carries their residue wherever a flight's line pattern (each rotor's rpm, their
     beating) differs from the table's, and a comb at spacing ``f`` in frequency is a
     peak at delay ``1 / f``: a wall at ``c / (2 f)``. Calibration's own windows share
-    the table's pattern and do not show it; a flight on another day does (in the
-    simulator's sessions it crossed a low band's threshold by up to 1.3 times, at
-    0.25 m). Where the comb sits is learned here from the table itself: the delays
-    where each row's tonal excess (``spectra - broadband``) has its strongest ripple
+    the table's pattern and do not show it; a flight on another day does. Where the
+    comb sits is learned here from the table itself: the delays where each row's tonal
+    excess (``spectra - broadband``) has its strongest ripple
     (:data:`LINE_COMB_FRACTION` of the row's largest: every such cell, and every
-    multiple of each run's highest),
-    widened by :data:`CLUTTER_WIDEN_CELLS` (and a cell more per multiple), moved to the
-    first row's rpm as the clutter map is;
-    rows without lines (:data:`LINE_COMB_MIN_DB`) add nothing. Their threshold is
-    :data:`LINE_COMB_FACTOR` times the band's (or the learned clutter threshold, if
-    higher)."""
+    multiple of each run's highest), widened by :data:`CLUTTER_WIDEN_CELLS` (and a
+    cell more per multiple), moved to the first row's rpm as the clutter map is; rows
+    without lines (:data:`LINE_COMB_MIN_DB`) add nothing. None: no row has lines.
+    """
     an = analyser
     rpm = rows_rpm(scale)
     cells: set[int] = set()
@@ -270,8 +266,8 @@ def _with_line_comb(clutter, spectra, broadband, scale, analyser, thresholds):
                 w = CLUTTER_WIDEN_CELLS + k - 1     # a far tooth is smeared by rpm jitter
                 cells.update(range(j - w, j + w + 1))
     if not cells:
-        return clutter
-    ranges = [] if clutter is None else [list(map(float, r)) for r in clutter["delays_s"]]
+        return None
+    ranges = []
     js = sorted(cells)
     start = prev = js[0]
     for j in js[1:] + [None]:
@@ -281,6 +277,23 @@ def _with_line_comb(clutter, spectra, broadband, scale, analyser, thresholds):
         ranges.append([round((start - 0.5) * an.dq_s, 8), round((prev + 0.5) * an.dq_s, 8)])
         if j is not None:
             start = prev = j
+    return ranges
+
+
+def _with_line_comb(clutter, comb_s, thresholds):
+    """The clutter map ``clutter`` (None: none) with the rotor lines' comb
+    (:func:`line_comb_delays_s`, None: none) added, for the low bands: the lines are
+    strongest in the lows (in the simulator's sessions a flight's comb crossed a low
+    band's threshold by up to 1.3 times, at 0.25 m). Its threshold is
+    :data:`LINE_COMB_FACTOR` times the band's (or the learned clutter threshold, if
+    higher). In the whole band the comb's 1.5 times threshold cost walls at its delays
+    more than it saved (a four-rotor vehicle's wall at 1.0 m, whose apparent distance
+    sat in it): there the comb's delays only say where the estimator looks for a comb
+    by its harmonic (``companion/estimation/comb.py``)."""
+    if not comb_s:
+        return clutter
+    ranges = [] if clutter is None else [list(map(float, r)) for r in clutter["delays_s"]]
+    ranges += comb_s
     merged: list[list[float]] = []
     for lo, hi in sorted(ranges):
         if merged and lo <= merged[-1][1]:

@@ -65,6 +65,9 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from companion.errors import ConfigError, TableError
+from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, PARTNER_HALF_CELLS,
+                                       PARTNER_SPREAD, CombMemory, comb_cells,
+                                       max_harmonic_ratio)
 from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
                                           floor_path_difference_m, height_from_floor_path_m,
                                           path_difference_m, speed_of_sound_m_s)
@@ -357,8 +360,15 @@ class RippleAnalyser:
                               f"reach of this FFT size ({max_m:.2f} m)")
         self.j_min = max(2, int(math.floor(q_lo / self.dq_s)))
         self.j_max = int(math.ceil(q_hi / self.dq_s))
+        # The extended cells (``analyse(extended=True)``) reach the doubles of the
+        # searched ones, where a comb's second peak lies (see comb.py).
+        self.j_ext = min(int(2 * self.j_max * (1 + PARTNER_SPREAD)) + PARTNER_HALF_CELLS + 1,
+                         self.n_fft_q // 2)
         self.c_m_s = c_m_s
         self.geometry = geo
+        self.harmonic_limit = max_harmonic_ratio(
+            (self.j_min + np.arange(self.j_max - self.j_min + 1)) * self.dq_s,
+            math.hypot(*geo), c_m_s)
         # Phase per Hz and per m/s of path rate (the first product of analyse_moving's
         # theta, which depends on nothing else).
         self._theta_per_rate = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :]
@@ -372,7 +382,7 @@ class RippleAnalyser:
         return valid is self.all_valid or bool(valid.all())
 
     def analyse(self, diff_db: np.ndarray, valid: np.ndarray, return_trend: bool = False,
-                spectrum: bool = True):
+                spectrum: bool = True, extended: bool = False):
         """Normalised ripple power ``z`` over the searched quefrency cells.
 
         Parameters
@@ -385,11 +395,14 @@ class RippleAnalyser:
             Also return the fitted slow trend of ``diff_db`` (dB, shape (M,)).
         spectrum : bool
             False: skip the cepstrum (``z`` is None), only fit the trend.
+        extended : bool
+            Return the cells up to ``j_ext`` (beyond the searched ones) too.
 
         Returns
         -------
-        ndarray, shape (j_max - j_min + 1,), or None
+        ndarray, shape (j_max - j_min + 1,) (``extended``: (j_ext - j_min + 1,)), or None
         """
+        j_top = (self.j_ext if extended else self.j_max) + 1
         if self._is_all_valid(valid):
             # Weights of one: the same fit as below without the products by one.
             coef = _solve(self._gram_1, self._vw_t_1 @ diff_db)
@@ -398,7 +411,7 @@ class RippleAnalyser:
                 return (None, trend) if return_trend else None
             resid = diff_db - trend
             var = float(resid @ resid) / self._n_valid_1
-            spec = np.fft.rfft(self.taper * resid, n=self.n_fft_q)[self.j_min:self.j_max + 1]
+            spec = np.fft.rfft(self.taper * resid, n=self.n_fft_q)[self.j_min:j_top]
             uu = self._uu_1
         else:
             w = valid.astype(float)
@@ -413,7 +426,7 @@ class RippleAnalyser:
             n_valid = max(float(w.sum()), 1.0)
             var = float(resid @ resid) / n_valid
             u = self.taper * w
-            spec = np.fft.rfft(u * resid, n=self.n_fft_q)[self.j_min:self.j_max + 1]
+            spec = np.fft.rfft(u * resid, n=self.n_fft_q)[self.j_min:j_top]
             uu = float(u @ u)
         power = spec.real ** 2 + spec.imag ** 2
         z = power / max(var * uu, 1e-300)
@@ -1029,6 +1042,13 @@ class DefaultEstimator(StreamingEstimator):
         #: throttle they were computed for.
         self._gain = None
         self._gain_cache: tuple = (None, None)
+        #: The cells of the last plain spectrum's comb pairs (comb.py; None: none), and
+        #: the known reflectors' cells (the floor) that are no comb.
+        self._comb = None
+        self._known_cells: list = []
+        self._comb_memory = CombMemory(config.window_s)
+        self._comb_prior = table.line_comb_delays_s
+        self._prior_cache: tuple = (None, None)
         # The level gate: what this vehicle's own noise does within a window (learned at
         # calibration), and never below the configured one.
         learned = table.level_change_db(config.window_s)
@@ -1257,10 +1277,31 @@ class DefaultEstimator(StreamingEstimator):
                 or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)
         # A hinted search replaces the plain spectrum (see _decide): do not compute it,
         # unless the floor is looked for where the height puts it (in the plain one).
-        z, trend = self.analyser.analyse(
+        an = self.analyser
+        z, trend = an.analyse(
             meas_db - ref_db, valid, return_trend=True,
-            spectrum=(full and not self._hinted_search()) or self._floor_prior_search())
-        self._gain = self._cell_gain(duty)
+            spectrum=(full and not self._hinted_search()) or self._floor_prior_search(),
+            extended=True)
+        candidates = self._comb_candidates(duty)
+        if z is not None and candidates is not None:
+            # The rotor lines' comb (comb.py) where the table says it can sit, found in
+            # each plain spectrum and kept while only the gate is searched.
+            lobe = 2 * self.config.zero_pad
+            self._comb = comb_cells(z, an.j_min, an.n_cells, an.harmonic_limit, lobe,
+                                    self._known_cells, candidates=candidates)
+            avg = self._comb_memory.update(t_s, z)
+            if avg is not None:
+                held = comb_cells(avg[0], an.j_min, an.n_cells, an.harmonic_limit, lobe,
+                                  self._known_cells, avg[1], candidates=candidates,
+                                  min_ratio=MIN_RATIO_AVERAGE, max_ratio=MAX_RATIO_AVERAGE)
+                if held is not None:
+                    self._comb = held if self._comb is None else self._comb | held
+        if z is not None:
+            z = z[:an.n_cells]
+        gain = self._cell_gain(duty)
+        if self._comb is not None:
+            gain = np.where(self._comb, 1e-6, 1.0 if gain is None else gain)
+        self._gain = gain
         if z is not None and self._gain is not None:
             z = z * self._gain
         return self._decide(t_s, z, trend, valid, plain)
@@ -1271,12 +1312,7 @@ class DefaultEstimator(StreamingEstimator):
             return None
         key = round(float(duty), 3)
         if key != self._gain_cache[0]:
-            an = self.analyser
-            # Clutter delays scale with 1 / rpm; the map is at the first row's rpm.
-            nu_s = (an.j_min + np.arange(an.n_cells)) * an.dq_s * self.table.relative_rpm(key)
-            hit = np.zeros(an.n_cells, dtype=bool)
-            for lo, hi in self._clutter[0]:
-                hit |= (nu_s >= lo) & (nu_s <= hi)
+            hit = self._cells_in(self._clutter[0], key)
             # A still-only (long) window integrates the vehicle's own residue there as
             # coherently as a wall's ripple, beyond what calibration's few long windows
             # show: it searches nothing in the clutter, which stays the configured
@@ -1285,6 +1321,26 @@ class DefaultEstimator(StreamingEstimator):
             inside = 1e-6 if self.still_only else self._clutter[1]
             self._gain_cache = (key, np.where(hit, inside, 1.0) if hit.any() else None)
         return self._gain_cache[1]
+
+    def _cells_in(self, ranges, duty: float) -> np.ndarray:
+        """Searched cells (bool, shape (n_cells,)) inside the delay ranges ``ranges``
+        of the table's first row at ``duty``: they scale with 1 / rpm."""
+        an = self.analyser
+        nu_s = (an.j_min + np.arange(an.n_cells)) * an.dq_s * self.table.relative_rpm(duty)
+        hit = np.zeros(an.n_cells, dtype=bool)
+        for lo, hi in ranges:
+            hit |= (nu_s >= lo) & (nu_s <= hi)
+        return hit
+
+    def _comb_candidates(self, duty: float):
+        """The cells where this vehicle's rotor-line comb can sit at ``duty`` (the
+        table's, see ``calibrate.line_comb_delays_s``), or None (no comb test)."""
+        if self._comb_prior is None:
+            return None
+        key = round(float(duty), 3)
+        if key != self._prior_cache[0]:
+            self._prior_cache = (key, self._cells_in(self._comb_prior, key))
+        return self._prior_cache[1]
 
     def _floor_prior_search(self) -> bool:
         """The floor is looked for in the plain spectrum: around the given height (no
@@ -1346,6 +1402,7 @@ class DefaultEstimator(StreamingEstimator):
         floor, excl = self._floor(t_s, z_plain, trend, valid,
                                   None if lo is None or hi <= lo else (lo, hi))
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
+        self._known_cells = floor_cells
         if z is not None and floor_cells:
             z = z.copy()
             for c_lo, c_hi in floor_cells:

@@ -124,6 +124,9 @@ class FreeFieldTable:
         clutter = self.cfar.get("clutter") if isinstance(self.cfar, dict) else None
         if clutter is not None and not self._is_clutter_map(clutter):
             problems.append("cfar.clutter is not a clutter map")
+        comb = self.cfar.get("line_comb_s") if isinstance(self.cfar, dict) else None
+        if comb is not None and not _is_delay_ranges(comb):
+            problems.append("cfar.line_comb_s is not a list of delay ranges")
         bands = self.cfar.get("bands") if isinstance(self.cfar, dict) else None
         if bands:
             try:
@@ -131,7 +134,9 @@ class FreeFieldTable:
                     thr = np.asarray(b["z_threshold"], dtype=float)
                     if not (float(b["max_frequency_hz"]) > 0.0 and int(b["n_cells"]) > 0
                             and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr))
-                            and (b.get("clutter") is None or self._is_clutter_map(b["clutter"]))):
+                            and (b.get("clutter") is None or self._is_clutter_map(b["clutter"]))
+                            and (b.get("line_comb_s") is None
+                                 or _is_delay_ranges(b["line_comb_s"]))):
                         raise ValueError
             except (TypeError, KeyError, ValueError, AttributeError):
                 problems.append("cfar.bands are not low-band thresholds")
@@ -142,12 +147,11 @@ class FreeFieldTable:
 
     def _is_clutter_map(self, clutter) -> bool:
         try:
-            ranges = np.asarray(clutter["delays_s"], dtype=float)
             thr = np.asarray(clutter["z_threshold"], dtype=float)
+            return bool(_is_delay_ranges(clutter["delays_s"])
+                        and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr)))
         except (TypeError, KeyError, ValueError):
             return False
-        return bool(ranges.ndim == 2 and ranges.shape[1] == 2 and np.all(np.isfinite(ranges))
-                    and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr)))
 
     # ------------------------------------------------------------------ lookup
     @property
@@ -243,6 +247,13 @@ class FreeFieldTable:
         return [tuple(r) for r in c["delays_s"]], thr
 
     @property
+    def line_comb_delays_s(self) -> list[tuple[float, float]] | None:
+        """Delay ranges where the rotor lines' comb can sit (``calibrate``'s, at the
+        first row's rpm, s); None for tables made before, or without rotor lines."""
+        comb = self.cfar.get("line_comb_s")
+        return [tuple(r) for r in comb] if comb else None
+
+    @property
     def sub_bands_hz(self) -> tuple[float, ...]:
         """Tops of the low bands calibration learned thresholds for, Hz (empty for tables
         made before, or too narrow to have any)."""
@@ -257,7 +268,7 @@ class FreeFieldTable:
             if float(b["max_frequency_hz"]) == float(max_frequency_hz):
                 cfar = {**self.cfar, "bands": [], "max_frequency_hz": float(max_frequency_hz),
                         **{k: b.get(k) for k in ("n_cells", "level_change_db", "windows",
-                                                 "clutter")}}
+                                                 "clutter", "line_comb_s")}}
                 return dataclasses.replace(self, cfar_z_threshold=np.asarray(
                     b["z_threshold"], dtype=float), cfar=cfar)
         raise TableError(f"the table has no thresholds for the band up to {max_frequency_hz:g} Hz "
@@ -364,6 +375,15 @@ class FreeFieldTable:
             raise TableError(f"{path}: {exc}") from exc
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise TableError(f"{path}: corrupt calibration table ({_one_line(exc)})") from exc
+
+
+def _is_delay_ranges(ranges) -> bool:
+    """``ranges`` is a list of finite ``[lo, hi]`` delay pairs, s."""
+    try:
+        a = np.asarray(ranges, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return bool(a.ndim == 2 and a.shape[1] == 2 and np.all(np.isfinite(a)))
 
 
 def _one_line(exc: BaseException) -> str:
