@@ -38,7 +38,10 @@ def machine() -> str:
 def provenance() -> str:
     """``date, commit (dirty), machine`` lines (Markdown) for the top of a results file."""
     commit = _git("rev-parse", "--short", "HEAD") or "unknown"
-    if _git("status", "--porcelain", "--untracked-files=no"):
+    # The benchmarks' own outputs do not make the code dirty: one benchmark's results
+    # file, written before the next benchmark runs, is not a change to what is measured.
+    if _git("status", "--porcelain", "--untracked-files=no", "--", ".",
+            ":(exclude)benchmarks/results", ":(exclude)docs/*.png"):
         commit += " + uncommitted changes"
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return f"- date: {now}\n- commit: {commit}\n- machine: {machine()}\n"

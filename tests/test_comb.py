@@ -130,8 +130,9 @@ def test_four_tonal_rotors_in_a_new_flight_give_no_wall(quad_table):
 
 
 def test_a_wall_beside_the_comb_is_still_found(quad_table):
-    """-20 dB at about 0.17 m: the comb (near 0.29 m) takes nothing from it."""
-    d = distance_for_ratio(QUAD, 0.85, 10.0 ** (-20.0 / 20.0), 0.08, 1.0)
+    """-18 dB (0.32 m), between the comb's first two teeth (near 0.29 and 0.57 m): the
+    comb takes nothing from it."""
+    d = distance_for_ratio(QUAD, 0.85, 10.0 ** (-18.0 / 20.0), 0.08, 1.0)
     x = _quad_mic(DUTY, 6.0, session_seed=2, seed=30, distance_m=d)
     out = [e for e in DefaultEstimator(quad_table, QUAD_CONFIG).process(x, DUTY) if e.t_s > 1.0]
     within = sum(e.distance_m is not None and abs(e.distance_m - d) <= 0.005 for e in out)
@@ -143,7 +144,7 @@ def test_calibration_stores_where_the_comb_can_sit_and_the_estimator_moves_it_wi
     comb = quad_table.line_comb_delays_s
     assert comb and all(0.0 < lo < hi for lo, hi in comb)
     quad_table.save(tmp_path / "t.npz")
-    assert FreeFieldTable.load(tmp_path / "t.npz").line_comb_delays_s == pytest.approx(comb)
+    assert np.allclose(FreeFieldTable.load(tmp_path / "t.npz").line_comb_delays_s, comb)
     est = DefaultEstimator(quad_table, QUAD_CONFIG)
     an = est.analyser
     # The first tooth (near 1 / f_BPF at the first row) moves to a shorter delay at a

@@ -332,10 +332,12 @@ def _learn_level_change(frames, band, nfft: int, fs: float) -> list:
     return out
 
 
-def _gumbel_threshold(maxima: np.ndarray, false_alarm: float, floor: float) -> float:
+def _gumbel_threshold(maxima: np.ndarray, false_alarm: float, floor: float,
+                      min_std: float = 0.0) -> float:
     """Threshold with ``false_alarm`` of a Gumbel fit (method of moments) to maxima,
-    never below their 99th percentile or ``floor``."""
-    beta = max(float(np.std(maxima)) * math.sqrt(6.0) / math.pi, 1e-3)
+    the maxima's spread taken as at least ``min_std``, never below their 99th
+    percentile or ``floor``."""
+    beta = max(max(float(np.std(maxima)), min_std) * math.sqrt(6.0) / math.pi, 1e-3)
     mu = float(np.mean(maxima)) - EULER_GAMMA * beta
     thr = mu - beta * math.log(-math.log(1.0 - false_alarm))
     return max(thr, float(np.quantile(maxima, 0.99)), floor)
@@ -453,36 +455,58 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
 
 def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, theory: float):
     """Per window length: the threshold of the quiet cells and of the clutter cells
-    (the same without clutter), and what the fit was."""
+    (the same without clutter), and what the fit was.
+
+    Each window length's maxima give their own Gumbel fit, but its scale (the maxima's
+    spread) is never below the median over all the lengths fitted: the spread of the
+    no-wall maxima is the vehicle's, not the window's (a held-out flight's at 0.25 /
+    0.5 / 1 s: std 2.4 / 2.6 / 2.9), while one length's few dozen windows can come out
+    far too tight (calibration's 0.5 s: 1.5, against 2.2-2.5 for the others, in several
+    worlds of the detection benchmark, whose flights then gave walls in 2-4 % of their
+    no-wall updates), and the threshold with it.
+    """
+    fitted = [(w, per_window) for w, per_window in zip(CFAR_WINDOWS_S, cases)
+              if len(per_window) >= MIN_WINDOWS_FOR_FIT]
+    maxima = {}
+    for window_s, per_window in fitted:
+        plain, cluttered = [], []
+        for z, r in per_window:
+            hit = clutter[np.clip(_nu_cells(z.size, j_min, r), 0, clutter.size - 1)]
+            plain.append(float(z[~hit].max()) if (~hit).any() else 0.0)
+            cluttered.append(float(z[hit].max()) if hit.any() else 0.0)
+        maxima[window_s] = (np.array(plain), np.array(cluttered))
+    if maxima:
+        min_std = float(np.median([m[0].std() for m in maxima.values()]))
+        min_std_clutter = float(np.median([m[1].std() for m in maxima.values()]))
+    else:
+        min_std = min_std_clutter = 0.0
     thresholds, clutter_thresholds, info = [], [], []
-    for window_s, per_window in zip(CFAR_WINDOWS_S, cases):
-        if len(per_window) >= MIN_WINDOWS_FOR_FIT:
-            plain, cluttered = [], []
-            for z, r in per_window:
-                hit = clutter[np.clip(_nu_cells(z.size, j_min, r), 0, clutter.size - 1)]
-                plain.append(float(z[~hit].max()) if (~hit).any() else 0.0)
-                cluttered.append(float(z[hit].max()) if hit.any() else 0.0)
+    for window_s in CFAR_WINDOWS_S:
+        if window_s in maxima:
+            plain, cluttered = maxima[window_s]
             # Two regions, each at half the false-alarm rate: their union has it.
             p_each = false_alarm / 2.0 if clutter.any() else false_alarm
-            thr = _gumbel_threshold(np.array(plain), p_each, THEORY_FLOOR_FRACTION * theory)
+            thr = _gumbel_threshold(plain, p_each, THEORY_FLOOR_FRACTION * theory, min_std)
             # The clutter's own fit, its excess over the common threshold widened by a
             # margin: the residue depends on where between two rows the throttle is, and
             # calibration sees only the rows' own throttles.
             if clutter.any():
-                fit = _gumbel_threshold(np.array(cluttered), p_each,
-                                        THEORY_FLOOR_FRACTION * theory)
+                fit = _gumbel_threshold(cluttered, p_each, THEORY_FLOOR_FRACTION * theory,
+                                        min_std_clutter)
                 clutter_thresholds.append(thr + CLUTTER_MARGIN * max(fit - thr, 0.0))
             else:
                 clutter_thresholds.append(thr)
-            info.append({"window_s": window_s, "n": len(per_window), "fit": "gumbel",
-                         "mean_max_z": round(float(np.mean(plain)), 3)})
+            info.append({"window_s": window_s, "n": plain.size, "fit": "gumbel",
+                         "mean_max_z": round(float(np.mean(plain)), 3),
+                         "std_max_z": round(float(np.std(plain)), 3)})
         else:
             # Too few windows to fit: the noise-only value is far too low for real
             # residue (fitted thresholds run 1.5-2.5 times it), so be conservative:
             # twice the theory, and never below a threshold fitted for a shorter window.
             thr = max([FALLBACK_THEORY_FACTOR * theory] + thresholds)
             clutter_thresholds.append(max([thr] + clutter_thresholds))
-            info.append({"window_s": window_s, "n": len(per_window), "fit": "fallback"})
+            info.append({"window_s": window_s, "n": len(cases[CFAR_WINDOWS_S.index(window_s)]),
+                         "fit": "fallback"})
             log.warning("free-field recordings too short to learn the threshold for a %.2f s "
                         "window; using a conservative %.1f", window_s, thr)
         thresholds.append(thr)
