@@ -31,10 +31,10 @@ DUTY = 0.525                                   # half a gap off the rows
 CONFIG = EstimatorConfig(source_axial_m=0.12, window_s=0.5)
 
 
-def _mic(duty, seconds, session_seed, seed, distance_m=None):
+def _mic(duty, seconds, session_seed, seed, distance_m=None, layout=LAYOUT):
     src = render_rotor_sources(FS_HZ, seconds, duty, ROTOR_B, session_seed=session_seed, seed=seed)
     wall = None if distance_m is None else Wall(0.85)
-    return compose_microphone(src, FS_HZ, LAYOUT, wall, distance_m, seed=seed + 1)
+    return compose_microphone(src, FS_HZ, layout, wall, distance_m, seed=seed + 1)
 
 
 @pytest.fixture(scope="module")

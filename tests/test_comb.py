@@ -18,8 +18,8 @@ from companion.estimation.comb import CombMemory, comb_cells
 from companion.estimation.estimator import DefaultEstimator, EstimatorConfig, RippleAnalyser
 from companion.estimation.physics import path_difference_m
 from companion.estimation.table import FreeFieldTable
-from sim.worlds import RotorLayout, Wall, compose_microphone, distance_for_ratio, render_rotor_sources
-from test_clutter import ROTOR_B
+from sim.worlds import RotorLayout, distance_for_ratio
+from test_clutter import _mic
 
 FS_HZ = 44100
 NFFT = 2048
@@ -110,9 +110,7 @@ def test_the_memory_averages_what_it_holds_until_it_is_full():
 
 
 def _quad_mic(duty, seconds, session_seed, seed, distance_m=None):
-    src = render_rotor_sources(FS_HZ, seconds, duty, ROTOR_B, session_seed=session_seed, seed=seed)
-    wall = None if distance_m is None else Wall(0.85)
-    return compose_microphone(src, FS_HZ, QUAD, wall, distance_m, seed=seed + 1)
+    return _mic(duty, seconds, session_seed, seed, distance_m, layout=QUAD)
 
 
 @pytest.fixture(scope="module")
