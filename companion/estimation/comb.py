@@ -20,9 +20,9 @@ no wall's in this update.
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
-from scipy.stats import gamma
 
 #: Where the pair's second member is looked for: within this many cells of twice the
 #: first's cell, and a share of the delay more -- a comb's teeth sit where the rotors'
@@ -250,12 +250,16 @@ class CombMemory:
     def significance(self, n_cells: int) -> float:
         """What the largest of ``n_cells`` cells of the average reaches once in
         :data:`FALSE_PAIR` averages without a ripple: the mean of ``n_eff``
-        independent ``Exp(1)`` is ``Gamma(n_eff, 1 / n_eff)``."""
+        independent ``Exp(1)`` is ``Gamma(n_eff, 1 / n_eff)``, whose upper quantile is
+        taken from the Wilson-Hilferty cube-root normal approximation (within 3 % of
+        the exact one from 2 windows on, and above it; scipy.stats would cost
+        ``companion estimate`` 0.7 s of start-up for the same number)."""
         key = (self._n_eff, n_cells)
         sig = self._sig_cache.get(key)
         if sig is None:
-            sig = self._sig_cache[key] = float(
-                gamma.isf(FALSE_PAIR / n_cells, self._n_eff) / self._n_eff)
+            k = self._n_eff
+            z = NormalDist().inv_cdf(1.0 - FALSE_PAIR / n_cells)
+            sig = self._sig_cache[key] = (1.0 - 1.0 / (9.0 * k) + z / math.sqrt(9.0 * k)) ** 3
         return sig
 
     def reset(self) -> None:
