@@ -105,8 +105,8 @@ def test_the_memory_averages_what_it_holds_until_it_is_full():
     _, significance = [mem.update(t, np.full(4, 2.0)) for t in (1.0, 1.5)][-1]
     assert two > significance(5) > 1.0
     assert significance(20) > significance(5)
-    mem.reset()
-    assert mem.update(3.0, np.ones(4)) is None
+    # Time going back (a new stream) starts it again.
+    assert mem.update(1.0, np.ones(4)) is None
 
 
 def _quad_mic(duty, seconds, session_seed, seed, distance_m=None):

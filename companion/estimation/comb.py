@@ -41,6 +41,7 @@ def significance_z(n_cells: int) -> float:
     :data:`FALSE_PAIR` updates without a ripple (``z ~ Exp(1)``)."""
     return math.log(n_cells / FALSE_PAIR)
 
+
 #: Five times the harmonic a single reflection can leave, and never below a floor.
 #: The margin: noise adds its own mean (1) to the second peak and multiple
 #: reflections add theirs; a hard wall 0.15 m ahead (a = -10 dB) left 0.06 where the
@@ -261,7 +262,3 @@ class CombMemory:
             z = NormalDist().inv_cdf(1.0 - FALSE_PAIR / n_cells)
             sig = self._sig_cache[key] = (1.0 - 1.0 / (9.0 * k) + z / math.sqrt(9.0 * k)) ** 3
         return sig
-
-    def reset(self) -> None:
-        """Forget the average (the throttle moved the comb away)."""
-        self._mean = None

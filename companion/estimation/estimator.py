@@ -23,7 +23,10 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    ``z(q) = |C(q)|^2 / (sigma^2 sum w^2)`` is the ripple power at quefrency ``q``
    normalised by the noise of ``L`` itself (``z ~ Exp(1)`` for pure noise).
 5. Only quefrencies of walls in ``[min_distance_m, max_distance_m]`` are searched
-   (liftering); the peak is refined by Gaussian interpolation.
+   (liftering); the peak is refined by Gaussian interpolation. Where the table says
+   the vehicle's rotor-line comb can sit, a peak with a peak of its own at twice its
+   delay, stronger than a single reflection's harmonic, is that comb and no wall
+   (:mod:`companion.estimation.comb`): its cells are not searched in that update.
 6. Detection when ``z`` exceeds the CFAR threshold that calibration learned from the
    free-field recordings themselves (see :mod:`companion.estimation.calibrate`).
 7. :class:`~companion.estimation.tracker.WallTracker`: M-of-N confirmation, gating, a Kalman
