@@ -53,6 +53,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import procstat  # noqa: E402
+import resultfile  # noqa: E402
 
 from companion.process.app import Companion
 from companion.process.audio import ArraySource
@@ -341,14 +342,6 @@ def side_by_side(table_path: Path, wav: Path, baseline_rev: str, seconds: float,
 
 
 # ------------------------------------------------------------------ report
-def git_describe(repo: Path) -> str:
-    try:
-        return subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty"],
-                              check=True, capture_output=True, text=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def machine() -> str:
     model = platform.processor() or platform.machine()
     try:
@@ -391,7 +384,7 @@ def main(argv=None):
     started = time.strftime("%Y-%m-%d %H:%M")
     t_start = time.monotonic()
     host = machine()
-    commit = git_describe(REPO)
+    commit = resultfile.commit_label()
     log = lambda msg: print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
     log("calibrating the simulated vehicle")
     duties = (0.40, 0.45, 0.50, 0.55, 0.60)

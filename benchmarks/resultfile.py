@@ -35,14 +35,20 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def provenance() -> str:
-    """``date, commit (dirty), machine`` lines (Markdown) for the top of a results file."""
+def commit_label() -> str:
+    """The short commit, with `` + uncommitted changes`` when the tree differs from it."""
     commit = _git("rev-parse", "--short", "HEAD") or "unknown"
     # The benchmarks' own outputs do not make the code dirty: one benchmark's results
     # file, written before the next benchmark runs, is not a change to what is measured.
     if _git("status", "--porcelain", "--untracked-files=no", "--", ".",
             ":(exclude)benchmarks/results", ":(exclude)docs/*.png"):
         commit += " + uncommitted changes"
+    return commit
+
+
+def provenance() -> str:
+    """``date, commit (dirty), machine`` lines (Markdown) for the top of a results file."""
+    commit = commit_label()
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return f"- date: {now}\n- commit: {commit}\n- machine: {machine()}\n"
 
