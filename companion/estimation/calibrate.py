@@ -465,10 +465,10 @@ def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, 
     worlds of the detection benchmark, whose flights then gave walls in 2-4 % of their
     no-wall updates), and the threshold with it.
     """
-    fitted = [(w, per_window) for w, per_window in zip(CFAR_WINDOWS_S, cases)
-              if len(per_window) >= MIN_WINDOWS_FOR_FIT]
     maxima = {}
-    for window_s, per_window in fitted:
+    for window_s, per_window in zip(CFAR_WINDOWS_S, cases):
+        if len(per_window) < MIN_WINDOWS_FOR_FIT:
+            continue
         plain, cluttered = [], []
         for z, r in per_window:
             hit = clutter[np.clip(_nu_cells(z.size, j_min, r), 0, clutter.size - 1)]
@@ -481,7 +481,7 @@ def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, 
     else:
         min_std = min_std_clutter = 0.0
     thresholds, clutter_thresholds, info = [], [], []
-    for window_s in CFAR_WINDOWS_S:
+    for window_s, per_window in zip(CFAR_WINDOWS_S, cases):
         if window_s in maxima:
             plain, cluttered = maxima[window_s]
             # Two regions, each at half the false-alarm rate: their union has it.
@@ -505,8 +505,7 @@ def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, 
             # twice the theory, and never below a threshold fitted for a shorter window.
             thr = max([FALLBACK_THEORY_FACTOR * theory] + thresholds)
             clutter_thresholds.append(max([thr] + clutter_thresholds))
-            info.append({"window_s": window_s, "n": len(cases[CFAR_WINDOWS_S.index(window_s)]),
-                         "fit": "fallback"})
+            info.append({"window_s": window_s, "n": len(per_window), "fit": "fallback"})
             log.warning("free-field recordings too short to learn the threshold for a %.2f s "
                         "window; using a conservative %.1f", window_s, thr)
         thresholds.append(thr)

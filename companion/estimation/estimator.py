@@ -1281,11 +1281,13 @@ class DefaultEstimator(StreamingEstimator):
         # A hinted search replaces the plain spectrum (see _decide): do not compute it,
         # unless the floor is looked for where the height puts it (in the plain one).
         an = self.analyser
+        candidates = self._comb_candidates(duty)
+        # The cells beyond the searched ones only for the comb test (none without the
+        # table's comb delays).
         z, trend = an.analyse(
             meas_db - ref_db, valid, return_trend=True,
             spectrum=(full and not self._hinted_search()) or self._floor_prior_search(),
-            extended=True)
-        candidates = self._comb_candidates(duty)
+            extended=candidates is not None)
         if z is not None and candidates is not None:
             # The rotor lines' comb (comb.py) where the table says it can sit, found in
             # each plain spectrum and kept while only the gate is searched.
