@@ -16,7 +16,8 @@ import pytest
 from companion.errors import TableError
 from companion.estimation.bands import SAME_WALL_M, BandEstimator, band_config
 from companion.estimation.calibrate import build_table
-from companion.estimation.estimator import DefaultEstimator, Estimate, EstimatorConfig, make_estimator
+from companion.estimation.estimator import (DefaultEstimator, Estimate, EstimatorConfig, RippleAnalyser,
+                                           make_estimator)
 from companion.estimation.table import FreeFieldTable
 from conftest import FS_HZ, FS_LOW_HZ
 from sim.acoustics import SourceParams, write_wav
@@ -157,11 +158,16 @@ def test_the_choice_between_the_whole_band_and_a_low_band(table):
     assert est._pick(held, [_estimate(0.5, 9 * thr_low), _estimate(None, 0.0)]) is held
 
 
-def test_the_low_bands_search_from_two_of_their_resolution_cells():
+def test_a_low_band_searches_from_its_own_nearest_delay():
     cfg = band_config(EstimatorConfig(), 5000.0)
     assert cfg.max_frequency_hz == 5000.0 and not cfg.sub_bands and cfg.adaptive_window_s == 0.0
-    # c / (2 * 4700 Hz) = 3.65 cm per cell.
-    assert cfg.min_distance_m == pytest.approx(2 * 343.2 / (2 * 4700.0), rel=0.01)
+    freqs = np.fft.rfftfreq(2048, 1.0 / FS_HZ)
+    low, whole = RippleAnalyser(freqs, cfg), RippleAnalyser(freqs, EstimatorConfig())
+    # 3 ripple periods over 0.3-5 kHz: 0.64 ms, 0.11 m on the axis (rounded up to the
+    # band's next cell); the whole band's nearest stays the configured 0.03 m.
+    three_m = 3 * 343.2 / (2 * (low.freqs_hz[-1] - low.freqs_hz[0]))
+    assert three_m <= low.nearest_m < three_m + low.dq_s * 343.2 / 2
+    assert whole.nearest_m == pytest.approx(0.03, abs=0.002)
 
 
 def _without_bands(table, tmp_path):

@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from companion.errors import ConfigError
 from companion.estimation.calibrate import build_table
 from companion.estimation.estimator import (EstimatorConfig, PaperEstimator, RippleAnalyser,
-                                            make_estimator, quality_from_margin)
+                                            make_estimator, nearest_ripple_periods, quality_from_margin)
 from companion.estimation.physics import speed_of_sound_m_s
 from companion.estimation.spectra import SegmentPSD
 from sim.acoustics import Geometry, SourceParams, render_recording
@@ -319,3 +320,27 @@ def test_scalar_geometry_matches_the_array_form():
             q = 2 * d + 0.001
             assert distance_from_path_difference_m(q, 0.15, h) == float(
                 distance_from_path_difference_m(np.array(q), 0.15, h))
+
+
+@pytest.mark.parametrize("fs_hz, nfft", [(22050, 1024), (44100, 2048), (16000, 512)])
+@pytest.mark.parametrize("degree", [2, 4, 6])
+def test_no_delay_with_fewer_ripple_periods_than_the_trend_leaves_is_searched(fs_hz, nfft, degree):
+    """The nearest searched delay puts at least degree / 2 + 1 ripple periods over the
+    band, and it is the configured distance's wherever that is farther."""
+    freqs = np.fft.rfftfreq(nfft, 1.0 / fs_hz)
+    cfg = EstimatorConfig(detrend_degree=degree)
+    an = RippleAnalyser(freqs, cfg)
+    width_hz = an.freqs_hz[-1] - an.freqs_hz[0]
+    periods = an.j_min * an.dq_s * width_hz
+    assert periods >= nearest_ripple_periods(degree) == degree / 2 + 1
+    # One cell nearer has too few periods, or is nearer than min_distance_m.
+    assert (periods - an.dq_s * width_hz < nearest_ripple_periods(degree)
+            or an.nearest_m <= cfg.min_distance_m)
+    # The range is searched from there: the analyser's first cell is its nearest.
+    assert an.distance_of_delay(an.j_min * an.dq_s) == pytest.approx(an.nearest_m)
+
+
+def test_a_search_range_inside_the_nearest_delay_is_a_config_error():
+    freqs = np.fft.rfftfreq(1024, 1.0 / 22050)
+    with pytest.raises(ConfigError, match="nearest distance"):
+        RippleAnalyser(freqs, EstimatorConfig(min_distance_m=0.01, max_distance_m=0.05))

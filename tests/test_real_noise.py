@@ -55,3 +55,20 @@ def test_a_noise_burst_on_real_motor_noise_never_reads_as_a_wall(real):
     touched = [e for e in ups if start_s < e.t_s < start_s + length_s + est.config.window_s + 0.05]
     assert touched and not [e.distance_m for e in touched if e.distance_m is not None]
     assert any((e.reason or "").startswith("sound level") for e in touched)
+
+
+@pytest.mark.parametrize("window_s", [0.5, 1.0])
+def test_real_motor_noise_without_a_wall_gives_a_distance_in_at_most_1_percent(real_wav, window_s):
+    """No wall modelled in (searched to 1.0 m, short of the room's own reflector near
+    1.27 m): the motors' spectrum changing shape late in the recording left residue at
+    0.03-0.04 m, fewer than 3 ripple periods over the 0.3-10.2 kHz band, that read as a
+    wall in 3 % (0.5 s) and 8 % (1 s) of updates before the nearest delay searched was
+    kept at 3 periods."""
+    x, fs = read_wav(real_wav)
+    cfg = EstimatorConfig(window_s=window_s, max_distance_m=1.0)
+    table = build_table({DUTY: x[:int(14 * fs)]}, fs, config=cfg)
+    est = DefaultEstimator(table, cfg)
+    ups = [e for e in est.process(x[int(16 * fs):].astype(np.float32), DUTY)
+           if e.reason != "filling window"]
+    assert len(ups) > 500
+    assert np.mean([e.distance_m is not None for e in ups]) <= 0.01

@@ -32,11 +32,6 @@ from companion.estimation.table import FreeFieldTable
 
 #: The main estimate's reason that a low band may replace.
 NO_WALL = "no wall detected"
-#: A low band's nearest distance is this many of its resolution cells (c / 2B) away:
-#: nearer, a ripple has less than a period or two over the band, which the detrending
-#: takes for the spectrum's shape (on the real recording the 0.3-5 kHz band put
-#: phantoms at 0.02-0.05 m, up to 5 times its threshold).
-MIN_CELLS = 2.0
 #: A low band's wall replaces a main-band distance only within this of it, m (the same
 #: wall, measured where its ripple is); farther, it is another reflector, and the whole
 #: band, with its finer resolution and all its bins, is believed.
@@ -48,12 +43,16 @@ IDLE_MARGIN = 3.0
 
 def band_config(config: EstimatorConfig, max_frequency_hz: float) -> EstimatorConfig:
     """The settings of the low band up to ``max_frequency_hz``: the same, over
-    ``config.min_frequency_hz``-``max_frequency_hz``, searched from :data:`MIN_CELLS`
-    resolution cells on (calibration learns its thresholds with these settings)."""
-    width_hz = max_frequency_hz - config.min_frequency_hz
-    near_m = MIN_CELLS * config.speed_of_sound_m_s / (2.0 * width_hz)
+    ``config.min_frequency_hz``-``max_frequency_hz`` (calibration learns its thresholds
+    with these settings).
+
+    Its nearest distance follows from its own width: no delay with fewer than
+    :func:`~companion.estimation.estimator.nearest_ripple_periods` periods over the
+    band is searched (``RippleAnalyser``), farther out than the whole band's (on the
+    real recording, nearer than 2 periods the 0.3-5 kHz band put phantoms at
+    0.02-0.05 m, up to 5 times its threshold)."""
     return replace(config, max_frequency_hz=max_frequency_hz, adaptive_window_s=0.0,
-                   sub_bands=False, min_distance_m=max(config.min_distance_m, near_m))
+                   sub_bands=False)
 
 
 class BandEstimator:

@@ -23,7 +23,9 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    ``z(q) = |C(q)|^2 / (sigma^2 sum w^2)`` is the ripple power at quefrency ``q``
    normalised by the noise of ``L`` itself (``z ~ Exp(1)`` for pure noise).
 5. Only quefrencies of walls in ``[min_distance_m, max_distance_m]`` are searched
-   (liftering); the peak is refined by Gaussian interpolation. Where the table says
+   (liftering), and none with fewer ripple periods over the band than
+   :func:`nearest_ripple_periods` (the trend fit leaves the spectrum's slow changes
+   there); the peak is refined by Gaussian interpolation. Where the table says
    the vehicle's rotor-line comb can sit, a peak with a peak of its own at twice its
    delay, stronger than a single reflection's harmonic, is that comb and no wall
    (:mod:`companion.estimation.comb`): its cells are not searched in that update.
@@ -104,6 +106,9 @@ GATE_THRESHOLD_FLOOR = 0.5
 #: The band ends below this fraction of the Nyquist frequency: sound cards' anti-alias
 #: filters roll off above it, and the ripple there is the filter's, not the wall's.
 BAND_TOP_OF_NYQUIST = 0.93
+#: The nearest delay searched puts at least this many ripple periods over the band
+#: beyond half the detrend's degree (see :func:`nearest_ripple_periods`).
+NEAREST_PERIODS_BEYOND_TREND = 1.0
 #: The farthest distance searched keeps its delay below this fraction of the largest
 #: delay the FFT resolves (beyond it the ripple's peak wraps around).
 MAX_DELAY_OF_NYQUIST = 0.9
@@ -282,6 +287,29 @@ def quality_from_margin(z: float, threshold_z: float) -> int:
 
 
 # --------------------------------------------------------------------------- ripple analysis
+def nearest_ripple_periods(detrend_degree: int) -> float:
+    """Fewest ripple periods over the band that a searched delay must put there.
+
+    A Legendre polynomial of degree ``n`` has ``n`` zeros over the band: the trend fit
+    absorbs slow shapes of up to about ``n / 2`` periods, and what it leaves of a
+    spectrum's slow changes (real motors' spectra change shape within seconds) sits
+    just beyond, at the nearest delays. On the shared real recording (band
+    0.3-10.2 kHz, degree 4) such residue read as a wall at 0.03-0.04 m, 1.6-2.2
+    periods, in 3-8 % of no-wall updates, and in none from 3 periods on.
+
+    Parameters
+    ----------
+    detrend_degree : int
+        Degree of the trend fit (``EstimatorConfig.detrend_degree``).
+
+    Returns
+    -------
+    float
+        ``detrend_degree / 2 + NEAREST_PERIODS_BEYOND_TREND`` (3 for the default 4).
+    """
+    return 0.5 * detrend_degree + NEAREST_PERIODS_BEYOND_TREND
+
+
 class RippleAnalyser:
     """Cepstral ripple analysis of a dB difference on a fixed frequency grid.
 
@@ -350,6 +378,12 @@ class RippleAnalyser:
     def n_cells(self) -> int:
         return self.j_max - self.j_min + 1
 
+    @property
+    def nearest_m(self) -> float:
+        """The nearest wall distance searched, m (see :func:`nearest_ripple_periods`)."""
+        return float(distance_from_path_difference_m(self.j_min * self.dq_s * self.c_m_s,
+                                                     *self.geometry))
+
     def _set_range(self, c_m_s: float) -> None:
         cfg = self.config
         geo = (cfg.source_axial_m, cfg.source_lateral_m)
@@ -361,8 +395,18 @@ class RippleAnalyser:
                                                           *geo))
             raise ConfigError(f"estimator.max_distance_m = {cfg.max_distance_m} is beyond the "
                               f"reach of this FFT size ({max_m:.2f} m)")
-        self.j_min = max(2, int(math.floor(q_lo / self.dq_s)))
+        # The nearest delay: the configured distance's, and never one with fewer ripple
+        # periods over the band than the trend fit leaves alone (at 22.05 kHz, 3
+        # periods over 0.3-10.2 kHz are 0.052 m on the axis; at 44.1 kHz 0.026 m, below
+        # the default 0.03 m).
+        width_hz = float(self.freqs_hz[-1] - self.freqs_hz[0])
+        j_periods = int(math.ceil(nearest_ripple_periods(cfg.detrend_degree)
+                                  / (width_hz * self.dq_s) - 1e-9))
+        self.j_min = max(2, int(math.floor(q_lo / self.dq_s)), j_periods)
         self.j_max = int(math.ceil(q_hi / self.dq_s))
+        if self.j_max < self.j_min + 2:
+            raise ConfigError(f"estimator.max_distance_m = {cfg.max_distance_m} is not beyond "
+                              f"the nearest distance this band resolves ({distance_from_path_difference_m(self.j_min * self.dq_s * c_m_s, *geo):.3f} m)")
         # The extended cells (``analyse(extended=True)``) reach the doubles of the
         # searched ones, where a comb's second peak lies (see comb.py).
         self.j_ext = min(int(2 * self.j_max * (1 + PARTNER_SPREAD)) + PARTNER_HALF_CELLS + 1,
