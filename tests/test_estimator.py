@@ -344,3 +344,17 @@ def test_a_search_range_inside_the_nearest_delay_is_a_config_error():
     freqs = np.fft.rfftfreq(1024, 1.0 / 22050)
     with pytest.raises(ConfigError, match="nearest distance"):
         RippleAnalyser(freqs, EstimatorConfig(min_distance_m=0.01, max_distance_m=0.05))
+
+
+@pytest.mark.parametrize("amplitude_db, delay_s", [(3.0, 0.6e-3), (1.0, 2e-3)])
+def test_strong_ripple_share_is_the_ripples_part_of_the_variance(amplitude_db, delay_s):
+    """A cosine of amplitude A holds A^2 / 2 of the dB difference's variance; noise
+    alone has no strong peak and a share of 0 (the null is unchanged)."""
+    an = RippleAnalyser(np.fft.rfftfreq(2048, 1.0 / 44100), EstimatorConfig())
+    rng = np.random.default_rng(3)
+    noise = rng.standard_normal(an.freqs_hz.size)
+    assert an.strong_ripple_share(an.analyse(noise, an.all_valid), an.all_valid) == 0.0
+    ripple = amplitude_db * np.cos(2 * np.pi * an.freqs_hz * delay_s)
+    share = an.strong_ripple_share(an.analyse(noise + ripple, an.all_valid), an.all_valid)
+    true = (amplitude_db ** 2 / 2) / (np.var(noise) + amplitude_db ** 2 / 2)
+    assert share == pytest.approx(true, abs=0.06)

@@ -107,6 +107,30 @@ def test_wall_and_floor_both_tracked_and_never_swapped(floor_table):
     assert np.mean(np.abs(f[late] - 0.4) <= 0.01) >= 0.9
 
 
+@pytest.fixture(scope="module")
+def floor_1m_alone(floor_table):
+    """Updates with a floor in the last 2/3 of a hover 1 m up, no wall."""
+    ups = flight(floor_table, 1.0, None, height=(1.08, LOCAL_HEIGHT_STD_M, 0.0), seconds=5.0)
+    return float(np.mean(~np.isnan(floors(ups)[len(ups) // 3:])))
+
+
+@pytest.mark.parametrize("wall_m", [0.1, 0.25])
+def test_a_strong_wall_near_the_microphone_does_not_hide_the_floor(floor_table, floor_1m_alone, wall_m):
+    """A wall 0.1 m ahead leaves a ripple of +-3 dB: normalised by a variance that holds
+    it, the floor's ripple 1 m below fell under the threshold in every update. The floor
+    is now found as often as with no wall, and the wall's echoes near the floor (its
+    double reflection in the floor, its harmonics) are neither taken for the floor nor
+    make it unsure. (At 0.1 m the double image is 1.2 cm beyond the floor's apparent
+    distance: one peak with it, which biases the floor by about a centimetre.)"""
+    ups = flight(floor_table, 1.0, wall_m, height=(1.08, LOCAL_HEIGHT_STD_M, 0.0), seconds=5.0)
+    d, f = distances(ups), floors(ups)
+    late = slice(len(ups) // 3, None)
+    assert np.mean(np.abs(d[late] - wall_m) <= 0.01) >= 0.9
+    assert floor_1m_alone >= 0.3
+    assert np.mean(~np.isnan(f[late])) >= floor_1m_alone - 0.1
+    assert np.nanmax(np.abs(f - 1.0)) <= 0.02             # never the wall's echo
+
+
 @pytest.mark.parametrize("floor_m, wall_m, told_m", [(0.4, 0.6, 0.52), (0.5, 0.5, 0.58),
                                                      (0.3, 0.5, 0.38)])
 def test_a_wall_inside_the_heights_range_is_not_guessed_at(floor_table, floor_m, wall_m, told_m):

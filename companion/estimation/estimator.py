@@ -103,6 +103,12 @@ SPEED_STEP_OF_RESOLUTION = 0.7
 #: A threshold lowered for a small gate never goes below this fraction of the full
 #: search's (a gate of a few cells would otherwise accept noise peaks).
 GATE_THRESHOLD_FLOOR = 0.5
+#: A ripple peak this strong is a reflector, never noise (``z ~ Exp(1)``: e**-30 per
+#: cell): its share of the dB difference's variance is taken out of the noise that
+#: normalises ``z`` (see :meth:`RippleAnalyser.strong_ripple_share`).
+STRONG_RIPPLE_Z = 30.0
+#: The strong ripples' share of the variance is never taken as more than this.
+MAX_STRONG_SHARE = 0.9
 #: The band ends below this fraction of the Nyquist frequency: sound cards' anti-alias
 #: filters roll off above it, and the ripple there is the filter's, not the wall's.
 BAND_TOP_OF_NYQUIST = 0.93
@@ -366,6 +372,7 @@ class RippleAnalyser:
         self._n_valid_1 = max(float(w.sum()), 1.0)
         u = self.taper * w
         self._uu_1 = float(u @ u)
+        self._su_1 = float(u.sum())
         self._wv32_1 = self.all_valid.astype(np.float32)
         self._n_valid32_1 = max(float(self._wv32_1.sum()), 1.0)
         self._u32_1 = self.taper * self._wv32_1
@@ -478,6 +485,43 @@ class RippleAnalyser:
         power = spec.real ** 2 + spec.imag ** 2
         z = power / max(var * uu, 1e-300)
         return (z, trend) if return_trend else z
+
+    def strong_ripple_share(self, z: np.ndarray, valid: np.ndarray) -> float:
+        """Share of the residual's variance held by the strong reflectors' ripples.
+
+        ``z`` is normalised by the variance of the detrended dB difference, which holds
+        every reflector's ripple besides the noise: a strong wall (0.1 m: a ~ 0.4, a
+        ripple of +-3 dB) makes that variance several times the noise's, and every
+        other reflector's ``z`` (the floor, a second wall) as many times too small. A
+        tapered sinusoid of amplitude ``A`` has the peak ``|C|^2 = (A/2)^2 (sum u)^2``
+        and the variance ``A^2 / 2``: its share of the variance is
+        ``2 z_peak sum(u^2) / (sum u)^2``. Summed over the local maxima above
+        :data:`STRONG_RIPPLE_Z` (none, and the share 0, for noise alone: the null, and
+        every threshold learned from it, are unchanged).
+
+        Parameters
+        ----------
+        z : ndarray, shape (n,)
+            :meth:`analyse`'s output (any run of cells).
+        valid : ndarray of bool, shape (M,)
+            The mask it was computed with.
+
+        Returns
+        -------
+        float
+            In ``[0, MAX_STRONG_SHARE]``; divide ``z`` by ``1 - share``.
+        """
+        inner = z[1:-1]
+        tops = np.flatnonzero((inner > STRONG_RIPPLE_Z) & (inner >= z[:-2]) & (inner >= z[2:]))
+        if tops.size == 0:
+            return 0.0
+        if self._is_all_valid(valid):
+            uu, su = self._uu_1, self._su_1
+        else:
+            u = self.taper * valid
+            uu, su = float(u @ u), float(u.sum())
+        share = 2.0 * uu / max(su * su, 1e-300) * float(inner[tops].sum())
+        return min(share, MAX_STRONG_SHARE)
 
     def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
                        valid: np.ndarray, path_rates_m_s: np.ndarray, lo: int = 0,
@@ -1135,6 +1179,10 @@ class DefaultEstimator(StreamingEstimator):
         self._calibration_floor_m = None if cal_h is None else self._apparent_of_height(float(cal_h))
         self._n_gated = 0
         self._missed = False
+        #: The strong ripples' share of the variance (RippleAnalyser.strong_ripple_share)
+        #: in the last plain spectrum, and that spectrum's time, s.
+        self._strong_share = 0.0
+        self._strong_share_t = -math.inf
         self.velocity_step_m_s = self.analyser.velocity_resolution_m_s(
             self.n_segments * self.hop / self.sample_rate_hz)
         fast_s = min(config.fast_wall_window_s, config.window_s)
@@ -1332,6 +1380,12 @@ class DefaultEstimator(StreamingEstimator):
             meas_db - ref_db, valid, return_trend=True,
             spectrum=(full and not self._hinted_search()) or self._floor_prior_search(),
             extended=candidates is not None)
+        if z is not None:
+            self._strong_share = an.strong_ripple_share(z, valid)
+            self._strong_share_t = t_s
+        elif t_s - self._strong_share_t > (FULL_SEARCH_EVERY + 0.5) * self.hop / self.sample_rate_hz:
+            # Only the last few updates' plain spectrum tells the strong reflectors.
+            self._strong_share = 0.0
         if z is not None and candidates is not None:
             # The rotor lines' comb (comb.py) where the table says it can sit, found in
             # each plain spectrum and kept while only the gate is searched.
@@ -1414,9 +1468,10 @@ class DefaultEstimator(StreamingEstimator):
         return Detection(d, self.analyser.std_of(d, zp), zp, threshold)
 
     def _moving_z(self, trend, valid, speeds_m_s, d_m: float, n_segments: int, lo: int,
-                  hi: int) -> np.ndarray:
+                  hi: int, unmasked: bool = False) -> np.ndarray:
         """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
-        lined up for walls moving at ``speeds_m_s``."""
+        lined up for walls moving at ``speeds_m_s``; ``unmasked``: normalised by the
+        noise without the strong reflectors' ripples (:meth:`_unmasked`)."""
         key = (n_segments, self._ratio.i)
         order = self._orders.get(key)
         if order is None:
@@ -1426,7 +1481,19 @@ class DefaultEstimator(StreamingEstimator):
         z = self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
                                          trend, valid, np.asarray(speeds_m_s) * per_m, lo,
                                          hi, order=order)
+        if unmasked:
+            z = self._unmasked(z)
         return z if self._gain is None else z * self._gain[lo:hi]
+
+    def _unmasked(self, z: np.ndarray) -> np.ndarray:
+        """``z`` normalised by the noise alone, without the strong reflectors' ripples
+        of the last plain spectrum (RippleAnalyser.strong_ripple_share; the moved
+        spectra hold them as coherently). Used in the floor's search only, where the
+        height says what is looked for: a strong wall near the microphone otherwise
+        hides the floor (0.1 m ahead: no floor in any update of a 1 m hover). A new
+        wall's search keeps the plain normalisation: the strong reflector's harmonics,
+        which it also scales up, would read there as walls."""
+        return z if self._strong_share <= 0.0 else z / (1.0 - self._strong_share)
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
                 plain: bool = False) -> Estimate:
@@ -1449,7 +1516,8 @@ class DefaultEstimator(StreamingEstimator):
         # The floor: its own search and track. Its cells are no wall's: a wall tracked
         # into them gives no distance, and no wall is found there.
         floor, excl = self._floor(t_s, z_plain, trend, valid,
-                                  None if lo is None or hi <= lo else (lo, hi))
+                                  None if lo is None or hi <= lo else (lo, hi),
+                                  None if gated is None else gated.distance_m)
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
         self._known_cells = floor_cells
         if z is not None and floor_cells:
@@ -1630,14 +1698,16 @@ class DefaultEstimator(StreamingEstimator):
                 out.append(tracked[0])
         return tuple(sorted(out))
 
-    def _floor(self, t_s: float, z_plain, trend: np.ndarray, valid: np.ndarray, wall_cells):
+    def _floor(self, t_s: float, z_plain, trend: np.ndarray, valid: np.ndarray, wall_cells,
+               wall_m: float | None = None):
         """Look for the floor and track it.
 
         Without a floor track it is looked for in the plain spectrum around the
         apparent distance of the given height (``floor_gate_sigmas`` of its spread),
         as the peak nearest to it; a tracked floor is searched in its gate in spectra
         moved at its own speed, as a wall is. ``wall_cells``: the cells of this update's
-        wall detection, which are not the floor's.
+        wall search, which are not the floor's; ``wall_m``: the wall it found there.
+        The wall's echoes (:meth:`_wall_echoes_m`) are neither the floor nor its rival.
 
         A new floor track is on probation for ``FLOOR_PROBATION_UPDATES``, and it is not
         sure while another reflector showed within the height's range in the last
@@ -1707,10 +1777,12 @@ class DefaultEstimator(StreamingEstimator):
             self._floor_forget_if_lost()
             return None, prior_cells
         lo, hi = cells
+        if wall_m is None and wall_cells is not None:
+            wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
         if gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S):
             # Still (a hover): the plain spectrum, which is computed anyway.
             speeds = [0.0]
-            zv = z_plain[None, lo:hi]
+            zv = self._unmasked(z_plain[None, lo:hi])
         else:
             # Climbing or descending: spectra moved at a few speeds around the height's
             # own rate (or the track's, without a height), as many as its error needs
@@ -1719,7 +1791,8 @@ class DefaultEstimator(StreamingEstimator):
             k = 1 if prior is None else min(FLOOR_MAX_SPEED_STEPS, max(1, math.ceil(
                 (FLOOR_RATE_ERROR * abs(v) + 0.5 * step) / step)))
             speeds = [v + step * j for j in range(-k, k + 1)]
-            zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi)
+            zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi,
+                                unmasked=True)
         if wall_cells is not None and gate is None:
             a, b = max(wall_cells[0], lo) - lo, min(wall_cells[1], hi) - lo
             if b > a:
@@ -1730,6 +1803,8 @@ class DefaultEstimator(StreamingEstimator):
             # Around the given height there may be a wall too, and a stronger one: the
             # floor is the peak nearest to where the height puts it, not the highest.
             tops = self._tops(zv[0], thr_gate)
+            if tops:
+                tops = self._without_echoes(tops, lo, wall_m)
             self._floor_rivals.append(len(tops))
             peaks = [(0.0, 0.0)]
             if tops:
@@ -1737,6 +1812,16 @@ class DefaultEstimator(StreamingEstimator):
                 delta, zk = _refine(zv[0], k, self._gain, lo)
                 peaks = [((an.j_min + lo + k + delta) * an.dq_s, zk)]
         else:
+            if wall_m is not None:
+                # The wall's echoes lie in the floor's gate when the wall is near: the
+                # track must not jump onto them. (Nearer to the floor than two
+                # tolerances an echo and the floor are one peak.)
+                for echo_m in self._wall_echoes_m(wall_m, now):
+                    if abs(echo_m - now) > 2 * IMAGE_TOLERANCE_M:
+                        img = self._cells(echo_m, IMAGE_TOLERANCE_M)
+                        if img is not None and img[1] > lo and img[0] < hi:
+                            zv = zv.copy()
+                            zv[:, max(img[0] - lo, 0):max(img[1] - lo, 0)] = 0.0
             peaks = an.peaks_in(zv, lo, self._gain)
         i = max(range(len(peaks)), key=lambda k: peaks[k][1])
         det = None
@@ -1770,18 +1855,16 @@ class DefaultEstimator(StreamingEstimator):
         if prior_cells is not None and z_plain is not None:
             # Another reflector in the height's range, besides this track and the wall?
             plo, phi = prior_cells
-            zp = z_plain[plo:phi].copy()
-            # The wall's double reflection in the floor is no rival either.
-            others = [cells, wall_cells]
-            if wall_cells is not None:
-                wall_m = an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s)
-                others.append(self._cells(self._double_image_m(wall_m, now), IMAGE_TOLERANCE_M))
-            for other in others:
-                if other is not None:
-                    zp[max(other[0] - plo, 0):max(other[1] - plo, 0)] = 0.0
+            # The echoes of the wall and of the peaks there (the floor's own among them,
+            # where this update found it: while a climb ends the track lags it) are no
+            # rival either.
+            tops = self._without_echoes(self._tops(z_plain[plo:phi], thr), plo, wall_m,
+                                        (now,) if det is None else (now, det.distance_m))
+            mine = [c for c in (cells, wall_cells) if c is not None]
+            rivals = [t for t in tops if not any(a <= plo + t < b for a, b in mine)]
             # A rival is as strong as a wall detection, and seen twice in a few updates
             # (not one noise peak among the range's cells).
-            self._rival_hits.append(bool(self._tops(zp, thr)))
+            self._rival_hits.append(bool(rivals))
             if sum(self._rival_hits) >= 2:
                 self._rival_t = t_s
         self._floor_probation = max(self._floor_probation - 1, 0)
@@ -1843,6 +1926,41 @@ class DefaultEstimator(StreamingEstimator):
                   for i in range(len(found)) for j in range(i, len(found))]
         self._images = (tuple(images), t_s)
         return images
+
+    def _wall_echoes_m(self, wall_m: float, floor_m: float) -> list:
+        """Apparent distances (m) of a wall's echoes that may lie near the floor: its
+        double reflection in the floor (wall, then floor: ``R_w R_f`` over a path a
+        little longer than the floor's, nearly as strong as the floor's own), and its
+        second and third harmonics (a ripple of ratio ``a`` has harmonics ``a^k / k``
+        at ``k`` times its delay: a wall 0.1 m ahead, ``a`` ~ 0.4, leaves one at 0.2 m
+        about as strong as a floor 0.3 m below)."""
+        an = self.analyser
+        q_w = float(path_difference_m(wall_m, *an.geometry))
+        return [self._double_image_m(wall_m, floor_m)] + [
+            float(distance_from_path_difference_m(k * q_w, *an.geometry)) for k in (2, 3)]
+
+    def _without_echoes(self, tops: list, lo: int, wall_m: float | None,
+                        floor_m: tuple = ()) -> list:
+        """The peaks (cells ``lo + t``) that are none of the others' echoes, nor the
+        wall's (:meth:`_wall_echoes_m`, with each other peak, or ``floor_m``, as the
+        floor; the double reflection of two peaks, or of one with itself): in the
+        floor's range they are neither the floor nor its rival."""
+        an = self.analyser
+        at_m = [float(an.distance_of_delay((an.j_min + lo + t) * an.dq_s)) for t in tops]
+        keep = []
+        for i, t in enumerate(tops):
+            others = [d for j, d in enumerate(at_m) if j != i] + [
+                f for f in floor_m if abs(f - at_m[i]) > IMAGE_TOLERANCE_M]
+            echoes = [self._double_image_m(a, b) for k, a in enumerate(others) for b in others[k:]]
+            echoes += [float(distance_from_path_difference_m(
+                2 * float(path_difference_m(d, *an.geometry)), *an.geometry)) for d in others]
+            if wall_m is not None:
+                # Its harmonics always; its double image with another peak as the floor.
+                echoes += self._wall_echoes_m(wall_m, wall_m)[1:]
+                echoes += [self._double_image_m(wall_m, d) for d in others]
+            if all(abs(at_m[i] - e) > IMAGE_TOLERANCE_M for e in echoes):
+                keep.append(t)
+        return keep
 
     def _double_image_m(self, a_m: float, b_m: float) -> float:
         """Apparent distance (m) of the double reflection of a wall and a floor whose
