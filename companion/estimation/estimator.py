@@ -511,16 +511,19 @@ class RippleAnalyser:
         float
             In ``[0, MAX_STRONG_SHARE]``; divide ``z`` by ``1 - share``.
         """
-        inner = z[1:-1]
-        tops = np.flatnonzero((inner > STRONG_RIPPLE_Z) & (inner >= z[:-2]) & (inner >= z[2:]))
-        if tops.size == 0:
+        # The few cells above the level first, then which of them are local maxima
+        # (cheaper than comparing every cell with its neighbours in every update).
+        above = np.flatnonzero(z[1:-1] > STRONG_RIPPLE_Z) + 1
+        if above.size == 0:
             return 0.0
+        peak = z[above]
+        tops = above[(peak >= z[above - 1]) & (peak >= z[above + 1])]
         if self._is_all_valid(valid):
             uu, su = self._uu_1, self._su_1
         else:
             u = self.taper * valid
             uu, su = float(u @ u), float(u.sum())
-        share = 2.0 * uu / max(su * su, 1e-300) * float(inner[tops].sum())
+        share = 2.0 * uu / max(su * su, 1e-300) * float(z[tops].sum())
         return min(share, MAX_STRONG_SHARE)
 
     def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
