@@ -624,3 +624,52 @@ def test_junk_on_the_companion_port_is_counted_and_changes_nothing(link_run):
     print(f"\njunk: {run.junk_datagrams} datagrams in {run.t_junk_end - run.t_junk:.2f} s; the "
           f"companion counted {m.group(2)} bad frames, {m.group(1)} messages")
     assert int(m.group(2)) >= 0.9 * run.junk_datagrams
+
+
+def test_what_the_autopilot_said_during_the_audio_wait_is_heard_before_the_wall_hold(table_44k):
+    """A heartbeat with another mode that arrives while the companion waits for its
+    audio block reaches the vehicle state before that step's wall-hold decision (a
+    setpoint after the pilot's LOITER is one too many)."""
+    from companion.process.app import Companion
+    from companion.process.audio import ArraySource
+    from companion.process.config import CompanionConfig, merge
+    from mavlink_bridge import open_link
+
+    name = f"sim://mode-{time.monotonic_ns()}"
+    cfg = merge(CompanionConfig(), {"link": {"url": name}, "audio": {"source": "stdin"}})
+    comp_link = open_link(name, source_system=1, source_component=191)
+    ap = open_link(name, source_system=1, source_component=1)
+    now = [0.0]
+
+    def heartbeat(mode):
+        ap.send(mm.Heartbeat(mm.MAV_TYPE_QUADROTOR, mm.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                             mm.MAV_MODE_FLAG_SAFETY_ARMED | mm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                             mode, mm.MAV_STATE_ACTIVE))
+
+    class SaysLoiterWhileRead(ArraySource):
+        send_loiter = False
+
+        def read(self, n_frames, timeout_s=None):
+            if self.send_loiter:
+                heartbeat(5)                        # LOITER, while the audio is awaited
+                time.sleep(0.05)                    # (it arrives before the block does)
+                self.send_loiter = False
+            return super().read(n_frames, timeout_s)
+
+    source = SaysLoiterWhileRead(render_recording(FS_HZ, 2.0, 0.5, WALL_M, seed=SEED + 40), FS_HZ)
+    comp = Companion(cfg, table_44k, source, comp_link, clock=lambda: now[0])
+    modes = []
+    wall_hold = comp._wall_hold
+    comp._wall_hold = lambda t_s: (modes.append(comp.vehicle.custom_mode), wall_hold(t_s))
+    try:
+        heartbeat(4)                                # GUIDED
+        time.sleep(0.05)
+        for i in range(20):
+            source.send_loiter = i == 10
+            comp.step()
+            now[0] += 1024 / FS_HZ
+    finally:
+        comp_link.close()
+        ap.close()
+    assert modes[:10] == [4] * 10
+    assert modes[10:] == [5] * 10                   # the step that waited already knew

@@ -337,6 +337,7 @@ class Companion:
         block = self.intake.read(now, self.estimator.hop, self._audio_wait_s(now))
         arrived_s = self.clock()
         if block.size == 0:
+            self._drain_link(arrived_s)
             self._wall_hold(arrived_s)      # its failsafes run without audio too
             return
         self.stats.audio_frames += block.size
@@ -356,7 +357,13 @@ class Companion:
             if self.recorder is not None:
                 self.recorder.on_estimate(arrived_s, e)
             self._publish(e, arrived_s)
-        self._wall_hold(self.clock())
+        # What the autopilot said while the audio was awaited and processed (a pilot's
+        # mode change above all) before a setpoint goes out: on a busy board that wait
+        # can reach a setpoint period, and ArduCopter SITL got one setpoint after the
+        # LOITER the companion had already been sent.
+        now = self.clock()
+        self._drain_link(now)
+        self._wall_hold(now)
 
     def _height(self, now_s: float) -> tuple[float, float, float] | None:
         """Tell the estimator the microphone's height above the floor (see
