@@ -412,8 +412,9 @@ class RippleAnalyser:
         self.j_min = max(2, int(math.floor(q_lo / self.dq_s)), j_periods)
         self.j_max = int(math.ceil(q_hi / self.dq_s))
         if self.j_max < self.j_min + 2:
+            near_m = float(distance_from_path_difference_m(self.j_min * self.dq_s * c_m_s, *geo))
             raise ConfigError(f"estimator.max_distance_m = {cfg.max_distance_m} is not beyond "
-                              f"the nearest distance this band resolves ({distance_from_path_difference_m(self.j_min * self.dq_s * c_m_s, *geo):.3f} m)")
+                              f"the nearest distance this band resolves ({near_m:.3f} m)")
         # The extended cells (``analyse(extended=True)``) reach the doubles of the
         # searched ones, where a comb's second peak lies (see comb.py).
         self.j_ext = min(int(2 * self.j_max * (1 + PARTNER_SPREAD)) + PARTNER_HALF_CELLS + 1,
