@@ -173,7 +173,10 @@ def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_
     held on odometry, the mode change, the setpoint rate; the tour has no 0.6 -> 0.35 m
     step, the bench scenario scores that), the files, and the hold at 0.3 m, above a
     floor: taken off to 1 m and down to 0.5 m from 16 s."""
-    proc, out = run_sim(tmp_path, "--scenario", "tour", "--speed", "2")
+    # At 1x, as a user runs it: at 2x on two cores the loop had too little headroom
+    # and the held-on-odometry figures came out 0.8-2.1 cm (1 run in 4 past the 2 cm,
+    # before and after this stop's changes); at 1x 0.7-1.0 cm.
+    proc, out = run_sim(tmp_path, "--scenario", "tour", "--speed", "1")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
     for name in ("run.csv", "events.csv", "metrics.json", "run.png", "sim.log", "companion.log",
