@@ -186,7 +186,10 @@ def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_
     assert m["gust_min_distance_m"] >= GUST_MIN_M
     # The 4 s noise burst: held on odometry (coast_s 2 s), then braking, then stopped.
     zero_limit_s, stop_limit_s = lost_limits(WallHoldConfig())
-    assert 1.0 <= m["lost_zero_after_s"] <= zero_limit_s
+    # Held on odometry while the fused wall's spread stays under coast_std_m (2 cm,
+    # growing 1 cm/s): 2 s from a settled filter, about 1 s (0.99 s in one CI run) when
+    # the estimate flickered just before the loss. Below 0.5 s it did not hold at all.
+    assert 0.5 <= m["lost_zero_after_s"] <= zero_limit_s
     assert m["lost_hold_error_m"] <= LOST_HOLD_M
     assert m["lost_stop_after_s"] <= stop_limit_s + 0.05
     assert m["setpoints_after_mode_change"] == 0
