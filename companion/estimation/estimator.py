@@ -1938,10 +1938,13 @@ class DefaultEstimator(StreamingEstimator):
         second and third harmonics (a ripple of ratio ``a`` has harmonics ``a^k / k``
         at ``k`` times its delay: a wall 0.1 m ahead, ``a`` ~ 0.4, leaves one at 0.2 m
         about as strong as a floor 0.3 m below)."""
-        an = self.analyser
-        q_w = float(path_difference_m(wall_m, *an.geometry))
-        return [self._double_image_m(wall_m, floor_m)] + [
-            float(distance_from_path_difference_m(k * q_w, *an.geometry)) for k in (2, 3)]
+        return [self._double_image_m(wall_m, floor_m)] + self._harmonics_m(wall_m, (2, 3))
+
+    def _harmonics_m(self, d_m: float, orders) -> list:
+        """Apparent distances (m) of a reflector's harmonics: ``k`` times its delay."""
+        geo = self.analyser.geometry
+        q = float(path_difference_m(d_m, *geo))
+        return [float(distance_from_path_difference_m(k * q, *geo)) for k in orders]
 
     def _without_echoes(self, tops: list, lo: int, wall_m: float | None,
                         floor_m: tuple = ()) -> list:
@@ -1956,11 +1959,10 @@ class DefaultEstimator(StreamingEstimator):
             others = [d for j, d in enumerate(at_m) if j != i] + [
                 f for f in floor_m if abs(f - at_m[i]) > IMAGE_TOLERANCE_M]
             echoes = [self._double_image_m(a, b) for k, a in enumerate(others) for b in others[k:]]
-            echoes += [float(distance_from_path_difference_m(
-                2 * float(path_difference_m(d, *an.geometry)), *an.geometry)) for d in others]
+            echoes += [h for d in others for h in self._harmonics_m(d, (2,))]
             if wall_m is not None:
                 # Its harmonics always; its double image with another peak as the floor.
-                echoes += self._wall_echoes_m(wall_m, wall_m)[1:]
+                echoes += self._harmonics_m(wall_m, (2, 3))
                 echoes += [self._double_image_m(wall_m, d) for d in others]
             if all(abs(at_m[i] - e) > IMAGE_TOLERANCE_M for e in echoes):
                 keep.append(t)

@@ -221,6 +221,20 @@ class Companion:
 
     # ------------------------------------------------------------------ inbound
     def _drain_link(self, now_s: float) -> None:
+        self._receive(now_s)
+        for event in self.vehicle.tick(now_s):
+            self._on_event(event)
+        self.vehicle.want_motion = self.hold.wants_motion
+        self._request_streams(now_s)
+        temperature = self.vehicle.temperature_c(now_s)
+        if abs(temperature - self._temperature_c) >= 0.5:
+            self._temperature_c = temperature
+            self.estimator.set_temperature_c(temperature)
+            log.info("air temperature %.1f °C", temperature)
+
+    def _receive(self, now_s: float) -> None:
+        """Everything the link holds now, handled (the vehicle state, commands,
+        parameters, file transfer)."""
         from mavlink_bridge import messages as m
 
         while True:
@@ -240,15 +254,6 @@ class Companion:
                     and rx.message.command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
                 log.warning("the autopilot refused a message interval (result %d)",
                             rx.message.result)
-        for event in self.vehicle.tick(now_s):
-            self._on_event(event)
-        self.vehicle.want_motion = self.hold.wants_motion
-        self._request_streams(now_s)
-        temperature = self.vehicle.temperature_c(now_s)
-        if abs(temperature - self._temperature_c) >= 0.5:
-            self._temperature_c = temperature
-            self.estimator.set_temperature_c(temperature)
-            log.info("air temperature %.1f °C", temperature)
 
     def _on_event(self, event) -> None:
         if event.kind in ("autopilot found", "autopilot back"):
@@ -337,7 +342,7 @@ class Companion:
         block = self.intake.read(now, self.estimator.hop, self._audio_wait_s(now))
         arrived_s = self.clock()
         if block.size == 0:
-            self._drain_link(arrived_s)
+            self._receive(arrived_s)
             self._wall_hold(arrived_s)      # its failsafes run without audio too
             return
         self.stats.audio_frames += block.size
@@ -362,7 +367,7 @@ class Companion:
         # can reach a setpoint period, and ArduCopter SITL got one setpoint after the
         # LOITER the companion had already been sent.
         now = self.clock()
-        self._drain_link(now)
+        self._receive(now)
         self._wall_hold(now)
 
     def _height(self, now_s: float) -> tuple[float, float, float] | None:
