@@ -32,6 +32,37 @@ def test_confirmation_needs_m_of_n_consistent_hits():
     assert out is not None and out[0] == pytest.approx(0.40, abs=0.002)
 
 
+def test_marginal_detections_need_the_longer_confirmation():
+    # z 1.2 times the threshold, as a noise peak that barely crosses: 3 of 4 are not
+    # enough, 6 of the last 8 are; one strong hit among them does not shorten it.
+    cfg = TrackerConfig()
+    tr = WallTracker(cfg)
+    weak = Detection(0.40, 0.001, 24.0, 20.0)
+    strong = Detection(0.40, 0.001, 100.0, 20.0)
+    hits = tr.confirm_hits_weak
+    for i in range(hits - 1):
+        tr.update(i * DT, None, strong if i == 2 else weak, 0.0)
+        assert not tr.confirmed, i
+    tr.update((hits - 1) * DT, None, weak, 0.0)
+    assert tr.confirmed
+
+
+@pytest.mark.parametrize("window_updates, window, hits", [(21, 8, 6), (43, 17, 13), (4, 4, 3)])
+def test_the_longer_confirmation_spans_a_share_of_the_window(window_updates, window, hits):
+    tr = WallTracker(TrackerConfig(), window_updates)
+    assert (tr.confirm_window_weak, tr.confirm_hits_weak) == (window, hits)
+
+
+def test_marginal_hits_with_gaps_confirm_only_as_m_of_the_longer_window():
+    cfg = TrackerConfig()
+    weak = Detection(0.40, 0.001, 24.0, 20.0)
+    tr = WallTracker(cfg)
+    # Three hits, three misses, ...: 3 of 4 again and again, never 6 of 8.
+    for i in range(60):
+        tr.update(i * DT, None, weak if i % 6 < 3 else None, 0.0)
+    assert not tr.confirmed
+
+
 @pytest.mark.parametrize("speed_m_s", [-0.26, 0.26])
 def test_averaging_lag_is_removed_for_a_moving_wall(speed_m_s):
     lag_s = 0.25

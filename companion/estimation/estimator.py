@@ -1149,16 +1149,17 @@ class DefaultEstimator(StreamingEstimator):
         learned = table.level_change_db(config.window_s)
         self.level_change_db = max(config.max_level_change_db,
                                    learned if learned is not None else 0.0)
-        self.tracker = WallTracker(config.tracker)
+        self.tracker = WallTracker(config.tracker, self.n_segments)
         #: The floor's own track, over its apparent wall distance (see set_height).
         # A floor stays where the height says: its track lives through longer gaps than a
         # wall's, so that a weak floor is searched in its narrow gate (a low threshold)
         # instead of the whole range the height allows.
         self.floor_tracker = WallTracker(replace(config.tracker, coast_s=max(
-            config.tracker.coast_s, FLOOR_COAST_S)))
+            config.tracker.coast_s, FLOOR_COAST_S)), self.n_segments)
         self._height: tuple[float, float, float] | None = None
         #: Reflectors besides the wall and the floor (a second wall, a ceiling).
-        self.other_trackers = [WallTracker(config.tracker) for _ in range(N_OTHER_TRACKS)]
+        self.other_trackers = [WallTracker(config.tracker, self.n_segments)
+                               for _ in range(N_OTHER_TRACKS)]
         #: The floor's acoustic height minus the given one, learned while it is tracked
         #: (a barometer's or EKF's height is off by a few cm to dm), m.
         self._height_offset_m = 0.0

@@ -6,8 +6,15 @@ window's centroid, ``lag_s`` before the newest sample: the measurement model is
 ``z = d - lag_s * v``, which removes the averaging lag for a moving wall.
 
 A track is confirmed after ``confirm_hits`` mutually consistent detections within the
-last ``confirm_window`` updates (M-of-N), which keeps isolated noise peaks (no wall)
-from ever being reported. It is dropped after ``coast_s`` without a detection inside
+last ``confirm_window`` updates (M-of-N) when each of them is well above its threshold
+(``strong_margin`` times it), else after ``confirm_weak_share`` of the updates over the
+last ``confirm_weak_of_window`` of the estimator's window. Consecutive updates share all
+but one segment of their window, so a noise peak that crosses the threshold stays above
+it for several updates, the longer the longer the window: 3 of 4 alone let such peaks
+through (a wall reported with no wall in 1.2 % of the updates of a
+four-rotor world, benchmarks/bench_detection.py). Those peaks barely cross (z at most
+1.4 times the threshold there), a wall found reliably crosses by far more, so only
+the marginal detections wait the longer confirmation. It is dropped after ``coast_s`` without a detection inside
 its gate. A consistent set of detections elsewhere replaces it when it has been
 missing, or when the new wall is nearer and has been steady in every recent update (a
 wall closer than the tracked one matters more, and a wall's first image is its
@@ -38,6 +45,12 @@ class TrackerConfig:
     accel_std_m_s2: float = 2.0
     confirm_hits: int = 3
     confirm_window: int = 4
+    #: Detections below ``strong_margin`` times their threshold confirm only in this
+    #: share of the updates over this share of the window (6 of 8 at 21 segments, a
+    #: 0.5 s window; 13 of 17 at 1 s).
+    strong_margin: float = 1.5
+    confirm_weak_of_window: float = 0.4
+    confirm_weak_share: float = 0.75
     coast_s: float = 0.4
     gate_sigmas: float = 4.0
     gate_min_m: float = 0.02
@@ -49,19 +62,31 @@ class TrackerConfig:
 class WallTracker:
     """Kalman tracker over one wall distance. See the module docstring.
 
+    Parameters
+    ----------
+    config : TrackerConfig
+    window_updates : int
+        Updates per estimator window (its segments): how long a noise peak lives.
+
     The state is two numbers and its covariance four: the filter is written out in
     Python floats (2x2 products and an analytic inverse). Through numpy each of these
     tiny products costs a few microseconds of call overhead, and the tracker ran at
     a tenth of an estimator update.
     """
 
-    def __init__(self, config: TrackerConfig = TrackerConfig()):
+    def __init__(self, config: TrackerConfig = TrackerConfig(), window_updates: int = 21):
         self.config = config
+        self.confirm_window_weak = max(config.confirm_window,
+                                       int(round(config.confirm_weak_of_window * window_updates)))
+        self.confirm_hits_weak = max(config.confirm_hits,
+                                     int(math.ceil(config.confirm_weak_share
+                                                   * self.confirm_window_weak - 1e-9)))
         self._x = None            # state (d, v) of the confirmed track
         self._p = None            # its covariance (p00, p01, p10, p11)
         self._t = None
         self._last_hit_t = None
-        self._recent = deque(maxlen=config.confirm_window)   # tentative detections (t, d) or None
+        # Tentative detections (t, d, std, strong) or None, newest last.
+        self._recent = deque(maxlen=self.confirm_window_weak)
         self._prediction = None   # (t_s, x, p, result): gate() and update() of one update
 
     @property
@@ -162,24 +187,35 @@ class WallTracker:
         return out
 
     def _tentative(self, t_s: float, det: Detection | None, lag_s: float) -> None:
-        self._recent.append(None if det is None else (t_s, det.distance_m, det.std_m))
-        hits = [r for r in self._recent if r is not None]
-        if len(hits) < self.config.confirm_hits:
+        cfg = self.config
+        self._recent.append(None if det is None else (
+            t_s, det.distance_m, det.std_m, det.z >= cfg.strong_margin * det.threshold_z))
+        recent = list(self._recent)[-cfg.confirm_window:]
+        hits = [r for r in recent if r is not None]
+        if len(hits) < cfg.confirm_hits:
             return
         newest = hits[-1]
-        consistent = [r for r in hits
-                      if abs(r[1] - newest[1]) <= self.config.gate_min_m
-                      + self.config.max_speed_m_s * (newest[0] - r[0])]
-        if len(consistent) < self.config.confirm_hits:
+
+        def consistent_with_newest(rows):
+            return [r for r in rows if r is not None and abs(r[1] - newest[1])
+                    <= cfg.gate_min_m + cfg.max_speed_m_s * (newest[0] - r[0])]
+
+        consistent = consistent_with_newest(hits)
+        if len(consistent) < cfg.confirm_hits:
             return
+        if not all(r[3] for r in consistent[-cfg.confirm_hits:]):
+            # Marginal: as many consistent hits over the longer window.
+            consistent = consistent_with_newest(self._recent)
+            if len(consistent) < self.confirm_hits_weak:
+                return
         missing = self._x is None or t_s - self._last_hit_t > 0.0
         nearer = self._x is not None and newest[1] < self._x[0] - self.config.gate_min_m
         # A nearer reflector replaces even a track that is being hit, when it is steady
         # in every one of the last updates: the first reflection of a wall is its
         # nearest image (a wall-floor double reflection, say, lies farther), and a
         # nearer wall matters more.
-        steady = (len(hits) == self.config.confirm_window
-                  and all(abs(r[1] - newest[1]) <= 2 * self.config.gate_min_m for r in hits))
+        steady = (len(hits) == cfg.confirm_window
+                  and all(abs(r[1] - newest[1]) <= 2 * cfg.gate_min_m for r in hits))
         if self._x is None or (nearer and (missing or steady)) or (
                 self._last_hit_t is not None and t_s - self._last_hit_t > self.config.coast_s / 2):
             ts = np.array([r[0] for r in consistent])
