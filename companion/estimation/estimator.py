@@ -49,8 +49,11 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    nearest to it, within ``floor_gate_sigmas``), confirmed and tracked on its own
    (``Estimate.floor_m``, the height from its delay with the geometry of
    :func:`~companion.estimation.physics.floor_path_difference_m`); its cells are excluded from the
-   wall's search, and a wall tracked into them gives no distance. Further reflectors (a
-   second wall, a ceiling) have tracks of their own (``Estimate.others_m``).
+   wall's search, and a wall tracked into them gives no distance. Above a tracked,
+   still floor the wall's ``z`` is normalised by the noise without the floor's ripple
+   (a floor 0.3 m below holds half the variance), and the floor's echoes (harmonics,
+   every reflector's double reflection in it) are not searched for walls. Further
+   reflectors (a second wall, a ceiling) have tracks of their own (``Estimate.others_m``).
 
 Quality
 -------
@@ -1188,6 +1191,9 @@ class DefaultEstimator(StreamingEstimator):
         #: in the last plain spectrum, and that spectrum's time, s.
         self._strong_share = 0.0
         self._strong_share_t = -math.inf
+        #: The tracked floor's own share of that variance (its peak alone), which the
+        #: wall's searches take out of their noise (see _without_floor_ripple).
+        self._floor_share = 0.0
         self.velocity_step_m_s = self.analyser.velocity_resolution_m_s(
             self.n_segments * self.hop / self.sample_rate_hz)
         fast_s = min(config.fast_wall_window_s, config.window_s)
@@ -1495,10 +1501,67 @@ class DefaultEstimator(StreamingEstimator):
         of the last plain spectrum (RippleAnalyser.strong_ripple_share; the moved
         spectra hold them as coherently). Used in the floor's search only, where the
         height says what is looked for: a strong wall near the microphone otherwise
-        hides the floor (0.1 m ahead: no floor in any update of a 1 m hover). A new
-        wall's search keeps the plain normalisation: the strong reflector's harmonics,
-        which it also scales up, would read there as walls."""
+        hides the floor (0.1 m ahead: no floor in any update of a 1 m hover). The
+        wall's searches take out the tracked floor's share only
+        (:meth:`_without_floor_ripple`): a strong wall's own harmonics, scaled up with
+        it, would read there as walls."""
         return z if self._strong_share <= 0.0 else z / (1.0 - self._strong_share)
+
+    def _measure_floor_share(self, z_plain, valid, excl) -> None:
+        """The tracked floor's share of the dB difference's variance, from its peak in
+        this update's plain spectrum (kept through updates that search the gate only;
+        0 without a floor track or a strong floor peak, and while the floor moved within
+        the window: its ripple is then no clean cosine, and what a climb's end leaves at
+        the nearest delays, scaled up, read as a wall 4-5 cm ahead)."""
+        tr = self.floor_tracker
+        moving = (any(abs(r) >= SLOW_WALL_M_S for _, r in self._rates) if self._height
+                  is not None else tr.confirmed and abs(tr.velocity_m_s) >= SLOW_WALL_M_S)
+        if excl is None or not tr.confirmed or moving:
+            self._floor_share = 0.0
+        elif z_plain is not None:
+            lo, hi = max(excl[0] - 1, 0), min(excl[1] + 1, z_plain.size)
+            self._floor_share = self.analyser.strong_ripple_share(z_plain[lo:hi], valid) \
+                if hi - lo >= 3 else 0.0
+
+    def _without_floor_ripple(self, z: np.ndarray) -> np.ndarray:
+        """The wall's ``z`` normalised without the tracked floor's ripple (``z`` itself
+        when there is none).
+
+        A strong floor (0.3 m below: ``a`` ~ -13 dB) holds half the detrended dB
+        difference's variance, and every wall's ``z`` came out half what the noise
+        alone gives: a wall 1 m ahead, found in 97-99 % of the updates without a floor,
+        was found in 9-11 % above it (bench_floor). Only the floor's own share is taken
+        out (the wall's is what is looked for, and other reflectors are not known), so
+        that under the null, and with no strong floor, nothing changes; the floor's
+        echoes that the larger ``z`` could make visible are kept out of the new wall's
+        search (:meth:`_floor_echo_cells`)."""
+        if self._floor_share <= 0.0:
+            return z
+        return z / (1.0 - self._floor_share)
+
+    def _floor_echo_cells(self, t_s: float, z: np.ndarray, gated) -> list:
+        """Cells of the tracked floor's echoes beyond its own cells: its 2nd and 3rd
+        harmonics, and every reflector's double reflection in it (wall, then floor:
+        ``R_w R_f`` a few cm beyond the wall, nearly as strong as the wall): of the
+        gated wall, the wall's track, and each peak of ``z`` above half the threshold
+        (a wall not tracked yet). A wall that sits on another's image is not found; none
+        is made up."""
+        if self._floor_share <= 0.0:
+            return []
+        an = self.analyser
+        now = self.floor_tracker.position_m     # tracked and still (_floor_share > 0)
+        echoes = self._harmonics_m(now, (2, 3))
+        # Peaks down to the gates' lowest threshold: a wall too weak in this update to
+        # be found may still leave an image that crosses.
+        walls = [float(an.distance_of_delay((an.j_min + k) * an.dq_s))
+                 for k in self._tops(z, GATE_THRESHOLD_FLOOR * self.threshold_z)]
+        if gated is not None:
+            walls.append(gated.distance_m)
+        gate = self.tracker.gate(t_s, self.lag_s, 0.0)
+        if gate is not None:
+            walls.append(gate[0] + self.tracker.velocity_m_s * self.lag_s)
+        echoes += [self._double_image_m(w, now) for w in walls]
+        return [c for c in (self._cells(e, IMAGE_TOLERANCE_M) for e in echoes) if c is not None]
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
                 plain: bool = False) -> Estimate:
@@ -1525,9 +1588,12 @@ class DefaultEstimator(StreamingEstimator):
                                   None if gated is None else gated.distance_m)
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
         self._known_cells = floor_cells
-        if z is not None and floor_cells:
-            z = z.copy()
-            for c_lo, c_hi in floor_cells:
+        self._measure_floor_share(z_plain, valid, excl)
+        if z is not None and (floor_cells or self._floor_share > 0.0):
+            z = self._without_floor_ripple(z)
+            if z is z_plain:
+                z = z.copy()
+            for c_lo, c_hi in floor_cells + self._floor_echo_cells(t_s, z, gated):
                 z[c_lo:c_hi] = 0.0
         best = an.peak(z, gain=self._gain) if z is not None else (0.0, 0.0)
         other = None
@@ -1597,6 +1663,15 @@ class DefaultEstimator(StreamingEstimator):
         if hi <= lo:
             return None, None, lo, hi
         zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now, n_seg, lo, hi)
+        if self._floor_share > 0.0:
+            zv = self._without_floor_ripple(zv)
+            # The wall's double reflection in the floor lies a few cm beyond it, inside
+            # a wide gate, and as strong as the wall: the track must not move onto it.
+            img = self._cells(self._double_image_m(now, self.floor_tracker.position_m),
+                              IMAGE_TOLERANCE_M)
+            if img is not None and img[1] > lo and img[0] < hi \
+                    and not img[0] <= an.cell_of_distance(now) < img[1]:
+                zv[:, max(img[0] - lo, 0):max(img[1] - lo, 0)] = 0.0
         # The same false-alarm rate over fewer cells and more speed hypotheses.
         # A still-only (long) window keeps ``thr`` in its wall's gate: it integrates the
         # vehicle's own residue (the rotor lines' comb between rows) nearly as coherently

@@ -94,6 +94,11 @@ class WallTracker:
         return self._x is not None
 
     @property
+    def position_m(self) -> float | None:
+        """The track's distance at its last update, m (None without a track)."""
+        return None if self._x is None else float(self._x[0])
+
+    @property
     def velocity_m_s(self) -> float | None:
         return None if self._x is None else float(self._x[1])
 
