@@ -382,35 +382,61 @@ def test_a_floor_under_the_calibration_is_kept_out_of_the_wall_search():
             assert np.mean(np.abs(d - 0.30) <= 0.01) >= 0.9
 
 
-def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table):
-    """Armed on the ground (the floor 0.10 m below), a climb at 0.4 m/s to 0.5 m with a
-    wall 0.25 m ahead, the height told as a barometer would (8 % scale error): the
-    floor is found on the ground, followed up (through the wall's apparent distance),
-    its offset learned; in the hover both are measured, each as itself."""
+def _take_off(table, top, wall_m, *, floor_r=0.9, seed=80):
+    """Armed on the ground (the floor 0.10 m below), a climb at 0.4 m/s to ``top`` with
+    a wall ``wall_m`` ahead, the height told as a barometer would (8 % scale error).
+    Returns (every update after the window filled, the start of the hover in s)."""
     from companion.process.vehicle import local_height_std_m
 
-    ground, rate, top = 0.10, 0.4, 0.5
+    ground, rate = 0.10, 0.4
     start_s = 1.0 + (top - ground) / rate
 
     def height(t):
         return np.clip(ground + rate * (np.asarray(t) - 1.0), ground, top)
 
-    x = render_recording(FS_HZ, start_s + 3.0, DUTY, 0.25, seed=SEED + 80,
-                         floor_height_m=height, geometry=Geometry(floor_height_m=top)
+    x = render_recording(FS_HZ, start_s + 3.0, DUTY, wall_m, seed=SEED + seed,
+                         floor_height_m=height,
+                         geometry=Geometry(floor_height_m=top, floor_reflection_coefficient=floor_r)
                          ).astype(np.float32)
-    est = DefaultEstimator(floor_table)
+    est = DefaultEstimator(table)
     ups = []
     for i in range(0, x.size, 4096):
         t = (i + 2048) / FS_HZ
         told = (float(height(t)) - ground) * 1.08
         est.set_height(ground + told, local_height_std_m(told), rate * 1.08 if 1.0 < t < start_s else 0.0)
         ups += est.process(x[i:i + 4096], DUTY)
+    return [e for e in ups if e.reason != "filling window"], start_s
+
+
+def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table):
+    """A climb to 0.5 m with a wall 0.25 m ahead: the floor is found on the ground,
+    followed up (through the wall's apparent distance), its offset learned; in the hover
+    both are measured, each as itself."""
+    ups, start_s = _take_off(floor_table, 0.5, 0.25)
     hover = [e for e in ups if e.t_s > start_s + 0.6]
     d, f = distances(hover), floors(hover)
     assert np.mean(np.abs(d - 0.25) <= 0.01) >= 0.9
-    assert np.mean(np.abs(f - top) <= 0.01) >= 0.9
-    every = distances([e for e in ups if e.reason != "filling window"])
+    assert np.mean(np.abs(f - 0.5) <= 0.01) >= 0.9
+    every = distances(ups)
     assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom
+
+
+@pytest.mark.parametrize("seed", [81, 82])
+def test_a_weak_floor_followed_from_take_off_does_not_move_onto_a_wall_beside_it(floor_table, seed):
+    """A climb to 1.0 m above a floor of R 0.6, a wall 1.0 m ahead: their apparent
+    distances are 7 cm apart, and the height told 8 % high puts the floor on the wall.
+    At the end of the climb the floor's cells (its gate, 6 cm wide then) took in the
+    wall, the wall was dropped as the floor, and the floor track moved onto the wall
+    and stayed there: the floor 7 cm high, and the floor read as the wall in 30 % of the
+    hover's updates (bench_floor's worst flight). Now each stays itself."""
+    ups, start_s = _take_off(floor_table, 1.0, 1.0, floor_r=0.6, seed=seed)
+    t = np.array([e.t_s for e in ups])
+    d, f = distances(ups), floors(ups)
+    hover = t > start_s
+    assert not np.any(np.abs(d[hover & ~np.isnan(d)] - 1.0) > 0.02)
+    assert np.mean(np.abs(d[hover] - 1.0) <= 0.01) >= 0.5      # 1 % before
+    true_h = np.clip(0.10 + 0.4 * (t - 1.0), 0.10, 1.0)
+    assert not np.any(np.abs(f - true_h)[~np.isnan(f)] > 0.02)
 
 
 def test_calibrate_height_out_of_range_is_a_one_line_error(tmp_path):

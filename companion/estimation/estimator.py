@@ -1717,8 +1717,13 @@ class DefaultEstimator(StreamingEstimator):
         """
         an = self.analyser
         same = False
-        if gated is not None and excl is not None and self.floor_tracker.confirmed \
-                and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1]:
+        floor_m = self.floor_tracker.position_m
+        # In the floor's cells, unless plainly apart from the floor's own peak (the
+        # cells are its gate, up to 6 cm wide after a climb's end, and a wall 7 cm from
+        # the floor, lost there, left the floor track free to move onto it).
+        if gated is not None and excl is not None and floor_m is not None \
+                and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1] \
+                and abs(gated.distance_m - floor_m) <= 2 * IMAGE_TOLERANCE_M:
             gated, same = None, True
         # A wall hidden among the floor's cells still leaves its double reflection
         # (wall, then floor) farther out: that is no wall either.
@@ -1902,6 +1907,16 @@ class DefaultEstimator(StreamingEstimator):
                         if img is not None and img[1] > lo and img[0] < hi:
                             zv = zv.copy()
                             zv[:, max(img[0] - lo, 0):max(img[1] - lo, 0)] = 0.0
+                if abs(wall_m - now) > 2 * IMAGE_TOLERANCE_M:
+                    # Nor onto the wall itself, tracked apart from it: a wall a few cm
+                    # from a weak floor is the stronger peak in the floor's gate
+                    # whenever the floor's own falls short (a floor of R 0.6 1 m below,
+                    # a wall 1 m ahead: 7 cm apart), and a track moved onto it stays
+                    # there, where a barometer's scale error puts the floor.
+                    own = self._cells(wall_m, IMAGE_TOLERANCE_M)
+                    if own is not None and own[1] > lo and own[0] < hi:
+                        zv = zv.copy()
+                        zv[:, max(own[0] - lo, 0):max(own[1] - lo, 0)] = 0.0
             peaks = an.peaks_in(zv, lo, self._gain)
         i = max(range(len(peaks)), key=lambda k: peaks[k][1])
         det = None
