@@ -1718,12 +1718,14 @@ class DefaultEstimator(StreamingEstimator):
         an = self.analyser
         same = False
         floor_m = self.floor_tracker.position_m
-        # In the floor's cells, unless plainly apart from the floor's own peak (the
+        # In the floor's cells, unless plainly apart from a sure floor's own peak (the
         # cells are its gate, up to 6 cm wide after a climb's end, and a wall 7 cm from
-        # the floor, lost there, left the floor track free to move onto it).
-        if gated is not None and excl is not None and floor_m is not None \
-                and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1] \
-                and abs(gated.distance_m - floor_m) <= 2 * IMAGE_TOLERANCE_M:
+        # the floor, lost there, left the floor track free to move onto it). A floor
+        # not sure yet may itself be on the wall: then the other peak is the floor.
+        apart = self._floor_sure and floor_m is not None and gated is not None \
+            and abs(gated.distance_m - floor_m) > 2 * IMAGE_TOLERANCE_M
+        if gated is not None and excl is not None and self.floor_tracker.confirmed \
+                and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1] and not apart:
             gated, same = None, True
         # A wall hidden among the floor's cells still leaves its double reflection
         # (wall, then floor) farther out: that is no wall either.
