@@ -11,14 +11,14 @@ last ``confirm_window`` updates (M-of-N) when each of them is well above its thr
 last ``confirm_weak_of_window`` of the estimator's window. Consecutive updates share all
 but one segment of their window, so a noise peak that crosses the threshold stays above
 it for several updates, the longer the longer the window: 3 of 4 alone let such peaks
-through (a wall reported with no wall in 1.2 % of the updates of a
-four-rotor world, benchmarks/bench_detection.py). Those peaks barely cross (z at most
-1.4 times the threshold there), a wall found reliably crosses by far more, so only
-the marginal detections wait the longer confirmation. It is dropped after ``coast_s`` without a detection inside
-its gate. A consistent set of detections elsewhere replaces it when it has been
-missing, or when the new wall is nearer and has been steady in every recent update (a
-wall closer than the tracked one matters more, and a wall's first image is its
-nearest).
+through (a wall reported with no wall in 1.2 % of the updates of a four-rotor world,
+benchmarks/bench_detection.py). Those peaks barely cross (z at most 1.4 times the
+threshold there), a wall found reliably crosses by far more, so only the marginal
+detections wait the longer confirmation. A track is dropped after ``coast_s`` without
+a detection inside its gate. A consistent set of detections elsewhere replaces it when
+it has been missing, or when the new wall is nearer and has been steady in every
+recent update (a wall closer than the tracked one matters more, and a wall's first
+image is its nearest).
 """
 
 from __future__ import annotations
