@@ -1667,11 +1667,10 @@ class DefaultEstimator(StreamingEstimator):
             zv = self._without_floor_ripple(zv)
             # The wall's double reflection in the floor lies a few cm beyond it, inside
             # a wide gate, and as strong as the wall: the track must not move onto it.
-            img = self._cells(self._double_image_m(now, self.floor_tracker.position_m),
-                              IMAGE_TOLERANCE_M)
-            if img is not None and img[1] > lo and img[0] < hi \
-                    and not img[0] <= an.cell_of_distance(now) < img[1]:
-                zv[:, max(img[0] - lo, 0):max(img[1] - lo, 0)] = 0.0
+            image_m = self._double_image_m(now, self.floor_tracker.position_m)
+            img = self._cells(image_m, IMAGE_TOLERANCE_M)
+            if img is not None and not img[0] <= an.cell_of_distance(now) < img[1]:
+                zv = self._zeroed_around(zv, lo, hi, image_m)
         # The same false-alarm rate over fewer cells and more speed hypotheses.
         # A still-only (long) window keeps ``thr`` in its wall's gate: it integrates the
         # vehicle's own residue (the rotor lines' comb between rows) nearly as coherently
@@ -1903,22 +1902,14 @@ class DefaultEstimator(StreamingEstimator):
                 # The wall's echoes lie in the floor's gate when the wall is near: the
                 # track must not jump onto them. (Nearer to the floor than two
                 # tolerances an echo and the floor are one peak.)
-                for echo_m in self._wall_echoes_m(wall_m, now):
+                # Nor onto the wall itself, tracked apart from it: a wall a few cm from
+                # a weak floor is the stronger peak in the floor's gate whenever the
+                # floor's own falls short (a floor of R 0.6 1 m below, a wall 1 m ahead:
+                # 7 cm apart), and a track moved onto it stays there, where a
+                # barometer's scale error puts the floor.
+                for echo_m in self._wall_echoes_m(wall_m, now) + [wall_m]:
                     if abs(echo_m - now) > 2 * IMAGE_TOLERANCE_M:
-                        img = self._cells(echo_m, IMAGE_TOLERANCE_M)
-                        if img is not None and img[1] > lo and img[0] < hi:
-                            zv = zv.copy()
-                            zv[:, max(img[0] - lo, 0):max(img[1] - lo, 0)] = 0.0
-                if abs(wall_m - now) > 2 * IMAGE_TOLERANCE_M:
-                    # Nor onto the wall itself, tracked apart from it: a wall a few cm
-                    # from a weak floor is the stronger peak in the floor's gate
-                    # whenever the floor's own falls short (a floor of R 0.6 1 m below,
-                    # a wall 1 m ahead: 7 cm apart), and a track moved onto it stays
-                    # there, where a barometer's scale error puts the floor.
-                    own = self._cells(wall_m, IMAGE_TOLERANCE_M)
-                    if own is not None and own[1] > lo and own[0] < hi:
-                        zv = zv.copy()
-                        zv[:, max(own[0] - lo, 0):max(own[1] - lo, 0)] = 0.0
+                        zv = self._zeroed_around(zv, lo, hi, echo_m)
             peaks = an.peaks_in(zv, lo, self._gain)
         i = max(range(len(peaks)), key=lambda k: peaks[k][1])
         det = None
@@ -2071,6 +2062,16 @@ class DefaultEstimator(StreamingEstimator):
         r_b = r_d + max(float(path_difference_m(float(b_m), *geo)), 0.0)
         delta = math.sqrt(r_a * r_a + r_b * r_b - r_d * r_d) - r_d
         return float(distance_from_path_difference_m(delta, *geo))
+
+    def _zeroed_around(self, zv: np.ndarray, lo: int, hi: int, d_m: float) -> np.ndarray:
+        """``zv`` (V, hi - lo) over cells ``lo:hi``, with the cells within
+        ``IMAGE_TOLERANCE_M`` of the distance ``d_m`` set to 0 (a copy when any is)."""
+        cells = self._cells(d_m, IMAGE_TOLERANCE_M)
+        if cells is None or cells[1] <= lo or cells[0] >= hi:
+            return zv
+        zv = zv.copy()
+        zv[:, max(cells[0] - lo, 0):max(cells[1] - lo, 0)] = 0.0
+        return zv
 
     def _cells(self, centre_m: float, half_m: float):
         """Cells ``(lo, hi)`` of the distances ``centre_m +- half_m``, or None."""
