@@ -2,6 +2,8 @@
 
 import pytest
 
+from companion.errors import ConfigError
+from companion.estimation.estimator import config_from_mapping
 from companion.estimation.tracker import Detection, TrackerConfig, WallTracker
 
 DT = 1024 / 44100
@@ -51,6 +53,13 @@ def test_marginal_detections_need_the_longer_confirmation():
 def test_the_longer_confirmation_spans_a_share_of_the_window(window_updates, window, hits):
     tr = WallTracker(TrackerConfig(), window_updates)
     assert (tr.confirm_window_weak, tr.confirm_hits_weak) == (window, hits)
+
+
+@pytest.mark.parametrize("key, value", [("confirm_weak_share", 0.0), ("confirm_weak_share", 1.5),
+                                        ("confirm_weak_of_window", -0.1), ("strong_margin", -1.0)])
+def test_a_confirmation_setting_out_of_range_is_a_config_error(key, value):
+    with pytest.raises(ConfigError, match=f"estimator.{key} = "):
+        config_from_mapping({key: value})
 
 
 def test_marginal_hits_with_gaps_confirm_only_as_m_of_the_longer_window():

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class Detection:
@@ -57,6 +59,17 @@ class TrackerConfig:
     gate_max_m: float = 0.06
     max_speed_m_s: float = 2.0
     measurement_inflation: float = 4.0
+
+    def __post_init__(self):
+        checks = {
+            "strong_margin": self.strong_margin >= 0.0,
+            # Shares: of the window, and of its updates (0 would confirm on nothing).
+            "confirm_weak_of_window": 0.0 <= self.confirm_weak_of_window <= 1.0,
+            "confirm_weak_share": 0.0 < self.confirm_weak_share <= 1.0,
+        }
+        for key, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"estimator.{key} = {getattr(self, key)!r} is out of range")
 
 
 class WallTracker:
