@@ -91,13 +91,17 @@ SCENARIOS: dict[str, Scenario] = {
         description="take off to 1 m, start at 0.8 m, hold 0.4 m, step to 0.3 m, down to 0.5 m, "
                     "a 3 m/s wind toward the wall for 3 s, a lost-estimate episode, back up to 1 m, "
                     "the pilot leaves GUIDED",
-        start_distance_m=0.8, duration_s=36.0 + _D, turbulence_m_s=0.03,
+        start_distance_m=0.8, duration_s=38.0 + _D, turbulence_m_s=0.03,
         actions=(Action(0.5, "mode", "GUIDED"), Action(1.0, "arm"),
                  Action(4.0 + _D, "engage", 0.4), Action(11.0 + _D, "set", 0.3),
                  Action(13.0 + _D, "height", 0.5),
-                 Action(17.0 + _D, "gust", 3.0, 3.0), Action(24.0 + _D, "mic_noise", 10.0, 4.0),
-                 Action(29.0 + _D, "height", 1.0),
-                 Action(33.0 + _D, "pilot_mode", "LOITER"))),
+                 # The burst 6 s after the gust has stopped (5 s in "bench"): ArduCopter's
+                 # rebound when a gust stops (fitted in sim/) still moved the vehicle
+                 # 1-2.4 cm 4 s after it, which is not what the held-on-odometry figure
+                 # is about.
+                 Action(17.0 + _D, "gust", 3.0, 3.0), Action(26.0 + _D, "mic_noise", 10.0, 4.0),
+                 Action(31.0 + _D, "height", 1.0),
+                 Action(35.0 + _D, "pilot_mode", "LOITER"))),
     "bench": Scenario(
         name="bench",
         description="the issue's targets: step 0.6 -> 0.35 m, 20 s of hold in turbulence, "
