@@ -40,6 +40,7 @@ import logging
 import math
 import os
 import select
+import shutil
 import signal
 import socket
 import subprocess
@@ -293,9 +294,13 @@ class Session:
     """One closed-loop run. See the module docstring."""
 
     def __init__(self, scenario: Scenario, out_dir: Path, *, speed: float, sample_rate_hz: int,
-                 seed: int, progress=None, floor_reflection: float | None = None):
+                 seed: int, progress=None, floor_reflection: float | None = None,
+                 record: bool = False):
         self.scenario = scenario
         self.floor_reflection = floor_reflection
+        #: Whether the companion records its session (``companion run --record``) into
+        #: ``out_dir / "session"``, for ``companion replay``.
+        self.record = record
         self.out_dir = out_dir
         self.speed = speed
         self.sample_rate_hz = sample_rate_hz
@@ -338,6 +343,13 @@ class Session:
             sim_argv += ["--floor-reflection", f"{self.floor_reflection:g}"]
         comp_argv = [sys.executable, "-m", "companion", "run", "--config", str(config_path),
                      "--time-scale", f"{self.speed:g}"]
+        if self.record:
+            session_dir = self.out_dir / "session"
+            if (session_dir / "session.json").is_file():
+                # The last run's recording, like run.csv: replaced (companion run
+                # --record wants a new or empty directory).
+                shutil.rmtree(session_dir)
+            comp_argv += ["--record", str(session_dir)]
         self._sim_err = open(self.out_dir / "sim.log", "wb")
         self._comp_err = open(self.out_dir / "companion.log", "wb")
         sim = subprocess.Popen(sim_argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -601,6 +613,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--floor-reflection", type=float, default=None, metavar="R",
                    help="reflection coefficient of the floor the vehicle flies above (default 0.6; "
                         "0 = no floor, as before the simulator had one)")
+    p.add_argument("--record", action="store_true",
+                   help="the companion records what its estimator saw into DIR/session "
+                        "(`companion replay DIR/session` runs it again offline)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="a companion setting for the run, e.g. wallhold.kp_1_s=6 or "
                         "estimation.window_s=0.5 (TOML values; repeat)")
@@ -645,7 +660,8 @@ def cmd_sim(args) -> int:
     table_path = calibrate(out_dir, args.sample_rate, args.seed)
     out.write(f"{time.perf_counter() - t0:.1f} s\n")
     session = Session(scenario, out_dir, speed=args.speed, sample_rate_hz=args.sample_rate,
-                      seed=args.seed, progress=_progress_printer(out, tty), floor_reflection=floor_reflection)
+                      seed=args.seed, progress=_progress_printer(out, tty), floor_reflection=floor_reflection,
+                      record=bool(getattr(args, "record", False)))
     config_path = companion_config(out_dir, table_path, args.sample_rate, session.router.co_port,
                                    parse_settings(args.set))
     out.write(f"2. simulated ArduCopter + companion over UDP, {scenario.duration_s:g} s at "

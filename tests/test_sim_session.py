@@ -241,3 +241,20 @@ def test_companion_sim_bad_options_are_one_line_errors(tmp_path):
         assert proc.returncode == 2, (args, proc.stderr)
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and words in lines[0], (args, proc.stderr)
+
+
+def test_companion_sim_records_the_companion_s_session_for_replay(tmp_path):
+    """``--record``: the companion's own recording (``companion run --record``) in
+    OUT/session, which ``companion replay`` runs again to the same estimates; a second
+    run into the same OUT replaces it (``--record`` wants a new or empty directory)."""
+    for _ in range(2):
+        proc, out = run_sim(tmp_path, "--scenario", "hold", "--duration", "6", "--speed", "2",
+                            "--no-plot", "--record", timeout_s=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    replay = subprocess.run([sys.executable, "-m", "companion", "replay", str(out / "session")],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    matched = [line for line in replay.stdout.splitlines() if line.startswith("identical")]
+    assert matched, replay.stdout
+    same, total = (int(v) for v in matched[0].split(":")[1].split("matched")[0].split(" of "))
+    assert total > 100 and same == total
