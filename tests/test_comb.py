@@ -93,6 +93,31 @@ def test_a_wall_at_twice_the_delay_of_a_weaker_residue_is_kept(analyser):
     assert mask is None or not mask[cell - 2:cell + 3].any()
 
 
+def test_a_wall_and_its_image_in_the_floor_at_twice_its_delay_are_no_comb_when_told(analyser):
+    """A wall 0.6 m ahead of a vehicle 1.1 m up has its double reflection in the floor
+    near twice its delay (1.22 m) and nearly as strong: a comb pair to the test, and the
+    wall was lost for seconds. Told where the wall's floor image lies (``echo_of``),
+    the pair is that image, not a comb."""
+    an = analyser
+    tau = float(path_difference_m(0.6, CONFIG.source_axial_m)) / C_M_S
+    tau_image = 2.04 * tau
+    f = an.freqs_hz
+    diff = 20.0 * np.log10(np.abs(1.0 + 0.1 * np.exp(-2j * np.pi * f * tau)
+                                  + 0.07 * np.exp(-2j * np.pi * f * tau_image)))
+    diff = diff + _noise_db(an, seed=3, std_db=0.2)
+    z = an.analyse(diff, an.all_valid, extended=True)
+    cell = int(round(tau / an.dq_s)) - an.j_min
+    image = int(round(tau_image / an.dq_s)) - an.j_min
+    args = (z, an.j_min, an.n_cells, an.harmonic_limit, 2 * CONFIG.zero_pad)
+    mask = comb_cells(*args)
+    assert mask is not None and mask[cell - 1:cell + 2].any()          # taken for a comb
+    told = comb_cells(*args, echo_of=lambda k: (image - 3, image + 4) if abs(k - cell) <= 3
+                      else None)
+    assert told is None or not told[cell - 2:cell + 3].any()
+    # An echo placed elsewhere excuses nothing.
+    assert comb_cells(*args, echo_of=lambda k: (image + 40, image + 50))[cell - 1:cell + 2].any()
+
+
 def test_the_memory_averages_what_it_holds_until_it_is_full():
     mem = CombMemory(window_s=0.5)
     assert mem.update(0.0, np.full(4, 3.0)) is None

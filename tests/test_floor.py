@@ -119,6 +119,25 @@ def test_a_strong_floor_does_not_hide_a_weak_wall(floor_table, seed):
     assert not np.any(np.abs(d - 1.0) > 0.02)
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_wall_whose_floor_image_sits_at_twice_its_delay_is_not_taken_for_the_comb(
+        floor_table, monkeypatch, seed):
+    """A wall 0.6 m ahead, 1.1 m above the floor: the wall's double reflection in the
+    floor lies at 1.22 m, near twice the wall's delay, and nearly as strong as the wall.
+    Where the vehicle's table puts its rotor lines' comb at the wall (companion sim's
+    seed 3 did), the comb test took the pair for the comb and the wall was lost for up
+    to 10 s. Here the comb is looked for everywhere: found in 5 and 32 % of the late
+    updates before, 100 % now; and with no wall the pair's cells give no distance."""
+    monkeypatch.setattr(DefaultEstimator, "_comb_candidates",
+                        lambda self, duty: np.ones(self.analyser.n_cells, dtype=bool))
+    height = (1.1, LOCAL_HEIGHT_STD_M, 0.0)
+    d = distances(flight(floor_table, 1.1, 0.6, height=height, seconds=5.0, seed=seed))
+    assert np.mean(np.abs(d[len(d) // 3:] - 0.6) <= 0.01) >= 0.9
+    assert not np.any(np.abs(d - 0.6) > 0.02)
+    alone = distances(flight(floor_table, 1.1, None, height=height, seconds=5.0, seed=seed))
+    assert np.mean(~np.isnan(alone)) <= 0.01
+
+
 def test_wall_and_floor_both_tracked_and_never_swapped(floor_table):
     # A height good to a few cm: both, each in its own track.
     ups = flight(floor_table, 0.4, 0.6, height=(0.42, 0.04, 0.0), seconds=5.0)

@@ -109,7 +109,7 @@ def _partner_peak(z: np.ndarray, centre: int, half: int) -> int | None:
 def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndarray,
                lobe_half_cells: int, excluded=None, significance=significance_z,
                candidates: np.ndarray | None = None, min_ratio: float = MIN_RATIO_SINGLE,
-               max_ratio: float = MAX_RATIO_SINGLE) -> np.ndarray | None:
+               max_ratio: float = MAX_RATIO_SINGLE, echo_of=None) -> np.ndarray | None:
     """The searched cells that belong to a comb pair (``q`` and ``2 q``), or None.
 
     Parameters
@@ -127,6 +127,12 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         The floor on it, and the most a further peak may have of the first
         (:data:`MIN_RATIO_SINGLE`, :data:`MAX_RATIO_SINGLE` for one update's ``z``;
         :data:`MIN_RATIO_AVERAGE`, :data:`MAX_RATIO_AVERAGE` for an average).
+    echo_of : callable, optional
+        ``echo_of(k)``: the cells ``(lo, hi)`` (indices into ``z_ext``) where a known
+        echo of a reflector at cell ``k`` lies (its double reflection in the floor), or
+        None. A partner there is that echo, no comb's tooth: a wall 0.6 m ahead of a
+        vehicle 1.1 m above the floor has its floor image at 1.22 m, within the
+        partner's cells of 1.2 m and nearly as strong as the wall.
     lobe_half_cells : int
         At most this many cells on each side of a peak belong to it.
     excluded : list of (lo, hi), optional
@@ -166,6 +172,9 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         half = PARTNER_HALF_CELLS + int(PARTNER_SPREAD * double)
         p = _partner_peak(z, double - j_min, half)
         if p is None:
+            continue
+        echo = echo_of(k) if echo_of is not None else None
+        if echo is not None and echo[0] <= p < echo[1]:
             continue
         zp, zk = float(z[p]), float(z[k])
         # A second peak nearly as strong as the first, or stronger, is no harmonic: the

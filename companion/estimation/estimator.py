@@ -1401,13 +1401,15 @@ class DefaultEstimator(StreamingEstimator):
             # The rotor lines' comb (comb.py) where the table says it can sit, found in
             # each plain spectrum and kept while only the gate is searched.
             lobe = 2 * self.config.zero_pad
+            echo_of = self._floor_image_cells()
             self._comb = comb_cells(z, an.j_min, an.n_cells, an.harmonic_limit, lobe,
-                                    self._known_cells, candidates=candidates)
+                                    self._known_cells, candidates=candidates, echo_of=echo_of)
             avg = self._comb_memory.update(t_s, z)
             if avg is not None:
                 held = comb_cells(avg[0], an.j_min, an.n_cells, an.harmonic_limit, lobe,
                                   self._known_cells, avg[1], candidates=candidates,
-                                  min_ratio=MIN_RATIO_AVERAGE, max_ratio=MAX_RATIO_AVERAGE)
+                                  min_ratio=MIN_RATIO_AVERAGE, max_ratio=MAX_RATIO_AVERAGE,
+                                  echo_of=echo_of)
                 if held is not None:
                     self._comb = held if self._comb is None else self._comb | held
         if z is not None:
@@ -1419,6 +1421,24 @@ class DefaultEstimator(StreamingEstimator):
         if z is not None and self._gain is not None:
             z = z * self._gain
         return self._decide(t_s, z, trend, valid, plain)
+
+    def _floor_image_cells(self):
+        """For the comb test: ``f(k)``, the cells (indices into the extended ``z``) of
+        the double reflection in the tracked floor of a reflector at cell ``k``, or None
+        without a floor track. (Not from a given height alone: its spread, 10 cm by
+        default, would excuse every comb whose second tooth falls within it.)"""
+        if not self.floor_tracker.confirmed:
+            return None
+        floor_m, half_m = self.floor_tracker.position_m, IMAGE_TOLERANCE_M
+        an = self.analyser
+
+        def cells(k: int):
+            d_m = float(an.distance_of_delay((an.j_min + k) * an.dq_s))
+            image_m = self._double_image_m(d_m, floor_m)
+            lo = int(math.floor(an.cell_of_distance(image_m - half_m)))
+            hi = int(math.ceil(an.cell_of_distance(image_m + half_m))) + 1
+            return (max(lo, 0), hi) if hi > max(lo, 0) else None
+        return cells
 
     def _cell_gain(self, duty: float):
         """Per-cell factor on ``z`` of the clutter map at this throttle (None: 1)."""
