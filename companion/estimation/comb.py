@@ -127,12 +127,6 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         The floor on it, and the most a further peak may have of the first
         (:data:`MIN_RATIO_SINGLE`, :data:`MAX_RATIO_SINGLE` for one update's ``z``;
         :data:`MIN_RATIO_AVERAGE`, :data:`MAX_RATIO_AVERAGE` for an average).
-    echo_of : callable, optional
-        ``echo_of(k)``: the cells ``(lo, hi)`` (indices into ``z_ext``) where a known
-        echo of a reflector at cell ``k`` lies (its double reflection in the floor), or
-        None. A partner there is that echo, no comb's tooth: a wall 0.6 m ahead of a
-        vehicle 1.1 m above the floor has its floor image at 1.22 m, within the
-        partner's cells of 1.2 m and nearly as strong as the wall.
     lobe_half_cells : int
         At most this many cells on each side of a peak belong to it.
     excluded : list of (lo, hi), optional
@@ -147,6 +141,12 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         only a first peak there is tested. A wall's own second peak can be as strong
         as a comb's (0.13 of the first, for a four-rotor vehicle's wall at -20 dB), so
         the test is kept to where a comb can be.
+    echo_of : callable, optional
+        ``echo_of(k)``: the cells ``(lo, hi)`` (indices into ``z_ext``) where a known
+        echo of a reflector at cell ``k`` lies (its double reflection in the floor), or
+        None. A partner there is that echo, no comb's tooth: a wall 0.6 m ahead of a
+        vehicle 1.1 m above the floor has its floor image at 1.22 m, within the
+        partner's cells of 1.2 m and nearly as strong as the wall.
 
     Returns
     -------
