@@ -83,14 +83,16 @@ def test_an_adaptive_window_not_longer_than_the_window_or_beyond_2_s_is_refused(
 
 
 def test_a_steady_floor_the_configured_window_misses_is_found_over_the_long_window(table_44k):
-    """A floor 1 m below reflecting 0.5, the height told still: the 0.5 s window finds
-    it in under half the updates, the adaptive one in nearly all, within 1 cm, and
-    neither reads it as a wall."""
+    """A floor 1 m below reflecting 0.5, the height told still: the 0.5 s window alone
+    (no floor window) finds it in under half the updates, the adaptive one in nearly
+    all, within 1 cm, and neither reads it as a wall. (The default's own floor window,
+    2 s, finds it too: tests/test_floor.py.)"""
     height_m = 1.0
     x = simulate(FS_HZ, 5.0, BETWEEN_ROWS_DUTY, None, seed=81,
                  geometry=Geometry(floor_height_m=height_m, floor_reflection_coefficient=0.5))
     found = {}
-    for name, config in (("short", EstimatorConfig()), ("adaptive", ADAPTIVE)):
+    for name, config in (("short", EstimatorConfig(floor_window_s=0.0)),
+                         ("adaptive", replace(ADAPTIVE, floor_window_s=0.0))):
         est = make_estimator("default", table_44k, config)
         out = []
         for i in range(0, x.size, 4096):

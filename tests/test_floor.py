@@ -13,7 +13,7 @@ import pytest
 from companion.estimation.calibrate import build_table
 from companion.process.config import CompanionConfig, SensorConfig, merge
 from companion.errors import ConfigError
-from companion.estimation.estimator import DefaultEstimator
+from companion.estimation.estimator import DefaultEstimator, EstimatorConfig
 from companion.estimation.physics import (distance_from_path_difference_m, floor_path_difference_m,
                                           height_from_floor_path_m)
 from companion.process.policy import SensorState, floor_reading_for
@@ -136,6 +136,40 @@ def test_a_wall_whose_floor_image_sits_at_twice_its_delay_is_not_taken_for_the_c
     assert not np.any(np.abs(d - 0.6) > 0.02)
     alone = distances(flight(floor_table, 1.1, None, height=height, seconds=5.0, seed=seed))
     assert np.mean(~np.isnan(alone)) <= 0.01
+
+
+@pytest.mark.parametrize("floor_m, reflection", [(1.5, 0.9), (1.0, 0.6)])
+def test_a_hovering_floor_is_followed_in_the_long_window(floor_table, floor_m, reflection):
+    """A floor 1.5 m below (R 0.9) or 1.0 m below (R 0.6) is weak in a 0.5 s window: a
+    hover with the height told 5 % high had a floor in 34-60 % of its late updates.
+    While the height stays put the floor track is searched over 2 s (floor_window_s):
+    every late update has it, to a few millimetres, and no wall is made of it."""
+    def hover(floor_window_s, seed):
+        x = render_recording(FS_HZ, 10.0, DUTY, None, seed=SEED + 200 + seed,
+                             geometry=Geometry(floor_height_m=floor_m,
+                                               floor_reflection_coefficient=reflection))
+        est = DefaultEstimator(floor_table, EstimatorConfig(floor_window_s=floor_window_s))
+        est.set_height(1.05 * floor_m, LOCAL_HEIGHT_STD_M, 0.0)
+        x = x.astype(np.float32)
+        out = []
+        for i in range(0, x.size, 4096):
+            out += est.process(x[i:i + 4096], DUTY)
+        return [e for e in out if e.reason != "filling window"]
+
+    for seed in (1, 2):
+        short, long = floors(hover(0.0, seed)), hover(2.0, seed)
+        f = floors(long)
+        late = f[len(f) // 3:]
+        assert np.mean(~np.isnan(short[len(short) // 3:])) < 0.7
+        assert np.mean(~np.isnan(late)) >= 0.95
+        assert np.nanmax(np.abs(f - floor_m)) <= 0.01
+        assert np.all(np.isnan(distances(long)))
+
+
+@pytest.mark.parametrize("floor_window_s", [-0.5, 2.5])
+def test_a_floor_window_beyond_what_calibration_learns_is_refused(floor_window_s):
+    with pytest.raises(ConfigError, match="floor_window_s"):
+        EstimatorConfig(floor_window_s=floor_window_s)
 
 
 def test_wall_and_floor_both_tracked_and_never_swapped(floor_table):

@@ -144,6 +144,14 @@ FLOOR_RIVAL_CLEAR_S = 2.0
 #: this many floor updates, and kept this long after the last, s.
 FLOOR_SURE_STD_M = 0.04
 FLOOR_OFFSET_HITS = 20
+#: The floor's long window (``EstimatorConfig.floor_window_s``) is used while the given
+#: height has stayed within this of itself over the whole window, m: a floor that moves
+#: 1 cm changes the extra path by 2 cm, which already smears the ripple above ~8 kHz.
+FLOOR_LONG_DRIFT_M = 0.01
+#: ... and its spectrum is made anew every this many updates (it moves by a few
+#: percent of its span in that time; one more spectrum per update would add a quarter
+#: of an update's cost).
+FLOOR_LONG_EVERY = 4
 FLOOR_OFFSET_KEEP_S = 10.0
 #: A reflector this close to the double image of two reflectors among the floor's cells
 #: is that image, m; the images are kept this long without a new plain spectrum, s.
@@ -182,6 +190,12 @@ class EstimatorConfig:
     fast_wall_window_s: float = 0.25
     floor_height_std_m: float = 0.10
     floor_gate_sigmas: float = 1.5
+    #: A tracked floor that stays put (a hover: the given height within
+    #: ``FLOOR_LONG_DRIFT_M`` over the whole window) is searched in a spectrum averaged
+    #: over this long, s: a floor does not move while the vehicle hovers, and its
+    #: reflection 1-1.5 m below is weaker than a near wall's. Used only when longer than
+    #: ``window_s``; 0 turns it off.
+    floor_window_s: float = 2.0
     #: The adaptive window (``companion.estimation.adaptive``): while the wall and the
     #: vehicle are steady, a wall the configured window cannot see yet is looked for
     #: over this longer window too, s; 0 turns it off.
@@ -208,6 +222,8 @@ class EstimatorConfig:
             "max_level_offset_db": 0.0 < self.max_level_offset_db <= 60.0,
             "floor_height_std_m": 0.0 < self.floor_height_std_m <= 10.0,
             "floor_gate_sigmas": 0.5 <= self.floor_gate_sigmas <= 10.0,
+            # Within the windows calibration learns a threshold for (2 s).
+            "floor_window_s": 0.0 <= self.floor_window_s <= 2.0,
             # Longer than the window itself, and within the windows calibration learns
             # a threshold for (2 s).
             "adaptive_window_s": self.adaptive_window_s == 0.0
@@ -1201,6 +1217,17 @@ class DefaultEstimator(StreamingEstimator):
         self._vstep_fast = self.analyser.velocity_resolution_m_s(
             self._n_fast * self.hop / self.sample_rate_hz)
         self._thr_fast = table.z_threshold(fast_s) + (thr - thr_table)
+        # The floor's long window: the measured and reference spectra over it, its
+        # threshold, the heights told over it, and its last z (t_s, z).
+        long_s = config.floor_window_s
+        self._n_floor_long = segments_in_window(long_s, self.sample_rate_hz, self.nfft) \
+            if long_s > config.window_s else 0
+        if self._n_floor_long:
+            self._meas_long = _Window(self._n_floor_long, width, running=True)
+            self._ref_long = _Window(self._n_floor_long, width, running=True)
+            self._thr_floor_long = table.z_threshold(long_s) + (thr - thr_table)
+        self._long_heights: deque = deque()
+        self._long_z = (None, None)
         self._rate_hint_m_s: float | None = None
         # The ring's rows of the newest n segments, oldest first, for each ring position.
         self._orders: dict[tuple[int, int], list[int]] = {}
@@ -1338,6 +1365,9 @@ class DefaultEstimator(StreamingEstimator):
             self._ref.push(ref, key=duty)
             ratio = np.divide(meas[self._band_in], ref[self._band_in], out=self._ratio_row)
             self._ratio.push(ratio)
+            if self._n_floor_long:
+                self._meas_long.push(meas)
+                self._ref_long.push(ref, key=duty)
             self._duty_ring[self._duty_i] = duty
             # np.mean's pairwise sum, without its wrapper.
             self._level_ring[self._duty_i] = 10.0 * math.log10(
@@ -1347,6 +1377,9 @@ class DefaultEstimator(StreamingEstimator):
             self._meas.push(None)
             self._ref.push(None)
             self._ratio.push(None)
+            if self._n_floor_long:
+                self._meas_long.push(None)
+                self._ref_long.push(None)
         if reason is None and not self._meas.full:
             reason = "filling window"
         if reason is None and max(self._duty_ring) - min(self._duty_ring) \
@@ -1837,6 +1870,7 @@ class DefaultEstimator(StreamingEstimator):
         was_confirmed = tr.confirmed
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
+        self._note_height(t_s, prior)
         if prior is not None:
             h = max(prior[0] + self._height_offset_m, 0.01)
             dh = 0.005
@@ -1885,7 +1919,17 @@ class DefaultEstimator(StreamingEstimator):
         lo, hi = cells
         if wall_m is None and wall_cells is not None:
             wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
-        if gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S):
+        long_z = self._floor_long_z(t_s) if gate is not None else None
+        thr_search = thr
+        if long_z is not None:
+            # A tracked floor that stays put: the long window's spectrum (its own
+            # threshold). Not for finding a floor: that stays with the window's own
+            # spectrum and confirmation, which a long window's slow noise peaks would
+            # pass more easily.
+            speeds = [0.0]
+            zv = long_z[None, lo:hi]
+            thr_search = self._thr_floor_long
+        elif gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S):
             # Still (a hover): the plain spectrum, which is computed anyway.
             speeds = [0.0]
             zv = self._unmasked(z_plain[None, lo:hi])
@@ -1904,7 +1948,7 @@ class DefaultEstimator(StreamingEstimator):
             if b > a:
                 zv = zv.copy()
                 zv[:, a:b] = 0.0
-        thr_gate = self._gate_threshold(thr, hi - lo, len(speeds))
+        thr_gate = self._gate_threshold(thr_search, hi - lo, len(speeds))
         if gate is None:
             # Around the given height there may be a wall too, and a stronger one: the
             # floor is the peak nearest to where the height puts it, not the highest.
@@ -2001,6 +2045,50 @@ class DefaultEstimator(StreamingEstimator):
         per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
             max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
         return (height, tracked[1] * per_m, quality_from_margin(det.z, det.threshold_z)), excl
+
+    def _note_height(self, t_s: float, prior) -> None:
+        """Keep the heights told over the floor's long window (none without one)."""
+        heights = self._long_heights
+        if prior is None or not self._n_floor_long:
+            heights.clear()
+            return
+        heights.append((t_s, prior[0]))
+        while heights[0][0] < t_s - self.config.floor_window_s:
+            heights.popleft()
+
+    def _floor_long_z(self, t_s: float):
+        """``z`` (n_cells,) of the floor's long window (``floor_window_s``), normalised
+        by its noise alone and with the cells' gain, or None: no long window, not full,
+        or the given height not within ``FLOOR_LONG_DRIFT_M`` of itself over it (the
+        floor moved, or the height has not been told for that long)."""
+        if not self._n_floor_long or not self._meas_long.full:
+            return None
+        heights = self._long_heights
+        if not heights or t_s - heights[0][0] < self.config.floor_window_s - 0.1:
+            return None
+        told = [h for _, h in heights]
+        if max(told) - min(told) > FLOOR_LONG_DRIFT_M:
+            return None
+        made_t, z = self._long_z
+        if made_t is not None and 0.0 <= t_s - made_t < \
+                (FLOOR_LONG_EVERY - 0.5) * self.hop / self.sample_rate_hz:
+            return z
+        an = self.analyser
+        meas_db = power_db(self._meas_long.sum())
+        ref_db = power_db(self._ref_long.sum())
+        sl = self._band_in
+        valid = an.all_valid if not self.config.mask_tonal_lines else ~(
+            tonal_mask(meas_db, self.config.tonal_prominence_db)[sl] | self._table_lines())
+        z = an.analyse(meas_db[sl] - ref_db[sl], valid)[:an.n_cells]
+        # Its own strong reflectors' share (the floor's among them), as _unmasked does
+        # for the window's spectrum.
+        share = an.strong_ripple_share(z, valid)
+        if share > 0.0:
+            z = z / (1.0 - share)
+        if self._gain is not None:
+            z = z * self._gain
+        self._long_z = (t_s, z)
+        return z
 
     def _floor_images(self, t_s: float, z_plain, excl) -> list:
         """Apparent distances (m) of the double reflections between the reflectors among
