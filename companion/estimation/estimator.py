@@ -144,6 +144,7 @@ FLOOR_RIVAL_CLEAR_S = 2.0
 #: this many floor updates, and kept this long after the last, s.
 FLOOR_SURE_STD_M = 0.04
 FLOOR_OFFSET_HITS = 20
+FLOOR_OFFSET_KEEP_S = 10.0
 #: The floor's long window (``EstimatorConfig.floor_window_s``) is used while the given
 #: height has stayed within this of itself over the whole window, m: a floor that moves
 #: 1 cm changes the extra path by 2 cm, which already smears the ripple above ~8 kHz.
@@ -152,7 +153,6 @@ FLOOR_LONG_DRIFT_M = 0.01
 #: percent of its span in that time; one more spectrum per update would add a quarter
 #: of an update's cost).
 FLOOR_LONG_EVERY = 4
-FLOOR_OFFSET_KEEP_S = 10.0
 #: A reflector this close to the double image of two reflectors among the floor's cells
 #: is that image, m; the images are kept this long without a new plain spectrum, s.
 IMAGE_TOLERANCE_M = 0.015
