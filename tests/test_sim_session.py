@@ -73,7 +73,7 @@ def test_scenarios_name_the_world_for_the_simulator():
     # It takes off to 1 m, comes down to 0.5 m between the step and the gust, and climbs
     # back after the lost estimate.
     assert args[args.index("--takeoff-m") + 1] == "1"
-    assert args[args.index("--height") + 1] == "16:0.5,32:1"
+    assert args[args.index("--height") + 1] == "16:0.5,34:1"
     for name in ("bench", "hold"):
         other = SCENARIOS[name].sim_args()
         assert other[other.index("--takeoff-m") + 1] == "1" and "--height" not in other
