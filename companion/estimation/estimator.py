@@ -1336,10 +1336,15 @@ class DefaultEstimator(StreamingEstimator):
             ref_db = power_db(self._ref.sum())
             self._ref_db_cache = (self._ref.version, ref_db)
         sl = self._band_in
+        return meas_db[sl], ref_db[sl], self._valid_bins(meas_db)
+
+    def _valid_bins(self, meas_db: np.ndarray) -> np.ndarray:
+        """The band's bins not masked as tonal lines (all of them without the mask),
+        for the measured spectrum ``meas_db`` (dB over the kept bins)."""
         if not self.config.mask_tonal_lines:
-            return meas_db[sl], ref_db[sl], self.analyser.all_valid
-        lines = tonal_mask(meas_db, self.config.tonal_prominence_db)[sl] | self._table_lines()
-        return meas_db[sl], ref_db[sl], ~lines
+            return self.analyser.all_valid
+        return ~(tonal_mask(meas_db, self.config.tonal_prominence_db)[self._band_in]
+                 | self._table_lines())
 
     def _segment(self, t_s, seg, duty) -> Estimate:
         reason = segment_problem(seg) or _duty_reason(duty, self.table, self.config.duty_tolerance)
@@ -1366,8 +1371,10 @@ class DefaultEstimator(StreamingEstimator):
             ratio = np.divide(meas[self._band_in], ref[self._band_in], out=self._ratio_row)
             self._ratio.push(ratio)
             if self._n_floor_long:
-                self._meas_long.push(meas)
-                self._ref_long.push(ref, key=duty)
+                # Only while a height is given: without one the floor is never tracked
+                # and the long window never used (two row copies per segment saved).
+                self._meas_long.push(meas if self._height is not None else None)
+                self._ref_long.push(ref if self._height is not None else None, key=duty)
             self._duty_ring[self._duty_i] = duty
             # np.mean's pairwise sum, without its wrapper.
             self._level_ring[self._duty_i] = 10.0 * math.log10(
@@ -1462,15 +1469,13 @@ class DefaultEstimator(StreamingEstimator):
         default, would excuse every comb whose second tooth falls within it.)"""
         if not self.floor_tracker.confirmed:
             return None
-        floor_m, half_m = self.floor_tracker.position_m, IMAGE_TOLERANCE_M
+        floor_m = self.floor_tracker.position_m
         an = self.analyser
 
         def cells(k: int):
             d_m = float(an.distance_of_delay((an.j_min + k) * an.dq_s))
-            image_m = self._double_image_m(d_m, floor_m)
-            lo = int(math.floor(an.cell_of_distance(image_m - half_m)))
-            hi = int(math.ceil(an.cell_of_distance(image_m + half_m))) + 1
-            return (max(lo, 0), hi) if hi > max(lo, 0) else None
+            return self._cells(self._double_image_m(d_m, floor_m), IMAGE_TOLERANCE_M,
+                               searched_only=False)
         return cells
 
     def _cell_gain(self, duty: float):
@@ -2077,8 +2082,7 @@ class DefaultEstimator(StreamingEstimator):
         meas_db = power_db(self._meas_long.sum())
         ref_db = power_db(self._ref_long.sum())
         sl = self._band_in
-        valid = an.all_valid if not self.config.mask_tonal_lines else ~(
-            tonal_mask(meas_db, self.config.tonal_prominence_db)[sl] | self._table_lines())
+        valid = self._valid_bins(meas_db)
         z = an.analyse(meas_db[sl] - ref_db[sl], valid)[:an.n_cells]
         # Its own strong reflectors' share (the floor's among them), as _unmasked does
         # for the window's spectrum.
@@ -2181,11 +2185,15 @@ class DefaultEstimator(StreamingEstimator):
         zv[:, max(cells[0] - lo, 0):max(cells[1] - lo, 0)] = 0.0
         return zv
 
-    def _cells(self, centre_m: float, half_m: float):
-        """Cells ``(lo, hi)`` of the distances ``centre_m +- half_m``, or None."""
+    def _cells(self, centre_m: float, half_m: float, searched_only: bool = True):
+        """Cells ``(lo, hi)`` of the distances ``centre_m +- half_m``, or None; with
+        ``searched_only`` False ``hi`` may reach into the extended cells beyond the
+        searched ones."""
         an = self.analyser
         lo = max(0, int(math.floor(an.cell_of_distance(centre_m - half_m))))
-        hi = min(an.n_cells, int(math.ceil(an.cell_of_distance(centre_m + half_m))) + 1)
+        hi = int(math.ceil(an.cell_of_distance(centre_m + half_m))) + 1
+        if searched_only:
+            hi = min(an.n_cells, hi)
         return (lo, hi) if hi > lo else None
 
     def _gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
