@@ -17,7 +17,8 @@ from companion.estimation.estimator import Estimate
 from companion.process.commands import CommandHandler
 from companion.process.component import ComponentServices
 from companion.process.config import CompanionConfig, merge
-from companion.process.intake import AUDIO_RETRY_S, AUDIO_STALL_S, UNUSABLE_REPORT_S, AudioIntake
+from companion.process.intake import (AUDIO_RETRY_S, AUDIO_STALL_S, AUDIO_START_S, UNUSABLE_REPORT_S,
+                                      AudioIntake)
 from companion.process.params import ParameterServer
 from companion.process.policy import SensorState
 from companion.process.publisher import Publisher
@@ -84,6 +85,24 @@ def test_intake_says_a_stall_once_and_the_audio_back_when_samples_flow():
     assert said == [("audio stalled: no samples", True)]
     assert piece.read(AUDIO_STALL_S + 0.3, 512, 0.1).size == 512
     assert piece.fault is None and said[-1] == ("audio back", False)
+
+
+def test_intake_gives_a_source_its_start_up_time_before_calling_it_stalled():
+    piece, said, _ = intake(Source([EMPTY] * 3 + [BLOCK, EMPTY, EMPTY]))
+    assert piece.read(AUDIO_STALL_S + 0.1, 512, 0.1).size == 0
+    assert piece.fault is None and piece.starting and said == []
+    assert piece.read(AUDIO_START_S - 0.1, 512, 0.1).size == 0 and piece.fault is None
+    piece.read(AUDIO_START_S + 0.1, 512, 0.1)
+    assert piece.fault == "audio stalled" and not piece.starting
+    assert said == [(f"audio stalled: no samples in the first {AUDIO_START_S:g} s", True)]
+    # The first samples: measuring; from now on a stall is AUDIO_STALL_S.
+    t0 = AUDIO_START_S + 0.2
+    assert piece.read(t0, 512, 0.1).size == 512
+    assert piece.fault is None and not piece.starting and said[-1] == ("audio back", False)
+    piece.read(t0 + AUDIO_STALL_S * 0.5, 512, 0.1)
+    assert piece.fault is None
+    piece.read(t0 + AUDIO_STALL_S + 0.1, 512, 0.1)
+    assert piece.fault == "audio stalled" and said[-1] == ("audio stalled: no samples", True)
 
 
 def test_intake_loses_a_device_reopens_it_on_schedule_and_waits_for_samples():

@@ -600,9 +600,13 @@ def test_streams_requested_and_requested_again_after_a_reboot(procs, table_44k_p
         assert wait_for(lambda: len([d for _, d in tap.distance_sensors() if in_range(d)]) >= 10,
                         START_TIMEOUT_S), comp.stderr()
         # Healthy from the start (before the reboot): the sim was armed before its
-        # throttle stream was requested, which is not a stale throttle.
-        hbs = tap.rows("companion", mm.Heartbeat)
-        assert hbs and all(r[2].system_status == mm.MAV_STATE_ACTIVE for r in hbs), hbs
+        # throttle stream was requested, which is not a stale throttle. BOOT while the
+        # sim's audio has not come yet (a loaded machine starts it late), then ACTIVE.
+        states = [r[2].system_status for r in tap.rows("companion", mm.Heartbeat)]
+        assert states and states[-1] == mm.MAV_STATE_ACTIVE, states
+        first_active = states.index(mm.MAV_STATE_ACTIVE)
+        assert set(states[:first_active]) <= {mm.MAV_STATE_BOOT}, states
+        assert set(states[first_active:]) == {mm.MAV_STATE_ACTIVE}, states
         texts = [r[2].text for r in tap.rows("companion", mm.StatusText)]
         assert "ACW: armed" in texts and not [t for t in texts if "throttle" in t], texts
         t_back = tap.heartbeat_after(time.monotonic(), armed=False, timeout_s=15.0)

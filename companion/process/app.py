@@ -215,7 +215,12 @@ class Companion:
     def _heartbeat_message(self):
         from mavlink_bridge import messages as m
 
-        status = m.MAV_STATE_CRITICAL if self.fault(self.clock()) else m.MAV_STATE_ACTIVE
+        if self.fault(self.clock()):
+            status = m.MAV_STATE_CRITICAL
+        elif self.intake.starting:
+            status = m.MAV_STATE_BOOT       # the audio source has not delivered yet
+        else:
+            status = m.MAV_STATE_ACTIVE
         return m.Heartbeat(type=m.MAV_TYPE_ONBOARD_CONTROLLER, autopilot=m.MAV_AUTOPILOT_INVALID,
                            base_mode=0, custom_mode=0, system_status=status)
 

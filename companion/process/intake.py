@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 
 #: No audio frames for this long: the source has stalled, s.
 AUDIO_STALL_S = 1.0
+#: Before its first frame a source has this long (a pipe's producer, a USB microphone's
+#: driver may take seconds to start): till then the companion is starting, not faulty, s.
+AUDIO_START_S = 5.0
 #: How often a lost audio source is reopened, s.
 AUDIO_RETRY_S = 1.0
 #: Audio overflows are reported at most this often, s.
@@ -78,6 +81,7 @@ class AudioIntake:
         #: Why the armed vehicle's audio cannot be measured (digital silence ...), or None.
         self.unusable: str | None = None
         self._last_audio_s = start_s
+        self._started = False
         self._next_reopen_s = 0.0
         self._overflows = 0
         self._next_overflow_report_s = 0.0
@@ -89,6 +93,11 @@ class AudioIntake:
     def fault(self) -> str | None:
         """What keeps the audio from being measured, or None."""
         return self.lost or self.unusable
+
+    @property
+    def starting(self) -> bool:
+        """No frame has come yet and the source's ``AUDIO_START_S`` have not run out."""
+        return not self._started and self.fault is None
 
     def read(self, now_s: float, n_frames: int, wait_s: float) -> np.ndarray:
         """At most ``n_frames`` new samples, shape (n,) float32, waiting at most
@@ -120,12 +129,15 @@ class AudioIntake:
             return _EMPTY
         if block.size:
             self._last_audio_s = now_s
+            self._started = True
             if self.lost is not None:
                 self.lost = None
                 self._say("audio back", False)
-        elif now_s - self._last_audio_s > AUDIO_STALL_S and self.lost is None:
+        elif (self.lost is None and now_s - self._last_audio_s
+              > (AUDIO_STALL_S if self._started else AUDIO_START_S)):
             self.lost = "audio stalled"
-            self._say("audio stalled: no samples", True)
+            self._say("audio stalled: no samples" if self._started
+                      else f"audio stalled: no samples in the first {AUDIO_START_S:g} s", True)
         self._report_overflows(now_s)
         return block
 
