@@ -272,19 +272,22 @@ def main(argv=None):
     log("CPU cost")
     x = recs[(BETWEEN, 0.3)]
     rows = []
-    for method in ("default", "paper"):
+    # The wall at 0.3 m (tracked: the gate's search), and no wall for the default
+    # (the whole range searched in every update, moving walls' acquisition included).
+    for method, label, x_cpu in (("default", "default", x), ("paper", "paper", x),
+                                 ("default", "default, no wall", recs[(BETWEEN, None)])):
         est = make_estimator(method, tables["coarse"], base)
         hop = est.hop
         per = []
         c0 = time.process_time()
-        for i in range(0, x.size - hop + 1, hop):
+        for i in range(0, x_cpu.size - hop + 1, hop):
             t0 = time.perf_counter()
-            est.process(x[i:i + hop], BETWEEN)
+            est.process(x_cpu[i:i + hop], BETWEEN)
             per.append(time.perf_counter() - t0)
         cpu = time.process_time() - c0
         per = np.array(per[est.nfft // hop + 2:])
-        extra[f"update {method}"] = (float(np.median(per)), float(np.percentile(per, 99)))
-        rows.append([method, f"{100 * cpu / (x.size / FS):.2f} %", f"{1e3 * np.median(per):.3f}",
+        extra[f"update {label}"] = (float(np.median(per)), float(np.percentile(per, 99)))
+        rows.append([label, f"{100 * cpu / (x_cpu.size / FS):.2f} %", f"{1e3 * np.median(per):.3f}",
                      f"{1e3 * np.percentile(per, 99):.3f}"])
     with tempfile.TemporaryDirectory() as tmp:
         tab = Path(tmp) / "table.npz"
@@ -333,6 +336,7 @@ def main(argv=None):
     hot_err = np.abs(np.array(hot.err))
     real = extra.get("real 0.5")
     upd = extra["update default"]
+    upd0 = extra["update default, no wall"]
     checks += [
         ("Moving wall 0.25-0.75 m, 0.26 m/s: RMSE <= 15 mm (0.25 s window; of the updates "
          "with a distance)", f"{mv_rmse:.1f} mm", mv_rmse <= 15),
@@ -350,6 +354,8 @@ def main(argv=None):
          max(extra["process default 60"], extra["process default 10"]) <= 0.05),
         ("One update <= 1 ms (median / p99)", f"{1e3 * upd[0]:.2f} / {1e3 * upd[1]:.2f} ms",
          upd[1] <= 1e-3),
+        ("  ... with no wall (the whole range and the moving walls' acquisition every update)",
+         f"{1e3 * upd0[0]:.2f} / {1e3 * upd0[1]:.2f} ms", upd0[1] <= 1e-3),
     ]
     emit(table_md("Targets (issue #2)", ["target", "measured", "met"],
                   [[c, m, "yes" if ok else "**MISSED**"] for c, m, ok in checks]))

@@ -210,7 +210,9 @@ def test_a_noise_burst_never_becomes_a_distance(table, level_db):
 
 def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
     """Approaching from 0.85 m, accelerating to 0.3 m/s: the plain search loses a wall
-    moving that fast; told the vehicle's own velocity, the estimator finds it in flight."""
+    moving that fast; told the vehicle's own velocity, the estimator finds it in flight
+    (the moving wall's acquisition, which finds it untold, is off here: see
+    test_a_wall_approaching_untold_is_acquired_moving)."""
     speed, accel = 0.3, 1.0
 
     def traj(t):
@@ -227,7 +229,8 @@ def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
     x = rec(2.8, BETWEEN, traj, 16)
     found = {}
     for hinted in (False, True):
-        est = make_estimator("default", table, EstimatorConfig(window_s=0.25))
+        est = make_estimator("default", table,
+                             EstimatorConfig(window_s=0.25, acquire_moving_m_s=0.0))
         out = []
         for i in range(0, x.size, est.hop):
             if hinted:
@@ -240,6 +243,28 @@ def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
             t, d = np.array(got).T
             assert np.max(np.abs(d - traj(t))) < 0.01
     assert found[False] < 0.2 and found[True] > 0.5
+
+
+@pytest.mark.parametrize("speed_m_s", [-0.2, 0.15])
+def test_a_wall_approaching_untold_is_acquired_moving(table, speed_m_s):
+    """A wall moving at 0.15-0.2 m/s from the start, no rate hint: smeared in the plain
+    spectrum (found in under a fifth of the updates with the acquisition off), found
+    moving by the acquisition (the default) in most, within a centimetre, its speed
+    measured by the track it starts."""
+    start = 0.6 if speed_m_s < 0 else 0.25
+    x = rec(2.5, BETWEEN, lambda t: start + speed_m_s * np.asarray(t), 17)
+    found = {}
+    for acquire in (0.0, EstimatorConfig().acquire_moving_m_s):
+        est = make_estimator("default", table,
+                             EstimatorConfig(window_s=0.25, acquire_moving_m_s=acquire))
+        out = [e for e in est.process(x, BETWEEN) if e.t_s > 0.5]
+        got = [e for e in out if e.distance_m is not None]
+        found[acquire] = len(got) / len(out)
+        if acquire:
+            err = [e.distance_m - (start + speed_m_s * e.t_s) for e in got]
+            assert np.max(np.abs(err)) < 0.01
+            assert abs(np.median([e.velocity_m_s for e in got]) - speed_m_s) < 0.02
+    assert found[0.0] < 0.2 and found[EstimatorConfig().acquire_moving_m_s] > 0.7, found
 
 
 # --------------------------------------------------------------------------- streaming machinery

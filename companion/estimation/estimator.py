@@ -71,6 +71,7 @@ from collections import deque
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
+import scipy.fft
 
 from companion.errors import ConfigError, TableError
 from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, PARTNER_HALF_CELLS,
@@ -103,6 +104,26 @@ PLAIN_SEARCH_EVERY = 2
 #: Neighbouring wall-speed hypotheses lie this fraction of the speed resolution apart
 #: (overlapping, so a wall between two loses little of its peak).
 SPEED_STEP_OF_RESOLUTION = 0.7
+#: The acquisition of a moving wall (``EstimatorConfig.acquire_moving_m_s``): its speed
+#: hypotheses lie this fraction of the speed resolution apart (coarser than a track's:
+#: a wall between two keeps about half its peak, and the track that follows measures
+#: its speed), and its threshold is the plain search's plus ``log`` of their number
+#: (the same false-alarm rate over more hypotheses) plus this margin in ``z``: the
+#: moved spectra of a no-wall window hold the vehicle's residue less coherently than a
+#: wall's ripple but not as independent noise (without it, 1.5 % against 0.9 % of the
+#: updates of a no-wall recording of the estimator benchmark gave a distance).
+ACQUIRE_STEP_OF_RESOLUTION = 1.4
+ACQUIRE_MARGIN_Z = 2.0
+#: Its first look, at every other cell, passes on only peaks above this share of the
+#: threshold (a peak between two of its cells keeps over 90 % of its height).
+COARSE_SHARE = 0.8
+#: A peak of the acquisition with a plain one at least as high within this distance is
+#: a still reflector seen through a wrong speed, m (the short window at its lowest
+#: speed hypothesis smears it over about a centimetre).
+ACQUIRE_STILL_M = 0.03
+#: More cells than this in a moving search: one FFT over all of them instead of a DFT
+#: over the gate (the same sums, cheaper beyond about a sixteenth of the FFT's bins).
+MOVING_FFT_CELLS_OF_NFFT = 1 / 16
 #: A threshold lowered for a small gate never goes below this fraction of the full
 #: search's (a gate of a few cells would otherwise accept noise peaks).
 GATE_THRESHOLD_FLOOR = 0.5
@@ -188,6 +209,11 @@ class EstimatorConfig:
     max_level_offset_db: float = 8.0
     fast_wall_m_s: float = 0.05
     fast_wall_window_s: float = 0.25
+    #: With no wall tracked, the whole range is also searched for walls moving at up to
+    #: this speed (either way), over the last ``fast_wall_window_s``: the plain spectrum
+    #: smears a wall moving faster than a few cm/s beyond detection, so a wall lost while
+    #: it moved came back only once it stood still. m/s; 0 turns it off.
+    acquire_moving_m_s: float = 0.3
     floor_height_std_m: float = 0.10
     floor_gate_sigmas: float = 1.5
     #: A tracked floor that stays put (a hover: the given height within
@@ -220,6 +246,7 @@ class EstimatorConfig:
             "max_duty_change": 0.0 < self.max_duty_change <= 1.0,
             "max_level_change_db": 0.0 < self.max_level_change_db <= 60.0,
             "max_level_offset_db": 0.0 < self.max_level_offset_db <= 60.0,
+            "acquire_moving_m_s": 0.0 <= self.acquire_moving_m_s <= 2.0,
             "floor_height_std_m": 0.0 < self.floor_height_std_m <= 10.0,
             "floor_gate_sigmas": 0.5 <= self.floor_gate_sigmas <= 10.0,
             # Within the windows calibration learns a threshold for (2 s).
@@ -399,6 +426,7 @@ class RippleAnalyser:
         self._wv32_pairs = np.repeat(self._wv32_1, 2)
         self._twiddles: dict[tuple[int, int], np.ndarray] = {}
         self._rows32 = None
+        self._detrend_of = None
 
     @property
     def n_cells(self) -> int:
@@ -447,6 +475,8 @@ class RippleAnalyser:
         # theta, which depends on nothing else).
         self._theta_per_rate = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :]
         self._theta_per_rate32 = self._theta_per_rate.astype(np.float32)
+        #: The coarse search's phase steps, for its few fixed rates (see analyse_moving).
+        self._coarse_w: dict = {}
 
     def set_speed_of_sound(self, c_m_s: float) -> None:
         """Use another speed of sound from now on (the air temperature changed)."""
@@ -548,7 +578,8 @@ class RippleAnalyser:
 
     def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
                        valid: np.ndarray, path_rates_m_s: np.ndarray, lo: int = 0,
-                       hi: int | None = None, order=None) -> np.ndarray:
+                       hi: int | None = None, order=None, coarse: bool = False,
+                       fft: bool = False) -> np.ndarray:
         """Ripple power of a moving wall, each segment's ripple moved to the newest time.
 
         A wall moving at ``v`` changes the reflection's extra path at
@@ -577,10 +608,22 @@ class RippleAnalyser:
         order : sequence of int, optional
             The rows of ``ratios`` to use, oldest first (``K`` of them): a ring of
             segments is passed as it is stored, without a reordered copy.
+        coarse : bool
+            A first look over the whole range (``lo`` and ``hi`` are ignored) for
+            ``path_rates_m_s`` (positive) and their negatives: every other cell only,
+            ``c0, c0 + 2, ...`` of the searched ones (``c0`` =
+            :attr:`coarse_first_cell`), from half as long an FFT (a peak between two
+            cells keeps over 90 % of its height). The ratios are real, so a rate's
+            negative lines the segments up with the conjugate phases: its spectrum is
+            the same FFT's at the negative delays, and costs nothing more.
+        fft : bool
+            Through one FFT even for a few cells (its twiddles cost more than the FFT
+            where ``lo`` changes from call to call, as the acquisition's does).
 
         Returns
         -------
-        ndarray, shape (V, hi - lo)
+        ndarray, shape (V, hi - lo), or (2 V, C) with ``coarse``: the rows of
+        ``-path_rates_m_s[::-1]``, then those of ``path_rates_m_s``.
         """
         hi = self.n_cells if hi is None else hi
         if order is None:
@@ -596,15 +639,27 @@ class RippleAnalyser:
         # the cost of the Horner loop, the largest part of an update. The phase factors
         # too are made in single precision (cos/sin of float32 are vectorised, the
         # complex exponential of complex128 is several times slower).
-        w = _cis32(self._theta_per_rate32 * (step_s * rates).astype(np.float32))   # (V, M)
+        key = (rates.tobytes(), step_s) if coarse else None
+        w = self._coarse_w.get(key) if coarse else None
+        if w is None:
+            w = _cis32(self._theta_per_rate32 * (step_s * rates).astype(np.float32))   # (V, M)
+            if coarse:
+                if len(self._coarse_w) >= 8:
+                    self._coarse_w.clear()
+                self._coarse_w[key] = w
         # (ratio * 10 ** (-trend / 10) - 1) as float32, into one reused buffer (in
         # float32 when the ratios are).
         if self._rows32 is None or self._rows32.shape != ratios.shape:
             self._rows32 = np.empty(ratios.shape, dtype=np.float32)
         rows = self._rows32
-        detrend = 10.0 ** (-trend_db / 10.0)
+        if trend_db is not self._detrend_of:
+            # One trend serves all of an update's searches (the acquisition's two).
+            self._detrend_of = trend_db
+            self._detrend = 10.0 ** (-trend_db / 10.0)
+            self._detrend32 = self._detrend.astype(np.float32)
+        detrend = self._detrend
         if ratios.dtype == np.float32:
-            np.multiply(ratios, detrend.astype(np.float32), out=rows)
+            np.multiply(ratios, self._detrend32, out=rows)
             rows -= 1.0
         else:
             np.subtract(ratios * detrend, 1.0, out=rows)
@@ -642,9 +697,31 @@ class RippleAnalyser:
         newest = w if math.isclose(ages_s[-1], step_s, rel_tol=1e-9) \
             else _cis32(self._theta_per_rate * rates * ages_s[-1])
         x = acc * newest
-        x *= self._first_cell_taper(j0, k, u_k)
-        spec = (self._dft_matrix(n) @ x.T).T.astype(complex)
-        return (spec.real ** 2 + spec.imag ** 2) / np.maximum(var * uu, 1e-300)[:, None]
+        if coarse:
+            x *= self._first_cell_taper(0, k, u_k)
+            n_half = self.n_fft_q // 2
+            b0, b1 = (self.j_min + 1) // 2, self.j_max // 2 + 1
+            full = scipy.fft.fft(x, n=n_half, axis=1)
+            # Bin n_half - b of the conjugate's FFT is bin b's conjugate: the negative
+            # rates' delays b0..b1 read backwards from the end, rows reversed.
+            spec = np.concatenate([full[::-1, n_half - b0:n_half - b1:-1], full[:, b0:b1]])
+            var = np.concatenate([var[::-1], var])
+        elif fft or n > MOVING_FFT_CELLS_OF_NFFT * self.n_fft_q:
+            # Most of the range (a search with no track): one FFT, single precision.
+            x *= self._first_cell_taper(0, k, u_k)
+            spec = scipy.fft.fft(x, n=self.n_fft_q, axis=1)[:, j0:j0 + n]
+        else:
+            x *= self._first_cell_taper(j0, k, u_k)
+            spec = self._dft_matrix(n) @ x.T
+            spec = spec.T
+        power = spec.real ** 2
+        power += spec.imag ** 2
+        return power / np.maximum(var * uu, 1e-300).astype(np.float32)[:, None]
+
+    @property
+    def coarse_first_cell(self) -> int:
+        """The first searched cell of :meth:`analyse_moving`'s ``coarse`` rows."""
+        return 2 * ((self.j_min + 1) // 2) - self.j_min
 
     def _first_cell_taper(self, j0: int, k: int, u_k: np.ndarray | None) -> np.ndarray:
         """``exp(-2 pi i j0 m / n_fft_q) * taper_m / k`` as complex64, shape (M,);
@@ -1217,6 +1294,14 @@ class DefaultEstimator(StreamingEstimator):
         self._vstep_fast = self.analyser.velocity_resolution_m_s(
             self._n_fast * self.hop / self.sample_rate_hz)
         self._thr_fast = table.z_threshold(fast_s) + (thr - thr_table)
+        # The moving wall's acquisition (_acquire): speeds either way, none near zero
+        # (the plain search's), over the short window.
+        step = ACQUIRE_STEP_OF_RESOLUTION * self._vstep_fast
+        half = step * np.arange(1, int(config.acquire_moving_m_s / step + 1e-9) + 1)
+        self._acquire_speeds = np.concatenate([-half[::-1], half]) if half.size else None
+        if self._acquire_speeds is not None:
+            self._thr_acquire = self._gate_threshold(
+                self._thr_fast, self.analyser.n_cells, self._acquire_speeds.size) + ACQUIRE_MARGIN_Z
         # The floor's long window: the measured and reference spectra over it, its
         # threshold, the heights told over it, and its last z (t_s, z).
         long_s = config.floor_window_s
@@ -1537,10 +1622,13 @@ class DefaultEstimator(StreamingEstimator):
         return Detection(d, self.analyser.std_of(d, zp), zp, threshold)
 
     def _moving_z(self, trend, valid, speeds_m_s, d_m: float, n_segments: int, lo: int,
-                  hi: int, unmasked: bool = False) -> np.ndarray:
+                  hi: int, unmasked: bool = False, coarse: bool = False,
+                  fft: bool = False) -> np.ndarray:
         """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
         lined up for walls moving at ``speeds_m_s``; ``unmasked``: normalised by the
-        noise without the strong reflectors' ripples (:meth:`_unmasked`)."""
+        noise without the strong reflectors' ripples (:meth:`_unmasked`); ``coarse``:
+        every other cell of the range (``RippleAnalyser.analyse_moving``), unscaled by
+        the clutter gain."""
         key = (n_segments, self._ratio.i)
         order = self._orders.get(key)
         if order is None:
@@ -1549,10 +1637,10 @@ class DefaultEstimator(StreamingEstimator):
         per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
         z = self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
                                          trend, valid, np.asarray(speeds_m_s) * per_m, lo,
-                                         hi, order=order)
+                                         hi, order=order, coarse=coarse, fft=fft)
         if unmasked:
             z = self._unmasked(z)
-        return z if self._gain is None else z * self._gain[lo:hi]
+        return z if self._gain is None or coarse else z * self._gain[lo:hi]
 
     def _unmasked(self, z: np.ndarray) -> np.ndarray:
         """``z`` normalised by the noise alone, without the strong reflectors' ripples
@@ -1647,11 +1735,13 @@ class DefaultEstimator(StreamingEstimator):
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
         self._known_cells = floor_cells
         self._measure_floor_share(z_plain, valid, excl)
+        zeroed = []
         if z is not None and (floor_cells or self._floor_share > 0.0):
             z = self._without_floor_ripple(z)
             if z is z_plain:
                 z = z.copy()
-            for c_lo, c_hi in floor_cells + self._floor_echo_cells(t_s, z, gated):
+            zeroed = floor_cells + self._floor_echo_cells(t_s, z, gated)
+            for c_lo, c_hi in zeroed:
                 z[c_lo:c_hi] = 0.0
         best = an.peak(z, gain=self._gain) if z is not None else (0.0, 0.0)
         other = None
@@ -1660,6 +1750,8 @@ class DefaultEstimator(StreamingEstimator):
             if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
                 if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
                     other = det
+        elif gate is None and z is not None:
+            other = self._acquire(trend, valid, zeroed, z_plain)
         self._missed = gate is not None and gated is None
         tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
                                       velocity_std_m_s=self.velocity_step_m_s / 4.0)
@@ -1682,6 +1774,54 @@ class DefaultEstimator(StreamingEstimator):
         return Estimate(t_s, d, quality_from_margin(gated.z, gated.threshold_z), std_m=std,
                         z=gated.z, measured_m=gated.distance_m,
                         velocity_m_s=self.tracker.velocity_m_s, **fl)
+
+    def _acquire(self, trend, valid, zeroed: list, z_plain: np.ndarray) -> Detection | None:
+        """A wall moving too fast for the plain spectrum, with no wall tracked: the
+        whole range in the spectra moved at ``_acquire_speeds`` over the short window
+        (the cells ``zeroed`` in the plain one left out), or None. Its distance is
+        given at the measurement model's time, as the gate's (:meth:`_search_gate`);
+        the track it starts measures the speed.
+
+        A still reflector strong enough (the floor, a wall at the floor's apparent
+        distance, which is not guessed at) stands out in the moved spectra too, smeared
+        around its place: what ``z_plain`` shows at least as strongly within
+        ``ACQUIRE_STILL_M`` is still, and no moving wall."""
+        speeds = self._acquire_speeds
+        if speeds is None or self.still_only or self._hinted_search():
+            return None
+        an = self.analyser
+        thr = self._thr_acquire
+        # A first look at every other cell (half the FFT), then the best one's cells
+        # at full resolution. Not normalised without the floor's ripple (as the gate's
+        # search is): moved at these speeds the still floor's ripple is mostly gone from
+        # the variance already, and taking its plain share out again lifted the noise
+        # above the threshold (floor 0.4 m below, wall 0.6 m ahead: false walls at
+        # 0.01-0.9 m, z 22-27 against 21.4).
+        zc = self._moving_z(trend, valid, speeds[speeds.size // 2:], HINT_NOMINAL_M,
+                            self._n_fast, 0, an.n_cells, coarse=True)
+        c0 = an.coarse_first_cell
+        if self._gain is not None:
+            zc = zc * self._gain[c0::2][:zc.shape[1]]
+        for c_lo, c_hi in zeroed:
+            zc[:, max(c_lo - c0 + 1, 0) // 2:max(c_hi - c0 + 1, 0) // 2] = 0.0
+        i, c = divmod(int(np.argmax(zc)), zc.shape[1])
+        if zc[i, c] < COARSE_SHARE * thr:
+            return None
+        k = c0 + 2 * c
+        lo, hi = max(k - 2, 0), min(k + 3, an.n_cells)
+        zf = self._moving_z(trend, valid, speeds[i:i + 1], HINT_NOMINAL_M, self._n_fast,
+                            lo, hi, fft=True)[0]
+        for c_lo, c_hi in zeroed:
+            zf[max(c_lo - lo, 0):max(c_hi - lo, 0)] = 0.0
+        pk = an.peak(zf, gain=self._gain, offset=lo)
+        if pk is None or pk[1] < thr:
+            return None
+        det = self._detection((pk[0] + lo * an.dq_s, pk[1]), thr)
+        near = self._cells(det.distance_m, ACQUIRE_STILL_M)
+        if near is not None and float(z_plain[near[0]:near[1]].max()) >= det.z:
+            return None
+        return Detection(det.distance_m - float(speeds[i]) * self.lag_s, det.std_m, det.z,
+                         det.threshold_z)
 
     def _search_gate(self, gate: tuple[float, float], z, trend, valid, thr: float,
                      plain: bool):
