@@ -166,6 +166,47 @@ def test_a_hovering_floor_is_followed_in_the_long_window(floor_table, floor_m, r
         assert np.all(np.isnan(distances(long)))
 
 
+def test_the_long_window_grows_after_a_climb_instead_of_waiting_its_2_s(floor_table, monkeypatch):
+    """Climbing at 0.4 m/s to 1.5 m (R 0.9), then hovering: the long window reaches back
+    as far as the height has stayed put once that is 1.5 windows (0.75 s), growing to
+    its 2 s. In the hover's 0.75-2 s the floor is found in 94-100 % of the updates
+    (at least 85 % here); waiting for the full 2 s (as before) only the window's own
+    spectrum had it then, in 17-44 % (under 60 % here). To a few millimetres, and
+    never a wall."""
+    import companion.estimation.estimator as estimator_module
+
+    ground_m, climb_m_s, floor_m, up_s = 0.1, 0.4, 1.5, 0.5
+    hover_s = up_s + (floor_m - ground_m) / climb_m_s
+
+    def height(t):
+        return np.clip(ground_m + climb_m_s * (np.asarray(t) - up_s), ground_m, floor_m)
+
+    def fly(seed):
+        x = render_recording(FS_HZ, hover_s + 2.5, DUTY, None, seed=SEED + 300 + seed,
+                             geometry=Geometry(floor_height_m=floor_m,
+                                               floor_reflection_coefficient=0.9),
+                             floor_height_m=height).astype(np.float32)
+        est = DefaultEstimator(floor_table)
+        out = []
+        for i in range(0, x.size, 4096):
+            t = (i + 2048) / FS_HZ
+            told = float(height(t)) - ground_m
+            est.set_height(ground_m + 1.05 * told, local_height_std_m(told),
+                           1.05 * climb_m_s if up_s < t < hover_s else 0.0)
+            out += est.process(x[i:i + 4096], DUTY)
+        return [e for e in out if hover_s + 0.75 <= e.t_s < hover_s + 2.0]
+
+    for seed in (1, 2):
+        grown = fly(seed)
+        f = floors(grown)
+        assert np.mean(~np.isnan(f)) >= 0.85
+        assert np.nanmax(np.abs(f - floor_m)) <= 0.01
+        assert np.all(np.isnan(distances(grown)))
+        with monkeypatch.context() as mp:
+            mp.setattr(estimator_module, "FLOOR_LONG_MIN_WINDOWS", 4.0)    # only the full 2 s
+            assert np.mean(~np.isnan(floors(fly(seed)))) < 0.6
+
+
 @pytest.mark.parametrize("floor_window_s", [-0.5, 2.5])
 def test_a_floor_window_beyond_what_calibration_learns_is_refused(floor_window_s):
     with pytest.raises(ConfigError, match="floor_window_s"):

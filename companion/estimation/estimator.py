@@ -166,10 +166,14 @@ FLOOR_RIVAL_CLEAR_S = 2.0
 FLOOR_SURE_STD_M = 0.04
 FLOOR_OFFSET_HITS = 20
 FLOOR_OFFSET_KEEP_S = 10.0
-#: The floor's long window (``EstimatorConfig.floor_window_s``) is used while the given
-#: height has stayed within this of itself over the whole window, m: a floor that moves
-#: 1 cm changes the extra path by 2 cm, which already smears the ripple above ~8 kHz.
+#: The floor's long window (``EstimatorConfig.floor_window_s``) reaches back as far as
+#: the given height has stayed within this of itself, m: a floor that moves 1 cm
+#: changes the extra path by 2 cm, which already smears the ripple above ~8 kHz.
 FLOOR_LONG_DRIFT_M = 0.01
+#: ... once that is this many of the configured windows (shorter, it adds little to
+#: the window's own spectrum): after a climb the long window grows from there to
+#: ``floor_window_s``, each length with the threshold calibration learned for it.
+FLOOR_LONG_MIN_WINDOWS = 1.5
 #: ... and its spectrum is made anew every this many updates (it moves by a few
 #: percent of its span in that time; one more spectrum per update would add a quarter
 #: of an update's cost).
@@ -1060,6 +1064,13 @@ class _Window:
     def full(self) -> bool:
         return self._n_ok == self.rows.shape[0]
 
+    def newest_sum(self, n: int) -> np.ndarray | None:
+        """Sum of the newest ``n`` rows, or None unless all of them hold one."""
+        idx = (self.i - 1 - np.arange(n)) % self.rows.shape[0]
+        if not self.ok[idx].all():
+            return None
+        return self.rows[idx].sum(axis=0)
+
     def sum(self) -> np.ndarray:
         """Sum of the rows (all slots, oldest rows included); do not modify it."""
         if self._sum_version != self.version:
@@ -1310,9 +1321,13 @@ class DefaultEstimator(StreamingEstimator):
         if self._n_floor_long:
             self._meas_long = _Window(self._n_floor_long, width, running=True)
             self._ref_long = _Window(self._n_floor_long, width, running=True)
-            self._thr_floor_long = table.z_threshold(long_s) + (thr - thr_table)
+            # Its threshold for each length it grows through (segments: z threshold).
+            self._thr_floor_long = {}
+            self._thr_offset = thr - thr_table
+            self._n_floor_long_min = min(self._n_floor_long, segments_in_window(
+                FLOOR_LONG_MIN_WINDOWS * config.window_s, self.sample_rate_hz, self.nfft))
         self._long_heights: deque = deque()
-        self._long_z = (None, None)
+        self._long_z = (None, None, None)
         self._rate_hint_m_s: float | None = None
         # The ring's rows of the newest n segments, oldest first, for each ring position.
         self._orders: dict[tuple[int, int], list[int]] = {}
@@ -2064,7 +2079,7 @@ class DefaultEstimator(StreamingEstimator):
         lo, hi = cells
         if wall_m is None and wall_cells is not None:
             wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
-        long_z = self._floor_long_z(t_s) if gate is not None else None
+        long_z, long_thr = self._floor_long_z(t_s) if gate is not None else (None, None)
         thr_search = thr
         if long_z is not None:
             # A tracked floor that stays put: the long window's spectrum (its own
@@ -2073,7 +2088,7 @@ class DefaultEstimator(StreamingEstimator):
             # pass more easily.
             speeds = [0.0]
             zv = long_z[None, lo:hi]
-            thr_search = self._thr_floor_long
+            thr_search = long_thr
         elif gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S):
             # Still (a hover): the plain spectrum, which is computed anyway.
             speeds = [0.0]
@@ -2202,25 +2217,32 @@ class DefaultEstimator(StreamingEstimator):
             heights.popleft()
 
     def _floor_long_z(self, t_s: float):
-        """``z`` (n_cells,) of the floor's long window (``floor_window_s``), normalised
-        by its noise alone and with the cells' gain, or None: no long window, not full,
-        or the given height not within ``FLOOR_LONG_DRIFT_M`` of itself over it (the
-        floor moved, or the height has not been told for that long)."""
-        if not self._n_floor_long or not self._meas_long.full:
-            return None
-        heights = self._long_heights
-        if not heights or t_s - heights[0][0] < self.config.floor_window_s - 0.1:
-            return None
-        told = [h for _, h in heights]
-        if max(told) - min(told) > FLOOR_LONG_DRIFT_M:
-            return None
-        made_t, z = self._long_z
-        if made_t is not None and 0.0 <= t_s - made_t < \
+        """``(z, threshold)`` of the floor's long window, ``z`` (n_cells,) normalised by
+        its noise alone and with the cells' gain, or ``(None, None)``: no long window, or
+        the given height not within ``FLOOR_LONG_DRIFT_M`` of itself for
+        ``FLOOR_LONG_MIN_WINDOWS`` windows (the floor moved, or the height has not been
+        told for that long). The window reaches back as far as the height stayed put,
+        up to ``floor_window_s``."""
+        if not self._n_floor_long:
+            return None, None
+        n = self._still_segments(t_s)
+        if n < self._n_floor_long_min:
+            return None, None
+        made_t, z, made_n = self._long_z
+        if made_t is not None and made_n <= n and 0.0 <= t_s - made_t < \
                 (FLOOR_LONG_EVERY - 0.5) * self.hop / self.sample_rate_hz:
-            return z
+            return z, self._long_threshold(made_n)
+        if n == self._n_floor_long:
+            if not self._meas_long.full:
+                return None, None
+            meas, ref = self._meas_long.sum(), self._ref_long.sum()
+        else:
+            meas, ref = self._meas_long.newest_sum(n), self._ref_long.newest_sum(n)
+            if meas is None or ref is None:
+                return None, None
         an = self.analyser
-        meas_db = power_db(self._meas_long.sum())
-        ref_db = power_db(self._ref_long.sum())
+        meas_db = power_db(meas)
+        ref_db = power_db(ref)
         sl = self._band_in
         valid = self._valid_bins(meas_db)
         z = an.analyse(meas_db[sl] - ref_db[sl], valid)[:an.n_cells]
@@ -2231,8 +2253,37 @@ class DefaultEstimator(StreamingEstimator):
             z = z / (1.0 - share)
         if self._gain is not None:
             z = z * self._gain
-        self._long_z = (t_s, z)
-        return z
+        self._long_z = (t_s, z, n)
+        return z, self._long_threshold(n)
+
+    def _still_segments(self, t_s: float) -> int:
+        """How many of the newest segments (at most the long window's) lie where the
+        given height stayed within ``FLOOR_LONG_DRIFT_M`` of itself."""
+        heights = self._long_heights
+        if not heights:
+            return 0
+        lo = hi = heights[-1][1]
+        since = heights[-1][0]
+        for t, h in reversed(heights):
+            lo, hi = min(lo, h), max(hi, h)
+            if hi - lo > FLOOR_LONG_DRIFT_M:
+                break
+            since = t
+        # A segment lies within the stretch when it began after its first update.
+        still_s = t_s - since + self.hop / self.sample_rate_hz
+        if still_s >= self.config.floor_window_s - 0.1:
+            return self._n_floor_long
+        return min(self._n_floor_long, segments_in_window(still_s, self.sample_rate_hz,
+                                                            self.nfft))
+
+    def _long_threshold(self, n: int) -> float:
+        """The z threshold of ``n`` segments of the long window (learned at calibration
+        for windows up to 2 s, interpolated in log length)."""
+        thr = self._thr_floor_long.get(n)
+        if thr is None:
+            span_s = (self.nfft + (n - 1) * self.hop) / self.sample_rate_hz
+            thr = self._thr_floor_long[n] = self.table.z_threshold(span_s) + self._thr_offset
+        return thr
 
     def _floor_images(self, t_s: float, z_plain, excl) -> list:
         """Apparent distances (m) of the double reflections between the reflectors among
