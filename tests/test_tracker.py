@@ -100,3 +100,30 @@ def test_track_dropped_after_coasting():
     assert tr.confirmed
     tr.update(t + 0.05, None, None, 0.0)
     assert not tr.confirmed
+
+
+def test_moving_search_detections_confirm_apart_and_only_when_strong():
+    """The estimator's search for moving walls (12 speed hypotheses over the whole
+    range) passes its detections as ``moving``: they confirm over their own recent
+    updates, so stray ones do not hold up the plain search's confirmation (nor the
+    reverse), and only strong ones (``strong_margin`` times their threshold) confirm:
+    marginal peaks there are as likely the vehicle's own wandering residue."""
+    weak = lambda d: Detection(d, 0.001, 1.2 * 20.0, 20.0)
+    strong = lambda d: Detection(d, 0.001, 2.0 * 20.0, 20.0)
+    # Marginal moving detections never confirm, however many; as plain ones they do.
+    for kind, confirms in (("moving", False), ("other", True)):
+        tr = WallTracker(window_updates=21)
+        for i in range(12):
+            tr.update(i * DT, None, weak(0.5) if kind == "other" else None, 0.0,
+                      moving=weak(0.5) if kind == "moving" else None)
+        assert tr.confirmed is confirms, kind
+    # Strong moving detections confirm after 3 of 4.
+    tr = WallTracker(window_updates=21)
+    for i in range(3):
+        tr.update(i * DT, None, None, 0.0, moving=strong(0.6 + 0.002 * i))
+    assert tr.confirmed and tr.position_m == pytest.approx(0.604, abs=0.002)
+    # Stray moving detections elsewhere do not delay the plain wall's 3 of 4.
+    tr = WallTracker(window_updates=21)
+    for i in range(3):
+        tr.update(i * DT, None, strong(0.3), 0.0, moving=strong(0.9 - 0.1 * i))
+    assert tr.confirmed and tr.position_m == pytest.approx(0.3, abs=0.002)

@@ -74,9 +74,9 @@ import numpy as np
 import scipy.fft
 
 from companion.errors import ConfigError, TableError
-from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, PARTNER_HALF_CELLS,
-                                       PARTNER_SPREAD, CombMemory, comb_cells,
-                                       max_harmonic_ratio)
+from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, MIN_RATIO_SINGLE,
+                                       PARTNER_HALF_CELLS, PARTNER_SPREAD, CombMemory,
+                                       comb_cells, max_harmonic_ratio, significance_z)
 from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
                                           floor_path_difference_m, height_from_floor_path_m,
                                           path_difference_m, speed_of_sound_m_s)
@@ -582,8 +582,7 @@ class RippleAnalyser:
 
     def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
                        valid: np.ndarray, path_rates_m_s: np.ndarray, lo: int = 0,
-                       hi: int | None = None, order=None, coarse: bool = False,
-                       fft: bool = False) -> np.ndarray:
+                       hi: int | None = None, order=None, coarse: bool = False) -> np.ndarray:
         """Ripple power of a moving wall, each segment's ripple moved to the newest time.
 
         A wall moving at ``v`` changes the reflection's extra path at
@@ -620,9 +619,6 @@ class RippleAnalyser:
             cells keeps over 90 % of its height). The ratios are real, so a rate's
             negative lines the segments up with the conjugate phases: its spectrum is
             the same FFT's at the negative delays, and costs nothing more.
-        fft : bool
-            Through one FFT even for a few cells (its twiddles cost more than the FFT
-            where ``lo`` changes from call to call, as the acquisition's does).
 
         Returns
         -------
@@ -657,7 +653,7 @@ class RippleAnalyser:
             self._rows32 = np.empty(ratios.shape, dtype=np.float32)
         rows = self._rows32
         if trend_db is not self._detrend_of:
-            # One trend serves all of an update's searches (the acquisition's two).
+            # One trend serves all of an update's searches (made once while it holds).
             self._detrend_of = trend_db
             self._detrend = 10.0 ** (-trend_db / 10.0)
             self._detrend32 = self._detrend.astype(np.float32)
@@ -710,7 +706,9 @@ class RippleAnalyser:
             # rates' delays b0..b1 read backwards from the end, rows reversed.
             spec = np.concatenate([full[::-1, n_half - b0:n_half - b1:-1], full[:, b0:b1]])
             var = np.concatenate([var[::-1], var])
-        elif fft or n > MOVING_FFT_CELLS_OF_NFFT * self.n_fft_q:
+            # Kept for coarse_refine: the lined-up, tapered sums and the normalisation.
+            self._coarse = (x, np.maximum(var * uu, 1e-300))
+        elif n > MOVING_FFT_CELLS_OF_NFFT * self.n_fft_q:
             # Most of the range (a search with no track): one FFT, single precision.
             x *= self._first_cell_taper(0, k, u_k)
             spec = scipy.fft.fft(x, n=self.n_fft_q, axis=1)[:, j0:j0 + n]
@@ -721,6 +719,18 @@ class RippleAnalyser:
         power = spec.real ** 2
         power += spec.imag ** 2
         return power / np.maximum(var * uu, 1e-300).astype(np.float32)[:, None]
+
+    def coarse_refine(self, row: int, lo: int, hi: int) -> np.ndarray:
+        """The last ``coarse`` search's row ``row`` (of its 2 V) at every cell of
+        ``lo:hi``, shape (hi - lo,): a DFT of the sums it lined up, at those delays
+        only (the negative rates' sums are the positive ones' conjugates)."""
+        x, norm = self._coarse
+        v = x.shape[0]
+        xr = x[row - v] if row >= v else np.conj(x[v - 1 - row])
+        j0 = self.j_min + lo
+        tw = _cis32(self._bin_index * (-2.0 * np.pi * j0 / self.n_fft_q))
+        spec = self._dft_matrix(hi - lo) @ (xr * tw)
+        return (spec.real ** 2 + spec.imag ** 2) / np.float32(norm[row])
 
     @property
     def coarse_first_cell(self) -> int:
@@ -1247,6 +1257,7 @@ class DefaultEstimator(StreamingEstimator):
         #: The cells of the last plain spectrum's comb pairs (comb.py; None: none), and
         #: the known reflectors' cells (the floor) that are no comb.
         self._comb = None
+        self._candidates = None   # this update's comb candidate cells (_comb_candidates)
         self._known_cells: list = []
         self._comb_memory = CombMemory(config.window_s)
         self._comb_prior = table.line_comb_delays_s
@@ -1525,6 +1536,7 @@ class DefaultEstimator(StreamingEstimator):
         # unless the floor is looked for where the height puts it (in the plain one).
         an = self.analyser
         candidates = self._comb_candidates(duty)
+        self._candidates = candidates
         # The cells beyond the searched ones only for the comb test (none without the
         # table's comb delays).
         z, trend = an.analyse(
@@ -1637,8 +1649,7 @@ class DefaultEstimator(StreamingEstimator):
         return Detection(d, self.analyser.std_of(d, zp), zp, threshold)
 
     def _moving_z(self, trend, valid, speeds_m_s, d_m: float, n_segments: int, lo: int,
-                  hi: int, unmasked: bool = False, coarse: bool = False,
-                  fft: bool = False) -> np.ndarray:
+                  hi: int, unmasked: bool = False, coarse: bool = False) -> np.ndarray:
         """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
         lined up for walls moving at ``speeds_m_s``; ``unmasked``: normalised by the
         noise without the strong reflectors' ripples (:meth:`_unmasked`); ``coarse``:
@@ -1652,7 +1663,7 @@ class DefaultEstimator(StreamingEstimator):
         per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
         z = self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
                                          trend, valid, np.asarray(speeds_m_s) * per_m, lo,
-                                         hi, order=order, coarse=coarse, fft=fft)
+                                         hi, order=order, coarse=coarse)
         if unmasked:
             z = self._unmasked(z)
         return z if self._gain is None or coarse else z * self._gain[lo:hi]
@@ -1765,11 +1776,13 @@ class DefaultEstimator(StreamingEstimator):
             if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
                 if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
                     other = det
-        elif gate is None and z is not None:
-            other = self._acquire(trend, valid, zeroed, z_plain)
+        moving = None
+        if other is None and best[1] < thr and gate is None and z is not None:
+            moving = self._acquire(trend, valid, zeroed, z_plain)
         self._missed = gate is not None and gated is None
         tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
-                                      velocity_std_m_s=self.velocity_step_m_s / 4.0)
+                                      velocity_std_m_s=self.velocity_step_m_s / 4.0,
+                                      moving=moving)
         fl = {} if floor is None else dict(floor_m=floor[0], floor_std_m=floor[1],
                                            floor_quality=floor[2])
         busy = floor_cells + ([(lo, hi)] if lo is not None else [])
@@ -1798,9 +1811,11 @@ class DefaultEstimator(StreamingEstimator):
         the track it starts measures the speed.
 
         A still reflector strong enough (the floor, a wall at the floor's apparent
-        distance, which is not guessed at) stands out in the moved spectra too, smeared
-        around its place: what ``z_plain`` shows at least as strongly within
-        ``ACQUIRE_STILL_M`` is still, and no moving wall."""
+        distance, which is not guessed at, another rotor's image of a weak wall) stands
+        out in the moved spectra too, smeared around its place: what ``z_plain``, or the
+        same short window unmoved, shows at least as strongly within ``ACQUIRE_STILL_M``
+        is still, and no moving wall; nor is the rotor lines' moving comb
+        (:meth:`_moving_comb`). Its detections go to the tracker apart (``moving``)."""
         speeds = self._acquire_speeds
         if speeds is None or self.still_only or self._hinted_search():
             return None
@@ -1812,20 +1827,26 @@ class DefaultEstimator(StreamingEstimator):
         # the variance already, and taking its plain share out again lifted the noise
         # above the threshold (floor 0.4 m below, wall 0.6 m ahead: false walls at
         # 0.01-0.9 m, z 22-27 against 21.4).
-        zc = self._moving_z(trend, valid, speeds[speeds.size // 2:], HINT_NOMINAL_M,
-                            self._n_fast, 0, an.n_cells, coarse=True)
+        # Speed 0 first among the rates: rows -v..., -0, +0, +v... (V = 6 each way).
+        v_half = speeds.size // 2
+        zc = self._moving_z(trend, valid, np.concatenate([[0.0], speeds[v_half:]]),
+                            HINT_NOMINAL_M, self._n_fast, 0, an.n_cells, coarse=True)
         c0 = an.coarse_first_cell
         if self._gain is not None:
             zc = zc * self._gain[c0::2][:zc.shape[1]]
         for c_lo, c_hi in zeroed:
             zc[:, max(c_lo - c0 + 1, 0) // 2:max(c_hi - c0 + 1, 0) // 2] = 0.0
-        i, c = divmod(int(np.argmax(zc)), zc.shape[1])
-        if zc[i, c] < COARSE_SHARE * thr:
+        still = zc[v_half]
+        moved = np.delete(zc, (v_half, v_half + 1), axis=0)      # rows of ``speeds``
+
+        i, c = divmod(int(np.argmax(moved)), moved.shape[1])
+        if moved[i, c] < COARSE_SHARE * thr:
             return None
         k = c0 + 2 * c
         lo, hi = max(k - 2, 0), min(k + 3, an.n_cells)
-        zf = self._moving_z(trend, valid, speeds[i:i + 1], HINT_NOMINAL_M, self._n_fast,
-                            lo, hi, fft=True)[0]
+        zf = an.coarse_refine(i if i < v_half else i + 2, lo, hi)
+        if self._gain is not None:
+            zf = zf * self._gain[lo:hi]
         for c_lo, c_hi in zeroed:
             zf[max(c_lo - lo, 0):max(c_hi - lo, 0)] = 0.0
         pk = an.peak(zf, gain=self._gain, offset=lo)
@@ -1833,10 +1854,41 @@ class DefaultEstimator(StreamingEstimator):
             return None
         det = self._detection((pk[0] + lo * an.dq_s, pk[1]), thr)
         near = self._cells(det.distance_m, ACQUIRE_STILL_M)
-        if near is not None and float(z_plain[near[0]:near[1]].max()) >= det.z:
+        if near is not None:
+            a, b = max(near[0] - c0 + 1, 0) // 2, max(near[1] - c0 + 1, 0) // 2
+            if float(z_plain[near[0]:near[1]].max()) >= det.z or (
+                    b > a and float(still[a:b].max()) >= det.z):
+                return None
+        if self._candidates is not None and self._moving_comb(i, pk[0] + lo * an.dq_s, det.z):
             return None
         return Detection(det.distance_m - float(speeds[i]) * self.lag_s, det.std_m, det.z,
                          det.threshold_z)
+
+    def _moving_comb(self, i: int, delay_s: float, z: float) -> bool:
+        """Is the acquisition's peak (row ``i`` of ``_acquire_speeds``, at ``delay_s``,
+        height ``z``) the rotor lines' comb? Its delays follow the rpm, so while the
+        rpm wanders it moves like a wall (four rotors B: a "wall" at 0.84-0.86 m
+        receding at 0.05 m/s, confirmed), and the comb test sees it in the plain
+        spectrum only. Its second tooth moves at twice its speed, at twice its delay:
+        a peak there of at least the comb test's share of this one (as
+        ``comb.comb_cells``) is the comb. Only where twice the speed is hypothesised too
+        (up to half the largest); faster peaks are taken as walls."""
+        an = self.analyser
+        v_half = self._acquire_speeds.size // 2
+        k = i - v_half if i >= v_half else v_half - 1 - i     # 0: the slowest
+        k2 = 2 * (k + 1) - 1
+        if k2 >= v_half:
+            return False
+        row = (v_half + 2 + k2) if i >= v_half else (v_half - 1 - k2)   # coarse layout
+        j2 = 2.0 * delay_s / an.dq_s - an.j_min                          # cell of 2 q
+        half = PARTNER_HALF_CELLS + PARTNER_SPREAD * (j2 + an.j_min)
+        lo, hi = max(int(math.floor(j2 - half)), 0), int(math.ceil(j2 + half)) + 1
+        if lo + an.j_min >= an.n_fft_q // 2 or hi <= lo:
+            return False
+        partner = float(an.coarse_refine(row, lo, hi).max())
+        ratio = max(MIN_RATIO_SINGLE, float(max_harmonic_ratio(delay_s, math.hypot(
+            *an.geometry), an.c_m_s)))
+        return partner >= max(ratio * z, significance_z(hi - lo))
 
     def _search_gate(self, gate: tuple[float, float], z, trend, valid, thr: float,
                      plain: bool):

@@ -18,7 +18,12 @@ detections wait the longer confirmation. A track is dropped after ``coast_s`` wi
 a detection inside its gate. A consistent set of detections elsewhere replaces it when
 it has been missing, or when the new wall is nearer and has been steady in every
 recent update (a wall closer than the tracked one matters more, and a wall's first
-image is its nearest).
+image is its nearest). The estimator's search for moving walls passes its detections
+apart (``moving``): they confirm over their own recent updates, so that neither
+search's stray peaks hold up the other's confirmation, and only when strong (its many
+speed hypotheses over the whole range meet the vehicle's own wandering residue: four
+rotors B put a "wall" 0.85 m ahead, 1.2-1.6 times that search's threshold, through
+the longer confirmation).
 """
 
 from __future__ import annotations
@@ -98,8 +103,11 @@ class WallTracker:
         self._p = None            # its covariance (p00, p01, p10, p11)
         self._t = None
         self._last_hit_t = None
-        # Tentative detections (t, d, std, strong) or None, newest last.
+        # Tentative detections (t, d, std, strong) or None, newest last; those of the
+        # moving walls' search (the estimator's acquisition) apart, so that neither
+        # kind's stray peaks hold up the other's confirmation.
         self._recent = deque(maxlen=self.confirm_window_weak)
+        self._recent_moving = deque(maxlen=self.confirm_window_weak)
         self._prediction = None   # (t_s, x, p, result): gate() and update() of one update
 
     @property
@@ -119,6 +127,7 @@ class WallTracker:
         self._x = self._p = self._t = self._last_hit_t = None
         self._prediction = None
         self._recent.clear()
+        self._recent_moving.clear()
 
     def reseed(self, t_s: float, distance_m: float, velocity_m_s: float, std_m: float) -> None:
         """Put a confirmed track at ``distance_m`` (now, ``t_s``) moving at
@@ -164,7 +173,7 @@ class WallTracker:
     # -------------------------------------------------------------- update
     def update(self, t_s: float, gated: Detection | None, other: Detection | None,
                lag_s: float, velocity_m_s: float | None = None,
-               velocity_std_m_s: float | None = None):
+               velocity_std_m_s: float | None = None, moving: Detection | None = None):
         """Advance to ``t_s`` with this update's detections.
 
         Parameters
@@ -179,6 +188,9 @@ class WallTracker:
             Averaging lag of the measurements, s.
         velocity_m_s, velocity_std_m_s : float, optional
             A measurement of the wall's speed that came with ``gated``, and its spread.
+        moving : Detection or None
+            A detection of the search for moving walls (confirmed as ``other`` is, over
+            its own recent updates).
 
         Returns
         -------
@@ -201,14 +213,15 @@ class WallTracker:
                 out = (self._x[0], max(math.sqrt(self._p[0]), gated.std_m))
             elif t_s - self._last_hit_t > self.config.coast_s:
                 self._x = self._p = self._t = None
-        self._tentative(t_s, other, lag_s)
+        self._tentative(t_s, other, lag_s, self._recent)
+        self._tentative(t_s, moving, lag_s, self._recent_moving)
         return out
 
-    def _tentative(self, t_s: float, det: Detection | None, lag_s: float) -> None:
+    def _tentative(self, t_s: float, det: Detection | None, lag_s: float, kept: deque) -> None:
         cfg = self.config
-        self._recent.append(None if det is None else (
+        kept.append(None if det is None else (
             t_s, det.distance_m, det.std_m, det.z >= cfg.strong_margin * det.threshold_z))
-        recent = list(self._recent)[-cfg.confirm_window:]
+        recent = list(kept)[-cfg.confirm_window:]
         hits = [r for r in recent if r is not None]
         if len(hits) < cfg.confirm_hits:
             return
@@ -222,8 +235,10 @@ class WallTracker:
         if len(consistent) < cfg.confirm_hits:
             return
         if not all(r[3] for r in consistent[-cfg.confirm_hits:]):
+            if kept is self._recent_moving:
+                return          # marginal moving detections never confirm
             # Marginal: as many consistent hits over the longer window.
-            consistent = consistent_with_newest(self._recent)
+            consistent = consistent_with_newest(kept)
             if len(consistent) < self.confirm_hits_weak:
                 return
         missing = self._x is None or t_s - self._last_hit_t > 0.0
@@ -246,6 +261,7 @@ class WallTracker:
             self._t = t_s
             self._last_hit_t = t_s
             self._recent.clear()
+            self._recent_moving.clear()
 
 
 def _update_distance(x, p, lag_s: float, z_m: float, r_m2: float):
