@@ -74,9 +74,9 @@ import numpy as np
 import scipy.fft
 
 from companion.errors import ConfigError, TableError
-from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, MIN_RATIO_SINGLE,
-                                       PARTNER_HALF_CELLS, PARTNER_SPREAD, CombMemory,
-                                       comb_cells, max_harmonic_ratio, significance_z)
+from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, PARTNER_HALF_CELLS,
+                                       PARTNER_SPREAD, CombMemory, comb_cells,
+                                       max_harmonic_ratio)
 from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
                                           floor_path_difference_m, height_from_floor_path_m,
                                           path_difference_m, speed_of_sound_m_s)
@@ -1257,7 +1257,6 @@ class DefaultEstimator(StreamingEstimator):
         #: The cells of the last plain spectrum's comb pairs (comb.py; None: none), and
         #: the known reflectors' cells (the floor) that are no comb.
         self._comb = None
-        self._candidates = None   # this update's comb candidate cells (_comb_candidates)
         self._known_cells: list = []
         self._comb_memory = CombMemory(config.window_s)
         self._comb_prior = table.line_comb_delays_s
@@ -1536,7 +1535,6 @@ class DefaultEstimator(StreamingEstimator):
         # unless the floor is looked for where the height puts it (in the plain one).
         an = self.analyser
         candidates = self._comb_candidates(duty)
-        self._candidates = candidates
         # The cells beyond the searched ones only for the comb test (none without the
         # table's comb delays).
         z, trend = an.analyse(
@@ -1814,8 +1812,8 @@ class DefaultEstimator(StreamingEstimator):
         distance, which is not guessed at, another rotor's image of a weak wall) stands
         out in the moved spectra too, smeared around its place: what ``z_plain``, or the
         same short window unmoved, shows at least as strongly within ``ACQUIRE_STILL_M``
-        is still, and no moving wall; nor is the rotor lines' moving comb
-        (:meth:`_moving_comb`). Its detections go to the tracker apart (``moving``)."""
+        is still, and no moving wall. Its detections go to the tracker apart
+        (``moving``), which confirms only strong ones."""
         speeds = self._acquire_speeds
         if speeds is None or self.still_only or self._hinted_search():
             return None
@@ -1838,7 +1836,6 @@ class DefaultEstimator(StreamingEstimator):
             zc[:, max(c_lo - c0 + 1, 0) // 2:max(c_hi - c0 + 1, 0) // 2] = 0.0
         still = zc[v_half]
         moved = np.delete(zc, (v_half, v_half + 1), axis=0)      # rows of ``speeds``
-
         i, c = divmod(int(np.argmax(moved)), moved.shape[1])
         if moved[i, c] < COARSE_SHARE * thr:
             return None
@@ -1859,36 +1856,8 @@ class DefaultEstimator(StreamingEstimator):
             if float(z_plain[near[0]:near[1]].max()) >= det.z or (
                     b > a and float(still[a:b].max()) >= det.z):
                 return None
-        if self._candidates is not None and self._moving_comb(i, pk[0] + lo * an.dq_s, det.z):
-            return None
         return Detection(det.distance_m - float(speeds[i]) * self.lag_s, det.std_m, det.z,
                          det.threshold_z)
-
-    def _moving_comb(self, i: int, delay_s: float, z: float) -> bool:
-        """Is the acquisition's peak (row ``i`` of ``_acquire_speeds``, at ``delay_s``,
-        height ``z``) the rotor lines' comb? Its delays follow the rpm, so while the
-        rpm wanders it moves like a wall (four rotors B: a "wall" at 0.84-0.86 m
-        receding at 0.05 m/s, confirmed), and the comb test sees it in the plain
-        spectrum only. Its second tooth moves at twice its speed, at twice its delay:
-        a peak there of at least the comb test's share of this one (as
-        ``comb.comb_cells``) is the comb. Only where twice the speed is hypothesised too
-        (up to half the largest); faster peaks are taken as walls."""
-        an = self.analyser
-        v_half = self._acquire_speeds.size // 2
-        k = i - v_half if i >= v_half else v_half - 1 - i     # 0: the slowest
-        k2 = 2 * (k + 1) - 1
-        if k2 >= v_half:
-            return False
-        row = (v_half + 2 + k2) if i >= v_half else (v_half - 1 - k2)   # coarse layout
-        j2 = 2.0 * delay_s / an.dq_s - an.j_min                          # cell of 2 q
-        half = PARTNER_HALF_CELLS + PARTNER_SPREAD * (j2 + an.j_min)
-        lo, hi = max(int(math.floor(j2 - half)), 0), int(math.ceil(j2 + half)) + 1
-        if lo + an.j_min >= an.n_fft_q // 2 or hi <= lo:
-            return False
-        partner = float(an.coarse_refine(row, lo, hi).max())
-        ratio = max(MIN_RATIO_SINGLE, float(max_harmonic_ratio(delay_s, math.hypot(
-            *an.geometry), an.c_m_s)))
-        return partner >= max(ratio * z, significance_z(hi - lo))
 
     def _search_gate(self, gate: tuple[float, float], z, trend, valid, thr: float,
                      plain: bool):

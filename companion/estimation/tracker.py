@@ -189,8 +189,8 @@ class WallTracker:
         velocity_m_s, velocity_std_m_s : float, optional
             A measurement of the wall's speed that came with ``gated``, and its spread.
         moving : Detection or None
-            A detection of the search for moving walls (confirmed as ``other`` is, over
-            its own recent updates).
+            A detection of the search for moving walls: confirmed as ``other`` is but
+            over its own recent updates, and by strong detections only.
 
         Returns
         -------
