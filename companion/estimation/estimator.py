@@ -479,8 +479,8 @@ class RippleAnalyser:
         # theta, which depends on nothing else).
         self._theta_per_rate = (2.0 * np.pi / self.c_m_s) * self.freqs_hz[None, :]
         self._theta_per_rate32 = self._theta_per_rate.astype(np.float32)
-        #: The coarse search's phase steps, for its few fixed rates (see analyse_moving).
-        self._coarse_w: dict = {}
+        #: The coarse search's phase steps for its fixed rates: (key, w) (analyse_moving).
+        self._coarse_w: tuple = (None, None)
 
     def set_speed_of_sound(self, c_m_s: float) -> None:
         """Use another speed of sound from now on (the air temperature changed)."""
@@ -640,13 +640,11 @@ class RippleAnalyser:
         # too are made in single precision (cos/sin of float32 are vectorised, the
         # complex exponential of complex128 is several times slower).
         key = (rates.tobytes(), step_s) if coarse else None
-        w = self._coarse_w.get(key) if coarse else None
+        w = self._coarse_w[1] if coarse and self._coarse_w[0] == key else None
         if w is None:
             w = _cis32(self._theta_per_rate32 * (step_s * rates).astype(np.float32))   # (V, M)
             if coarse:
-                if len(self._coarse_w) >= 8:
-                    self._coarse_w.clear()
-                self._coarse_w[key] = w
+                self._coarse_w = (key, w)
         # (ratio * 10 ** (-trend / 10) - 1) as float32, into one reused buffer (in
         # float32 when the ratios are).
         if self._rows32 is None or self._rows32.shape != ratios.shape:
@@ -736,6 +734,11 @@ class RippleAnalyser:
     def coarse_first_cell(self) -> int:
         """The first searched cell of :meth:`analyse_moving`'s ``coarse`` rows."""
         return 2 * ((self.j_min + 1) // 2) - self.j_min
+
+    def coarse_columns(self, lo: int, hi: int) -> slice:
+        """The columns of the ``coarse`` rows that hold the searched cells ``lo:hi``."""
+        c0 = self.coarse_first_cell
+        return slice(max(lo - c0 + 1, 0) // 2, max(hi - c0 + 1, 0) // 2)
 
     def _first_cell_taper(self, j0: int, k: int, u_k: np.ndarray | None) -> np.ndarray:
         """``exp(-2 pi i j0 m / n_fft_q) * taper_m / k`` as complex64, shape (M,);
@@ -1320,6 +1323,9 @@ class DefaultEstimator(StreamingEstimator):
         step = ACQUIRE_STEP_OF_RESOLUTION * self._vstep_fast
         half = step * np.arange(1, int(config.acquire_moving_m_s / step + 1e-9) + 1)
         self._acquire_speeds = np.concatenate([-half[::-1], half]) if half.size else None
+        # What the coarse search is given: speed 0 (the unmoved look) and the positive
+        # ones (their negatives come with them).
+        self._acquire_rates = np.concatenate([[0.0], half])
         if self._acquire_speeds is not None:
             self._thr_acquire = self._gate_threshold(
                 self._thr_fast, self.analyser.n_cells, self._acquire_speeds.size) + ACQUIRE_MARGIN_Z
@@ -1775,7 +1781,7 @@ class DefaultEstimator(StreamingEstimator):
                 if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
                     other = det
         moving = None
-        if other is None and best[1] < thr and gate is None and z is not None:
+        if gate is None and z is not None and best[1] < thr:
             moving = self._acquire(trend, valid, zeroed, z_plain)
         self._missed = gate is not None and gated is None
         tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
@@ -1827,13 +1833,13 @@ class DefaultEstimator(StreamingEstimator):
         # 0.01-0.9 m, z 22-27 against 21.4).
         # Speed 0 first among the rates: rows -v..., -0, +0, +v... (V = 6 each way).
         v_half = speeds.size // 2
-        zc = self._moving_z(trend, valid, np.concatenate([[0.0], speeds[v_half:]]),
-                            HINT_NOMINAL_M, self._n_fast, 0, an.n_cells, coarse=True)
+        zc = self._moving_z(trend, valid, self._acquire_rates, HINT_NOMINAL_M, self._n_fast,
+                            0, an.n_cells, coarse=True)
         c0 = an.coarse_first_cell
         if self._gain is not None:
             zc = zc * self._gain[c0::2][:zc.shape[1]]
         for c_lo, c_hi in zeroed:
-            zc[:, max(c_lo - c0 + 1, 0) // 2:max(c_hi - c0 + 1, 0) // 2] = 0.0
+            zc[:, an.coarse_columns(c_lo, c_hi)] = 0.0
         still = zc[v_half]
         moved = np.delete(zc, (v_half, v_half + 1), axis=0)      # rows of ``speeds``
         i, c = divmod(int(np.argmax(moved)), moved.shape[1])
@@ -1852,9 +1858,9 @@ class DefaultEstimator(StreamingEstimator):
         det = self._detection((pk[0] + lo * an.dq_s, pk[1]), thr)
         near = self._cells(det.distance_m, ACQUIRE_STILL_M)
         if near is not None:
-            a, b = max(near[0] - c0 + 1, 0) // 2, max(near[1] - c0 + 1, 0) // 2
+            around = still[an.coarse_columns(*near)]
             if float(z_plain[near[0]:near[1]].max()) >= det.z or (
-                    b > a and float(still[a:b].max()) >= det.z):
+                    around.size and float(around.max()) >= det.z):
                 return None
         return Detection(det.distance_m - float(speeds[i]) * self.lag_s, det.std_m, det.z,
                          det.threshold_z)
