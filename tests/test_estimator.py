@@ -383,3 +383,9 @@ def test_strong_ripple_share_is_the_ripples_part_of_the_variance(amplitude_db, d
     share = an.strong_ripple_share(an.analyse(noise + ripple, an.all_valid), an.all_valid)
     true = (amplitude_db ** 2 / 2) / (np.var(noise) + amplitude_db ** 2 / 2)
     assert share == pytest.approx(true, abs=0.06)
+
+
+@pytest.mark.parametrize("speed_m_s", [-0.1, 2.5])
+def test_an_acquisition_speed_out_of_range_is_refused(speed_m_s):
+    with pytest.raises(ConfigError, match="acquire_moving_m_s"):
+        EstimatorConfig(acquire_moving_m_s=speed_m_s)
