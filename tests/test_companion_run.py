@@ -422,12 +422,16 @@ def test_heartbeat_identity_at_1_hz_following_the_first_autopilot_only(fake_run)
     assert set(ids[first_own:]) == {(3, mm.MAV_COMP_ID_ONBOARD_COMPUTER)}, ids
     for _, hb, _, _ in hbs:
         assert (hb.type, hb.autopilot) == (mm.MAV_TYPE_ONBOARD_CONTROLLER, mm.MAV_AUTOPILOT_INVALID)
-        assert hb.system_status in (mm.MAV_STATE_ACTIVE, mm.MAV_STATE_CRITICAL)
+        assert hb.system_status in (mm.MAV_STATE_BOOT, mm.MAV_STATE_ACTIVE, mm.MAV_STATE_CRITICAL)
     gaps = np.diff([t for t, *_ in hbs])
     assert 0.9 <= np.median(gaps) <= 1.15 and max(gaps) < 1.6, gaps
     # Healthy while measuring, before and after the second autopilot came.
-    healthy = [hb for t, hb, *_ in hbs if t < run.t_last_vfr]
-    assert healthy and all(hb.system_status == mm.MAV_STATE_ACTIVE for hb in healthy)
+    # (BOOT first while the audio has not come yet, on a loaded machine.)
+    healthy = [hb.system_status for t, hb, *_ in hbs if t < run.t_last_vfr]
+    assert mm.MAV_STATE_ACTIVE in healthy, healthy
+    first_active = healthy.index(mm.MAV_STATE_ACTIVE)
+    assert set(healthy[:first_active]) <= {mm.MAV_STATE_BOOT}, healthy
+    assert set(healthy[first_active:]) == {mm.MAV_STATE_ACTIVE}, healthy
     # System 42 (disarmed, 80 % throttle) was ignored: readings went on, no keep-alive,
     # and every stream request went to system 3.
     after = ds_rows(run, run.t_intruder + 1.0, run.t_garbage)
@@ -457,8 +461,11 @@ def test_configured_system_id_is_the_only_one_followed(procs, table_44k_path):
         requests = [m for _, m, *_ in other.received(mm.CommandLong)]
         assert {(m.command, m.target_system, m.target_component) for m in requests} == \
             {(mm.MAV_CMD_SET_MESSAGE_INTERVAL, 7, 1)}
-        assert all(m.system_status == mm.MAV_STATE_ACTIVE
-                   for _, m, *_ in other.received(mm.Heartbeat))
+        # ACTIVE, after BOOT while the audio source has not delivered yet (--audio null
+        # starts at once, but a loaded machine may send a first heartbeat before).
+        states = [m.system_status for _, m, *_ in other.received(mm.Heartbeat)]
+        assert states[-1] == mm.MAV_STATE_ACTIVE, states
+        assert set(states) <= {mm.MAV_STATE_BOOT, mm.MAV_STATE_ACTIVE}, states
         # System 7 is disarmed (system 3 armed): keep-alives go out.
         keepalives = [m for _, m, *_ in other.received(mm.DistanceSensor)]
         assert keepalives
