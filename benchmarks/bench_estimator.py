@@ -292,10 +292,15 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         tab = Path(tmp) / "table.npz"
         tables["coarse"].save(tab)
-        for seconds_long in (60, 10):
-            wav = Path(tmp) / f"wall{seconds_long}.wav"
-            write_wav(wav, np.tile(x, int(np.ceil(seconds_long * FS / x.size)))[: seconds_long * FS], FS)
-            for method in ("default", "paper"):
+        # The wall at 0.3 m, and no wall for the default: with nothing tracked it runs
+        # the moving walls' acquisition, whose first use imports scipy.fft (~0.2 s).
+        for seconds_long, x_long, methods, what in (
+                (60, x, ("default", "paper"), ""), (10, x, ("default", "paper"), ""),
+                (10, recs[(BETWEEN, None)], ("default",), ", no wall")):
+            wav = Path(tmp) / f"wall{seconds_long}{'-none' if what else ''}.wav"
+            write_wav(wav, np.tile(x_long, int(np.ceil(seconds_long * FS / x_long.size)))
+                      [: seconds_long * FS], FS)
+            for method in methods:
                 cpus = []
                 for _ in range(3):      # this machine's timing is noisy: median of 3
                     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -304,9 +309,10 @@ def main(argv=None):
                                    check=True, stdout=subprocess.DEVNULL)
                     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
                     cpus.append((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
-                extra[f"process {method} {seconds_long}"] = float(np.median(cpus)) / seconds_long
-                rows.append([f"`companion estimate --method {method}`, {seconds_long} s WAV, whole "
-                             f"process (median of 3)", f"{100 * np.median(cpus) / seconds_long:.2f} %",
+                extra[f"process {method} {seconds_long}{what}"] = float(np.median(cpus)) / seconds_long
+                rows.append([f"`companion estimate --method {method}`, {seconds_long} s WAV{what}, "
+                             f"whole process (median of 3)",
+                             f"{100 * np.median(cpus) / seconds_long:.2f} %",
                              "-", "-"])
     emit(table_md("CPU (one core of this machine)", ["what", "CPU / audio time", "update median ms",
                                                       "update p99 ms"], rows))
@@ -349,9 +355,12 @@ def main(argv=None):
         ("Air at 30 °C with --temperature-c 30: the 0.10-0.50 m target holds",
          f"{hot.median_mm:.2f} mm, {100 * hot.n_dist / hot.n:.1f} %, {100 * np.mean(hot_err > 0.05):.2f} % > 5 cm",
          hot.median_mm <= 3 and hot.n_dist / hot.n >= 0.9 and np.mean(hot_err > 0.05) <= 0.02),
-        ("Whole `companion estimate` process <= 5 % of the audio's duration (60 s / 10 s WAV)",
-         f"{100 * extra['process default 60']:.2f} % / {100 * extra['process default 10']:.2f} %",
-         max(extra["process default 60"], extra["process default 10"]) <= 0.05),
+        ("Whole `companion estimate` process <= 5 % of the audio's duration (60 s / 10 s WAV / "
+         "10 s WAV, no wall)",
+         f"{100 * extra['process default 60']:.2f} % / {100 * extra['process default 10']:.2f} % / "
+         f"{100 * extra['process default 10, no wall']:.2f} %",
+         max(extra["process default 60"], extra["process default 10"],
+             extra["process default 10, no wall"]) <= 0.05),
         ("One update <= 1 ms (median / p99)", f"{1e3 * upd[0]:.2f} / {1e3 * upd[1]:.2f} ms",
          upd[1] <= 1e-3),
         ("  ... with no wall (the whole range and the moving walls' acquisition every update)",

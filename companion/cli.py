@@ -109,7 +109,9 @@ def _config_from_args(args):
                            source_lateral_m=args.source_lateral_m)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The command line's parser; given ``argv``, the parser for that command line only
+    (``companion sim``'s options are left out unless ``"sim"`` is among its words)."""
     parser = _ArgumentParser(
         prog="companion",
         description="Acoustic wall-distance sensor from a drone's own propeller noise.")
@@ -199,8 +201,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="closed-loop simulation: simulated ArduCopter + companion "
                                    "over UDP, wall-hold scenario, CSV, plot and metrics")
-    from sim.session import add_arguments as _sim_arguments
-    _sim_arguments(p)
+    if argv is None or "sim" in argv:
+        # sim's options come from sim.session, whose imports cost about 0.1 s of
+        # start-up: only when the command line may be `companion sim`.
+        from sim.session import add_arguments as _sim_arguments
+        _sim_arguments(p)
 
     sub.add_parser("sim-autopilot", help="the simulated autopilot (python -m sim --help)",
                    add_help=False)
@@ -243,7 +248,7 @@ def main(argv=None) -> int:
     if argv[:1] == ["sim-autopilot"]:
         from sim.autopilot import main as sim_main   # its own options, its own parser
         return sim_main(argv[1:], prog="companion sim-autopilot")
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)
     if args.command is None:

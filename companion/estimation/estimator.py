@@ -71,7 +71,6 @@ from collections import deque
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
-import scipy.fft
 
 from companion.errors import ConfigError, TableError
 from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, PARTNER_HALF_CELLS,
@@ -699,7 +698,7 @@ class RippleAnalyser:
             x *= self._first_cell_taper(0, k, u_k)
             n_half = self.n_fft_q // 2
             b0, b1 = (self.j_min + 1) // 2, self.j_max // 2 + 1
-            full = scipy.fft.fft(x, n=n_half, axis=1)
+            full = _fft_rows(x, n_half)
             # Bin n_half - b of the conjugate's FFT is bin b's conjugate: the negative
             # rates' delays b0..b1 read backwards from the end, rows reversed.
             spec = np.concatenate([full[::-1, n_half - b0:n_half - b1:-1], full[:, b0:b1]])
@@ -709,7 +708,7 @@ class RippleAnalyser:
         elif n > MOVING_FFT_CELLS_OF_NFFT * self.n_fft_q:
             # Most of the range (a search with no track): one FFT, single precision.
             x *= self._first_cell_taper(0, k, u_k)
-            spec = scipy.fft.fft(x, n=self.n_fft_q, axis=1)[:, j0:j0 + n]
+            spec = _fft_rows(x, self.n_fft_q)[:, j0:j0 + n]
         else:
             x *= self._first_cell_taper(j0, k, u_k)
             spec = self._dft_matrix(n) @ x.T
@@ -868,6 +867,18 @@ def _cis32(phase: np.ndarray) -> np.ndarray:
     np.cos(p32, out=out.real)
     np.sin(p32, out=out.imag)
     return out
+
+
+def _fft_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """The ``n``-point FFT of each row of ``x``, shape ``(rows, n)``, complex64 in and out.
+
+    ``scipy.fft``, not ``numpy.fft``: on these stacked single-precision rows it is about
+    6 times faster. Imported here, on first use, because importing it costs about 0.2 s
+    of CPU (its array-API layer), more than ``companion estimate`` spends estimating a
+    10 s WAV, and only the searches with no wall tracked need it.
+    """
+    import scipy.fft
+    return scipy.fft.fft(x, n=n, axis=1)
 
 
 try:
