@@ -616,7 +616,13 @@ def test_soak_40_simulated_seconds_at_10x(table_22k_single_path, tmp_path):
 def test_junk_on_the_companion_port_is_counted_and_changes_nothing(link_run):
     run = link_run
     during = [t for t, _ in readings(run.ds, run.t_junk, run.t_junk_end + 0.5)]
-    assert len(during) >= 20 * (run.t_junk_end + 0.5 - run.t_junk) and max(np.diff(during)) < 0.25
+    # On a failure, what the companion said (this failed once in CI, the readings
+    # stopping for about 1 s after the junk, and never again by hand).
+    said = f"{len(during)} readings at {np.round(np.array(during) - run.t_junk, 2)} s " \
+           f"from the junk on (it took {run.t_junk_end - run.t_junk:.2f} s); the " \
+           f"companion's log:\n{run.stderr[-3000:]}"
+    assert len(during) >= 20 * (run.t_junk_end + 0.5 - run.t_junk), said
+    assert max(np.diff(during)) < 0.25, said
     # The final line counts the bad frames: at least one per junk datagram that reached it.
     m = re.search(r"link: (\d+) messages in, \d+ of unknown types skipped, (\d+) bad frames",
                   run.stderr)

@@ -143,8 +143,13 @@ def test_behind_a_pymavlink_udpin_router_the_autopilot_gets_readings(run, table_
             f"udpout:127.0.0.1:{router.ports[0]}", f"udpout:127.0.0.1:{router.ports[1]}",
             table_44k_path,
             sim_args=["--wall-m", WALL_M, "--arm", "--report", report, "--seed", SEED + 41])
-        assert comp.wait_log("started, listening for walls", START_TIMEOUT_S), comp.stderr()
-        assert comp.wait_log("wall at", START_TIMEOUT_S), comp.stderr()
+        # On a failure, both sides and the router (this test failed once in CI, the
+        # companion hearing no autopilot in 20 s, and never again by hand).
+        def both():
+            return (f"{comp.stderr()}\n--- sim:\n{sim.stderr()}\n--- router: relayed "
+                    f"{router.relayed}, peers {[sorted(c.clients) for c in router.conns]}")
+        assert comp.wait_log("started, listening for walls", START_TIMEOUT_S), both()
+        assert comp.wait_log("wall at", START_TIMEOUT_S), both()
         time.sleep(2.0)
         r = stop_sim(sim, report)
     finally:
