@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+import companion
 from companion.estimation.calibrate import build_table
 from companion.estimation.estimator import EstimatorConfig, make_estimator
 from sim.acoustics import Geometry, SourceParams, render_recording, write_wav
@@ -292,6 +293,12 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         tab = Path(tmp) / "table.npz"
         tables["coarse"].save(tab)
+        # As an installed package starts (pip compiles its bytecode at install): with
+        # PYTHONDONTWRITEBYTECODE set, as on this machine, a checkout would compile its
+        # modules again in every run (~0.06 s of CPU, 0.6 % of a 10 s WAV).
+        tree = Path(companion.__file__).resolve().parents[1]
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(tree / "companion"),
+                        str(tree / "mavlink_bridge")], check=True, stdout=subprocess.DEVNULL)
         # The wall at 0.3 m, and no wall for the default: with nothing tracked it runs
         # the moving walls' acquisition, whose first use imports scipy.fft (~0.2 s).
         for seconds_long, x_long, methods, what in (
