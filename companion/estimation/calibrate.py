@@ -302,6 +302,7 @@ def _with_line_comb(clutter, comb_s, thresholds):
             merged.append([lo, hi])
     comb = [LINE_COMB_FACTOR * float(t) for t in thresholds]
     thr = comb if clutter is None else [max(a, float(b)) for a, b in zip(comb, clutter["z_threshold"])]
+    # One threshold for the merged ranges (no "z_threshold_by_range": they are new ranges).
     return {"delays_s": merged, "z_threshold": [round(t, 4) for t in thr]}
 
 
@@ -445,12 +446,59 @@ def _learn_thresholds(frames, duties, spectra, broadband, row_masks, scale, anal
     if clutter.any():
         # Runs of clutter cells as delay ranges, s, at the first row's rpm.
         edges = np.flatnonzero(np.diff(np.concatenate([[0], clutter.astype(int), [0]])))
+        runs = list(zip(edges[::2], edges[1::2]))
         dq = analyser.dq_s
         clutter_info = {"delays_s": [[round((analyser.j_min + a - 0.5) * dq, 8),
                                       round((analyser.j_min + b - 0.5) * dq, 8)]
-                                     for a, b in zip(edges[::2], edges[1::2])],
-                        "z_threshold": [round(t, 4) for t in clutter_thresholds]}
+                                     for a, b in runs],
+                        "z_threshold": [round(t, 4) for t in clutter_thresholds],
+                        "z_threshold_by_range": [
+                            [round(t, 4) for t in by_window] for by_window in
+                            _range_thresholds(cases, runs, analyser.j_min, false_alarm,
+                                              theory, thresholds, clutter_thresholds)]}
     return list(CFAR_WINDOWS_S), thresholds, info, clutter_info
+
+
+def _range_thresholds(cases, runs, j_min: int, false_alarm: float, theory: float,
+                      thresholds: list, clutter_thresholds: list) -> list:
+    """Each clutter range's own threshold per window length, shape (ranges, windows).
+
+    One threshold for all the clutter is set by its strongest residue, and deafens the
+    rest of it: in the detection benchmark's "rotor B" a wall at 0.75 m, z ~ 56 against
+    a held-out flight's largest 14 there, sat in a range whose calibration maxima reach
+    11.5, under a threshold of 55 set by the range at 0.28 m (maxima to 37). Each range
+    gets its own Gumbel fit, with its own spread floor (as ``_fit_thresholds``) and an
+    equal share of the clutter's false-alarm rate (their union keeps it), its excess
+    over the common threshold widened by the same margin; never above the clutter's
+    common threshold nor below the quiet cells'. Window lengths without a fit keep the
+    common one.
+    """
+    n_runs = len(runs)
+    p_run = false_alarm / 2.0 / n_runs
+    floor = THEORY_FLOOR_FRACTION * theory
+    maxima = {}
+    for window_s, per_window in zip(CFAR_WINDOWS_S, cases):
+        if len(per_window) < MIN_WINDOWS_FOR_FIT:
+            continue
+        m = np.zeros((n_runs, len(per_window)))
+        for c, (z, r) in enumerate(per_window):
+            nu = _nu_cells(z.size, j_min, r)
+            for k, (a, b) in enumerate(runs):
+                sel = (nu >= a) & (nu < b)
+                m[k, c] = float(z[sel].max()) if sel.any() else 0.0
+        maxima[window_s] = m
+    min_std = (np.median([m.std(axis=1) for m in maxima.values()], axis=0) if maxima
+               else np.zeros(n_runs))
+    out = np.empty((n_runs, len(CFAR_WINDOWS_S)))
+    for w, window_s in enumerate(CFAR_WINDOWS_S):
+        thr, common = thresholds[w], clutter_thresholds[w]
+        for k in range(n_runs):
+            if window_s not in maxima:
+                out[k, w] = common
+                continue
+            fit = _gumbel_threshold(maxima[window_s][k], p_run, floor, float(min_std[k]))
+            out[k, w] = min(max(thr + CLUTTER_MARGIN * max(fit - thr, 0.0), thr), common)
+    return out.tolist()
 
 
 def _fit_thresholds(cases, clutter: np.ndarray, j_min: int, false_alarm: float, theory: float):

@@ -1260,10 +1260,11 @@ class DefaultEstimator(StreamingEstimator):
         # The clutter map: delays where this vehicle's own residue sits (the comb of its
         # rotor lines between rows) keep their own, higher threshold. Their z is scaled
         # by threshold / clutter threshold, so every later test stays against one number.
+        # Each range has its own (calibrate._range_thresholds): ``(range, factor)``.
         self._clutter = None
-        clutter = table.clutter_at(config.window_s)
-        if clutter is not None and clutter[1] > thr_table:
-            self._clutter = (clutter[0], thr_table / clutter[1])
+        clutter = table.clutter_ranges_at(config.window_s)
+        if clutter is not None and max(t for _, t in clutter) > thr_table:
+            self._clutter = [(r, min(thr_table / t, 1.0)) for r, t in clutter]
         #: The clutter map's factors of this update's cells (None: none), and the last
         #: throttle they were computed for.
         self._gain = None
@@ -1611,14 +1612,18 @@ class DefaultEstimator(StreamingEstimator):
             return None
         key = round(float(duty), 3)
         if key != self._gain_cache[0]:
-            hit = self._cells_in(self._clutter[0], key)
-            # A still-only (long) window integrates the vehicle's own residue there as
-            # coherently as a wall's ripple, beyond what calibration's few long windows
-            # show: it searches nothing in the clutter, which stays the configured
-            # window's.
-            # (A tiny factor, not 0: the peak refinement divides by it.)
-            inside = 1e-6 if self.still_only else self._clutter[1]
-            self._gain_cache = (key, np.where(hit, inside, 1.0) if hit.any() else None)
+            gain = np.ones(self.analyser.n_cells)
+            for r, factor in self._clutter:
+                # A still-only (long) window integrates the vehicle's own residue there
+                # as coherently as a wall's ripple, beyond what calibration's few long
+                # windows show: it searches nothing in the clutter (any range of it),
+                # which stays the configured window's.
+                # (A tiny factor, not 0: the peak refinement divides by it.)
+                inside = 1e-6 if self.still_only else factor
+                if inside < 1.0:
+                    hit = self._cells_in([r], key)
+                    gain[hit] = np.minimum(gain[hit], inside)
+            self._gain_cache = (key, gain if (gain < 1.0).any() else None)
         return self._gain_cache[1]
 
     def _cells_in(self, ranges, duty: float) -> np.ndarray:

@@ -29,7 +29,9 @@ array                     shape / dtype    meaning
 
 ``meta["cfar"]["clutter"]`` (or null): the clutter map of :mod:`companion.estimation.calibrate`,
 ``{"delays_s": [[lo, hi], ...], "z_threshold": [...]}``: delay ranges at the first
-row's rpm where the vehicle's own residue sits, and their threshold per CFAR window.
+row's rpm where the vehicle's own residue sits, and their threshold per CFAR window;
+optionally ``"z_threshold_by_range": [[...], ...]`` (ranges x windows), each range's own
+(tables made before it use the common one for every range).
 
 ``meta["cfar"]["bands"]`` (optional, a list): for each low band (from ``min_frequency_hz`` up
 to ``max_frequency_hz``), ``{"max_frequency_hz", "n_cells", "z_threshold": [...],
@@ -148,9 +150,13 @@ class FreeFieldTable:
     def _is_clutter_map(self, clutter) -> bool:
         try:
             thr = np.asarray(clutter["z_threshold"], dtype=float)
-            return bool(_is_delay_ranges(clutter["delays_s"])
-                        and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr)))
-        except (TypeError, KeyError, ValueError):
+            ok = bool(_is_delay_ranges(clutter["delays_s"])
+                      and thr.shape == self.cfar_window_s.shape and np.all(np.isfinite(thr)))
+            if ok and clutter.get("z_threshold_by_range") is not None:
+                by = np.asarray(clutter["z_threshold_by_range"], dtype=float)
+                ok = by.shape == (len(clutter["delays_s"]), thr.size) and bool(np.all(np.isfinite(by)))
+            return ok
+        except (TypeError, KeyError, ValueError, AttributeError):
             return False
 
     # ------------------------------------------------------------------ lookup
@@ -245,6 +251,20 @@ class FreeFieldTable:
             return None
         thr = float(np.interp(np.log(window_s), np.log(self.cfar_window_s), c["z_threshold"]))
         return [tuple(r) for r in c["delays_s"]], thr
+
+    def clutter_ranges_at(self, window_s: float):
+        """Each clutter range with its own threshold on ``z`` for ``window_s``,
+        ``[((lo_s, hi_s), z), ...]`` (the common threshold for every range in tables
+        without per-range ones); None for tables without a clutter map."""
+        common = self.clutter_at(window_s)
+        if common is None:
+            return None
+        ranges, thr = common
+        by = self.cfar["clutter"].get("z_threshold_by_range")
+        if by is None:
+            return [(r, thr) for r in ranges]
+        x = np.log(window_s)
+        return [(r, float(np.interp(x, np.log(self.cfar_window_s), t))) for r, t in zip(ranges, by)]
 
     @property
     def line_comb_delays_s(self) -> list[tuple[float, float]] | None:
