@@ -73,6 +73,35 @@ def test_a_wall_off_the_clutter_is_found_at_the_quiet_cells_threshold(table):
     assert within >= 0.9, (d, within)
 
 
+def test_each_clutter_range_has_its_own_threshold(table):
+    """One threshold for all the clutter, set by its strongest residue (the comb at the
+    blade-pass delay), deafened the other ranges: a wall in a range whose own residue
+    is at the quiet cells' level was never found. Each range's own threshold finds it;
+    the comb's range keeps the common one (and the no-wall flight stays quiet: the
+    first test)."""
+    ranges = table.clutter_ranges_at(0.5)
+    common = table.clutter_at(0.5)[1]
+    thr = table.z_threshold(0.5)
+    assert len(ranges) >= 2
+    assert max(z for _, z in ranges) == pytest.approx(common)
+    rel = table.relative_rpm(DUTY)
+    an = DefaultEstimator(table, CONFIG).analyser
+    quiet = [(lo, hi) for (lo, hi), z in ranges if z <= 1.05 * thr]
+    assert quiet, ranges
+    lo, hi = quiet[-1]
+    d = float(an.distance_of_delay(0.5 * (lo + hi) / rel))       # at the flight's rpm
+    x = _mic(DUTY, 8.0, 12, 77, distance_m=d)
+    common_only = replace(table, cfar={**table.cfar, "clutter": {
+        k: v for k, v in table.cfar["clutter"].items() if k != "z_threshold_by_range"}})
+    within = {}
+    for name, t in (("own", table), ("common", common_only)):
+        est = _updates(t, x)
+        within[name] = np.mean([e.distance_m is not None and abs(e.distance_m - d) <= 0.005
+                                for e in est])
+        assert not any(e.distance_m is not None and abs(e.distance_m - d) > 0.05 for e in est)
+    assert within["own"] >= 0.8 and within["common"] <= 0.05, (d, within)
+
+
 def test_the_map_follows_the_rpm(table):
     """Clutter delays scale with 1 / rpm: at a higher throttle the same clutter sits at
     proportionally shorter delays."""
@@ -93,13 +122,19 @@ def test_a_broken_clutter_map_is_a_corrupt_table(table, tmp_path):
     from companion.errors import TableError
     from companion.estimation.table import FreeFieldTable
 
+    n_windows = len(table.cfar_window_s)
     for bad in ({"delays_s": [[0.001]], "z_threshold": [1.0] * 5}, {"delays_s": []},
-                {"delays_s": [[0.001, 0.002]], "z_threshold": [1.0]}):
+                {"delays_s": [[0.001, 0.002]], "z_threshold": [1.0]},
+                {"delays_s": [[0.001, 0.002]], "z_threshold": [1.0] * n_windows,
+                 "z_threshold_by_range": [[1.0] * n_windows] * 2},
+                {"delays_s": [[0.001, 0.002]], "z_threshold": [1.0] * n_windows,
+                 "z_threshold_by_range": [[float("nan")] * n_windows]}):
         with pytest.raises(TableError, match="cfar.clutter is not a clutter map"):
             replace(table, cfar={**table.cfar, "clutter": bad})
     path = tmp_path / "t.npz"
     table.save(path)
     assert FreeFieldTable.load(path).clutter_at(0.5) == table.clutter_at(0.5)
+    assert FreeFieldTable.load(path).clutter_ranges_at(0.5) == table.clutter_ranges_at(0.5)
 
 
 def test_a_wall_on_the_edge_of_a_clutter_range_is_not_moved(table):
