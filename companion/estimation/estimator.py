@@ -143,6 +143,12 @@ NEAREST_PERIODS_BEYOND_TREND = 1.0
 MAX_DELAY_OF_NYQUIST = 0.9
 #: Below this speed a tracked wall counts as still (see ``DefaultEstimator._update``).
 SLOW_WALL_M_S = 0.01
+#: After the throttle changed fast (``max_duty_change`` within the window), updates are
+#: held this much longer, s: an autopilot reports the throttle late (VFR_HUD at 10-20 Hz,
+#: 50-200 ms behind the motors), so the end of a sweep is still in the window with the
+#: reference of a throttle the motors had left. Without it, the simulated ArduCopter's
+#: spin-up gave phantom walls at 6-13 cm in the 0.15 s after the gate let go.
+THROTTLE_SETTLE_S = 0.3
 #: Distance at which a rate hint is turned into a rate of the extra path when no wall
 #: is tracked yet (the conversion varies little beyond a few source offsets), m.
 HINT_NOMINAL_M = 0.5
@@ -1238,6 +1244,8 @@ class DefaultEstimator(StreamingEstimator):
         # needs, and min/max of a few floats are cheaper without numpy).
         self._duty_ring = [math.nan] * self.n_segments
         self._duty_i = 0
+        #: Updates are held until this time (s) after the throttle changed fast.
+        self._duty_settle_t = -math.inf
         #: Each segment's level against the reference over the band, dB (NaN: none).
         self._level_ring = np.full(self.n_segments, np.nan)
         # Single precision, as the motion search uses them (half the memory to read).
@@ -1521,6 +1529,9 @@ class DefaultEstimator(StreamingEstimator):
                 > self.config.max_duty_change:
             # A sweep (spin-up, a punch-out) moves the lines faster than the throttle
             # messages and the window can follow: the reference no longer fits.
+            reason = "throttle changing fast"
+            self._duty_settle_t = t_s + THROTTLE_SETTLE_S
+        elif reason is None and t_s < self._duty_settle_t:
             reason = "throttle changing fast"
         if reason is None:
             # Sound that is not the vehicle's own (wind on the microphone, a shout, a
