@@ -108,23 +108,26 @@ def test_throttle_outside_table_gives_null_with_reason(table):
     assert "outside the table" in out[-1].reason
 
 
-def test_updates_stay_held_a_while_after_the_throttle_changed_fast(table, monkeypatch):
-    """A throttle step of 0.1 holds the updates while the window holds both throttles
-    ("throttle changing fast"), and ``THROTTLE_SETTLE_S`` longer (an autopilot reports
-    the throttle late: the end of a sweep is still in the window against the wrong
-    reference); no distance in between, and the wall found again after."""
+@pytest.mark.parametrize("step", [0.15, 0.07])
+def test_updates_stay_held_a_while_after_a_sweep_of_the_throttle(table, monkeypatch, step):
+    """A throttle step holds the updates while the window holds both throttles
+    ("throttle changing fast"). After a sweep (a step of twice ``max_duty_change`` or
+    more: a spin-up, a punch-out) they stay held ``THROTTLE_SETTLE_S`` longer (an
+    autopilot reports the throttle late: the end of a sweep is still in the window
+    against the wrong reference); after a smaller change (a hover's restless throttle)
+    not. No distance while held; the wall found again after."""
     import companion.estimation.estimator as estimator
 
-    x = rec(4.0, lambda t: np.where(t < 1.5, 0.4, 0.5), 0.3, 15)
+    x = rec(4.0, lambda t: np.where(t < 1.5, 0.4, 0.4 + step), 0.3, 15)
 
     def run():
         est = make_estimator("default", table, EstimatorConfig(window_s=0.5))
         out = []
         for i in range(0, x.size - 1024 + 1, 1024):
-            out += est.process(x[i:i + 1024], 0.4 if (i + 1024) / FS < 1.5 else 0.5)
+            out += est.process(x[i:i + 1024], 0.4 if (i + 1024) / FS < 1.5 else 0.4 + step)
         held = [e.t_s for e in out if e.reason == "throttle changing fast"]
         assert held and 1.5 <= min(held) < 1.6
-        assert not [e for e in out if 1.5 <= e.t_s <= max(held) and e.distance_m is not None]
+        assert not [e for e in out if min(held) <= e.t_s <= max(held) and e.distance_m is not None]
         return out, max(held)
 
     settle_s = estimator.THROTTLE_SETTLE_S
@@ -132,7 +135,7 @@ def test_updates_stay_held_a_while_after_the_throttle_changed_fast(table, monkey
     out, end_s = run()
     monkeypatch.setattr(estimator, "THROTTLE_SETTLE_S", 0.0)
     _, end_without_s = run()
-    assert end_s - end_without_s == pytest.approx(settle_s, abs=0.03)
+    assert end_s - end_without_s == pytest.approx(settle_s if step >= 0.1 else 0.0, abs=0.03)
     after = distances([e for e in out if e.t_s > end_s + 1.0])
     assert after.size and np.all(np.abs(after - 0.3) < 0.01)
 

@@ -143,12 +143,17 @@ NEAREST_PERIODS_BEYOND_TREND = 1.0
 MAX_DELAY_OF_NYQUIST = 0.9
 #: Below this speed a tracked wall counts as still (see ``DefaultEstimator._update``).
 SLOW_WALL_M_S = 0.01
-#: After the throttle changed fast (``max_duty_change`` within the window), updates are
-#: held this much longer, s: an autopilot reports the throttle late (VFR_HUD at 10-20 Hz,
-#: 50-200 ms behind the motors), so the end of a sweep is still in the window with the
-#: reference of a throttle the motors had left. Without it, the simulated ArduCopter's
-#: spin-up gave phantom walls at 6-13 cm in the 0.15 s after the gate let go.
+#: After a sweep of the throttle (a spin-up, a punch-out: the window's throttle spans
+#: ``SWEEP_OF_MAX_DUTY_CHANGE`` times ``max_duty_change`` or more), updates are held this
+#: much longer, s: an autopilot reports the throttle late (VFR_HUD at 10-20 Hz, 50-200 ms
+#: behind the motors), so the sweep's end is still in the window with the reference of
+#: a throttle the motors had left. Without it, the simulated ArduCopter's spin-up gave
+#: phantom walls at 6-13 cm in the 0.15 s after the gate let go. Not after a hover's
+#: restless throttle, which crosses ``max_duty_change`` now and then but sweeps nothing:
+#: held for the settle time too, a hover at -22 dB lost 10 points of its detections
+#: (bench_hover, within 5 mm 78 -> 68 %).
 THROTTLE_SETTLE_S = 0.3
+SWEEP_OF_MAX_DUTY_CHANGE = 2.0
 #: Distance at which a rate hint is turned into a rate of the extra path when no wall
 #: is tracked yet (the conversion varies little beyond a few source offsets), m.
 HINT_NOMINAL_M = 0.5
@@ -1244,8 +1249,13 @@ class DefaultEstimator(StreamingEstimator):
         # needs, and min/max of a few floats are cheaper without numpy).
         self._duty_ring = [math.nan] * self.n_segments
         self._duty_i = 0
-        #: Updates are held until this time (s) after the throttle changed fast.
+        #: Updates are held until this time (s) after a sweep of the throttle, and
+        #: whether the throttle gate's present hold is one; the throttle told with each
+        #: segment of the last two windows, used or not (NaN: unknown): a spin-up fills
+        #: the window on its way up, and the gate first sees only the end of it.
         self._duty_settle_t = -math.inf
+        self._in_sweep = False
+        self._duty_told: deque = deque(maxlen=2 * self.n_segments)
         #: Each segment's level against the reference over the band, dB (NaN: none).
         self._level_ring = np.full(self.n_segments, np.nan)
         # Single precision, as the motion search uses them (half the memory to read).
@@ -1499,6 +1509,7 @@ class DefaultEstimator(StreamingEstimator):
     def _pushed(self, t_s, reason, duty) -> Estimate:
         """The update after the segment's spectrum went into the window (``reason``
         None) or did not (then nothing was pushed yet)."""
+        self._duty_told.append(float(duty))
         if reason is None:
             meas = self._meas.rows[self._meas.i - 1]
             ref = self._reference(duty)
@@ -1525,14 +1536,23 @@ class DefaultEstimator(StreamingEstimator):
                 self._ref_long.push(None)
         if reason is None and not self._meas.full:
             reason = "filling window"
-        if reason is None and max(self._duty_ring) - min(self._duty_ring) \
-                > self.config.max_duty_change:
+        span = max(self._duty_ring) - min(self._duty_ring) if reason is None else 0.0
+        if span > self.config.max_duty_change:
             # A sweep (spin-up, a punch-out) moves the lines faster than the throttle
             # messages and the window can follow: the reference no longer fits.
             reason = "throttle changing fast"
-            self._duty_settle_t = t_s + THROTTLE_SETTLE_S
+            # A sweep's hold ends the settle time after its last update held, however
+            # little of the sweep is left in the window by then. What the throttle did
+            # outside the table and while the window filled counts.
+            told = [d for d in self._duty_told if d == d]
+            self._in_sweep |= bool(told) and max(told) - min(told) \
+                >= SWEEP_OF_MAX_DUTY_CHANGE * self.config.max_duty_change
+            if self._in_sweep:
+                self._duty_settle_t = t_s + THROTTLE_SETTLE_S
         elif reason is None and t_s < self._duty_settle_t:
             reason = "throttle changing fast"
+        elif reason is None:
+            self._in_sweep = False
         if reason is None:
             # Sound that is not the vehicle's own (wind on the microphone, a shout, a
             # loud machine nearby) starting or ending inside the window leaves a slow
