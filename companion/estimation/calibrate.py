@@ -469,9 +469,9 @@ def _range_thresholds(cases, runs, j_min: int, false_alarm: float, theory: float
     11.5, under a threshold of 55 set by the range at 0.28 m (maxima to 37). Each range
     gets its own Gumbel fit, with its own spread floor (as ``_fit_thresholds``) and an
     equal share of the clutter's false-alarm rate (their union keeps it), its excess
-    over the common threshold widened by the same margin; never above the clutter's
-    common threshold nor below the quiet cells'. Window lengths without a fit keep the
-    common one.
+    over the quiet cells' threshold widened by the same margin; never above the
+    clutter's common threshold nor below the quiet cells'. Window lengths without a fit
+    keep the common one.
     """
     n_runs = len(runs)
     p_run = false_alarm / 2.0 / n_runs
