@@ -883,10 +883,11 @@ def _cis32(phase: np.ndarray) -> np.ndarray:
 def _fft_rows(x: np.ndarray, n: int) -> np.ndarray:
     """The ``n``-point FFT of each row of ``x``, shape ``(rows, n)``, complex64 in and out.
 
-    ``scipy.fft``, not ``numpy.fft``: on these stacked single-precision rows it is about
-    6 times faster. Imported here, on first use, because importing it costs about 0.2 s
-    of CPU (its array-API layer), more than ``companion estimate`` spends estimating a
-    10 s WAV, and only the searches with no wall tracked need it.
+    ``scipy.fft``, not ``numpy.fft``: on these stacked single-precision rows it is 2
+    (7 x 2048) to 6 (9 x 4096) times faster. Imported here, on first use, because
+    importing it costs about 0.2 s of CPU (its array-API layer), more than ``companion
+    estimate`` spends estimating a 10 s WAV, and only the searches with no wall tracked
+    need it.
     """
     import scipy.fft
     return scipy.fft.fft(x, n=n, axis=1)
