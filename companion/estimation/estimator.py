@@ -1645,6 +1645,7 @@ class DefaultEstimator(StreamingEstimator):
         key = round(float(duty), 3)
         if key != self._gain_cache[0]:
             gain = np.ones(self.analyser.n_cells)
+            delays_s = self._cell_delays_s(key)
             for r, factor in self._clutter:
                 # A still-only (long) window integrates the vehicle's own residue there
                 # as coherently as a wall's ripple, beyond what calibration's few long
@@ -1653,19 +1654,24 @@ class DefaultEstimator(StreamingEstimator):
                 # (A tiny factor, not 0: the peak refinement divides by it.)
                 inside = 1e-6 if self.still_only else factor
                 if inside < 1.0:
-                    hit = self._cells_in([r], key)
+                    hit = self._cells_in([r], delays_s)
                     gain[hit] = np.minimum(gain[hit], inside)
             self._gain_cache = (key, gain if (gain < 1.0).any() else None)
         return self._gain_cache[1]
 
-    def _cells_in(self, ranges, duty: float) -> np.ndarray:
-        """Searched cells (bool, shape (n_cells,)) inside the delay ranges ``ranges``
-        of the table's first row at ``duty``: they scale with 1 / rpm."""
+    def _cell_delays_s(self, duty: float) -> np.ndarray:
+        """Each searched cell's delay moved to the table's first row's rpm, s, shape
+        (n_cells,): the axis of the table's delay ranges (they scale with 1 / rpm)."""
         an = self.analyser
-        nu_s = (an.j_min + np.arange(an.n_cells)) * an.dq_s * self.table.relative_rpm(duty)
-        hit = np.zeros(an.n_cells, dtype=bool)
+        return (an.j_min + np.arange(an.n_cells)) * an.dq_s * self.table.relative_rpm(duty)
+
+    @staticmethod
+    def _cells_in(ranges, delays_s: np.ndarray) -> np.ndarray:
+        """Searched cells (bool, shape (n_cells,)) whose ``delays_s``
+        (:meth:`_cell_delays_s`) lie inside the delay ranges ``ranges``."""
+        hit = np.zeros(delays_s.size, dtype=bool)
         for lo, hi in ranges:
-            hit |= (nu_s >= lo) & (nu_s <= hi)
+            hit |= (delays_s >= lo) & (delays_s <= hi)
         return hit
 
     def _comb_candidates(self, duty: float):
@@ -1675,7 +1681,7 @@ class DefaultEstimator(StreamingEstimator):
             return None
         key = round(float(duty), 3)
         if key != self._prior_cache[0]:
-            self._prior_cache = (key, self._cells_in(self._comb_prior, key))
+            self._prior_cache = (key, self._cells_in(self._comb_prior, self._cell_delays_s(key)))
         return self._prior_cache[1]
 
     def _floor_prior_search(self) -> bool:

@@ -249,8 +249,7 @@ class FreeFieldTable:
         c = self.cfar.get("clutter")
         if not c:
             return None
-        thr = float(np.interp(np.log(window_s), np.log(self.cfar_window_s), c["z_threshold"]))
-        return [tuple(r) for r in c["delays_s"]], thr
+        return [tuple(r) for r in c["delays_s"]], self._at_window(c["z_threshold"], window_s)
 
     def clutter_ranges_at(self, window_s: float):
         """Each clutter range with its own threshold on ``z`` for ``window_s``,
@@ -263,8 +262,7 @@ class FreeFieldTable:
         by = self.cfar["clutter"].get("z_threshold_by_range")
         if by is None:
             return [(r, thr) for r in ranges]
-        x = np.log(window_s)
-        return [(r, float(np.interp(x, np.log(self.cfar_window_s), t))) for r, t in zip(ranges, by)]
+        return [(r, self._at_window(t, window_s)) for r, t in zip(ranges, by)]
 
     @property
     def line_comb_delays_s(self) -> list[tuple[float, float]] | None:
@@ -305,8 +303,11 @@ class FreeFieldTable:
 
     def z_threshold(self, window_s: float) -> float:
         """CFAR threshold on ``z`` for an averaging window, interpolated in log(window)."""
-        w = np.log(self.cfar_window_s)
-        return float(np.interp(np.log(window_s), w, self.cfar_z_threshold))
+        return self._at_window(self.cfar_z_threshold, window_s)
+
+    def _at_window(self, values, window_s: float) -> float:
+        """``values`` (one per CFAR window) at ``window_s``, interpolated in log(window)."""
+        return float(np.interp(np.log(window_s), np.log(self.cfar_window_s), values))
 
     def check_audio(self, sample_rate_hz: float) -> None:
         """Raise :class:`TableMismatchError` unless audio at ``sample_rate_hz`` fits."""
