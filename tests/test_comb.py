@@ -18,8 +18,8 @@ from companion.estimation.comb import CombMemory, comb_cells
 from companion.estimation.estimator import DefaultEstimator, EstimatorConfig, RippleAnalyser
 from companion.estimation.physics import path_difference_m
 from companion.estimation.table import FreeFieldTable
-from sim.worlds import RotorLayout, distance_for_ratio
-from test_clutter import _mic
+from sim.worlds import RotorLayout, compose_microphone, distance_for_ratio, render_rotor_sources
+from test_clutter import ROTOR_B, _mic
 
 FS_HZ = 44100
 NFFT = 2048
@@ -188,3 +188,25 @@ def test_a_table_without_comb_delays_has_no_comb_test(quad_table):
 def test_corrupt_comb_delays_are_a_table_error(quad_table, comb):
     with pytest.raises(TableError, match="line_comb_s"):
         replace(quad_table, cfar=dict(quad_table.cfar, line_comb_s=comb))
+
+
+def test_a_comb_found_once_is_held_while_its_tooth_dips_for_an_update():
+    """The wall-calibration benchmark's quadrotor, told only the rotors' centre (1 s
+    window, rows every 0.05, one calibration session): its comb's second tooth dipped
+    below one update's floor (0.17-0.24 of the first, floor 0.25) for 0.35 s, before the
+    comb's average was ready, and the comb read as a wall at 0.28 m in 6 % of the no-wall
+    updates."""
+    centre = EstimatorConfig(source_axial_m=0.12, max_distance_m=1.2, window_s=1.0)
+
+    def mic(duty, seconds, session_seed, seed):
+        src = render_rotor_sources(FS_HZ, seconds, duty, ROTOR_B, session_seed=session_seed,
+                                   seed=seed)
+        return compose_microphone(src, FS_HZ, QUAD, None, None, mic_noise_dbfs=-72.0,
+                                  seed=seed + 10)
+
+    table = build_table({d: mic(d, 8.0, 2001, 2010 + i) for i, d in enumerate((0.45, 0.5, 0.55))},
+                        FS_HZ, config=centre)
+    x = mic(0.525, 3.0, 2003, 2050)
+    out = [e for e in DefaultEstimator(table, centre).process(x, 0.525)
+           if e.reason != "filling window"]
+    assert not [e.distance_m for e in out if e.distance_m is not None]

@@ -123,10 +123,13 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         The searched cells (``z_ext[:n_cells]``).
     ratio_limit : ndarray, shape (n_cells,)
         :func:`max_harmonic_ratio` of each searched cell.
-    min_ratio, max_ratio : float
-        The floor on it, and the most a further peak may have of the first
-        (:data:`MIN_RATIO_SINGLE`, :data:`MAX_RATIO_SINGLE` for one update's ``z``;
-        :data:`MIN_RATIO_AVERAGE`, :data:`MAX_RATIO_AVERAGE` for an average).
+    min_ratio : float or ndarray of float, shape (n_cells,)
+        The floor on it, one for all cells or one per cell of the first peak
+        (:data:`MIN_RATIO_SINGLE` for one update's ``z``, :data:`MIN_RATIO_AVERAGE`
+        for an average or a comb found in the last :data:`COMB_MEMORY_S`).
+    max_ratio : float
+        The most a further peak may have of the first (:data:`MAX_RATIO_SINGLE` for one
+        update's ``z``, :data:`MAX_RATIO_AVERAGE` for an average).
     lobe_half_cells : int
         At most this many cells on each side of a peak belong to it.
     excluded : list of (lo, hi), optional
@@ -157,6 +160,7 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         z = z_ext.copy()
         for lo, hi in excluded:
             z[max(lo, 0):max(hi, 0)] = 0.0
+    floors = np.broadcast_to(np.asarray(min_ratio, dtype=float), (n_cells,))
     sig = significance(2 * PARTNER_HALF_CELLS + 1)
     head = z[:n_cells]
     # Local maxima of the searched cells that stand out of the noise.
@@ -180,7 +184,7 @@ def comb_cells(z_ext: np.ndarray, j_min: int, n_cells: int, ratio_limit: np.ndar
         # A second peak nearly as strong as the first, or stronger, is no harmonic: the
         # cepstrum of a comb of narrow lines falls off with the order, while a wall at
         # twice the delay of a weaker residue can be anything stronger.
-        limit = max(float(ratio_limit[k]), min_ratio)
+        limit = max(float(ratio_limit[k]), float(floors[k]))
         if zp < significance(2 * half + 1) or not limit * zk <= zp <= max_ratio * zk:
             continue
         if mask is None:

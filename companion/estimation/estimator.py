@@ -73,7 +73,8 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from companion.errors import ConfigError, TableError
-from companion.estimation.comb import (MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE, PARTNER_HALF_CELLS,
+from companion.estimation.comb import (COMB_MEMORY_S, MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE,
+                                       MIN_RATIO_SINGLE, PARTNER_HALF_CELLS,
                                        PARTNER_SPREAD, CombMemory, comb_cells,
                                        max_harmonic_ratio)
 from companion.estimation.physics import (distance_from_path_difference_m, distance_per_path_m,
@@ -1293,6 +1294,8 @@ class DefaultEstimator(StreamingEstimator):
         self._comb = None
         self._known_cells: list = []
         self._comb_memory = CombMemory(config.window_s)
+        #: When each searched cell was last in a comb pair, s (-inf: never).
+        self._comb_t: np.ndarray | None = None
         self._comb_prior = table.line_comb_delays_s
         self._prior_cache: tuple = (None, None)
         # The level gate: what this vehicle's own noise does within a window (learned at
@@ -1602,8 +1605,19 @@ class DefaultEstimator(StreamingEstimator):
             # each plain spectrum and kept while only the gate is searched.
             lobe = 2 * self.config.zero_pad
             echo_of = self._floor_image_cells()
+            if self._comb_t is None:
+                self._comb_t = np.full(an.n_cells, -np.inf)
+            # A comb found in the last COMB_MEMORY_S keeps being one while its second
+            # tooth stays above the average's floor: one update's tooth dips below the
+            # single update's floor now and then, and before the average is ready (one
+            # window after the window filled) nothing else would hold the comb -- a
+            # four-rotor vehicle's comb then read as a wall at 0.28 m for 0.3 s.
+            recent = t_s - self._comb_t <= COMB_MEMORY_S
+            min_ratio = np.where(recent, MIN_RATIO_AVERAGE, MIN_RATIO_SINGLE) \
+                if recent.any() else MIN_RATIO_SINGLE
             self._comb = comb_cells(z, an.j_min, an.n_cells, an.harmonic_limit, lobe,
-                                    self._known_cells, candidates=candidates, echo_of=echo_of)
+                                    self._known_cells, candidates=candidates, echo_of=echo_of,
+                                    min_ratio=min_ratio)
             avg = self._comb_memory.update(t_s, z)
             if avg is not None:
                 held = comb_cells(avg[0], an.j_min, an.n_cells, an.harmonic_limit, lobe,
@@ -1612,6 +1626,8 @@ class DefaultEstimator(StreamingEstimator):
                                   echo_of=echo_of)
                 if held is not None:
                     self._comb = held if self._comb is None else self._comb | held
+            if self._comb is not None:
+                self._comb_t[self._comb] = t_s
         if z is not None:
             z = z[:an.n_cells]
         gain = self._cell_gain(duty)
