@@ -108,11 +108,11 @@ def test_throttle_outside_table_gives_null_with_reason(table):
     assert "outside the table" in out[-1].reason
 
 
-@pytest.mark.parametrize("step", [0.15, 0.07])
+@pytest.mark.parametrize("step", [0.15, 0.09])
 def test_updates_stay_held_a_while_after_a_sweep_of_the_throttle(table, monkeypatch, step):
     """A throttle step holds the updates while the window holds both throttles
-    ("throttle changing fast"). After a sweep (a step of twice ``max_duty_change`` or
-    more: a spin-up, a punch-out) they stay held ``THROTTLE_SETTLE_S`` longer (an
+    ("throttle changing fast"). After a sweep (a step of ``SWEEP_DUTY_SPAN`` or more:
+    a spin-up, a punch-out) they stay held ``THROTTLE_SETTLE_S`` longer (an
     autopilot reports the throttle late: the end of a sweep is still in the window
     against the wrong reference); after a smaller change (a hover's restless throttle)
     not. No distance while held; the wall found again after."""
@@ -135,9 +135,32 @@ def test_updates_stay_held_a_while_after_a_sweep_of_the_throttle(table, monkeypa
     out, end_s = run()
     monkeypatch.setattr(estimator, "THROTTLE_SETTLE_S", 0.0)
     _, end_without_s = run()
-    assert end_s - end_without_s == pytest.approx(settle_s if step >= 0.1 else 0.0, abs=0.03)
+    assert end_s - end_without_s == pytest.approx(
+        settle_s if step >= estimator.SWEEP_DUTY_SPAN else 0.0, abs=0.03)
     after = distances([e for e in out if e.t_s > end_s + 1.0])
     assert after.size and np.all(np.abs(after - 0.3) < 0.01)
+
+
+def test_a_restless_hover_throttle_reported_late_is_not_held(table):
+    """A hover's throttle (std 0.016, correlated over 0.2 s, as PX4 SIH's), told in
+    whole percent at 10 Hz and 100 ms late, spans 0.05 within a window now and then:
+    the gate at 0.05 held 7 % of a hover benchmark's updates, and the adaptive window
+    restarted after each. It sweeps nothing: no update is held, and the wall is found."""
+    from sim.hover import autopilot_reports, hover_duty
+
+    rate_hz = 1000.0
+    true = hover_duty(int(10.0 * rate_hz), rate_hz, 0.5, 0.016, 0.2, seed=4)
+    rep_t, rep_v = autopilot_reports(true, rate_hz, 10.0, 0.1, seed=4)
+    x = rec(10.0, lambda t: np.interp(t, np.arange(true.size) / rate_hz, true), 0.3, 17)
+    est = make_estimator("default", table, EstimatorConfig(window_s=0.5))
+    out = []
+    for i in range(0, x.size - 1024 + 1, 1024):
+        k = int(np.searchsorted(rep_t, (i + 1024) / FS, side="right")) - 1
+        out += est.process(x[i:i + 1024], rep_v[k] if k >= 0 else np.nan)
+    out = [e for e in out if e.t_s > 1.0]
+    assert not [e.t_s for e in out if e.reason == "throttle changing fast"]
+    d = distances(out)
+    assert d.size >= 0.9 * len(out) and np.all(np.abs(d - 0.3) < 0.01)
 
 
 def test_nan_and_clipped_audio_give_null(table):

@@ -144,17 +144,16 @@ NEAREST_PERIODS_BEYOND_TREND = 1.0
 MAX_DELAY_OF_NYQUIST = 0.9
 #: Below this speed a tracked wall counts as still (see ``DefaultEstimator._update``).
 SLOW_WALL_M_S = 0.01
-#: After a sweep of the throttle (a spin-up, a punch-out: the window's throttle spans
-#: ``SWEEP_OF_MAX_DUTY_CHANGE`` times ``max_duty_change`` or more), updates are held this
-#: much longer, s: an autopilot reports the throttle late (VFR_HUD at 10-20 Hz, 50-200 ms
+#: After a sweep of the throttle (a spin-up, a punch-out: the throttle told over the
+#: last two windows spans ``SWEEP_DUTY_SPAN`` or more), updates are held this much
+#: longer, s: an autopilot reports the throttle late (VFR_HUD at 10-20 Hz, 50-200 ms
 #: behind the motors), so the sweep's end is still in the window with the reference of
 #: a throttle the motors had left. Without it, the simulated ArduCopter's spin-up gave
 #: phantom walls at 6-13 cm in the 0.15 s after the gate let go. Not after a hover's
-#: restless throttle, which crosses ``max_duty_change`` now and then but sweeps nothing:
-#: held for the settle time too, a hover at -22 dB lost 10 points of its detections
-#: (bench_hover, within 5 mm 78 -> 68 %).
+#: restless throttle, which sweeps nothing: held for the settle time too, a hover at
+#: -22 dB lost 10 points of its detections (bench_hover, within 5 mm 78 -> 68 %).
 THROTTLE_SETTLE_S = 0.3
-SWEEP_OF_MAX_DUTY_CHANGE = 2.0
+SWEEP_DUTY_SPAN = 0.1
 #: Distance at which a rate hint is turned into a rate of the extra path when no wall
 #: is tracked yet (the conversion varies little beyond a few source offsets), m.
 HINT_NOMINAL_M = 0.5
@@ -219,7 +218,7 @@ class EstimatorConfig:
     detrend_degree: int = 4
     zero_pad: int = 4
     duty_tolerance: float = 0.025
-    max_duty_change: float = 0.05
+    max_duty_change: float = 0.08
     max_level_change_db: float = 4.0
     max_level_offset_db: float = 8.0
     fast_wall_m_s: float = 0.05
@@ -1549,8 +1548,7 @@ class DefaultEstimator(StreamingEstimator):
             # little of the sweep is left in the window by then. What the throttle did
             # outside the table and while the window filled counts.
             told = [d for d in self._duty_told if d == d]
-            self._in_sweep |= bool(told) and max(told) - min(told) \
-                >= SWEEP_OF_MAX_DUTY_CHANGE * self.config.max_duty_change
+            self._in_sweep |= bool(told) and max(told) - min(told) >= SWEEP_DUTY_SPAN
             if self._in_sweep:
                 self._duty_settle_t = t_s + THROTTLE_SETTLE_S
         elif reason is None and t_s < self._duty_settle_t:
