@@ -515,6 +515,20 @@ def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table)
     assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom
 
 
+def test_a_wall_at_the_floors_image_with_itself_is_found_when_no_wall_hides_in_the_floor(
+        floor_table):
+    """A floor alone has no double image of its own; a wall hiding in its peak (at its
+    apparent distance, 0.43 m for a floor 0.5 m below) would put one where a wall
+    0.636 m ahead is. That place was masked whenever a floor was tracked: the wall
+    there was never found, and its own double image with the floor (0.79 m) was
+    reported as the wall in every update of the hover. It is masked only once a wall
+    has been seen go into the floor's cells: here none did, and the wall is found."""
+    ups, start_s = _take_off(floor_table, 0.5, 0.636, seed=83)
+    hover = distances([e for e in ups if e.t_s > start_s])
+    assert np.mean(np.abs(hover - 0.636) <= 0.01) >= 0.9
+    assert not np.any(np.abs(hover[~np.isnan(hover)] - 0.636) > 0.02)   # never a phantom
+
+
 @pytest.mark.parametrize("seed", [81, 82])
 def test_a_weak_floor_followed_from_take_off_does_not_move_onto_a_wall_beside_it(floor_table, seed):
     """A climb to 1.0 m above a floor of R 0.6, a wall 1.0 m ahead: their apparent

@@ -1328,6 +1328,9 @@ class DefaultEstimator(StreamingEstimator):
         #: floor track.
         self._floor_rivals = deque(maxlen=config.tracker.confirm_window)
         self._images: tuple = ((), None)
+        #: The floor track's distance when a wall was last seen go into its cells (a
+        #: wall may hide in the floor's peak), m; None: no wall known to hide there.
+        self._hidden_at_m: float | None = None
         self._rates: deque = deque()          # (t_s, floor rate from the height) in the window
         self._reseed_offset_m: float | None = None
         #: The floor under the calibration recordings (``calibrate --height-m``) is in
@@ -2034,12 +2037,15 @@ class DefaultEstimator(StreamingEstimator):
         if gated is not None and excl is not None and self.floor_tracker.confirmed \
                 and excl[0] <= an.cell_of_distance(gated.distance_m) < excl[1] and not apart:
             gated, same = None, True
+            self._hidden_at_m = floor_m
         # A wall hidden among the floor's cells still leaves its double reflection
         # (wall, then floor) farther out: that is no wall either.
         images = self._floor_images(t_s, z_plain, excl)
         if gated is not None and any(abs(gated.distance_m - d) <= IMAGE_TOLERANCE_M
                                      for d in images):
             gated, same = None, True
+            if floor_m is not None:
+                self._hidden_at_m = floor_m
         cal = self._calibration_floor_cells()
         if gated is not None and cal is not None \
                 and cal[0] <= an.cell_of_distance(gated.distance_m) < cal[1]:
@@ -2405,11 +2411,20 @@ class DefaultEstimator(StreamingEstimator):
             centre, _ = self.floor_tracker.gate(t_s, self.lag_s, 0.0)
             if all(abs(centre - d) > 2 * self.config.tracker.gate_min_m for d in found):
                 found.append(centre)
-        # Pairs of different reflectors, and each with itself: a wall at the floor's own
-        # apparent distance is one peak with the floor, and its double image is the
-        # floor's with itself.
+        # Pairs of different reflectors; and each with itself while a wall may hide in
+        # the floor's peak: a wall at the floor's own apparent distance is one peak with
+        # the floor, and its double image is the floor's with itself. A floor alone has
+        # no such image, and masking it always lost every wall there (a floor 0.75 m
+        # below puts it at 0.99 m: a wall at 1.0 m was found in 5-9 % of the updates).
+        # A wall hides there once it has been seen go in, until the floor has moved
+        # away from that place (then the wall shows on its own again).
+        floor_m = self.floor_tracker.position_m if self.floor_tracker.confirmed else None
+        if self._hidden_at_m is not None and floor_m is not None \
+                and abs(floor_m - self._hidden_at_m) > 2 * IMAGE_TOLERANCE_M:
+            self._hidden_at_m = None
+        first = 0 if self._hidden_at_m is not None else 1
         images = [self._double_image_m(found[i], found[j])
-                  for i in range(len(found)) for j in range(i, len(found))]
+                  for i in range(len(found)) for j in range(i + first, len(found))]
         self._images = (tuple(images), t_s)
         return images
 
