@@ -515,6 +515,16 @@ def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table)
     assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom
 
 
+@pytest.mark.parametrize("seed", [80, 82])
+def test_a_take_off_without_a_wall_gives_no_distance(floor_table, seed):
+    """For half a window after lift-off the window still holds the floor where it was,
+    on the ground 0.10 m below, while the floor's cells follow the height up: it read
+    as a wall at 0.04-0.06 m in 6-8 updates of every take-off. The cells the floor's
+    apparent distance spanned over the window are no wall's."""
+    ups, _ = _take_off(floor_table, 0.5, None, seed=seed)
+    assert not [(e.t_s, e.distance_m) for e in ups if e.distance_m is not None]
+
+
 def test_a_wall_at_the_floors_image_with_itself_is_found_when_no_wall_hides_in_the_floor(
         floor_table):
     """A floor alone has no double image of its own; a wall hiding in its peak (at its

@@ -1332,6 +1332,11 @@ class DefaultEstimator(StreamingEstimator):
         #: wall may hide in the floor's peak), m; None: no wall known to hide there.
         self._hidden_at_m: float | None = None
         self._rates: deque = deque()          # (t_s, floor rate from the height) in the window
+        #: The floor's apparent distances the height gave over the window, (t_s, m), and
+        #: the cells they span when the floor moved beyond its own cells (None: it did
+        #: not): the window still holds the floor where it was.
+        self._apparent_seen: deque = deque()
+        self._smear_cells: tuple | None = None
         self._reseed_offset_m: float | None = None
         #: The floor under the calibration recordings (``calibrate --height-m``) is in
         #: every row of the table: flown at another height, it leaves its own ripple,
@@ -1834,6 +1839,8 @@ class DefaultEstimator(StreamingEstimator):
                                   None if lo is None or hi <= lo else (lo, hi),
                                   None if gated is None else gated.distance_m)
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
+        if self._smear_cells is not None:
+            floor_cells = floor_cells + [self._smear_cells]
         self._known_cells = floor_cells
         self._measure_floor_share(z_plain, valid, excl)
         zeroed = []
@@ -2132,6 +2139,9 @@ class DefaultEstimator(StreamingEstimator):
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
         self._note_height(t_s, prior)
+        if prior is None:
+            self._apparent_seen.clear()
+            self._smear_cells = None
         if prior is not None:
             h = max(prior[0] + self._height_offset_m, 0.01)
             dh = 0.005
@@ -2144,6 +2154,7 @@ class DefaultEstimator(StreamingEstimator):
             cell_m = an.c_m_s * an.dq_s * float(distance_per_path_m(centre_p, *an.geometry))
             half_p = slope * self.config.floor_gate_sigmas * std + 2.0 * cell_m
             prior_cells = self._cells(centre_p, half_p)
+            self._note_apparent(t_s, centre_p, half_p)
             self._rates.append((t_s, v_prior))
             while self._rates[0][0] < t_s - self.config.window_s - 0.05:
                 self._rates.popleft()
@@ -2306,6 +2317,21 @@ class DefaultEstimator(StreamingEstimator):
         per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
             max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
         return (height, tracked[1] * per_m, quality_from_margin(det.z, det.threshold_z)), excl
+
+    def _note_apparent(self, t_s: float, centre_m: float, half_m: float) -> None:
+        """Keep the floor's apparent distances over the window; the cells they span
+        beyond ``half_m`` of the newest are :attr:`_smear_cells`. A climb's start leaves
+        the floor where it was in most of the window: on the ground, 0.10 m below, it
+        read as a wall at 0.046 m for 0.1 s after a take-off, where the floor's own
+        cells, which follow the height, had already left."""
+        seen = self._apparent_seen
+        seen.append((t_s, centre_m))
+        while seen[0][0] < t_s - self.config.window_s - 0.05:
+            seen.popleft()
+        lo = min(c for _, c in seen)
+        hi = max(c for _, c in seen)
+        self._smear_cells = self._cells(0.5 * (lo + hi), 0.5 * (hi - lo) + half_m) \
+            if hi - lo > half_m else None
 
     def _note_height(self, t_s: float, prior) -> None:
         """Keep the heights told over the floor's long window (none without one)."""
