@@ -88,6 +88,9 @@ class Run:
     found: float
     floor_rate: float
     floor_err_m: float
+    #: Phantom walls before the hover (on the ground and climbing), share of those
+    #: updates; NaN for a flight that starts in the hover.
+    phantom_climb: float = float("nan")
 
 
 def table():
@@ -131,7 +134,15 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) 
             else:
                 est.set_height(floor_m + HEIGHT_BIAS_M[seed], LOCAL_HEIGHT_STD_M, 0.0)
         out += est.process(x[i:i + BLOCK], TEST_DUTY)
-    out = [e for e in out if e.reason != "filling window" and e.t_s >= start_s]
+    out = [e for e in out if e.reason != "filling window"]
+    before = np.array([np.nan if e.distance_m is None else e.distance_m
+                       for e in out if e.t_s < start_s])
+    phantom_climb = float("nan")
+    if before.size:
+        wrong = ~np.isnan(before) if wall_m is None else \
+            ~np.isnan(before) & (np.abs(before - wall_m) > WRONG_M)
+        phantom_climb = float(wrong.mean())
+    out = [e for e in out if e.t_s >= start_s]
     d = np.array([np.nan if e.distance_m is None else e.distance_m for e in out])
     fl = np.array([np.nan if getattr(e, "floor_m", None) is None else e.floor_m for e in out])
     has = ~np.isnan(d)
@@ -143,7 +154,7 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) 
     has_f = ~np.isnan(fl)
     err = float(np.median(np.abs(fl[has_f] - floor_m))) if has_f.any() and floor_m else float("nan")
     return Run(method, floor_m, floor_r, wall_m, seed, len(out), float(phantom), float(found),
-               float(has_f.mean()), err)
+               float(has_f.mean()), err, phantom_climb)
 
 
 def pct(v) -> str:
@@ -160,6 +171,13 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
         lines.append(f"- **{method}**: phantom walls {pct(ph)} of updates over all flights "
                      f"with a floor ({pct(ph_none)} with no wall); worst flight {pct(worst.phantom)} "
                      f"(floor {worst.floor_m} m, R {worst.floor_r}, wall {worst.wall_m})")
+        climbs = [r for r in rs if not np.isnan(r.phantom_climb)]
+        if climbs:
+            worst_c = max(climbs, key=lambda r: r.phantom_climb)
+            lines.append(f"  - before the hover (on the ground and climbing): phantom walls "
+                         f"{pct(np.mean([r.phantom_climb for r in climbs]))} of those updates; "
+                         f"worst flight {pct(worst_c.phantom_climb)} (floor {worst_c.floor_m} m, "
+                         f"R {worst_c.floor_r}, wall {worst_c.wall_m})")
     lines.append("")
     lines.append("Walls found (within 1 cm) with the floor, against the same flight without "
                  "one (default method; points = percentage points):")
@@ -269,7 +287,8 @@ def main(argv=None) -> int:
     body = ("## From take-off\n\nThe vehicle arms on the ground and climbs at "
             f"{CLIMB_M_S} m/s to the hover; the height is told with a "
             f"{100 * HEIGHT_SCALE_ERROR[1]:.0f} % scale error (as a barometer: exact where it "
-            "armed). Scored over the hover.\n\n"
+            "armed). Scored over the hover; phantoms before it (on the ground and climbing) "
+            "are counted apart.\n\n"
             + report(modes[True], same_wall, elapsed, args.quick)
             + "\n\n## Started in flight\n\nThe companion starts in the hover (restarted "
             f"in flight): the height told {100 * HEIGHT_BIAS_M[1]:.0f} cm off, no floor "
