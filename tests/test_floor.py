@@ -247,6 +247,25 @@ def test_a_strong_wall_near_the_microphone_does_not_hide_the_floor(floor_table, 
     assert np.nanmax(np.abs(f - 1.0)) <= 0.02             # never the wall's echo
 
 
+@pytest.mark.parametrize("seed", [2007, 3007])
+def test_a_strong_wall_in_the_heights_range_is_not_taken_for_the_floors_share(floor_table, seed):
+    """Started in the hover, a floor 0.3 m below told 8 cm low, a wall 0.1 m ahead: the
+    wall lies in the height's range, so the floor is not sure and the whole range is
+    kept from the wall. The floor's share of the variance, which the wall's searches
+    take out of their noise, was measured over that range, the wall's peak in it: every
+    ``z`` scaled up, and walls that are not there showed at 0.3-0.5 m in 15-38 % of the
+    updates. It is the floor track's own cells now: no distance that is not the wall."""
+    geo = Geometry(floor_height_m=0.3, floor_reflection_coefficient=0.9, reflection_coefficient=0.9)
+    x = render_recording(FS_HZ, 6.0, DUTY, 0.1, geometry=geo, seed=seed).astype(np.float32)
+    est = DefaultEstimator(floor_table)
+    est.set_height(0.22, LOCAL_HEIGHT_STD_M, 0.0)
+    ups = []
+    for i in range(0, x.size, 4096):
+        ups += est.process(x[i:i + 4096], DUTY)
+    d = distances(ups)
+    assert not np.any(np.abs(d[~np.isnan(d)] - 0.1) > 0.02)
+
+
 @pytest.mark.parametrize("floor_m, wall_m, told_m", [(0.4, 0.6, 0.52), (0.5, 0.5, 0.58),
                                                      (0.3, 0.5, 0.38)])
 def test_a_wall_inside_the_heights_range_is_not_guessed_at(floor_table, floor_m, wall_m, told_m):

@@ -1352,6 +1352,9 @@ class DefaultEstimator(StreamingEstimator):
         #: The tracked floor's own share of that variance (its peak alone), which the
         #: wall's searches take out of their noise (see _without_floor_ripple).
         self._floor_share = 0.0
+        #: The floor track's own cells (its gate) this update, or None: where its share
+        #: is measured (not the height's whole range, which may hold the wall).
+        self._floor_own_cells: tuple | None = None
         self.velocity_step_m_s = self.analyser.velocity_resolution_m_s(
             self.n_segments * self.hop / self.sample_rate_hz)
         fast_s = min(config.fast_wall_window_s, config.window_s)
@@ -1759,7 +1762,7 @@ class DefaultEstimator(StreamingEstimator):
         it, would read there as walls."""
         return z if self._strong_share <= 0.0 else z / (1.0 - self._strong_share)
 
-    def _measure_floor_share(self, z_plain, valid, excl) -> None:
+    def _measure_floor_share(self, z_plain, valid) -> None:
         """The tracked floor's share of the dB difference's variance, from its peak in
         this update's plain spectrum (kept through updates that search the gate only;
         0 without a floor track or a strong floor peak, and while the floor moved within
@@ -1768,10 +1771,15 @@ class DefaultEstimator(StreamingEstimator):
         tr = self.floor_tracker
         moving = (any(abs(r) >= SLOW_WALL_M_S for _, r in self._rates) if self._height
                   is not None else tr.confirmed and abs(tr.velocity_m_s) >= SLOW_WALL_M_S)
-        if excl is None or not tr.confirmed or moving:
+        own = self._floor_own_cells
+        if own is None or not tr.confirmed or moving:
             self._floor_share = 0.0
         elif z_plain is not None:
-            lo, hi = max(excl[0] - 1, 0), min(excl[1] + 1, z_plain.size)
+            # The track's own cells: while the floor is not sure the cells kept from the
+            # wall are the height's whole range, and a wall there (0.1 m ahead, a floor
+            # 0.3 m below told 8 cm low) counted as the floor's share, scaled every z
+            # up, and made phantom walls at 0.3-0.5 m in 7 % of a hover's updates.
+            lo, hi = max(own[0] - 1, 0), min(own[1] + 1, z_plain.size)
             self._floor_share = self.analyser.strong_ripple_share(z_plain[lo:hi], valid) \
                 if hi - lo >= 3 else 0.0
 
@@ -1842,7 +1850,7 @@ class DefaultEstimator(StreamingEstimator):
         if self._smear_cells is not None:
             floor_cells = floor_cells + [self._smear_cells]
         self._known_cells = floor_cells
-        self._measure_floor_share(z_plain, valid, excl)
+        self._measure_floor_share(z_plain, valid)
         zeroed = []
         if z is not None and (floor_cells or self._floor_share > 0.0):
             z = self._without_floor_ripple(z)
@@ -2138,6 +2146,7 @@ class DefaultEstimator(StreamingEstimator):
         was_confirmed = tr.confirmed
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
+        self._floor_own_cells = None
         self._note_height(t_s, prior)
         if prior is None:
             self._apparent_seen.clear()
@@ -2296,6 +2305,7 @@ class DefaultEstimator(StreamingEstimator):
         # unsure again (which of the two is the floor?).
         self._floor_sure = self._floor_probation == 0 and (
             self._rival_t is None or t_s - self._rival_t > FLOOR_RIVAL_CLEAR_S)
+        self._floor_own_cells = cells
         excl = self._floor_cells(prior_cells, cells)
         if tracked is None:
             return None, excl
