@@ -550,8 +550,9 @@ def test_a_wall_at_the_floors_image_with_itself_is_found_when_no_wall_hides_in_t
     apparent distance, 0.43 m for a floor 0.5 m below) would put one where a wall
     0.636 m ahead is. That place was masked whenever a floor was tracked: the wall
     there was never found, and its own double image with the floor (0.79 m) was
-    reported as the wall in every update of the hover. It is masked only once a wall
-    has been seen go into the floor's cells: here none did, and the wall is found."""
+    reported as the wall in every update of the hover. It is masked only while the
+    floor is not sure, or once a wall has been seen go into the floor's cells: here the
+    floor, followed from take-off, is sure and no wall went in, and the wall is found."""
     ups, start_s = _take_off(floor_table, 0.5, 0.636, seed=83)
     hover = distances([e for e in ups if e.t_s > start_s])
     assert np.mean(np.abs(hover - 0.636) <= 0.01) >= 0.9

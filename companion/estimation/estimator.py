@@ -2059,8 +2059,6 @@ class DefaultEstimator(StreamingEstimator):
         if gated is not None and any(abs(gated.distance_m - d) <= IMAGE_TOLERANCE_M
                                      for d in images):
             gated, same = None, True
-            if floor_m is not None:
-                self._hidden_at_m = floor_m
         cal = self._calibration_floor_cells()
         if gated is not None and cal is not None \
                 and cal[0] <= an.cell_of_distance(gated.distance_m) < cal[1]:
@@ -2452,13 +2450,14 @@ class DefaultEstimator(StreamingEstimator):
         # the floor, and its double image is the floor's with itself. A floor alone has
         # no such image, and masking it always lost every wall there (a floor 0.75 m
         # below puts it at 0.99 m: a wall at 1.0 m was found in 5-9 % of the updates).
-        # A wall hides there once it has been seen go in, until the floor has moved
-        # away from that place (then the wall shows on its own again).
+        # A wall may hide there while the floor is not sure (another reflector showed in
+        # the height's range), and once it has been seen go in, until the floor has
+        # moved away from that place (then the wall shows on its own again).
         floor_m = self.floor_tracker.position_m if self.floor_tracker.confirmed else None
         if self._hidden_at_m is not None and floor_m is not None \
                 and abs(floor_m - self._hidden_at_m) > 2 * IMAGE_TOLERANCE_M:
             self._hidden_at_m = None
-        first = 0 if self._hidden_at_m is not None else 1
+        first = 0 if self._hidden_at_m is not None or not self._floor_sure else 1
         images = [self._double_image_m(found[i], found[j])
                   for i in range(len(found)) for j in range(i + first, len(found))]
         self._images = (tuple(images), t_s)
