@@ -252,6 +252,41 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
     return "\n".join(lines)
 
 
+def self_image_wall_m(floor_m: float) -> float:
+    """The wall distance of the floor's "image with itself" (path ``sqrt(2 r_f^2 -
+    r_d^2)``), m: where a wall hidden in the floor's peak puts its double image, and
+    where a floor alone puts nothing (the estimator's default geometry)."""
+    cfg = EstimatorConfig()
+    r_d = float(np.hypot(cfg.source_axial_m, cfg.source_lateral_m))
+    r_f = r_d + float(floor_path_difference_m(floor_m))
+    return float(distance_from_path_difference_m(np.sqrt(2.0 * r_f ** 2 - r_d ** 2) - r_d))
+
+
+def self_image_section(tab, grid, t0: float) -> str:
+    """Walls at each floor's self-image place (within the 1 m reach): found with the
+    floor and without it, and the phantoms (a wall there was once never found, and its
+    own double image with the floor was reported in its place)."""
+    rows = ["| start | floor H, m | floor R | wall, m | found: default / adaptive | "
+            "found without the floor | phantoms: default / adaptive |",
+            "|---|---|---|---|---|---|---|"]
+    for takeoff in (True, False):
+        for h in grid["floors"]:
+            d = round(self_image_wall_m(h), 3)
+            if d > 1.0:
+                continue
+            alone = np.mean([fly(tab, "default", None, 0.0, d, seed).found
+                             for seed in grid["seeds"]])
+            for fr in grid["floor_r"]:
+                runs = {m: [fly(tab, m, h, fr, d, seed, takeoff=takeoff) for seed in grid["seeds"]]
+                        for m in ("default", "adaptive")}
+                found = " / ".join(pct(np.mean([r.found for r in runs[m]])) for m in runs)
+                phantom = " / ".join(pct(np.mean([r.phantom for r in runs[m]])) for m in runs)
+                rows.append(f"| {'take-off' if takeoff else 'in flight'} | {h} | {fr} | {d} | "
+                            f"{found} | {pct(alone)} | {phantom} |")
+    print(f"self-image walls done, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="a smaller grid")
@@ -292,7 +327,11 @@ def main(argv=None) -> int:
             + report(modes[True], same_wall, elapsed, args.quick)
             + "\n\n## Started in flight\n\nThe companion starts in the hover (restarted "
             f"in flight): the height told {100 * HEIGHT_BIAS_M[1]:.0f} cm off, no floor "
-            "history.\n\n" + report(modes[False], same_wall, elapsed, args.quick))
+            "history.\n\n" + report(modes[False], same_wall, elapsed, args.quick)
+            + "\n\n## A wall at the floor's image with itself\n\nA wall hidden in the floor's "
+            "peak puts its double image where a floor alone puts nothing; that place must stay "
+            "a wall's when no wall hides there (scored as above, both seeds).\n\n"
+            + self_image_section(tab, grid, t0))
     cmd = "python benchmarks/bench_floor.py" + (" --quick" if args.quick else "")
     path = resultfile.write("floor", "Floor benchmark", body, cmd)
     print(path.read_text())
