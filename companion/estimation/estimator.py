@@ -1847,6 +1847,18 @@ class DefaultEstimator(StreamingEstimator):
                                   None if lo is None or hi <= lo else (lo, hi),
                                   None if gated is None else gated.distance_m)
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
+        if gated is not None and z_plain is not None and self.floor_tracker.confirmed:
+            # Nor at the double image (wall, then floor) of a nearer reflector that is not
+            # the floor: a track that formed there while the nearer wall was kept from
+            # the search (as the floor's image with itself, before the floor was sure)
+            # was held on after.
+            floor_m = self.floor_tracker.position_m
+            nearer = [float(an.distance_of_delay((an.j_min + k) * an.dq_s))
+                      for k in self._tops(z_plain, GATE_THRESHOLD_FLOOR * self.threshold_z)
+                      if excl is None or not excl[0] <= k < excl[1]]
+            if any(abs(gated.distance_m - self._double_image_m(w, floor_m)) <= IMAGE_TOLERANCE_M
+                   for w in nearer if w < gated.distance_m - 2 * IMAGE_TOLERANCE_M):
+                gated = None
         if self._smear_cells is not None:
             floor_cells = floor_cells + [self._smear_cells]
         self._known_cells = floor_cells
