@@ -210,3 +210,19 @@ def test_a_comb_found_once_is_held_while_its_tooth_dips_for_an_update():
     out = [e for e in DefaultEstimator(table, centre).process(x, 0.525)
            if e.reason != "filling window"]
     assert not [e.distance_m for e in out if e.distance_m is not None]
+
+
+def test_a_temperature_change_that_moves_the_searched_cells_keeps_the_estimator_running(
+        quad_table):
+    """The searched range is set in metres: a warmer air moves it to other cells (1003
+    -> 970 here). The per-cell state kept for the comb and the clutter gain was for the
+    old cells, and the next update raised a broadcasting ValueError (the companion
+    takes the temperature from the autopilot in flight)."""
+    x = _quad_mic(DUTY, 6.0, session_seed=3, seed=50)
+    est = DefaultEstimator(quad_table, QUAD_CONFIG)
+    est.process(x[:x.size // 2], DUTY)
+    n_cells = est.analyser.n_cells
+    est.set_temperature_c(40.0)
+    assert est.analyser.n_cells != n_cells
+    out = est.process(x[x.size // 2:], DUTY)
+    assert out and not [e.distance_m for e in out if e.distance_m is not None]

@@ -1408,7 +1408,13 @@ class DefaultEstimator(StreamingEstimator):
     def set_temperature_c(self, temperature_c: float) -> None:
         """Air temperature from now on (for the speed of sound), °C; keeps the window
         and the track (a wall's delay is the same, only its distance changes)."""
+        n_cells = self.analyser.n_cells
         self.analyser.set_speed_of_sound(speed_of_sound_m_s(temperature_c))
+        if self.analyser.n_cells != n_cells:
+            # The searched cells moved (the range is set in metres): what was kept per
+            # cell is for the old ones (a comb table crashed on its next update).
+            self._gain = self._comb = self._comb_t = None
+            self._gain_cache = self._prior_cache = (None, None)
 
     def set_height(self, height_m: float | None, std_m: float | None = None,
                    rate_m_s: float | None = None) -> None:
