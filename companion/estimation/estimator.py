@@ -1814,13 +1814,9 @@ class DefaultEstimator(StreamingEstimator):
         is made up."""
         if self._floor_share <= 0.0:
             return []
-        an = self.analyser
         now = self.floor_tracker.position_m     # tracked and still (_floor_share > 0)
         echoes = self._harmonics_m(now, (2, 3))
-        # Peaks down to the gates' lowest threshold: a wall too weak in this update to
-        # be found may still leave an image that crosses.
-        walls = [float(an.distance_of_delay((an.j_min + k) * an.dq_s))
-                 for k in self._tops(z, GATE_THRESHOLD_FLOOR * self.threshold_z)]
+        walls = self._peaks_m(z)
         if gated is not None:
             walls.append(gated.distance_m)
         gate = self.tracker.gate(t_s, self.lag_s, 0.0)
@@ -1828,6 +1824,15 @@ class DefaultEstimator(StreamingEstimator):
             walls.append(gate[0] + self.tracker.velocity_m_s * self.lag_s)
         echoes += [self._double_image_m(w, now) for w in walls]
         return [c for c in (self._cells(e, IMAGE_TOLERANCE_M) for e in echoes) if c is not None]
+
+    def _peaks_m(self, z: np.ndarray, outside=None) -> list:
+        """Distances (m) of the peaks of ``z`` (n_cells,) down to the gates' lowest
+        threshold (a wall too weak in this update to be found may still leave an image
+        that crosses), but those in the cells ``outside`` ((lo, hi) or None)."""
+        an = self.analyser
+        return [float(an.distance_of_delay((an.j_min + k) * an.dq_s))
+                for k in self._tops(z, GATE_THRESHOLD_FLOOR * self.threshold_z)
+                if outside is None or not outside[0] <= k < outside[1]]
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
                 plain: bool = False) -> Estimate:
@@ -1853,18 +1858,6 @@ class DefaultEstimator(StreamingEstimator):
                                   None if lo is None or hi <= lo else (lo, hi),
                                   None if gated is None else gated.distance_m)
         gated, same, floor_cells = self._off_the_floor(t_s, gated, z_plain, excl)
-        if gated is not None and z_plain is not None and self.floor_tracker.confirmed:
-            # Nor at the double image (wall, then floor) of a nearer reflector that is not
-            # the floor: a track that formed there while the nearer wall was kept from
-            # the search (as the floor's image with itself, before the floor was sure)
-            # was held on after.
-            floor_m = self.floor_tracker.position_m
-            nearer = [float(an.distance_of_delay((an.j_min + k) * an.dq_s))
-                      for k in self._tops(z_plain, GATE_THRESHOLD_FLOOR * self.threshold_z)
-                      if excl is None or not excl[0] <= k < excl[1]]
-            if any(abs(gated.distance_m - self._double_image_m(w, floor_m)) <= IMAGE_TOLERANCE_M
-                   for w in nearer if w < gated.distance_m - 2 * IMAGE_TOLERANCE_M):
-                gated = None
         if self._smear_cells is not None:
             floor_cells = floor_cells + [self._smear_cells]
         self._known_cells = floor_cells
@@ -2081,6 +2074,15 @@ class DefaultEstimator(StreamingEstimator):
         if gated is not None and cal is not None \
                 and cal[0] <= an.cell_of_distance(gated.distance_m) < cal[1]:
             gated = None             # a track drawn into the calibration floor's trace
+        if gated is not None and z_plain is not None and self.floor_tracker.confirmed:
+            # Nor at the double image (wall, then floor) of a nearer reflector that is not
+            # the floor: a track that formed there while the nearer wall was kept from
+            # the search (as the floor's image with itself, before the floor was sure)
+            # was held on after.
+            nearer = self._peaks_m(z_plain, excl)
+            if any(abs(gated.distance_m - self._double_image_m(w, floor_m)) <= IMAGE_TOLERANCE_M
+                   for w in nearer if w < gated.distance_m - 2 * IMAGE_TOLERANCE_M):
+                gated = None
         image_cells = [self._cells(d, IMAGE_TOLERANCE_M) for d in images]
         return gated, same, [c for c in (excl, cal, *image_cells) if c is not None]
 
