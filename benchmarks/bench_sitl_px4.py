@@ -79,6 +79,7 @@ import select
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -290,7 +291,10 @@ class GroundStation(threading.Thread):
         if isinstance(msg, mm.CommandAck):
             self.acks.append((now, msg.command, msg.result))
         elif isinstance(msg, mm.ParamValue) and compid == 1:
-            self.params[msg.param_id] = msg.param_value
+            value = msg.param_value
+            if msg.param_type == 6:         # INT32, bytewise (PX4)
+                value = struct.unpack("<i", struct.pack("<f", value))[0]
+            self.params[msg.param_id] = value
         elif isinstance(msg, mm.StatusText):
             self.texts.append((now, f"{compid}: {msg.text.strip()}"))
         elif compid != 1:
@@ -322,7 +326,12 @@ class GroundStation(threading.Thread):
                     math.isnan(self.params.get(name, math.nan)):
                 if time.monotonic() - t0 > timeout_s:
                     raise RuntimeError(f"PX4 did not take {name} = {value}")
-                self.send(mm.ParamSet(self.system_id, 1, name, float(value), 9))
+                if isinstance(value, int):
+                    # INT32 (6), bytewise as PX4 reads it.
+                    raw = struct.unpack("<f", struct.pack("<i", value))[0]
+                    self.send(mm.ParamSet(self.system_id, 1, name, raw, 6))
+                else:
+                    self.send(mm.ParamSet(self.system_id, 1, name, float(value), 9))
                 time.sleep(0.3)
 
     def request_streams(self) -> None:
@@ -705,7 +714,8 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a setting of the companion's configuration (as companion sim --set)")
     ap.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
-                    help="a PX4 parameter set (PARAM_SET, REAL32) before arming")
+                    help="a PX4 parameter set before arming: REAL32, or INT32 with an i "
+                         "after the value (EKF2_MAG_TYPE=1i), sent bytewise as PX4 reads it")
     ap.add_argument("--keep", metavar="DIR",
                     help="keep each run's logs, run.csv (true and EKF distance, estimates, "
                          "setpoints) and events.csv in DIR/runN")
@@ -723,7 +733,8 @@ def main() -> int:
     px4_params = dict(PX4_PARAMS)
     for item in args.px4_param:
         name, _, value = item.partition("=")
-        px4_params[name.strip()] = float(value)
+        value = value.strip()
+        px4_params[name.strip()] = int(value[:-1]) if value.endswith("i") else float(value)
     results, t0 = [], time.perf_counter()
     for seed in range(1, args.runs + 1):
         with tempfile.TemporaryDirectory(prefix="acw-px4-") as tmp:
