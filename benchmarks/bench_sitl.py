@@ -39,6 +39,7 @@ import argparse
 import math
 import os
 import select
+import shutil
 import socket
 import subprocess
 import sys
@@ -342,7 +343,8 @@ def write_companion_config(path: Path, settings: dict) -> None:
                             for name, values in sections.items()))
 
 
-def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict) -> dict:
+def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict,
+        record: bool = False) -> dict:
     table = workdir / "table.npz"
     calibrate(table, seed)
     config = workdir / "companion.toml"
@@ -360,10 +362,15 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict) ->
         closers.append(router.close)
         wall = {"north": None}
         comp_log = open(workdir / "companion.log", "wb")
+        if record:
+            # The companion's session recording wants a new or empty directory: a
+            # second --keep into the same DIR replaces the run's.
+            shutil.rmtree(workdir / "session", ignore_errors=True)
         comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--link",
                                  f"udpout:127.0.0.1:{router.port}", "--audio", "stdin",
                                  "--sample-rate", str(FS_HZ), "--calibration", str(table),
-                                 "--config", str(config)],
+                                 "--config", str(config)]
+                                + (["--record", str(workdir / "session")] if record else []),
                                 stdin=subprocess.PIPE, stderr=comp_log)
         procs.append(comp)
         mic = Microphone(state, lambda: wall["north"], comp.stdin, seed)
@@ -641,7 +648,9 @@ def main() -> int:
                     help="a setting of the companion's configuration (as companion sim --set)")
     ap.add_argument("--keep", metavar="DIR",
                     help="keep each run's logs and run.csv (true distance, estimates, "
-                         "setpoints) in DIR/runN")
+                         "setpoints) in DIR/runN, and the companion's session recording "
+                         "(companion run --record: audio, estimates, messages, hold.csv "
+                         "with the wall-hold's terms) in DIR/runN/session")
     ap.add_argument("--wind-step", action="store_true",
                     help="measure ArduCopter's answer to a 3 m/s wind step with zero velocity "
                          "commanded, beside the simulator's (benchmarks/results/sitl-wind.md)")
@@ -709,7 +718,8 @@ def main() -> int:
             workdir = Path(args.keep) / f"run{seed}" if args.keep else Path(tmp)
             workdir.mkdir(parents=True, exist_ok=True)
             try:
-                results.append(fly(binary, defaults, workdir, seed, settings))
+                results.append(fly(binary, defaults, workdir, seed, settings,
+                                   record=bool(args.keep)))
             except RuntimeError as exc:
                 print(f"bench_sitl: run {seed} failed: {exc}", file=sys.stderr)
                 return 1

@@ -450,7 +450,8 @@ def set_mode(gcs: GroundStation, main: int, sub: int = 0) -> int | None:
     return gcs.command(mm.MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub))
 
 
-def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict) -> dict:
+def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict,
+        record: bool = False) -> dict:
     table = workdir / "table.npz"
     calibrate(table, seed)
     config = workdir / "companion.toml"
@@ -470,13 +471,18 @@ def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict)
         router.start()
         closers.append(router.close)
         comp_log = open(workdir / "companion.log", "wb")
+        if record:
+            # The companion's session recording wants a new or empty directory: a
+            # second --keep into the same DIR replaces the run's.
+            shutil.rmtree(workdir / "session", ignore_errors=True)
         closers.append(comp_log.close)
         # bufsize=0: each audio block goes into the pipe as it is rendered (a buffered
         # pipe would deliver it in 8 KiB bursts, 186 ms of audio at 22.05 kHz).
         comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--link",
                                  f"udpout:{HOST}:{router.port}", "--audio", "stdin",
                                  "--sample-rate", str(FS_HZ), "--calibration", str(table),
-                                 "--config", str(config)],
+                                 "--config", str(config)]
+                                + (["--record", str(workdir / "session")] if record else []),
                                 stdin=subprocess.PIPE, stderr=comp_log, bufsize=0)
         procs.insert(0, comp)
         mic = Microphone(truth.state, lambda: wall["north"], comp.stdin, seed)
@@ -732,7 +738,9 @@ def main() -> int:
                          "after the value (EKF2_MAG_TYPE=1i), sent bytewise as PX4 reads it")
     ap.add_argument("--keep", metavar="DIR",
                     help="keep each run's logs, run.csv (true and EKF distance, estimates, "
-                         "setpoints) and events.csv in DIR/runN")
+                         "setpoints) and events.csv in DIR/runN, and the companion's session "
+                         "recording (companion run --record: audio, estimates, messages, "
+                         "hold.csv with the wall-hold's terms) in DIR/runN/session")
     args = ap.parse_args()
     build = os.environ.get("PX4_SITL_BUILD")
     if not build or not (Path(build) / "bin" / "px4").is_file():
@@ -755,7 +763,8 @@ def main() -> int:
             workdir = Path(args.keep) / f"run{seed}" if args.keep else Path(tmp)
             workdir.mkdir(parents=True, exist_ok=True)
             try:
-                results.append(fly(build, workdir, seed, settings, px4_params))
+                results.append(fly(build, workdir, seed, settings, px4_params,
+                                   record=bool(args.keep)))
             except RuntimeError as exc:
                 print(f"bench_sitl_px4: run {seed} failed: {exc}", file=sys.stderr)
                 return 1

@@ -189,8 +189,8 @@ def recorded(table_44k, table_44k_path, tmp_path_factory):
 def test_session_files_exist_and_describe_the_run(recorded):
     d = recorded.dir
     assert sorted(p.name for p in d.iterdir()) == sorted(
-        ["audio.wav", "blocks.csv", "estimates.csv", "messages.jsonl", "session.json",
-         "table.npz"])
+        ["audio.wav", "blocks.csv", "estimates.csv", "hold.csv", "messages.jsonl",
+         "session.json", "table.npz"])
     info = json.loads((d / "session.json").read_text())
     assert info["format"] == "acoustic-wall-session" and info["format_version"] == 1
     assert info["sample_rate_hz"] == FS_HZ and info["audio"]["sample_format"] == "float32"
@@ -205,6 +205,9 @@ def test_session_files_exist_and_describe_the_run(recorded):
     assert end["stopped_early"] is None and end["frames"] == recorded.samples.size
     assert (end["blocks"], end["estimates"], end["messages"]) == (
         len(recorded.tee.blocks), len(recorded.tee.estimates), len(recorded.tee.sent))
+    # No wall-hold in this run: hold.csv is its header only.
+    assert end["hold"] == 0
+    assert (d / "hold.csv").read_text().splitlines() == [",".join(info["files"]["hold"]["columns"])]
 
 
 def test_audio_wav_holds_exactly_the_samples_the_estimator_saw(recorded):

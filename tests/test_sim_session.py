@@ -246,10 +246,11 @@ def test_companion_sim_bad_options_are_one_line_errors(tmp_path):
 def test_companion_sim_records_the_companion_s_session_for_replay(tmp_path):
     """``--record``: the companion's own recording (``companion run --record``) in
     OUT/session, which ``companion replay`` runs again to the same estimates; a second
-    run into the same OUT replaces it (``--record`` wants a new or empty directory)."""
-    for _ in range(2):
-        proc, out = run_sim(tmp_path, "--scenario", "hold", "--duration", "6", "--speed", "2",
-                            "--no-plot", "--record", timeout_s=120)
+    run into the same OUT replaces it (``--record`` wants a new or empty directory);
+    the second one lasts past the engagement (7 s), for hold.csv."""
+    for duration in ("6", "11"):
+        proc, out = run_sim(tmp_path, "--scenario", "hold", "--duration", duration,
+                            "--speed", "2", "--no-plot", "--record", timeout_s=120)
         assert proc.returncode == 0, proc.stderr[-2000:]
     replay = subprocess.run([sys.executable, "-m", "companion", "replay", str(out / "session")],
                             cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -258,3 +259,19 @@ def test_companion_sim_records_the_companion_s_session_for_replay(tmp_path):
     assert matched, replay.stdout
     same, total = (int(v) for v in matched[0].split(":")[1].split("matched")[0].split(" of "))
     assert total > 100 and same == total
+    # hold.csv: the wall-hold's updates term by term; every setpoint sent is one of
+    # its commands (setpoints go out at rate_hz, the updates at the audio's rate).
+    with open(out / "session" / "hold.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    holding = [r for r in rows if r["state"] == "holding"]
+    assert len(holding) > 50
+    for r in holding:
+        terms = sum(float(r[k]) for k in ("p_m_s", "i_m_s", "d_m_s", "ff_m_s", "dist_m_s"))
+        assert r["saturated"] == "1" or abs(float(r["velocity_m_s"]) - terms) < 1e-9, r
+    # The vehicle's motion, once the autopilot's first LOCAL_POSITION_NED is in.
+    known = [r for r in holding if r["vehicle_velocity_m_s"] and r["vehicle_position_m"]]
+    assert len(known) >= len(holding) - 2
+    commanded = {round(float(r["velocity_m_s"]), 9) for r in rows if r["velocity_m_s"]}
+    sent = [json.loads(line) for line in (out / "session" / "messages.jsonl").read_text().splitlines()]
+    setpoints = [m["fields"]["vx_m_s"] for m in sent if m["type"] == "SetPositionTargetLocalNed"]
+    assert setpoints and all(round(v, 9) in commanded for v in setpoints)

@@ -64,11 +64,19 @@ class HoldOutput:
         The controller's output (for logs and plots), None while off.
     texts : tuple of (str, bool)
         Status texts to send, with True for a warning.
+    vehicle_velocity_m_s : float or None
+        The vehicle's measured velocity toward the wall the controller was given, m/s
+        (None: unknown, or off).
+    vehicle_position_m : float or None
+        The vehicle's position along the sensor axis the controller was given (m,
+        toward the wall, from an arbitrary origin; None: unknown, or off).
     """
 
     setpoint: Setpoint | None
     command: Command | None
     texts: tuple[tuple[str, bool], ...] = ()
+    vehicle_velocity_m_s: float | None = None
+    vehicle_position_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -207,8 +215,8 @@ class WallHoldSupervisor:
                 return HoldOutput(Setpoint(0.0, 0.0, 0.0), None, tuple(texts))
             return HoldOutput(None, None, tuple(texts))
         toward = self.measured_velocity_toward(now_s, vehicle)
-        cmd = self.controller.update(now_s, measurement, toward, fault,
-                                     self.position_toward(now_s, vehicle))
+        position = self.position_toward(now_s, vehicle)
+        cmd = self.controller.update(now_s, measurement, toward, fault, position)
         texts += [(t, cmd.state is not HoldState.HOLDING) for t in cmd.events]
         setpoint = None
         if cmd.velocity_m_s is not None:
@@ -218,7 +226,7 @@ class WallHoldSupervisor:
                 v = cmd.velocity_m_s
                 setpoint = Setpoint(ax[0] * v, ax[1] * v, ax[2] * v)
         self._last_state = cmd.state
-        return HoldOutput(setpoint, cmd, tuple(texts))
+        return HoldOutput(setpoint, cmd, tuple(texts), toward, position)
 
     def next_setpoint_s(self, now_s: float, vehicle) -> float | None:
         """When the next setpoint is due (s, the loop's clock), or None when none will

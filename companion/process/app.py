@@ -294,6 +294,8 @@ class Companion:
         from mavlink_bridge import messages as m
 
         out = self.hold.step(now_s, self.vehicle, self.publisher.measurement, self.fault(now_s))
+        if self.recorder is not None and out.command is not None:
+            self.recorder.on_hold(now_s, out)
         for text, warning in out.texts:
             self._say(text, warning)
         if out.setpoint is None or self.vehicle.system_id is None:
@@ -451,6 +453,10 @@ class Recorder:
 
     def on_sent(self, t_s: float, message) -> None:
         """One message (a :mod:`mavlink_bridge.messages` dataclass) handed to the link."""
+
+    def on_hold(self, t_s: float, output) -> None:
+        """One wall-hold update while engaged: a
+        :class:`~companion.control.engage.HoldOutput` with its ``command``."""
 
     def on_reset(self, t_s: float) -> None:
         """The estimator was made afresh (after the audio was lost): a replay must

@@ -54,6 +54,17 @@ Layout of DIR
     One JSON object per message handed to the link: ``{"t_s": ..., "type":
     "DistanceSensor", "fields": {...}}`` (the :mod:`mavlink_bridge.messages`
     dataclass's fields; tuples as lists).
+``hold.csv``
+    One row per wall-hold update while engaged (none when wall-hold never engaged):
+    ``t_s``, ``state`` (the controller's :class:`~companion.control.wallhold.HoldState`),
+    ``velocity_m_s`` (the velocity along the sensor axis it asked for, toward the wall;
+    empty: nothing; a setpoint goes out at ``wallhold.rate_hz``, so not every row is
+    sent), ``error_m`` (distance minus set distance), its terms ``p_m_s``, ``i_m_s``,
+    ``d_m_s``, ``ff_m_s`` and ``dist_m_s`` (:class:`~companion.control.wallhold.Command`),
+    ``saturated`` (0/1), and what it was given of the vehicle's motion from the
+    autopilot: ``vehicle_velocity_m_s`` (toward the wall) and ``vehicle_position_m``
+    (along the axis, from an arbitrary origin); empty: unknown. What a wall-hold on a
+    real autopilot did, term by term, without re-running it.
 
 ``t_s`` everywhere is seconds of the companion's clock since the first event the
 recorder was told about (within milliseconds of ``start_utc``).
@@ -98,6 +109,10 @@ AUDIO_FILE = "audio.wav"
 BLOCKS_FILE = "blocks.csv"
 ESTIMATES_FILE = "estimates.csv"
 MESSAGES_FILE = "messages.jsonl"
+HOLD_FILE = "hold.csv"
+HOLD_COLUMNS = ("t_s", "state", "velocity_m_s", "error_m", "p_m_s", "i_m_s", "d_m_s",
+                "ff_m_s", "dist_m_s", "saturated", "vehicle_velocity_m_s",
+                "vehicle_position_m")
 BLOCK_COLUMNS = ("t_s", "first_frame", "n_frames", "duty", "temperature_c", "new_estimator")
 #: Written after :data:`BLOCK_COLUMNS` (optional when read: sessions recorded before it):
 #: the rate of change of the distance the estimator was told to expect (the vehicle's
@@ -115,7 +130,7 @@ _WAVE_FORMAT_IEEE_FLOAT = 3
 #: The RIFF sizes are 32-bit: stop before the data chunk outgrows them.
 _MAX_DATA_BYTES = 0xFFFFFFFF - 1024
 
-_AUDIO, _ESTIMATE, _SENT, _RESET = range(4)
+_AUDIO, _ESTIMATE, _SENT, _RESET, _HOLD = range(5)
 
 
 def _utc_now() -> str:
@@ -252,7 +267,7 @@ class SessionRecorder(Recorder):
         self._stop_reason: str | None = None
         self._lossy_blocks = 0
         self._t_origin: float | None = None
-        self._counts = {"blocks": 0, "estimates": 0, "messages": 0}
+        self._counts = {"blocks": 0, "estimates": 0, "messages": 0, "hold": 0}
         self._next_new_estimator = True
         self._estimator_origin = 0     # first frame of the current estimator
         self._field_names: dict[type, tuple[str, ...]] = {}
@@ -274,7 +289,8 @@ class SessionRecorder(Recorder):
             "time": "t_s: seconds of the companion's clock since the first recorded event",
             "files": {"blocks": {"file": BLOCKS_FILE, "columns": list(BLOCK_COLUMNS)},
                       "estimates": {"file": ESTIMATES_FILE, "columns": list(ESTIMATE_COLUMNS)},
-                      "messages": {"file": MESSAGES_FILE}},
+                      "messages": {"file": MESSAGES_FILE},
+                      "hold": {"file": HOLD_FILE, "columns": list(HOLD_COLUMNS)}},
             "config": asdict(config),
             "end": None,
         }
@@ -285,6 +301,9 @@ class SessionRecorder(Recorder):
             self._blocks_f = self._open_text(BLOCKS_FILE)
             self._estimates_f = self._open_text(ESTIMATES_FILE)
             self._messages_f = self._open_text(MESSAGES_FILE)
+            self._hold_f = self._open_text(HOLD_FILE)
+            self._hold_csv = csv.writer(self._hold_f, lineterminator="\n")
+            self._hold_csv.writerow(HOLD_COLUMNS)
             self._blocks_csv = csv.writer(self._blocks_f, lineterminator="\n")
             self._estimates_csv = csv.writer(self._estimates_f, lineterminator="\n")
             self._blocks_csv.writerow(BLOCK_COLUMNS + (BLOCK_HINT_COLUMN,) + BLOCK_HEIGHT_COLUMNS)
@@ -323,6 +342,10 @@ class SessionRecorder(Recorder):
     def on_sent(self, t_s, message) -> None:
         if not self._stopped:
             self._pending.append((_SENT, t_s, message))
+
+    def on_hold(self, t_s, output) -> None:
+        if not self._stopped:
+            self._pending.append((_HOLD, t_s, output))
 
     def on_reset(self, t_s) -> None:
         """The estimator was made afresh (the audio was lost and came back): the next
@@ -386,6 +409,8 @@ class SessionRecorder(Recorder):
                 self._counts["estimates"] += 1
             elif kind == _SENT:
                 self._write_message(t_rel, item[2])
+            elif kind == _HOLD:
+                self._write_hold(t_rel, item[2])
             else:
                 self._next_new_estimator = True
 
@@ -428,6 +453,19 @@ class SessionRecorder(Recorder):
         self._messages_f.write(json.dumps({"t_s": t_rel, "type": cls.__name__, "fields": body},
                                           default=_json_default) + "\n")
         self._counts["messages"] += 1
+
+    def _write_hold(self, t_rel: float, output) -> None:
+        c = output.command
+
+        def num(value) -> str:
+            return "" if value is None else repr(float(value))
+
+        self._hold_csv.writerow((t_rel, c.state.value, num(c.velocity_m_s), num(c.error_m),
+                                 num(c.p_m_s), num(c.i_m_s), num(c.d_m_s), num(c.ff_m_s),
+                                 num(c.dist_m_s), int(c.saturated),
+                                 num(output.vehicle_velocity_m_s),
+                                 num(output.vehicle_position_m)))
+        self._counts["hold"] += 1
 
     def _sync(self) -> None:
         # The CSV files first: a block row may then be ahead of the WAV header after a
