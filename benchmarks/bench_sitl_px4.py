@@ -653,6 +653,17 @@ def score(truth: Truth, gcs: GroundStation, router: Router, wall_north: float, m
 
     out["heading_change_deg"] = heading_change(gcs.yaw)
     out["true_heading_change_deg"] = heading_change(truth.yaw)
+    # PX4's heading estimate against SIH's truth (not its change): in SIH it drifts off
+    # during take-off and AUTO.LOITER, and the flights with a large error have the large
+    # EKF velocity errors (docs/wallhold.md).
+    ekf_yaw = np.array([(s, v) for s, v in gcs.yaw if t_ob <= s <= t_cmd_hold])
+    true_yaw = np.array(truth.yaw)
+    if ekf_yaw.size and true_yaw.size:
+        truth_then = np.interp(ekf_yaw[:, 0], true_yaw[:, 0], np.unwrap(true_yaw[:, 1]))
+        out["ekf_heading_error_deg"] = float(abs(np.degrees(np.mean(
+            np.angle(np.exp(1j * (ekf_yaw[:, 1] - truth_then)))))))
+    else:
+        out["ekf_heading_error_deg"] = math.nan
     # How far PX4's EKF velocity is from SIH's truth while engaged (what the companion's
     # odometry and derivative term see).
     te = (ekf[:, 0] >= t_ob) & (ekf[:, 0] <= t_cmd_hold)
@@ -699,6 +710,9 @@ TARGETS = [
      "wander)", 1.0, "m", False, 0.0, "(for information)", 3),
     ("heading_change_deg", "heading change in OFFBOARD (PX4's EKF)", 1.0, "°", True,
      math.inf, "(for information: the estimate drifts, not the vehicle)", 2),
+    ("ekf_heading_error_deg", "PX4's EKF heading minus SIH's truth, mean in OFFBOARD",
+     1.0, "°", True, math.inf, "(for information: large in most SIH flights, "
+     "docs/wallhold.md)", 1),
     ("estimate_error_rms_m", "acoustic estimate minus the true distance, RMS in "
      "OFFBOARD", 100.0, "cm", True, math.inf, "(for information)", 2),
     ("ekf_velocity_error_rms_m_s", "PX4's EKF north velocity minus the truth, RMS in "
