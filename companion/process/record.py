@@ -258,9 +258,10 @@ class SessionRecorder(Recorder):
         self.sample_format = sample_format
         self.header_period_s = float(header_period_s)
         self.drain_period_s = float(drain_period_s)
-        # Items per second: a block, an estimate and a message or two per block.
+        # Items per second: a block, an estimate, a message or two and (wall-hold
+        # engaged) a hold row per block.
         blocks_per_s = rate / max(1, config.audio.block_frames)
-        self._max_pending = int(max(1000, 4 * blocks_per_s * max_backlog_s))
+        self._max_pending = int(max(1000, 5 * blocks_per_s * max_backlog_s))
         self._pending: collections.deque = collections.deque()
         self._stopped = False          # the hooks accept no more data (closing, or failed)
         self._closed = False
