@@ -59,11 +59,12 @@ Why PX4's EKF velocity is that far off in SIH (from the flights' ULogs, at commi
 white noise of 0.2 m and 0.06-0.16 m/s but reports ``s_variance_m_s`` 0.4 and ``eph``
 0.9, so EKF2 fuses its velocity as if it were 0.4 m/s noisy (``estimator_aid_src_gnss_vel``
 observation variance 0.16; innovations 0.22-0.32 m/s RMS in OFFBOARD, against 0.06 m/s
-of real GPS velocity error) and leans on the IMU; and in 13 of 17 flights its heading
-was 12-35° off SIH's truth through OFFBOARD (``vehicle_attitude`` against
+of real GPS velocity error) and leans on the IMU; and in 20 of 29 flights its heading
+was 11-35° off SIH's truth through OFFBOARD (``vehicle_attitude`` against
 ``vehicle_attitude_groundtruth``; with ``EKF2_MAG_TYPE`` 0 and 1 alike; the raw
 magnetometer follows the truth), so every acceleration is projected partly onto the
-wrong axis. Those flights had the larger EKF velocity errors and holds (docs/wallhold.md).
+wrong axis. The 12 flights at 25-35° had the largest EKF velocity errors and holds, and
+both flights through the wall (docs/wallhold.md).
 The GPS noise comes from ``rand()`` with its default seed: two flights of the same
 script had nearly the same velocity-error sequence. In OFFBOARD PX4's EKF velocity also
 stayed 3-5 cm/s (2 s means up to 12 cm/s) off the setpoints for seconds; that and the
