@@ -343,6 +343,16 @@ def write_companion_config(path: Path, settings: dict) -> None:
                             for name, values in sections.items()))
 
 
+def record_args(workdir: Path, record: bool) -> list[str]:
+    """``companion run`` arguments that record its session into ``workdir/session``
+    (``--keep``), emptied first: ``--record`` wants a new or empty directory, and a
+    second ``--keep`` into the same DIR replaces the run's. None without ``record``."""
+    if not record:
+        return []
+    shutil.rmtree(workdir / "session", ignore_errors=True)
+    return ["--record", str(workdir / "session")]
+
+
 def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict,
         record: bool = False) -> dict:
     table = workdir / "table.npz"
@@ -362,15 +372,10 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict,
         closers.append(router.close)
         wall = {"north": None}
         comp_log = open(workdir / "companion.log", "wb")
-        if record:
-            # The companion's session recording wants a new or empty directory: a
-            # second --keep into the same DIR replaces the run's.
-            shutil.rmtree(workdir / "session", ignore_errors=True)
         comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--link",
                                  f"udpout:127.0.0.1:{router.port}", "--audio", "stdin",
                                  "--sample-rate", str(FS_HZ), "--calibration", str(table),
-                                 "--config", str(config)]
-                                + (["--record", str(workdir / "session")] if record else []),
+                                 "--config", str(config)] + record_args(workdir, record),
                                 stdin=subprocess.PIPE, stderr=comp_log)
         procs.append(comp)
         mic = Microphone(state, lambda: wall["north"], comp.stdin, seed)

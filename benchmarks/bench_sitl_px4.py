@@ -96,7 +96,6 @@ import select
 import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -110,8 +109,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import resultfile  # noqa: E402
 # The ArduCopter benchmark's live microphone, its free-field table and helpers: the same
 # acoustics, the same duties, the same pacing.
-from bench_sitl import (FS_HZ, Microphone, State, calibrate, log, wait_until,  # noqa: E402
-                        write_companion_config)
+from bench_sitl import (FS_HZ, Microphone, State, calibrate, log, record_args,  # noqa: E402
+                        wait_until, write_companion_config)
 
 from mavlink_bridge import messages as mm  # noqa: E402
 from mavlink_bridge.codec import Encoder, Framer  # noqa: E402
@@ -309,8 +308,8 @@ class GroundStation(threading.Thread):
             self.acks.append((now, msg.command, msg.result))
         elif isinstance(msg, mm.ParamValue) and compid == 1:
             value = msg.param_value
-            if msg.param_type == 6:         # INT32, bytewise (PX4)
-                value = struct.unpack("<i", struct.pack("<f", value))[0]
+            if msg.param_type == mm.MAV_PARAM_TYPE_INT32:     # bytewise (PX4)
+                value = mm.int32_from_bytewise(value)
             self.params[msg.param_id] = value
         elif isinstance(msg, mm.StatusText):
             self.texts.append((now, f"{compid}: {msg.text.strip()}"))
@@ -343,12 +342,12 @@ class GroundStation(threading.Thread):
                     math.isnan(self.params.get(name, math.nan)):
                 if time.monotonic() - t0 > timeout_s:
                     raise RuntimeError(f"PX4 did not take {name} = {value}")
-                if isinstance(value, int):
-                    # INT32 (6), bytewise as PX4 reads it.
-                    raw = struct.unpack("<f", struct.pack("<i", value))[0]
-                    self.send(mm.ParamSet(self.system_id, 1, name, raw, 6))
+                if isinstance(value, int):          # INT32, bytewise as PX4 reads it
+                    self.send(mm.ParamSet(self.system_id, 1, name, mm.int32_bytewise(value),
+                                          mm.MAV_PARAM_TYPE_INT32))
                 else:
-                    self.send(mm.ParamSet(self.system_id, 1, name, float(value), 9))
+                    self.send(mm.ParamSet(self.system_id, 1, name, float(value),
+                                          mm.MAV_PARAM_TYPE_REAL32))
                 time.sleep(0.3)
 
     def request_streams(self) -> None:
@@ -474,18 +473,13 @@ def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict,
         router.start()
         closers.append(router.close)
         comp_log = open(workdir / "companion.log", "wb")
-        if record:
-            # The companion's session recording wants a new or empty directory: a
-            # second --keep into the same DIR replaces the run's.
-            shutil.rmtree(workdir / "session", ignore_errors=True)
         closers.append(comp_log.close)
         # bufsize=0: each audio block goes into the pipe as it is rendered (a buffered
         # pipe would deliver it in 8 KiB bursts, 186 ms of audio at 22.05 kHz).
         comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--link",
                                  f"udpout:{HOST}:{router.port}", "--audio", "stdin",
                                  "--sample-rate", str(FS_HZ), "--calibration", str(table),
-                                 "--config", str(config)]
-                                + (["--record", str(workdir / "session")] if record else []),
+                                 "--config", str(config)] + record_args(workdir, record),
                                 stdin=subprocess.PIPE, stderr=comp_log, bufsize=0)
         procs.insert(0, comp)
         mic = Microphone(truth.state, lambda: wall["north"], comp.stdin, seed)
@@ -745,6 +739,19 @@ def table(results: list) -> str:
     return "\n".join(lines)
 
 
+def parse_px4_param(item: str) -> tuple[str, int | float]:
+    """``NAME=VALUE`` of ``--px4-param``: a float (REAL32), or an int with an ``i`` after
+    it (INT32). Raises ValueError naming the item when it is neither."""
+    name, _, value = (part.strip() for part in item.partition("="))
+    try:
+        if not name:
+            raise ValueError
+        return name, int(value[:-1]) if value.endswith("i") else float(value)
+    except ValueError:
+        raise ValueError(f"--px4-param {item!r}: want NAME=VALUE, a number, or an "
+                         "integer with an i after it (EKF2_MAG_TYPE=1i)") from None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
@@ -759,6 +766,12 @@ def main() -> int:
                          "recording (companion run --record: audio, estimates, messages, "
                          "hold.csv with the wall-hold's terms) in DIR/runN/session")
     args = ap.parse_args()
+    px4_params = dict(PX4_PARAMS)
+    try:
+        px4_params.update(parse_px4_param(item) for item in args.px4_param)
+    except ValueError as exc:
+        print(f"bench_sitl_px4: {exc}", file=sys.stderr)
+        return 2
     build = os.environ.get("PX4_SITL_BUILD")
     if not build or not (Path(build) / "bin" / "px4").is_file():
         why = ("set PX4_SITL_BUILD" if not build
@@ -769,11 +782,6 @@ def main() -> int:
     build = Path(build)
     from sim.session import parse_settings
     settings = parse_settings(WALLHOLD_SETTINGS + args.set)
-    px4_params = dict(PX4_PARAMS)
-    for item in args.px4_param:
-        name, _, value = item.partition("=")
-        value = value.strip()
-        px4_params[name.strip()] = int(value[:-1]) if value.endswith("i") else float(value)
     results, t0 = [], time.perf_counter()
     for seed in range(1, args.runs + 1):
         with tempfile.TemporaryDirectory(prefix="acw-px4-") as tmp:

@@ -729,3 +729,14 @@ def float32(value: float) -> float:
     if math.isnan(value):
         return value
     return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+def int32_bytewise(value: int) -> float:
+    """``param_value`` of an INT32 parameter encoded bytewise (PX4, QGroundControl): the
+    float whose four bytes are the integer's."""
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def int32_from_bytewise(param_value: float) -> int:
+    """The INT32 a bytewise ``param_value`` holds (NaN bit patterns included)."""
+    return struct.unpack("<i", struct.pack("<f", param_value))[0]

@@ -298,7 +298,7 @@ class ParameterServer:
     def _encode(self, spec: ParamSpec, value) -> float:
         """``PARAM_VALUE.param_value`` of ``value`` (float32 precision)."""
         if spec.param_type == _INT32 and self._bytewise:
-            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+            return mm.int32_bytewise(value)
         return mm.float32(float(value))
 
     def _value(self, index: int) -> mm.ParamValue:
@@ -314,7 +314,7 @@ class ParameterServer:
         value = float(message.param_value)
         if spec.param_type == _INT32 and self._bytewise:
             # The float's bits are the integer (NaN bit patterns included).
-            new = struct.unpack("<i", struct.pack("<f", value))[0]
+            new = mm.int32_from_bytewise(value)
             value = float(new)
         elif not math.isfinite(value):
             return self._refuse(index, value, "not a finite number")

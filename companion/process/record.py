@@ -147,6 +147,11 @@ def _write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _num(value) -> str:
+    """A CSV cell that reads back exactly: ``repr`` of the float, empty for None."""
+    return "" if value is None else repr(float(value))
+
+
 def _json_default(value):
     if isinstance(value, (tuple, set, frozenset)):
         return list(value)
@@ -438,9 +443,9 @@ class SessionRecorder(Recorder):
             self._estimator_origin = first
         self._blocks_csv.writerow((t_rel, first, block.size, duty, temperature_c,
                                    int(self._next_new_estimator),
-                                   "" if rate_hint_m_s is None else repr(float(rate_hint_m_s)),
+                                   _num(rate_hint_m_s),
                                    *(("", "", "") if height is None
-                                     else (repr(float(v)) for v in height))))
+                                     else (_num(v) for v in height))))
         self._next_new_estimator = False
         self._counts["blocks"] += 1
 
@@ -457,15 +462,11 @@ class SessionRecorder(Recorder):
 
     def _write_hold(self, t_rel: float, output) -> None:
         c = output.command
-
-        def num(value) -> str:
-            return "" if value is None else repr(float(value))
-
-        self._hold_csv.writerow((t_rel, c.state.value, num(c.velocity_m_s), num(c.error_m),
-                                 num(c.p_m_s), num(c.i_m_s), num(c.d_m_s), num(c.ff_m_s),
-                                 num(c.dist_m_s), int(c.saturated),
-                                 num(output.vehicle_velocity_m_s),
-                                 num(output.vehicle_position_m)))
+        self._hold_csv.writerow((t_rel, c.state.value, _num(c.velocity_m_s), _num(c.error_m),
+                                 _num(c.p_m_s), _num(c.i_m_s), _num(c.d_m_s), _num(c.ff_m_s),
+                                 _num(c.dist_m_s), int(c.saturated),
+                                 _num(output.vehicle_velocity_m_s),
+                                 _num(output.vehicle_position_m)))
         self._counts["hold"] += 1
 
     def _sync(self) -> None:
