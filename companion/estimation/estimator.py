@@ -1982,14 +1982,23 @@ class DefaultEstimator(StreamingEstimator):
         an = self.analyser
         centre, half = gate
         v = self.tracker.velocity_m_s
-        fast = abs(v) > self.config.fast_wall_m_s and self._n_fast < self.n_segments
+        hint = self._rate_hint_m_s
+        # The vehicle accelerates: its own velocity (the hint) has left the track's
+        # speed behind. Over the whole window the wall's path is then no straight line,
+        # and its ripple stays where the wall stood: on PX4 SIH a wall approached at
+        # 0.3 m/s read 0.57 m while it came from 0.55 to 0.48 m, then was lost for a
+        # second. So the gate is searched over the short window, as a fast wall's is,
+        # until the track has taken up the new speed.
+        accelerating = (hint is not None and not plain
+                        and abs(hint - v) > self.config.fast_wall_m_s)
+        fast = (abs(v) > self.config.fast_wall_m_s or accelerating) \
+            and self._n_fast < self.n_segments
         self._n_gated += 1
         n_seg = self._n_fast if fast else self.n_segments
         step = SPEED_STEP_OF_RESOLUTION * (self._vstep_fast if fast else self.velocity_step_m_s)
         # After a miss the wall may have changed speed: search wider.
         n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
         speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
-        hint = self._rate_hint_m_s
         if hint is not None and not plain and abs(hint - v) > step * (n_speeds // 2):
             speeds = np.concatenate([speeds, hint + step * np.arange(-1, 2, dtype=float)])
         if plain:
