@@ -300,6 +300,59 @@ def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
     assert found[False] < 0.2 and found[True] > 0.5
 
 
+def test_a_tracked_still_wall_is_followed_when_the_vehicle_accelerates_toward_it(table):
+    """Tracked still at 0.55 m (0.5 s window), then approached at 0.6 m/s² up to 0.3 m/s,
+    told the vehicle's velocity: over the whole window the accelerating wall's ripple
+    stays where it stood (the estimate read 0.57 m while it came to 0.48 m on PX4 SIH,
+    then was lost for a second); searched over the short window while the hint has
+    left the track's speed behind, it is followed within a centimetre."""
+    speed, accel, t0 = 0.3, 0.6, 1.5
+
+    def traj(t):
+        t = np.asarray(t, dtype=float) - t0
+        t_acc = speed / accel
+        moving = np.where(t < t_acc, 0.5 * accel * t ** 2,
+                          0.5 * accel * t_acc ** 2 + speed * (t - t_acc))
+        return 0.55 - np.where(t > 0, moving, 0.0)
+
+    def rate(t):
+        return -min(accel * max(t - t0, 0.0), speed)
+
+    x = rec(2.8, BETWEEN, traj, 18)
+    est = make_estimator("default", table, EstimatorConfig())
+    out = []
+    for i in range(0, x.size, est.hop):
+        est.set_rate_hint(rate((i + est.hop) / FS))
+        out += est.process(x[i:i + est.hop], BETWEEN)
+    assert any(e.distance_m is not None for e in out if 1.0 < e.t_s < t0)   # tracked still
+    moving = [e for e in out if t0 + 0.1 < e.t_s < 2.8]
+    got = [e for e in moving if e.distance_m is not None]
+    err = np.abs([e.distance_m - float(traj(e.t_s)) for e in got])
+    assert len(got) >= 0.8 * len(moving), (len(got), len(moving))
+    assert np.mean(err < 0.01) >= 0.95 and np.max(err) < 0.03, np.round(err, 3)
+
+
+@pytest.mark.parametrize("hint_error_m_s", [0.0, 0.12])
+def test_a_wall_approached_fast_is_found_though_the_hint_is_off(table, hint_error_m_s):
+    """Approached at 0.37 m/s from 0.95 m, no track yet, told the vehicle's velocity
+    exactly or 0.12 m/s slow (PX4 SIH's EKF velocity is off by that for seconds): the
+    wall found in the spectrum moved at the hinted speed is tracked (its track began a
+    lag's travel ahead of the wall, and its gate missed it), and one found near the
+    hinted speed confirms as the hinted search's do."""
+    speed = 0.37
+    x = rec(2.3, BETWEEN, lambda t: 0.95 - speed * np.asarray(t), 19)
+    est = make_estimator("default", table, EstimatorConfig())
+    out = []
+    for i in range(0, x.size, est.hop):
+        est.set_rate_hint(-speed + hint_error_m_s)
+        out += est.process(x[i:i + est.hop], BETWEEN)
+    late = [e for e in out if e.t_s > 1.2]
+    got = [e for e in late if e.distance_m is not None]
+    err = np.abs([e.distance_m - (0.95 - speed * e.t_s) for e in got])
+    assert len(got) >= 0.8 * len(late), (len(got), len(late))
+    assert np.max(err) < 0.01, np.round(err, 3)
+
+
 @pytest.mark.parametrize("speed_m_s", [-0.2, 0.15])
 def test_a_wall_approaching_untold_is_acquired_moving(table, speed_m_s):
     """A wall moving at 0.15-0.2 m/s from the start, no rate hint: smeared in the plain

@@ -1842,7 +1842,8 @@ class DefaultEstimator(StreamingEstimator):
         an = self.analyser
         thr = self.threshold_z
         z_plain = z
-        if self._hinted_search():
+        hinted = self._hinted_search()
+        if hinted:
             # No track while the vehicle moves: look for the wall in the spectrum moved
             # at the vehicle's own speed, over the short window (it may accelerate).
             z = self._moving_z(trend, valid, [self._rate_hint_m_s], HINT_NOMINAL_M,
@@ -1874,12 +1875,27 @@ class DefaultEstimator(StreamingEstimator):
         other = None
         if best[1] >= thr:
             det = self._detection(best, thr)
+            if hinted:
+                # Found in the spectrum moved at the hinted speed: that peak is the wall
+                # now; back to the measurement model z = d - v * lag, as the gate's and
+                # the acquisition's are (a track started at the peak itself was a lag's
+                # travel ahead of its wall, 9 cm at 0.37 m/s, and its gate missed it).
+                det = Detection(det.distance_m - self._rate_hint_m_s * self.lag_s,
+                                det.std_m, det.z, det.threshold_z)
             if gated is None or abs(det.distance_m - gated.distance_m) > 1e-9:
                 if lo is None or not (lo <= an.cell_of_distance(det.distance_m) < hi):
                     other = det
         moving = None
         if gate is None and z is not None and best[1] < thr:
-            moving = self._acquire(trend, valid, zeroed, z_plain)
+            moving = self._acquire(trend, valid, zeroed, z_plain,
+                                   self._rate_hint_m_s if hinted else 0.0)
+            if hinted and other is None:
+                # Near the speed the vehicle's own velocity gives: confirmed as the
+                # hinted search's detections are (marginal ones too, over the longer
+                # window), not as a wall moving at a speed nothing told of (strong
+                # ones only): on PX4 SIH that found a wall approached 0.1 m/s faster
+                # than the hint said 0.4 s sooner, 14 cm farther from it.
+                other, moving = moving, None
         self._missed = gate is not None and gated is None
         tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
                                       velocity_std_m_s=self.velocity_step_m_s / 4.0,
@@ -1904,12 +1920,18 @@ class DefaultEstimator(StreamingEstimator):
                         z=gated.z, measured_m=gated.distance_m,
                         velocity_m_s=self.tracker.velocity_m_s, **fl)
 
-    def _acquire(self, trend, valid, zeroed: list, z_plain: np.ndarray) -> Detection | None:
+    def _acquire(self, trend, valid, zeroed: list, z_plain: np.ndarray,
+                 centre_m_s: float = 0.0) -> Detection | None:
         """A wall moving too fast for the plain spectrum, with no wall tracked: the
-        whole range in the spectra moved at ``_acquire_speeds`` over the short window
-        (the cells ``zeroed`` in the plain one left out), or None. Its distance is
-        given at the measurement model's time, as the gate's (:meth:`_search_gate`);
-        the track it starts measures the speed.
+        whole range in the spectra moved at ``centre_m_s + _acquire_speeds`` over the
+        short window (the cells ``zeroed`` in the plain one left out), or None. Its
+        distance is given at the measurement model's time, as the gate's
+        (:meth:`_search_gate`); the track it starts measures the speed.
+
+        ``centre_m_s`` is the hinted speed when the hinted search (at that speed alone)
+        found nothing: an odometry's velocity may be off by tenths of a m/s for seconds
+        (PX4 SIH's EKF: 0.1-0.4 m/s), and a wall approached that much faster than the
+        hint said was not found again for a second.
 
         A still reflector strong enough (the floor, a wall at the floor's apparent
         distance, which is not guessed at, another rotor's image of a weak wall) stands
@@ -1917,34 +1939,43 @@ class DefaultEstimator(StreamingEstimator):
         same short window unmoved, shows at least as strongly within ``ACQUIRE_STILL_M``
         is still, and no moving wall. Its detections go to the tracker apart
         (``moving``), which confirms only strong ones."""
-        speeds = self._acquire_speeds
-        if speeds is None or self.still_only or self._hinted_search():
+        offsets = self._acquire_speeds
+        if offsets is None or self.still_only:
             return None
         an = self.analyser
         thr = self._thr_acquire
+        centred = centre_m_s != 0.0
+        speeds = centre_m_s + offsets
         # A first look at every other cell (half the FFT), then the best one's cells
         # at full resolution. Not normalised without the floor's ripple (as the gate's
         # search is): moved at these speeds the still floor's ripple is mostly gone from
         # the variance already, and taking its plain share out again lifted the noise
         # above the threshold (floor 0.4 m below, wall 0.6 m ahead: false walls at
         # 0.01-0.9 m, z 22-27 against 21.4).
-        # Speed 0 first among the rates: rows -v..., -0, +0, +v... (V = 6 each way).
-        v_half = speeds.size // 2
-        zc = self._moving_z(trend, valid, self._acquire_rates, HINT_NOMINAL_M, self._n_fast,
+        # Speed 0 first among the rates: rows -v..., -0, +0, +v... (V = 6 each way);
+        # around a hinted speed, the rates 0, then ``speeds``: rows of their negatives,
+        # then of 0 and ``speeds`` (V = 7).
+        v_half = offsets.size // 2
+        rates = np.concatenate([[0.0], speeds]) if centred else self._acquire_rates
+        zc = self._moving_z(trend, valid, rates, HINT_NOMINAL_M, self._n_fast,
                             0, an.n_cells, coarse=True)
         c0 = an.coarse_first_cell
         if self._gain is not None:
             zc = zc * self._gain[c0::2][:zc.shape[1]]
         for c_lo, c_hi in zeroed:
             zc[:, an.coarse_columns(c_lo, c_hi)] = 0.0
-        still = zc[v_half]
-        moved = np.delete(zc, (v_half, v_half + 1), axis=0)      # rows of ``speeds``
+        if centred:
+            still, moved = zc[rates.size], zc[rates.size + 1:]
+            first = rates.size + 1                              # row of speeds[0]
+        else:
+            still = zc[v_half]
+            moved = np.delete(zc, (v_half, v_half + 1), axis=0)      # rows of ``speeds``
         i, c = divmod(int(np.argmax(moved)), moved.shape[1])
         if moved[i, c] < COARSE_SHARE * thr:
             return None
         k = c0 + 2 * c
         lo, hi = max(k - 2, 0), min(k + 3, an.n_cells)
-        zf = an.coarse_refine(i if i < v_half else i + 2, lo, hi)
+        zf = an.coarse_refine(first + i if centred else i if i < v_half else i + 2, lo, hi)
         if self._gain is not None:
             zf = zf * self._gain[lo:hi]
         for c_lo, c_hi in zeroed:
@@ -1956,8 +1987,8 @@ class DefaultEstimator(StreamingEstimator):
         near = self._cells(det.distance_m, ACQUIRE_STILL_M)
         if near is not None:
             around = still[an.coarse_columns(*near)]
-            if float(z_plain[near[0]:near[1]].max()) >= det.z or (
-                    around.size and float(around.max()) >= det.z):
+            plain = 0.0 if z_plain is None else float(z_plain[near[0]:near[1]].max())
+            if plain >= det.z or (around.size and float(around.max()) >= det.z):
                 return None
         return Detection(det.distance_m - float(speeds[i]) * self.lag_s, det.std_m, det.z,
                          det.threshold_z)
