@@ -585,6 +585,28 @@ def test_a_dropout_is_held_on_a_biased_odometry():
     assert np.abs(flight.distance_m[window] - 0.4).max() < 0.01
 
 
+@pytest.mark.parametrize("odometry", ["velocity", "position"])
+def test_a_coast_on_a_velocity_odometry_never_closes_in(odometry):
+    """The estimate lost on the way in, 0.15 m short of the set distance: on a velocity
+    odometry (PX4, whose EKF velocity bias changed by 0.4 m/s over such a coast in SIH,
+    toward the wall) the coast never asks for more than the bias compensation (the
+    feed-forward) once its slew allows: the vehicle stops short of the set distance
+    instead of flying on blind. On a position-held odometry (ArduCopter: no such
+    bias) it goes on closing in on the fused distance."""
+    config = WallHoldConfig(distance_m=0.3, odometry=odometry)
+    flight = fly(config, start_m=0.6, seconds=3.0, seed=6, dropout=(1.0, 2.5), odometry=True)
+    coasting = [c for c in flight.commands if c.state is HoldState.COASTING]
+    assert coasting and coasting[0].error_m > 0.1          # lost at 0.43 m
+    during = flight.distance_m[(flight.t_s >= coasting[0].t_s) & (flight.t_s < 2.5)]
+    if odometry == "velocity":
+        settled = [c for c in coasting if c.t_s >= coasting[0].t_s + 0.2]
+        assert settled and all(c.velocity_m_s <= c.ff_m_s + TOL_M_S for c in settled)
+        assert during.min() > config.distance_m + 0.03       # stopped short (0.34 m)
+    else:
+        assert max(c.velocity_m_s - c.ff_m_s for c in coasting) > 0.1
+        assert during.min() < config.distance_m + 0.01       # went on to it (0.30 m)
+
+
 def test_fault_brakes_at_once_and_names_the_fault():
     ctl = holding(distance_m=TUNED.distance_m + 0.1)
     drive(ctl, 0.0, 1.0, TUNED.distance_m + 0.1)

@@ -80,7 +80,8 @@ class WallHoldConfig:
         Longest time after the last estimate that the hold goes on, on the wall's
         position fused from the estimates and the autopilot's local position (a wall
         does not move, the vehicle's position is known to ~1 cm over seconds), s; 0:
-        brake at once.
+        brake at once. With ``odometry = "velocity"`` the coast keeps the odometry's
+        bias compensated and may back away, but never closes in on the wall.
     coast_std_m : float
         ... and only while the fused distance's standard deviation stays below this, m.
     brake_s : float
@@ -364,6 +365,8 @@ class WallHoldController:
                 -(max_speed_m_s + ff_limit_m_s)) while the acoustic rate says the
                 distance shrinks faster than CLOSING_M_S for CLOSING_S, closer than
                 d_ref, while the command already backs away
+        cmd   = min(cmd, ff) while coasting with odometry "velocity": blind, the
+                bias stays compensated but the wall is never closed in on
         cmd   = min(cmd, 0) when d < min_safe_m    never toward a wall that is too close
 
     Without a vehicle velocity it falls back to the plain law: d = kd * rate, no
@@ -874,12 +877,20 @@ class WallHoldController:
             events.append("closing while backing off: away harder")
         self._backing_off = harder
 
+        # Blind on a velocity odometry (PX4): the coast's distance is that velocity
+        # integrated, and its bias may change by tenths of a m/s while no estimate
+        # comes (PX4 SIH: -0.1 to -0.5 m/s over a 1.7 s coast, toward the wall, which it
+        # flew through while the coast still read 0.1 m of room). The coast keeps the
+        # bias compensated and may back away; it never closes in on the wall.
+        blind = state is HoldState.COASTING and cfg.odometry == "velocity"
+
         def limited(closing: float) -> tuple[float, float]:
             """(command, the sum of the terms) for the closing terms."""
             # The closing speed asked for is limited (what the estimator follows), the
             # apparent wall velocity followed on top of it within its own limit.
-            out = _clip(closing, cfg.max_speed_m_s) + ff if cfg.odometry == "velocity" \
-                else _clip(closing + ff, cfg.max_speed_m_s)
+            asked = min(closing, 0.0) if blind else closing
+            out = _clip(asked, cfg.max_speed_m_s) + ff if cfg.odometry == "velocity" \
+                else _clip(asked + ff, cfg.max_speed_m_s)
             step = cfg.max_accel_m_s2 * dt_s
             prev = self._command_m_s
             if harder:
