@@ -64,7 +64,9 @@ was 11-35° off SIH's truth through OFFBOARD (``vehicle_attitude`` against
 ``vehicle_attitude_groundtruth``; with ``EKF2_MAG_TYPE`` 0 and 1 alike; the raw
 magnetometer follows the truth), so every acceleration is projected partly onto the
 wrong axis. The 12 flights at 25-35° had the largest EKF velocity errors and holds, and
-both flights through the wall (docs/wallhold.md).
+both flights through the wall (before 779d168, whose estimator follows a vehicle that
+accelerates toward the wall and whose coast on PX4's velocity never closes in: none of
+12 flights since; docs/wallhold.md).
 The GPS noise comes from ``rand()`` with its default seed: two flights of the same
 script had nearly the same velocity-error sequence. In OFFBOARD PX4's EKF velocity also
 stayed 3-5 cm/s (2 s means up to 12 cm/s) off the setpoints for seconds; that and the

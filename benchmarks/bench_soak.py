@@ -135,8 +135,10 @@ def run_soak(table_path: Path, *, sim_s: float, speed: float = 10.0,
              sample_every_s: float = 2.0, warmup_s: float = 5.0, progress=None) -> SoakResult:
     """One soak run: the sim for ``sim_s`` simulated seconds at ``speed``; see the
     module docstring. Memory is sampled every ``sample_every_s`` from ``warmup_s``
-    after the start (imports and the table loaded); ``progress(result, t_s)`` is called
-    after each sample."""
+    after the start (imports and the table loaded), and not before the companion's
+    first reading (its log's "wall at": the estimator has then made its buffers; on a
+    busy machine that came after 2.5 s, and the first sample read 20 MB less than
+    the rest of a flat run); ``progress(result, t_s)`` is called after each sample."""
     from companion.estimation.table import FreeFieldTable
 
     nfft = FreeFieldTable.load(table_path).nfft
@@ -163,10 +165,14 @@ def run_soak(table_path: Path, *, sim_s: float, speed: float = 10.0,
     deadline = t0 + sim_s / speed * 3.0 + 60.0
     try:
         next_sample = t0 + warmup_s
+        log_path = workdir / "companion.log"
+        reading = False
         while comp.poll() is None:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"the soak did not end within {deadline - t0:.0f} s")
-            if time.monotonic() >= next_sample:
+            if not reading and time.monotonic() >= next_sample:
+                reading = log_path.is_file() and "wall at" in log_path.read_text(errors="replace")
+            if reading and time.monotonic() >= next_sample:
                 next_sample += sample_every_s
                 mb, cpu = _rss_mb(comp.pid), _cpu_s(comp.pid)
                 if mb is not None:
