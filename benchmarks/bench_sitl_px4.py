@@ -24,8 +24,8 @@ What one run does (real time, ~1.5 min):
   the run). Ground-station commands to the companion (component 191) are forwarded by
   PX4 from its GCS link to its onboard link (both run with forwarding on).
 * A wall 0.60 m north of the vehicle once it hovers calmly after take-off (placed
-  again, 0.60 m ahead, if it is not read steadily, 30 estimates within 1 s, within 4 s
-  or the vehicle drifts 15 cm first). The microphone audio is rendered live by :class:`sim.acoustics.AcousticWorld` from the vehicle's TRUE
+  again, 0.60 m ahead, if it is not heard within 4 s or the vehicle drifts 15 cm
+  first). The microphone audio is rendered live by :class:`sim.acoustics.AcousticWorld` from the vehicle's TRUE
   north position (SIH's ``HIL_STATE_QUATERNION`` on the display link, at 100 Hz; see
   :class:`Truth`) and its motors' duty (the mean of the first four
   ``HIL_ACTUATOR_CONTROLS`` outputs, 50 Hz), piped into the companion's stdin at
@@ -128,12 +128,6 @@ CALM_M_S = 0.05
 PLACE_TIMEOUT_S = 4.0
 PLACE_DRIFT_M = 0.15
 PLACE_ATTEMPTS = 6
-#: "Heard" is read steadily: at least HEARD_COUNT estimates (ACW_DIST) within the last
-#: HEARD_S (the estimator makes ~43 updates a second at 22.05 kHz). The first estimate
-#: alone was once a wall heard at 0.66 m for 0.4 s, then lost while PX4's wander carried
-#: the vehicle to 0.8 m: OFFBOARD came with no estimate, and PX4 failed over to RTL.
-HEARD_S = 1.0
-HEARD_COUNT = 30
 #: The wall-hold set-up for PX4 (docs/wallhold.md), applied before --set / --px4-param:
 #: none beyond the defaults (odometry "auto" finds PX4, which flies velocity setpoints
 #: on its EKF velocity, not on a position target as ArduCopter does) ...
@@ -540,13 +534,9 @@ def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict,
             wall["north"] = truth.north_now() + START_M
             log(f"hovering {truth.state.north[0][3] - truth.state.north[-1][3]:.2f} m up "
                 f"(true); wall placed {START_M} m north")
-            def read_steadily():
-                times = [t for t, m in router.sent(mm.NamedValueFloat, marks["wall"])
-                         if m.name == "ACW_DIST"]
-                recent = [t for t in times if t > time.monotonic() - HEARD_S]
-                return times if len(recent) >= HEARD_COUNT else None
-
-            heard = wait_until(lambda: read_steadily()
+            heard = wait_until(lambda: [t for t, m in router.sent(mm.NamedValueFloat,
+                                                                  marks["wall"])
+                                        if m.name == "ACW_DIST"]
                                or abs(wall["north"] - truth.north_now() - START_M)
                                > PLACE_DRIFT_M, PLACE_TIMEOUT_S)
             first = heard if isinstance(heard, list) else None
@@ -728,7 +718,7 @@ TARGETS = [
      True, math.inf, "(for information: PX4 heartbeats are 1 Hz)", 0),
     ("first_estimate_after_wall_s", "first confident estimate after the wall appeared", 1.0,
      "s", True, math.inf, "(for information)", 2),
-    ("wall_placements", "wall placements until it was read steadily", 1.0, "", True, math.inf,
+    ("wall_placements", "wall placements until it was heard", 1.0, "", True, math.inf,
      "(for information)", 0),
     ("hold_ready_after_user1_s", "'hold ready' after MAV_CMD_USER_1", 1.0, "s", True,
      math.inf, "(for information)", 2),
