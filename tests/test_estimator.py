@@ -39,6 +39,16 @@ def live(estimates):
     return [e for e in estimates if e.reason != "filling window"]
 
 
+def process_hinted(est, x, rate_of_t):
+    """Feed ``x`` hop by hop, the rate hint before each hop ``rate_of_t(t)`` (m/s, the
+    time of the hop's newest sample; None: no hint), as the companion does."""
+    out = []
+    for i in range(0, x.size, est.hop):
+        est.set_rate_hint(rate_of_t((i + est.hop) / FS))
+        out += est.process(x[i:i + est.hop], BETWEEN)
+    return out
+
+
 # --------------------------------------------------------------------------- analytic
 @pytest.mark.parametrize("d0_m", [0.08, 0.3, 0.9])
 def test_white_noise_model_ripple_gives_the_delay(d0_m):
@@ -286,11 +296,7 @@ def test_a_rate_hint_finds_the_wall_the_vehicle_flies_toward(table):
     for hinted in (False, True):
         est = make_estimator("default", table,
                              EstimatorConfig(window_s=0.25, acquire_moving_m_s=0.0))
-        out = []
-        for i in range(0, x.size, est.hop):
-            if hinted:
-                est.set_rate_hint(rate((i + est.hop) / FS))
-            out += est.process(x[i:i + est.hop], BETWEEN)
+        out = process_hinted(est, x, rate if hinted else lambda t: None)
         moving = [e for e in out if 1.2 < e.t_s < 2.7]
         got = [(e.t_s, e.distance_m) for e in moving if e.distance_m is not None]
         found[hinted] = len(got) / len(moving)
@@ -320,10 +326,7 @@ def test_a_tracked_still_wall_is_followed_when_the_vehicle_accelerates_toward_it
 
     x = rec(2.8, BETWEEN, traj, 18)
     est = make_estimator("default", table, EstimatorConfig())
-    out = []
-    for i in range(0, x.size, est.hop):
-        est.set_rate_hint(rate((i + est.hop) / FS))
-        out += est.process(x[i:i + est.hop], BETWEEN)
+    out = process_hinted(est, x, rate)
     assert any(e.distance_m is not None for e in out if 1.0 < e.t_s < t0)   # tracked still
     moving = [e for e in out if t0 + 0.1 < e.t_s < 2.8]
     got = [e for e in moving if e.distance_m is not None]
@@ -342,10 +345,7 @@ def test_a_wall_approached_fast_is_found_though_the_hint_is_off(table, hint_erro
     speed = 0.37
     x = rec(2.3, BETWEEN, lambda t: 0.95 - speed * np.asarray(t), 19)
     est = make_estimator("default", table, EstimatorConfig())
-    out = []
-    for i in range(0, x.size, est.hop):
-        est.set_rate_hint(-speed + hint_error_m_s)
-        out += est.process(x[i:i + est.hop], BETWEEN)
+    out = process_hinted(est, x, lambda t: -speed + hint_error_m_s)
     late = [e for e in out if e.t_s > 1.2]
     got = [e for e in late if e.distance_m is not None]
     err = np.abs([e.distance_m - (0.95 - speed * e.t_s) for e in got])

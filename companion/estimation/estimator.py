@@ -1955,8 +1955,14 @@ class DefaultEstimator(StreamingEstimator):
         # Speed 0 first among the rates: rows -v..., -0, +0, +v... (V = 6 each way);
         # around a hinted speed, the rates 0, then ``speeds``: rows of their negatives,
         # then of 0 and ``speeds`` (V = 7).
-        v_half = offsets.size // 2
         rates = np.concatenate([[0.0], speeds]) if centred else self._acquire_rates
+        # The rows of speed 0 and of ``speeds``, in order.
+        if centred:
+            still_row, rows = rates.size, np.arange(rates.size + 1, 2 * rates.size)
+        else:
+            v_half = offsets.size // 2
+            still_row = v_half
+            rows = np.delete(np.arange(2 * rates.size), (v_half, v_half + 1))
         zc = self._moving_z(trend, valid, rates, HINT_NOMINAL_M, self._n_fast,
                             0, an.n_cells, coarse=True)
         c0 = an.coarse_first_cell
@@ -1964,18 +1970,13 @@ class DefaultEstimator(StreamingEstimator):
             zc = zc * self._gain[c0::2][:zc.shape[1]]
         for c_lo, c_hi in zeroed:
             zc[:, an.coarse_columns(c_lo, c_hi)] = 0.0
-        if centred:
-            still, moved = zc[rates.size], zc[rates.size + 1:]
-            first = rates.size + 1                              # row of speeds[0]
-        else:
-            still = zc[v_half]
-            moved = np.delete(zc, (v_half, v_half + 1), axis=0)      # rows of ``speeds``
+        still, moved = zc[still_row], zc[rows]
         i, c = divmod(int(np.argmax(moved)), moved.shape[1])
         if moved[i, c] < COARSE_SHARE * thr:
             return None
         k = c0 + 2 * c
         lo, hi = max(k - 2, 0), min(k + 3, an.n_cells)
-        zf = an.coarse_refine(first + i if centred else i if i < v_half else i + 2, lo, hi)
+        zf = an.coarse_refine(int(rows[i]), lo, hi)
         if self._gain is not None:
             zf = zf * self._gain[lo:hi]
         for c_lo, c_hi in zeroed:
