@@ -208,6 +208,22 @@ def test_moving_wall_is_tracked(table):
     assert np.median(v) == pytest.approx(speed, abs=0.05)
 
 
+def test_a_still_wall_s_speed_stays_near_zero_between_plain_and_moving_searches(table):
+    """A still wall's gate is searched in the plain spectrum (no speed) every other
+    update and in motion-compensated ones (a speed) in between. The plain search's
+    distance-only updates must not move the track's speed: they did, by up to 1 cm/s
+    an update here (|speed| up to 0.94 cm/s, 1.4-2.3 mm/s from one update to the
+    next, over two seeds and two distances), and by 2 cm/s in an ArduCopter SITL hold,
+    where the speed then swung across the plain search's 1 cm/s limit at every update.
+    Now: at most 0.6 cm/s, 0.5-0.6 mm/s an update."""
+    x = rec(6.0, BETWEEN, 0.35, 5)
+    est = make_estimator("default", table)
+    v = np.array([e.velocity_m_s for e in est.process(x, BETWEEN) if e.distance_m is not None])
+    assert v.size >= 200
+    assert np.max(np.abs(v)) <= 0.0075
+    assert np.mean(np.abs(np.diff(v))) <= 0.001
+
+
 def test_motion_compensation_at_zero_speed_has_the_plain_spectrums_shape(table):
     """The motion-compensated spectrum (from the segments' power ratios) for a still
     wall is the plain one (from their mean dB difference) up to a scale: the same cell

@@ -1897,9 +1897,12 @@ class DefaultEstimator(StreamingEstimator):
                 # than the hint said 0.4 s sooner, 14 cm farther from it.
                 other, moving = moving, None
         self._missed = gate is not None and gated is None
+        # A still wall's gate searched in the plain spectrum (no speed measured, see
+        # _pushed) keeps the speed the motion searches measure; a still-only window
+        # has no motion search, and its distances alone give the speed.
         tracked = self.tracker.update(t_s, gated, other, self.lag_s, velocity_m_s=velocity,
                                       velocity_std_m_s=self.velocity_step_m_s / 4.0,
-                                      moving=moving)
+                                      moving=moving, hold_velocity=plain and not self.still_only)
         fl = {} if floor is None else dict(floor_m=floor[0], floor_std_m=floor[1],
                                            floor_quality=floor[2])
         busy = floor_cells + ([(lo, hi)] if lo is not None else [])

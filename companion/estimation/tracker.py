@@ -173,7 +173,8 @@ class WallTracker:
     # -------------------------------------------------------------- update
     def update(self, t_s: float, gated: Detection | None, other: Detection | None,
                lag_s: float, velocity_m_s: float | None = None,
-               velocity_std_m_s: float | None = None, moving: Detection | None = None):
+               velocity_std_m_s: float | None = None, moving: Detection | None = None,
+               hold_velocity: bool = False):
         """Advance to ``t_s`` with this update's detections.
 
         Parameters
@@ -191,6 +192,14 @@ class WallTracker:
         moving : Detection or None
             A detection of the search for moving walls: confirmed as ``other`` is but
             over its own recent updates, and by strong detections only.
+        hold_velocity : bool
+            ``gated`` measured the distance only, and the track's speed stays what the
+            speed measurements made it (a Schmidt update: no gain on the speed, its
+            variance and covariance kept consistent). For a still wall searched in the
+            plain spectrum between searches that measure its speed: a distance-only
+            update there moved the speed by 2 cm/s (the two spectra's peaks differ by
+            a millimetre or two), across the plain search's limit, and the speed then
+            swung by 2 cm/s from one update to the next.
 
         Returns
         -------
@@ -204,7 +213,8 @@ class WallTracker:
             if gated is not None:
                 r_d = (self.config.measurement_inflation * max(gated.std_m, 2e-4)) ** 2
                 if velocity_m_s is None:
-                    self._x, self._p = _update_distance(x, p, lag_s, float(gated.distance_m), r_d)
+                    self._x, self._p = _update_distance(x, p, lag_s, float(gated.distance_m), r_d,
+                                                        velocity_gain=not hold_velocity)
                 else:
                     self._x, self._p = _update_distance_velocity(
                         x, p, lag_s, float(gated.distance_m), r_d, float(velocity_m_s),
@@ -264,9 +274,11 @@ class WallTracker:
             self._recent_moving.clear()
 
 
-def _update_distance(x, p, lag_s: float, z_m: float, r_m2: float):
+def _update_distance(x, p, lag_s: float, z_m: float, r_m2: float, velocity_gain: bool = True):
     """Kalman update of ``(x, p)`` with a distance measured at the window's centroid,
-    ``z = d - lag * v`` (variance ``r_m2``)."""
+    ``z = d - lag * v`` (variance ``r_m2``); without ``velocity_gain`` the speed is
+    left as it is (Schmidt's consider update: the distance's gain is the optimal one
+    for a fixed speed, and ``p`` follows the Joseph form for that gain)."""
     d, v = x
     p00, p01, p10, p11 = p
     # P h' and h P h' + r with h = [1, -lag]
@@ -274,6 +286,12 @@ def _update_distance(x, p, lag_s: float, z_m: float, r_m2: float):
     s = ph0 - ph1 * lag_s + r_m2
     k0, k1 = ph0 / s, ph1 / s
     innovation = z_m - (d - lag_s * v)
+    if not velocity_gain:
+        # (I - K h) P (I - K h)' + K r K' with K = [k0, 0]': the speed's row is kept.
+        a00, a01 = 1.0 - k0, k0 * lag_s
+        q01 = a00 * p01 + a01 * p11
+        q00 = a00 * (a00 * p00 + a01 * p10) + a01 * q01 + k0 * k0 * r_m2
+        return (d + k0 * innovation, v), (q00, q01, q01, p11)
     # (I - K h) P
     a00, a01, a10, a11 = 1.0 - k0, k0 * lag_s, -k1, 1.0 + k1 * lag_s
     return ((d + k0 * innovation, v + k1 * innovation),
