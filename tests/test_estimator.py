@@ -351,6 +351,27 @@ def test_a_tracked_still_wall_is_followed_when_the_vehicle_accelerates_toward_it
     assert np.mean(err < 0.01) >= 0.95 and np.max(err) < 0.03, np.round(err, 3)
 
 
+def test_a_wall_the_vehicle_swings_at_is_followed_with_its_acceleration_told(table):
+    """A vehicle swinging toward and away from a wall at 1.5 m/s^2 (0.6 +- 0.06 m at
+    0.8 Hz, PX4 SIH's position hold swings like this), told its own velocity: each
+    segment is lined up along the path the told velocity bends, not along a straight
+    line at the speed now. Lined up at constant speeds, a distance came in 27 % of
+    the updates here; bent, in 98 %, all within 4 mm."""
+    amp_m, w = 0.06, 2 * math.pi * 0.8
+
+    def traj(t):
+        return 0.6 + amp_m * np.sin(w * np.asarray(t, dtype=float))
+
+    x = rec(5.0, BETWEEN, traj, 21)
+    est = make_estimator("default", table)
+    out = [e for e in process_hinted(est, x, lambda t: amp_m * w * math.cos(w * t))
+           if e.t_s > 1.0]
+    got = [e for e in out if e.distance_m is not None]
+    assert len(got) >= 0.9 * len(out), (len(got), len(out))
+    err = np.abs([e.distance_m - float(traj(e.t_s)) for e in got])
+    assert np.max(err) < 0.01
+
+
 @pytest.mark.parametrize("hint_error_m_s", [0.0, 0.12])
 def test_a_wall_approached_fast_is_found_though_the_hint_is_off(table, hint_error_m_s):
     """Approached at 0.37 m/s from 0.95 m, no track yet, told the vehicle's velocity

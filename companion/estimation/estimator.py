@@ -101,6 +101,10 @@ FULL_SEARCH_EVERY = 4
 #: one update of this many (a tenth of the cost of the motion search), in the motion-
 #: compensated spectra in the others (which keep measuring its speed).
 PLAIN_SEARCH_EVERY = 2
+#: A rate hint's change over a window that bends a wall's path by less than this, m,
+#: is not lined up (DefaultEstimator._hint_bend_m): its path, twice that, is 1/17 of
+#: a wavelength at 10 kHz.
+MIN_BEND_M = 0.001
 #: Neighbouring wall-speed hypotheses lie this fraction of the speed resolution apart
 #: (overlapping, so a wall between two loses little of its peak).
 SPEED_STEP_OF_RESOLUTION = 0.7
@@ -592,7 +596,8 @@ class RippleAnalyser:
 
     def analyse_moving(self, ratios: np.ndarray, ages_s: np.ndarray, trend_db: np.ndarray,
                        valid: np.ndarray, path_rates_m_s: np.ndarray, lo: int = 0,
-                       hi: int | None = None, order=None, coarse: bool = False) -> np.ndarray:
+                       hi: int | None = None, order=None, coarse: bool = False,
+                       path_offsets_m: np.ndarray | None = None) -> np.ndarray:
         """Ripple power of a moving wall, each segment's ripple moved to the newest time.
 
         A wall moving at ``v`` changes the reflection's extra path at
@@ -629,6 +634,11 @@ class RippleAnalyser:
             cells keeps over 90 % of its height). The ratios are real, so a rate's
             negative lines the segments up with the conjugate phases: its spectrum is
             the same FFT's at the negative delays, and costs nothing more.
+        path_offsets_m : ndarray, shape (K,), optional
+            Each segment's extra path beyond the constant rate's, oldest first, m: the
+            segment saw ``path_now - rate * age + offset`` (a wall whose speed changed
+            over the window). Each row is turned by the offset's phase before the sum
+            (not with ``coarse``, whose negative rates need real rows).
 
         Returns
         -------
@@ -674,12 +684,21 @@ class RippleAnalyser:
         acc = np.zeros(w.shape, dtype=np.complex64)
         acc_re = acc.real
         first, *rest = order
-        acc_re[:] = rows[first]
-        for j in rest:       # Horner: sum_j row_j * w**(age index of j)
-            acc *= w
-            # The rows are real: added to the real parts in place (adding them to the
-            # complex array would convert each to complex first).
-            acc_re += rows[j]
+        if path_offsets_m is not None and not coarse:
+            # Each row turned by its own offset's phase, then the same Horner sum.
+            turn = _cis32(-self._theta_per_rate32[0][None, :]
+                          * np.asarray(path_offsets_m, dtype=np.float32)[:, None])   # (K, M)
+            acc[:] = rows[first] * turn[0]
+            for n_j, j in enumerate(rest, 1):
+                acc *= w
+                acc += rows[j] * turn[n_j]
+        else:
+            acc_re[:] = rows[first]
+            for j in rest:       # Horner: sum_j row_j * w**(age index of j)
+                acc *= w
+                # The rows are real: added to the real parts in place (adding them to
+                # the complex array would convert each to complex first).
+                acc_re += rows[j]
         if self._is_all_valid(valid):
             wv, n_valid, uu = self._wv32_1, self._n_valid32_1, self._uu32_1
             u_k = None
@@ -1261,6 +1280,8 @@ class DefaultEstimator(StreamingEstimator):
         self._level_ring = np.full(self.n_segments, np.nan)
         # Single precision, as the motion search uses them (half the memory to read).
         self._ratio = _Window(self.n_segments, band.size, dtype=np.float32)
+        #: The rate hint when each segment of ``_ratio`` came (same slots; NaN: none).
+        self._hint_ring = np.full(self.n_segments, np.nan)
         self._ratio_row = np.empty(band.size)
         self._band_in = slice(band[0] - self._lo, band[0] - self._lo + band.size)
         hop_s = self.hop / self.sample_rate_hz
@@ -1536,6 +1557,8 @@ class DefaultEstimator(StreamingEstimator):
             # The reference only changes with the throttle: an unchanged slot is kept.
             self._ref.push(ref, key=duty)
             ratio = np.divide(meas[self._band_in], ref[self._band_in], out=self._ratio_row)
+            self._hint_ring[self._ratio.i] = np.nan if self._rate_hint_m_s is None \
+                else self._rate_hint_m_s
             self._ratio.push(ratio)
             if self._n_floor_long:
                 # Only while a height is given: without one the floor is never tracked
@@ -1550,6 +1573,7 @@ class DefaultEstimator(StreamingEstimator):
         else:
             self._meas.push(None)
             self._ref.push(None)
+            self._hint_ring[self._ratio.i] = np.nan
             self._ratio.push(None)
             if self._n_floor_long:
                 self._meas_long.push(None)
@@ -1738,24 +1762,58 @@ class DefaultEstimator(StreamingEstimator):
         return Detection(d, self.analyser.std_of(d, zp), zp, threshold)
 
     def _moving_z(self, trend, valid, speeds_m_s, d_m: float, n_segments: int, lo: int,
-                  hi: int, unmasked: bool = False, coarse: bool = False) -> np.ndarray:
+                  hi: int, unmasked: bool = False, coarse: bool = False,
+                  bend: bool = False) -> np.ndarray:
         """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
         lined up for walls moving at ``speeds_m_s``; ``unmasked``: normalised by the
         noise without the strong reflectors' ripples (:meth:`_unmasked`); ``coarse``:
         every other cell of the range (``RippleAnalyser.analyse_moving``), unscaled by
-        the clutter gain."""
+        the clutter gain; ``bend``: each speed bent as the rate hint changed over the
+        window (:meth:`_hint_bend_m`), a still wall's path while the vehicle accelerates."""
         key = (n_segments, self._ratio.i)
         order = self._orders.get(key)
         if order is None:
             n = self.n_segments
             order = self._orders[key] = [(j + self._ratio.i) % n for j in range(n - n_segments, n)]
         per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
+        bend_m = self._hint_bend_m(order) if bend and not coarse else None
         z = self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
                                          trend, valid, np.asarray(speeds_m_s) * per_m, lo,
-                                         hi, order=order, coarse=coarse)
+                                         hi, order=order, coarse=coarse,
+                                         path_offsets_m=None if bend_m is None
+                                         else bend_m * per_m)
         if unmasked:
             z = self._unmasked(z)
         return z if self._gain is None or coarse else z * self._gain[lo:hi]
+
+    def _hint_bend_m(self, order) -> np.ndarray | None:
+        """How far a still wall's distance, at each segment of ``order`` (oldest
+        first), was from where a constant speed puts it, told by the rate hints those
+        segments came with: ``d(-a) = d_now - v a + bend``, m, shape (K,); None when a
+        segment came without a hint or the hints bend the path by under
+        :data:`MIN_BEND_M` (a steady vehicle: nothing to line up).
+
+        The hint is the vehicle's own velocity, whose error (PX4's EKF: 0.1-0.4 m/s)
+        drifts slowly; its changes over a window are the vehicle's acceleration, and
+        the speeds searched around the track's (or the hint's) take up the rest. Over
+        the short window a vehicle swinging at 1.5 m/s^2 moves its wall's path by
+        ~1 cm from a straight line, a third of a wavelength at 10 kHz: its ripple,
+        lined up at a constant speed, smeared out of detection."""
+        h = self._hint_ring[np.asarray(order)]
+        now = self._rate_hint_m_s
+        if now is None or not np.isfinite(h).all():
+            return None
+        # The rate's excess over its value now, integrated from each segment to now
+        # (trapezoids between the segment centres; the rate is the hint now at the end).
+        ages = self._ages_s[-len(h):]
+        x = np.append(h - now, 0.0)
+        t = np.append(-ages, 0.0)
+        steps = 0.5 * (x[1:] + x[:-1]) * np.diff(t)
+        integral = np.cumsum(steps[::-1])[::-1]          # from segment j to now
+        bend = -integral
+        if float(np.max(np.abs(bend))) < MIN_BEND_M:
+            return None
+        return bend
 
     def _unmasked(self, z: np.ndarray) -> np.ndarray:
         """``z`` normalised by the noise alone, without the strong reflectors' ripples
@@ -1847,7 +1905,7 @@ class DefaultEstimator(StreamingEstimator):
             # No track while the vehicle moves: look for the wall in the spectrum moved
             # at the vehicle's own speed, over the short window (it may accelerate).
             z = self._moving_z(trend, valid, [self._rate_hint_m_s], HINT_NOMINAL_M,
-                               self._n_fast, 0, an.n_cells)[0]
+                               self._n_fast, 0, an.n_cells, bend=True)[0]
             thr = self._thr_fast
         gate = self.tracker.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         gated = velocity = lo = hi = None
@@ -2043,7 +2101,8 @@ class DefaultEstimator(StreamingEstimator):
         hi = min(an.n_cells, int(math.ceil(an.cell_of_distance(now + half))) + 1)
         if hi <= lo:
             return None, None, lo, hi
-        zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now, n_seg, lo, hi)
+        zv = z[None, lo:hi] if plain else self._moving_z(trend, valid, speeds, now, n_seg, lo, hi,
+                                                         bend=True)
         if self._floor_share > 0.0:
             zv = self._without_floor_ripple(zv)
             # The wall's double reflection in the floor lies a few cm beyond it, inside
