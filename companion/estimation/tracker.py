@@ -244,7 +244,8 @@ class WallTracker:
         consistent = consistent_with_newest(hits)
         if len(consistent) < cfg.confirm_hits:
             return
-        if not all(r[3] for r in consistent[-cfg.confirm_hits:]):
+        strong = all(r[3] for r in consistent[-cfg.confirm_hits:])
+        if not strong:
             if kept is self._recent_moving:
                 return          # marginal moving detections never confirm
             # Marginal: as many consistent hits over the longer window.
@@ -259,7 +260,7 @@ class WallTracker:
         # nearer wall matters more.
         steady = (len(hits) == cfg.confirm_window
                   and all(abs(r[1] - newest[1]) <= 2 * cfg.gate_min_m for r in hits))
-        if self._x is None or (nearer and (missing or steady)) or (
+        if self._x is None or (nearer and (missing or (steady and strong))) or (
                 self._last_hit_t is not None and t_s - self._last_hit_t > self.config.coast_s / 2):
             ts = np.array([r[0] for r in consistent])
             ds = np.array([r[1] for r in consistent])
