@@ -129,20 +129,25 @@ def test_moving_search_detections_confirm_apart_and_only_when_strong():
     assert tr.confirmed and tr.position_m == pytest.approx(0.3, abs=0.002)
 
 
+@pytest.mark.parametrize("every_update", [True, False])
 @pytest.mark.parametrize("z_over_threshold, replaced", [(1.2, False), (2.0, True)])
-def test_only_a_strong_nearer_reflector_replaces_a_track_being_hit(z_over_threshold, replaced):
-    """A track hit in every update (0.74 m) and, outside its gate, a nearer reflector
-    steady at 0.15 m in every update. A strong one is the wall's nearer image and takes
-    over (a wall-floor double reflection lies farther); a marginal one (z 1.2 times its
-    threshold) is the vehicle's own residue: on PX4 SIH one such took over a wall 0.74
-    m ahead and 0.18 m went out as DISTANCE_SENSOR, while the wall was still heard."""
+def test_only_a_strong_nearer_reflector_replaces_a_track(z_over_threshold, replaced,
+                                                         every_update):
+    """A track at 0.74 m, hit in every update or in 3 of 4, and, outside its gate, a
+    nearer reflector steady at 0.15 m in every update. A strong one is the wall's
+    nearer image and takes over (a wall-floor double reflection lies farther); a
+    marginal one (z 1.2 times its threshold) is the vehicle's own residue: on PX4 SIH
+    such peaks took over a wall 0.74 m ahead while it was heard, and in an update
+    that missed it, and 0.16-0.18 m went out as DISTANCE_SENSOR."""
     tr = WallTracker()
     for i in range(4):
         tr.update(i * DT, None, det(0.74), 0.0)
     assert tr.confirmed
     nearer = Detection(0.15, 0.001, 20.0 * z_over_threshold, 20.0)
-    outs = [tr.update(i * DT, det(0.74), nearer, 0.0) for i in range(4, 24)]
-    assert all(o is not None for o in outs)
+    outs = [tr.update(i * DT, det(0.74) if every_update or i % 4 else None, nearer, 0.0)
+            for i in range(4, 24)]
     assert (tr.position_m < 0.5) is replaced
     if not replaced:
-        assert all(o[0] == pytest.approx(0.74, abs=0.002) for o in outs)
+        got = [o for o in outs if o is not None]
+        assert len(got) >= (20 if every_update else 15)
+        assert all(o[0] == pytest.approx(0.74, abs=0.002) for o in got)

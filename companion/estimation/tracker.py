@@ -260,7 +260,7 @@ class WallTracker:
         # nearer wall matters more.
         steady = (len(hits) == cfg.confirm_window
                   and all(abs(r[1] - newest[1]) <= 2 * cfg.gate_min_m for r in hits))
-        if self._x is None or (nearer and (missing or (steady and strong))) or (
+        if self._x is None or (nearer and strong and (missing or steady)) or (
                 self._last_hit_t is not None and t_s - self._last_hit_t > self.config.coast_s / 2):
             ts = np.array([r[0] for r in consistent])
             ds = np.array([r[1] for r in consistent])
