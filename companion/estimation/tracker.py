@@ -16,9 +16,10 @@ benchmarks/bench_detection.py). Those peaks barely cross (z at most 1.4 times th
 threshold there), a wall found reliably crosses by far more, so only the marginal
 detections wait the longer confirmation. A track is dropped after ``coast_s`` without
 a detection inside its gate. A consistent set of detections elsewhere replaces it when
-it has been missing, or when the new wall is nearer and has been steady in every
-recent update (a wall closer than the tracked one matters more, and a wall's first
-image is its nearest). The estimator's search for moving walls passes its detections
+it has been missing for half of ``coast_s``, or when the new wall is nearer and
+strong, and the track was missed in that update or the new wall has been steady in
+every recent update (a wall closer than the tracked one matters more, and a wall's
+first image is its nearest). The estimator's search for moving walls passes its detections
 apart (``moving``): they confirm over their own recent updates, so that neither
 search's stray peaks hold up the other's confirmation, and only when strong (its many
 speed hypotheses over the whole range meet the vehicle's own wandering residue: four
@@ -257,7 +258,9 @@ class WallTracker:
         # A nearer reflector replaces even a track that is being hit, when it is steady
         # in every one of the last updates: the first reflection of a wall is its
         # nearest image (a wall-floor double reflection, say, lies farther), and a
-        # nearer wall matters more.
+        # nearer wall matters more. Only a strong one, whether the track was hit or
+        # not: on PX4 SIH the vehicle's own residue 0.13-0.16 m ahead, marginal and
+        # steady, took over a wall 0.75 m away, and went out as its distance.
         steady = (len(hits) == cfg.confirm_window
                   and all(abs(r[1] - newest[1]) <= 2 * cfg.gate_min_m for r in hits))
         if self._x is None or (nearer and strong and (missing or steady)) or (
