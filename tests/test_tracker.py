@@ -147,6 +147,13 @@ def test_only_a_strong_nearer_reflector_replaces_a_track(z_over_threshold, repla
     outs = [tr.update(i * DT, det(0.74) if every_update or i % 4 else None, nearer, 0.0)
             for i in range(4, 24)]
     assert (tr.position_m < 0.5) is replaced
+    if replaced:
+        # The update that hands the track over reports nothing (its distance would be
+        # the old track's, moved by the new one's speed), none before it is the new one.
+        taken = next(i for i, o in enumerate(outs) if o is None or o[0] < 0.5)
+        assert outs[taken] is None
+        if every_update:
+            assert all(o[0] == pytest.approx(0.74, abs=0.002) for o in outs[:taken])
     if not replaced:
         got = [o for o in outs if o is not None]
         assert len(got) >= (20 if every_update else 15)

@@ -224,8 +224,15 @@ class WallTracker:
                 out = (self._x[0], max(math.sqrt(self._p[0]), gated.std_m))
             elif t_s - self._last_hit_t > self.config.coast_s:
                 self._x = self._p = self._t = None
+        kept = self._x
         self._tentative(t_s, other, lag_s, self._recent)
         self._tentative(t_s, moving, lag_s, self._recent_moving)
+        if out is not None and self._x is not kept:
+            # Another reflector took the track over in this update: the distance just
+            # made is the old track's, and its lag would be corrected with the new
+            # one's speed (a wall 0.74 m away went out at 0.67 m on PX4 SIH). Nothing
+            # this update; the new track reports from the next.
+            out = None
         return out
 
     def _tentative(self, t_s: float, det: Detection | None, lag_s: float, kept: deque) -> None:
