@@ -1551,14 +1551,16 @@ class DefaultEstimator(StreamingEstimator):
         """The update after the segment's spectrum went into the window (``reason``
         None) or did not (then nothing was pushed yet)."""
         self._duty_told.append(float(duty))
+        # The hint this segment came with, in its slot of the ratio ring (NaN: none, or
+        # no ratio row).
+        self._hint_ring[self._ratio.i] = np.nan if reason is not None \
+            or self._rate_hint_m_s is None else self._rate_hint_m_s
         if reason is None:
             meas = self._meas.rows[self._meas.i - 1]
             ref = self._reference(duty)
             # The reference only changes with the throttle: an unchanged slot is kept.
             self._ref.push(ref, key=duty)
             ratio = np.divide(meas[self._band_in], ref[self._band_in], out=self._ratio_row)
-            self._hint_ring[self._ratio.i] = np.nan if self._rate_hint_m_s is None \
-                else self._rate_hint_m_s
             self._ratio.push(ratio)
             if self._n_floor_long:
                 # Only while a height is given: without one the floor is never tracked
@@ -1573,7 +1575,6 @@ class DefaultEstimator(StreamingEstimator):
         else:
             self._meas.push(None)
             self._ref.push(None)
-            self._hint_ring[self._ratio.i] = np.nan
             self._ratio.push(None)
             if self._n_floor_long:
                 self._meas_long.push(None)
@@ -1805,12 +1806,13 @@ class DefaultEstimator(StreamingEstimator):
             return None
         # The rate's excess over its value now, integrated from each segment to now
         # (trapezoids between the segment centres; the rate is the hint now at the end).
+        # Written out, not scipy.integrate.cumulative_trapezoid: importing that costs
+        # 0.5 s of CPU here, which would fall on the first update that bends, mid-flight.
         ages = self._ages_s[-len(h):]
         x = np.append(h - now, 0.0)
         t = np.append(-ages, 0.0)
         steps = 0.5 * (x[1:] + x[:-1]) * np.diff(t)
-        integral = np.cumsum(steps[::-1])[::-1]          # from segment j to now
-        bend = -integral
+        bend = -np.cumsum(steps[::-1])[::-1]          # minus the integral from j to now
         if float(np.max(np.abs(bend))) < MIN_BEND_M:
             return None
         return bend
