@@ -5,7 +5,8 @@ import math
 import pytest
 
 from companion.process.config import CompanionConfig, merge
-from companion.control.engage import MAV_CMD_USER_1, WallHoldSupervisor
+from companion.control.engage import MAV_CMD_USER_1, PositionSetpoint, Setpoint, WallHoldSupervisor
+from companion.process.app import setpoint_message
 from companion.process.vehicle import VehicleState
 from companion.control.wallhold import HoldState, Measurement
 from mavlink_bridge import messages as m
@@ -27,9 +28,9 @@ def heartbeat(vehicle, now_s, *, armed=True, mode=GUIDED, autopilot=m.MAV_AUTOPI
     return vehicle.on_message(m.Received(hb, 1, 1, now_s), now_s)
 
 
-def motion(vehicle, now_s, vx=0.0):
-    vehicle.on_message(m.Received(m.LocalPositionNed(int(now_s * 1000), 0, 0, 0, vx, 0, 0), 1, 1,
-                                  now_s), now_s)
+def motion(vehicle, now_s, vx=0.0, position=(0.0, 0.0, 0.0)):
+    vehicle.on_message(m.Received(m.LocalPositionNed(int(now_s * 1000), *position, vx, 0, 0), 1,
+                                  1, now_s), now_s)
     vehicle.on_message(m.Received(m.Attitude(int(now_s * 1000), 0, 0, 0.0, 0, 0, 0), 1, 1,
                                   now_s), now_s)
 
@@ -137,14 +138,15 @@ def test_ardupilot_never_streams_before_guided():
     assert sup.requested and all(o.setpoint is None for t, o in outs)
 
 
-def run(sup, vehicle, t0, t1, distance_m=0.5, step_s=0.0232, fault=None, measured=True):
+def run(sup, vehicle, t0, t1, distance_m=0.5, step_s=0.0232, fault=None, measured=True,
+        position=lambda t: (0.0, 0.0, 0.0)):
     """Step the supervisor as the companion loop does (once per audio block)."""
     outs = []
     t = t0
     while t < t1 - 1e-9:
         if measured:
             sup._m = Measurement(t, distance_m, 0.0)
-        motion(vehicle, t)
+        motion(vehicle, t, position=position(t))
         vehicle._last_heartbeat_s = t       # the autopilot is alive
         outs.append((t, sup.step(t, vehicle, getattr(sup, "_m", None), fault)))
         t += step_s
@@ -242,6 +244,66 @@ def test_lost_estimate_holds_on_odometry_then_brakes_then_stops(setup):
     assert zero and zero[0] > coasting[-1]
     assert sent[-1][0] - last_good <= w.coast_s + w.brake_s + 1.0 / w.rate_hz + 0.03
     assert all(v == 0.0 for t, v in sent if t >= zero[0])
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(autopilot):
+    """PX4 leaves OFFBOARD a second after the last setpoint and flies its offboard-loss
+    failsafe (Return): after the brake it is sent the local position where the brake
+    ended, at rate_hz, until the estimate is back. ArduPilot is sent nothing (its guided
+    timeout holds the vehicle, in GUIDED)."""
+    px4 = autopilot == "px4"
+    cfg = config()
+    w = cfg.wallhold
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, mode=PX4_OFFBOARD if px4 else GUIDED,
+              autopilot=m.MAV_AUTOPILOT_PX4 if px4 else m.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    sup = WallHoldSupervisor(cfg)
+
+    def drifting(t):          # the vehicle creeps north: the hold keeps the brake's end
+        return (1.5 + 0.02 * t, -2.0, -2.5)
+
+    run(sup, vehicle, 0.0, 0.1, position=drifting)
+    assert user1(sup, vehicle, 0.1, 1, 0.4).result == m.MAV_RESULT_ACCEPTED
+    run(sup, vehicle, 0.1, 2.0, position=drifting)
+    outs = run(sup, vehicle, 2.0, 8.0, measured=False, position=drifting)
+    suspended = [t for t, o in outs if o.command.state is HoldState.SUSPENDED]
+    assert suspended and suspended[0] < 8.0 - 2.0
+    texts = [text for _, o in outs for text, _ in o.texts]
+    after = [(t, o.setpoint) for t, o in outs if t >= suspended[0] and o.setpoint is not None]
+    if not px4:
+        assert "estimate lost: setpoints stopped" in texts
+        assert after == []
+    else:
+        assert "estimate lost: holding position" in texts
+        assert "estimate lost: setpoints stopped" not in texts
+        assert after[0][0] == suspended[0]                       # at once, not a period late
+        assert all(sp == PositionSetpoint(*drifting(suspended[0])) for _, sp in after)
+        rate_hz = (len(after) - 1) / (after[-1][0] - after[0][0])
+        assert rate_hz == pytest.approx(w.rate_hz, rel=0.1)
+        assert 8.0 - after[-1][0] <= 1.0 / w.rate_hz + 0.03     # on to the end
+    # The estimate is back: velocity setpoints again, wherever the vehicle is.
+    outs = run(sup, vehicle, 8.0, 9.0, position=drifting)
+    sent = [o.setpoint for _, o in outs if o.setpoint is not None]
+    assert sent and all(isinstance(sp, Setpoint) for sp in sent)
+    assert any(text.startswith("estimate back") for _, o in outs for text, _ in o.texts)
+    # And a second loss holds where that brake ends, not at the first one's position.
+    outs = run(sup, vehicle, 9.0, 15.0, measured=False, position=drifting)
+    held = {o.setpoint for _, o in outs if isinstance(o.setpoint, PositionSetpoint)}
+    assert held == ({PositionSetpoint(*drifting(min(t for t, o in outs if o.command.state
+                                                    is HoldState.SUSPENDED)))} if px4 else set())
+
+
+def test_a_position_setpoint_goes_out_as_a_local_ned_position_holding_the_heading():
+    """What PX4 is sent after the brake: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED
+    with x, y, z and yaw rate 0 used, velocity, acceleration and yaw ignored."""
+    msg = setpoint_message(PositionSetpoint(1.5, -2.0, -2.5), 1234, 1, 1)
+    assert (msg.coordinate_frame, msg.x_m, msg.y_m, msg.z_m) == (m.MAV_FRAME_LOCAL_NED, 1.5, -2.0, -2.5)
+    assert msg.type_mask == 0b0101_1111_1000 and msg.yaw_rate_rad_s == 0.0
+    vel = setpoint_message(Setpoint(0.1, 0.0, 0.0), 1234, 1, 1)
+    assert (vel.coordinate_frame, vel.type_mask, vel.vx_m_s) == (m.MAV_FRAME_BODY_NED, 0x05C7, 0.1)
+    # Ignored: velocity (8|16|32), acceleration (64|128|256), yaw (1024); not the yaw rate.
+    assert msg.type_mask & 0b0000_0000_0111 == 0 and msg.type_mask & 2048 == 0
 
 
 def test_lost_estimate_without_coasting_brakes_at_once_then_stops():

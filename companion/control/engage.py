@@ -26,7 +26,13 @@ Rules (the autopilot keeps authority)
   ``coast_s`` while that stays certain enough; then, or at once when the throttle or
   audio is lost, zero velocity for ``brake_s``, then no setpoints, so the autopilot's
   own guided timeout takes over; holding resumes when the estimate is back (the vehicle
-  is still in GUIDED, so the pilot has not taken over).
+  is still in GUIDED, so the pilot has not taken over). PX4 leaves OFFBOARD one second
+  (``COM_OF_LOSS_T``) after the last setpoint and flies its offboard-loss failsafe
+  (Return, by default without RC), so there the brake ends in a position setpoint
+  instead: the local position where the brake ended, streamed at ``rate_hz``, which
+  PX4 holds on its own estimate (not on the velocity, which may be tenths of a m/s
+  off) as ArduCopter holds after its guided timeout; holding resumes when the
+  estimate is back.
 """
 
 from __future__ import annotations
@@ -35,8 +41,9 @@ import logging
 import math
 from dataclasses import dataclass, replace
 
-from companion.control.wallhold import (Command, HoldState, Measurement, axis_vector, body_from_ned,
-                                        make_controller, velocity_along)
+from companion.control.wallhold import (SETPOINTS_STOPPED, Command, HoldState, Measurement,
+                                        axis_vector, body_from_ned, make_controller,
+                                        velocity_along)
 # The COMMAND_LONG command that engages / disengages wall-hold (re-exported for the loop).
 from mavlink_bridge.messages import MAV_CMD_USER_1  # noqa: F401
 
@@ -53,12 +60,21 @@ class Setpoint:
 
 
 @dataclass(frozen=True)
+class PositionSetpoint:
+    """Hold this local position (``LOCAL_POSITION_NED``'s frame: north, east, down), m."""
+
+    north_m: float
+    east_m: float
+    down_m: float
+
+
+@dataclass(frozen=True)
 class HoldOutput:
     """What one :meth:`WallHoldSupervisor.step` asks the loop to do.
 
     Attributes
     ----------
-    setpoint : Setpoint or None
+    setpoint : Setpoint, PositionSetpoint or None
         Send this setpoint now (None: send nothing now).
     command : Command or None
         The controller's output (for logs and plots), None while off.
@@ -72,7 +88,7 @@ class HoldOutput:
         toward the wall, from an arbitrary origin; None: unknown, or off).
     """
 
-    setpoint: Setpoint | None
+    setpoint: Setpoint | PositionSetpoint | None
     command: Command | None
     texts: tuple[tuple[str, bool], ...] = ()
     vehicle_velocity_m_s: float | None = None
@@ -110,6 +126,8 @@ class WallHoldSupervisor:
         # distance from the local origin does not turn heading noise into motion).
         self._last_ned: tuple[float, float, float] | None = None
         self._along_m = 0.0
+        #: PX4, estimate lost after the brake: the local position held (None: none).
+        self._hold_ned: tuple[float, float, float] | None = None
 
     # ------------------------------------------------------------------ settings
     def set_config(self, config) -> None:
@@ -217,16 +235,32 @@ class WallHoldSupervisor:
         toward = self.measured_velocity_toward(now_s, vehicle)
         position = self.position_toward(now_s, vehicle)
         cmd = self.controller.update(now_s, measurement, toward, fault, position)
-        texts += [(t, cmd.state is not HoldState.HOLDING) for t in cmd.events]
+        hold_here = self._position_hold(now_s, vehicle, cmd.state)
+        for text in cmd.events:
+            if hold_here is not None and text.endswith(SETPOINTS_STOPPED):
+                text = text[:-len(SETPOINTS_STOPPED)] + "holding position"
+            texts.append((text, cmd.state is not HoldState.HOLDING))
         setpoint = None
+        # A new state (braking above all) goes out at once, else at rate_hz.
         if cmd.velocity_m_s is not None:
-            # A new state (braking above all) goes out at once, else at rate_hz.
             if self._due(now_s, cmd.state is not self._last_state):
                 ax = axis_vector(self.config.sensor.orientation)
                 v = cmd.velocity_m_s
                 setpoint = Setpoint(ax[0] * v, ax[1] * v, ax[2] * v)
+        elif hold_here is not None and self._due(now_s, cmd.state is not self._last_state):
+            setpoint = PositionSetpoint(*hold_here)
         self._last_state = cmd.state
         return HoldOutput(setpoint, cmd, tuple(texts), toward, position)
+
+    def _position_hold(self, now_s: float, vehicle, state: HoldState):
+        """PX4 after the brake (SUSPENDED): the local position to hold, as ``(north,
+        east, down)`` m, taken when the brake ended (or when the local position is next
+        known); None elsewhere, and on ArduPilot, whose guided timeout holds by itself."""
+        if state is not HoldState.SUSPENDED or not vehicle.is_px4:
+            self._hold_ned = None
+        elif self._hold_ned is None:
+            self._hold_ned = vehicle.position_ned_m(now_s)
+        return self._hold_ned
 
     def next_setpoint_s(self, now_s: float, vehicle) -> float | None:
         """When the next setpoint is due (s, the loop's clock), or None when none will

@@ -312,6 +312,11 @@ class Command:
     events: tuple[str, ...] = ()
 
 
+#: How the event that ends the brake (into :attr:`HoldState.SUSPENDED`) ends; the
+#: supervisor says what the autopilot is then asked for instead, where that differs.
+SETPOINTS_STOPPED = "setpoints stopped"
+
+
 def _event(text: str) -> str:
     return text[:EVENT_MAX_CHARS]
 
@@ -634,7 +639,7 @@ class WallHoldController:
                                      else f"{self._reason}: braking"))
             if self._state is HoldState.BRAKING and now_s - self._brake_t_s >= cfg.brake_s:
                 self._state = HoldState.SUSPENDED
-                events.append(_event(f"{self._reason}: setpoints stopped"))
+                events.append(_event(f"{self._reason}: {SETPOINTS_STOPPED}"))
             self._t_s = now_s
             self._command_m_s = 0.0
             velocity_m_s = 0.0 if self._state is HoldState.BRAKING else None

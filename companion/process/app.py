@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from companion.control.engage import WallHoldSupervisor
+from companion.control.engage import PositionSetpoint, WallHoldSupervisor
 from companion.errors import CompanionError, EndOfAudio
 from companion.estimation.estimator import make_estimator
 from companion.estimation.table import FreeFieldTable
@@ -56,6 +56,27 @@ AUDIO_WAIT_S = 0.1
 #: (0x0DC7) lets ArduCopter's WP_YAW_BEHAVIOR turn the nose into the direction of
 #: travel, and body-frame setpoints turn with it (measured on ArduCopter 4.7 SITL).
 VELOCITY_TYPE_MASK = 0x05C7
+#: The same for a position to hold (PX4 after the brake, engage.py): use x, y, z (the
+#: local NED frame) and yaw rate 0; ignore velocity, acceleration and yaw.
+POSITION_TYPE_MASK = 0x05F8
+
+
+def setpoint_message(setpoint, time_boot_ms: int, target_system: int, target_component: int):
+    """The ``SET_POSITION_TARGET_LOCAL_NED`` of a wall-hold setpoint: a
+    :class:`~companion.control.engage.Setpoint` as a body-frame velocity
+    (:data:`VELOCITY_TYPE_MASK`), a :class:`~companion.control.engage.PositionSetpoint`
+    as a local NED position (:data:`POSITION_TYPE_MASK`); both hold the heading."""
+    from mavlink_bridge import messages as m
+
+    head = dict(time_boot_ms=time_boot_ms, target_system=target_system,
+                target_component=target_component, yaw_rate_rad_s=0.0)
+    if isinstance(setpoint, PositionSetpoint):
+        return m.SetPositionTargetLocalNed(
+            **head, coordinate_frame=m.MAV_FRAME_LOCAL_NED, type_mask=POSITION_TYPE_MASK,
+            x_m=setpoint.north_m, y_m=setpoint.east_m, z_m=setpoint.down_m)
+    return m.SetPositionTargetLocalNed(
+        **head, coordinate_frame=m.MAV_FRAME_BODY_NED, type_mask=VELOCITY_TYPE_MASK,
+        vx_m_s=setpoint.vx_m_s, vy_m_s=setpoint.vy_m_s, vz_m_s=setpoint.vz_m_s)
 
 
 class Companion:
@@ -291,8 +312,6 @@ class Companion:
 
     # ------------------------------------------------------------------ wall-hold
     def _wall_hold(self, now_s: float) -> None:
-        from mavlink_bridge import messages as m
-
         out = self.hold.step(now_s, self.vehicle, self.publisher.measurement, self.fault(now_s))
         if self.recorder is not None and out.command is not None:
             self.recorder.on_hold(now_s, out)
@@ -300,12 +319,8 @@ class Companion:
             self._say(text, warning)
         if out.setpoint is None or self.vehicle.system_id is None:
             return
-        sp = out.setpoint
-        self._send(m.SetPositionTargetLocalNed(
-            time_boot_ms=self.time_boot_ms(), target_system=self.vehicle.system_id,
-            target_component=self.vehicle.component_id or 0,
-            coordinate_frame=m.MAV_FRAME_BODY_NED, type_mask=VELOCITY_TYPE_MASK,
-            vx_m_s=sp.vx_m_s, vy_m_s=sp.vy_m_s, vz_m_s=sp.vz_m_s, yaw_rate_rad_s=0.0))
+        self._send(setpoint_message(out.setpoint, self.time_boot_ms(), self.vehicle.system_id,
+                                    self.vehicle.component_id or 0))
         self.stats.setpoints_sent += 1
 
     def _request_streams(self, now_s: float) -> None:
