@@ -294,6 +294,52 @@ def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(auto
                                                     is HoldState.SUSPENDED)))} if px4 else set())
 
 
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_px4_s_rate_hint_is_its_position_s_rate_whatever_the_acoustic_rate_says(autopilot):
+    """PX4 (odometry "velocity"): the EKF velocity 0.3 m/s off the truth, the local
+    position true. The rate hint follows the position's rate, also when the acoustic
+    estimate's rate says otherwise: no loop through the estimator's own speed (on PX4
+    SIH the hint made with wall-hold's bias estimate ran the tracked speed away).
+    ArduCopter (odometry "position"): the velocity as measured."""
+    px4 = autopilot == "px4"
+    cfg = config()
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, mode=PX4_OFFBOARD if px4 else GUIDED,
+              autopilot=m.MAV_AUTOPILOT_PX4 if px4 else m.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    sup = WallHoldSupervisor(cfg)
+    sup.step(0.0, vehicle, None, None)
+    bias_m_s = 0.3
+
+    def true_v(t):                 # toward the wall (north), speeding up and back
+        return 0.1 + 0.1 * math.sin(t)
+
+    def true_north(t):
+        return 0.1 * t + 0.1 * (1.0 - math.cos(t))
+
+    hints = []
+    t, distance = 0.0, 0.8
+    while t < 6.0:
+        vehicle.on_message(m.Received(m.LocalPositionNed(int(t * 1000), true_north(t), 0.0, -2.0,
+                                                          true_v(t) + bias_m_s, 0, 0), 1, 1, t), t)
+        vehicle.on_message(m.Received(m.Attitude(int(t * 1000), 0, 0, 0.0, 0, 0, 0), 1, 1, t), t)
+        vehicle._last_heartbeat_s = t
+        hints.append((t, sup.velocity_toward(t, vehicle)))
+        if t > 0.5 and not sup.engaged:
+            assert user1(sup, vehicle, t, 1, 0.4).result == m.MAV_RESULT_ACCEPTED
+        # The acoustic estimate says the wall recedes at 0.5 m/s: nonsense, on purpose.
+        distance -= 0.0232 * true_v(t)
+        sup.step(t, vehicle, Measurement(t, distance, +0.5), None)
+        t += 0.0232
+    late = [(t, h) for t, h in hints if t > 1.0]
+    if px4:
+        err = [h - true_v(t) for t, h in late]
+        # Within a few cm/s of the truth (the lag of a 0.5 s mean of an acceleration
+        # of at most 0.1 m/s^2), never the biased velocity nor the acoustic rate.
+        assert max(abs(e) for e in err) < 0.03, max(err, key=abs)
+    else:
+        assert all(h == pytest.approx(true_v(t) + bias_m_s) for t, h in late)
+
+
 def test_a_position_setpoint_goes_out_as_a_local_ned_position_holding_the_heading():
     """What PX4 is sent after the brake: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED
     with x, y, z and yaw rate 0 used, velocity, acceleration and yaw ignored."""

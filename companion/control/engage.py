@@ -39,7 +39,10 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, replace
+
+import numpy as np
 
 from companion.control.wallhold import (SETPOINTS_STOPPED, Command, HoldState, Measurement,
                                         axis_vector, body_from_ned, make_controller,
@@ -48,6 +51,10 @@ from companion.control.wallhold import (SETPOINTS_STOPPED, Command, HoldState, M
 from mavlink_bridge.messages import MAV_CMD_USER_1  # noqa: F401
 
 log = logging.getLogger(__name__)
+
+#: The rate hint's look-back on the local position, s (:meth:`WallHoldSupervisor.velocity_toward`):
+#: over it the velocity's offset from the position's rate is averaged.
+HINT_POSITION_WINDOW_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,9 @@ class WallHoldSupervisor:
         self._along_m = 0.0
         #: PX4, estimate lost after the brake: the local position held (None: none).
         self._hold_ned: tuple[float, float, float] | None = None
+        #: (t, velocity toward, position along the axis) of the last
+        #: HINT_POSITION_WINDOW_S, for the rate hint.
+        self._hint_history: deque = deque()
 
     # ------------------------------------------------------------------ settings
     def set_config(self, config) -> None:
@@ -306,13 +316,37 @@ class WallHoldSupervisor:
 
     def velocity_toward(self, now_s: float, vehicle) -> float | None:
         """The vehicle's velocity toward a still wall along the sensor axis (m/s), as the
-        estimator's rate hint wants it: the measured one less the odometry's velocity
-        bias that wall-hold measures against the acoustic distance while it holds with
-        ``wallhold.odometry = "velocity"`` (:meth:`WallHoldController.velocity_offset_m_s`;
-        PX4 SIH's EKF velocity is 0.1-0.4 m/s off the truth, and a hint that far off
-        widens the estimator's search); None when unknown or stale."""
+        estimator's rate hint wants it; None when unknown or stale.
+
+        With ``wallhold.odometry = "velocity"`` (PX4) the measured velocity less its
+        offset from the local position's rate, averaged over the last
+        :data:`HINT_POSITION_WINDOW_S`: the position's rate over that time, with the
+        velocity's changes since (the accelerations) on top. PX4 SIH's EKF velocity was
+        0.1-0.45 m/s off the truth while its position's rate stayed within about
+        0.05 m/s of it. The wall-hold's own estimate of that bias (its wall filter's
+        apparent wall velocity) is no use here: it comes from the acoustic estimate's
+        rate, so a hint made with it steers the estimator's speed by the estimator's
+        own speed, and on PX4 SIH that loop ran the tracked speed away from -0.26 to
+        -1.04 m/s in 0.3 s, the gate off the wall, onto residue, and the vehicle through
+        the wall. With ``"position"`` (ArduCopter) the velocity as measured: it is its
+        position's rate to about 2 cm/s.
+        """
         toward = self.measured_velocity_toward(now_s, vehicle)
-        return None if toward is None else toward - self.controller.velocity_offset_m_s()
+        position = self.position_toward(now_s, vehicle) if toward is not None else None
+        history = self._hint_history
+        if position is None or self.controller.config.odometry != "velocity":
+            history.clear()
+            return toward
+        history.append((now_s, toward, position))
+        while now_s - history[0][0] > HINT_POSITION_WINDOW_S:
+            history.popleft()
+        t, v, p = np.array(history).T
+        span_s = t[-1] - t[0]
+        if span_s < HINT_POSITION_WINDOW_S / 2:
+            return toward           # too little of it yet: the velocity as it is
+        # The velocity's mean over the span (trapezoids; samples come per audio block).
+        mean_v = float(np.sum((v[1:] + v[:-1]) * np.diff(t)) / (2.0 * span_s))
+        return toward - (mean_v - (p[-1] - p[0]) / span_s)
 
     def measured_velocity_toward(self, now_s: float, vehicle) -> float | None:
         """The vehicle's velocity toward the wall along the sensor axis (m/s), from

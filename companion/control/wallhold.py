@@ -498,18 +498,6 @@ class WallHoldController:
             raise ConfigError(f"wallhold.distance_m = {distance_m!r}: {reason}")
         self._distance_m = float(distance_m)
 
-    def velocity_offset_m_s(self) -> float:
-        """How much the measured velocity toward the wall exceeds the vehicle's velocity
-        relative to the wall, m/s, as the hold sees it: the velocity's slow offset from
-        its position's rate plus the wall's apparent velocity in the odometry's frame
-        (the odometry's bias, or a moving wall's own velocity: either way the measured
-        velocity less this is what changes the distance). 0 when not holding, and with
-        odometry "position" (its velocity is the vehicle's to ~2 cm/s)."""
-        if self._state not in (HoldState.HOLDING, HoldState.COASTING) or self._wall_x is None \
-                or self._config.odometry != "velocity":
-            return 0.0
-        return self._bias_m_s + _clip(self._wall_x[1], self._ff_limit_m_s())
-
     # ------------------------------------------------------------------ engage
     def _fresh(self, now_s: float, measurement: Measurement | None) -> bool:
         return (measurement is not None and _finite(measurement.distance_m) is not None
