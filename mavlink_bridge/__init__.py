@@ -15,15 +15,38 @@ dataclasses of :mod:`mavlink_bridge.messages`.
 See :mod:`mavlink_bridge.link` for the URL forms, threads, queues and reconnection.
 """
 
+import importlib
+
 from mavlink_bridge.errors import LinkClosedError, LinkError, LinkOpenError
-from mavlink_bridge.link import Link, LinkStats, open_link
-from mavlink_bridge import messages
-from mavlink_bridge.signing import SigningConfig, key_from_hex, key_from_passphrase
-from mavlink_bridge.messages import (Attitude, CommandAck, CommandLong, DistanceSensor, EscStatus,
-                                     EscTelemetry, Heartbeat, LocalPositionNed, Other, ParamRequestList,
-                                     ParamRequestRead, ParamSet, ParamValue, Received, ScaledPressure,
-                                     ServoOutputRaw, SetMode, SetPositionTargetLocalNed, StatusText,
-                                     SystemTime, VfrHud)
+
+# The rest is imported on first use (PEP 562): ``companion.errors`` takes this package's
+# exceptions, and ``companion estimate`` / ``calibrate`` need no link, no message
+# dataclasses and no signing (together a tenth of a second of CPU to import).
+_LAZY = {
+    "Link": "link", "LinkStats": "link", "open_link": "link",
+    "SigningConfig": "signing", "key_from_hex": "signing", "key_from_passphrase": "signing",
+    **{name: "messages" for name in (
+        "Attitude", "CommandAck", "CommandLong", "DistanceSensor", "EscStatus", "EscTelemetry",
+        "Heartbeat", "LocalPositionNed", "Other", "ParamRequestList", "ParamRequestRead",
+        "ParamSet", "ParamValue", "Received", "ScaledPressure", "ServoOutputRaw", "SetMode",
+        "SetPositionTargetLocalNed", "StatusText", "SystemTime", "VfrHud")},
+}
+
+
+def __getattr__(name: str):
+    if name == "messages":
+        return importlib.import_module(f"{__name__}.messages")
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY) | {"messages"})
+
 
 __all__ = [
     "SigningConfig", "key_from_passphrase", "key_from_hex",

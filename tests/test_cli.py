@@ -136,18 +136,20 @@ def test_t_s_is_the_time_of_the_newest_sample_used(table_44k_path, wall_44k, tmp
     assert cut == [r for r in full if r["t_s"] * FS_HZ <= n + 0.05]
 
 
-def test_estimate_does_not_load_the_simulator(table_44k_path, wall_44k):
+def test_estimate_loads_neither_the_simulator_nor_the_link(table_44k_path, wall_44k):
     """The dependency arrows (simulator -> product): ``companion estimate`` runs without
     importing ``sim``, whose options only ``companion sim`` needs (and its imports cost
-    start-up time); ``companion sim --help`` still lists them."""
+    start-up time); ``companion sim --help`` still lists them. Of ``mavlink_bridge`` it
+    loads the exceptions only (links, messages and signing cost a tenth of a second)."""
     code = ("import sys; from companion.cli import main; "
             f"rc = main(['estimate', '--calibration', {str(table_44k_path)!r}, '--duty', "
             f"'{wall_44k.duty}', {str(wall_44k.wav)!r}]); "
-            "print(rc, sorted(m for m in sys.modules if m.split('.')[0] == 'sim'), "
-            "file=sys.stderr)")
+            "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in ('sim', "
+            "'mavlink_bridge')), file=sys.stderr)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=180)
-    assert out.stderr.strip().splitlines()[-1] == "0 []", out.stderr
+    assert out.stderr.strip().splitlines()[-1] == \
+        "0 ['mavlink_bridge', 'mavlink_bridge.errors']", out.stderr
     assert len(updates(out)) > 10
     assert "--scenario" in run("sim", "--help").stdout
 
