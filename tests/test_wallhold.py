@@ -562,6 +562,20 @@ def test_closing_while_backing_off_backs_away_harder():
     assert flight.after(3.0).min() > 0.25
 
 
+@pytest.mark.parametrize("bias_m_s, closest_m", [(-0.3, 0.19), (-0.4, 0.14)])
+def test_a_jump_of_the_odometry_bias_toward_the_wall_is_stopped_briskly(bias_m_s, closest_m):
+    """Odometry "velocity" (PX4): the EKF velocity's bias jumps by 0.3-0.4 m/s toward the
+    wall while holding 0.3 m (PX4 SIH: 0.3 m/s within a second). The command to stop
+    the vehicle goes through zero in the odometry's frame while it is a stop in the
+    wall's (the command less the bias compensation), and backing away harder is a stop
+    too: both at the braking rate. At max_accel_m_s2 the vehicle came to 0.166 / 0.090 m."""
+    config = WallHoldConfig(distance_m=0.3, odometry="velocity")
+    bias = lambda t_s: bias_m_s if t_s >= 3.0 else 0.0          # noqa: E731
+    flight = fly(config, start_m=0.3, seconds=8.0, seed=2, odometry=True, odometry_bias=bias)
+    assert flight.after(3.0).min() > closest_m
+    assert np.sqrt(np.mean((flight.after(7.0) - 0.3) ** 2)) < 0.008
+
+
 def test_a_dropout_is_held_on_a_biased_odometry():
     """Odometry "velocity" (PX4), its velocity 0.2 m/s off the truth: the wall's
     apparent velocity (that bias) is carried on through a 1.5 s dropout while the fused

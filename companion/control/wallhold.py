@@ -885,16 +885,30 @@ class WallHoldController:
             out = _clip(asked, cfg.max_speed_m_s) + ff if cfg.odometry == "velocity" \
                 else _clip(asked + ff, cfg.max_speed_m_s)
             step = cfg.max_accel_m_s2 * dt_s
-            prev = self._command_m_s
-            if harder:
-                out = min(out, max(prev - step, -(cfg.max_speed_m_s + self._ff_limit_m_s())))
             # Slowing down (toward zero, not through it) may go faster: a late stop
             # near a wall costs more than a brisk one, and the autopilot limits its own
-            # deceleration anyway.
-            slowing = prev != 0.0 and out * prev >= 0.0 and abs(out) < abs(prev)
-            if slowing:
+            # deceleration anyway. So may backing away harder: it stops a vehicle that
+            # closes in (at max_accel_m_s2, PX4 SIH closed from 0.29 to 0.12 m on an
+            # EKF velocity bias that jumped by 0.3 m/s). Slowing is judged on the
+            # vehicle's motion relative to the wall: with odometry "velocity" the
+            # command less the bias compensation (the feed-forward). There the command
+            # to stop a vehicle that closes in at 0.3 m/s on a 0.28 m/s bias goes from
+            # +0.05 to -0.25 m/s, through zero, and at max_accel_m_s2 PX4 SIH closed
+            # from 0.29 to 0.09 m (it had come in that fast before OFFBOARD).
+            base = ff if cfg.odometry == "velocity" else 0.0
+            prev, want = self._command_m_s - base, out - base
+            slowing = prev != 0.0 and want * prev >= 0.0 and abs(want) < abs(prev)
+            through = base != 0.0 and want * prev < 0.0
+            if slowing or harder or through:
                 step *= BRAKE_ACCEL_FACTOR
-            out = float(np.clip(out, prev - step, prev + step))
+            if harder:
+                want = min(want, max(prev - step, -(cfg.max_speed_m_s + self._ff_limit_m_s())
+                                     - base))
+            moved = float(np.clip(want, prev - step, prev + step))
+            if through and not harder and moved * prev < 0.0:
+                # Past zero (the vehicle stops relative to the wall) the normal rate.
+                moved = math.copysign(min(abs(moved), step / BRAKE_ACCEL_FACTOR), moved)
+            out = moved + base
             return (min(out, 0.0) if too_close else out), closing + ff
 
         integral = min(self._integral_m_s, 0.0) if too_close else self._integral_m_s
