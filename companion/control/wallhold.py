@@ -204,7 +204,7 @@ STILL_WALL_M_S = 0.05
 #: Closing-speed check (odometry "velocity"): the distance shrinking faster than this (the acoustic rate
 #: alone, m/s) for CLOSING_S (s), closer than the set distance, while the command
 #: already backs away, means the odometry's bias outruns its compensation: the command
-#: then backs away harder at max_accel_m_s2 each second, up to max_speed_m_s +
+#: then backs away harder at BRAKE_ACCEL_FACTOR x max_accel_m_s2, up to max_speed_m_s +
 #: ff_limit_m_s, until the closing stops.
 CLOSING_M_S = 0.1
 CLOSING_S = 0.2
@@ -365,8 +365,11 @@ class WallHoldController:
                 with odometry "velocity": the closing speed asked for is limited,
                 the apparent wall velocity (a bias the autopilot's own velocity
                 loop flies on) is followed on top of it;
-                slew(clip(p + i + d + ff + g, max_speed_m_s), ...) with "position"
-        cmd   = with odometry "velocity": backs away harder (slewing on, down to
+                slew(clip(p + i + d + ff + g, max_speed_m_s), ...) with "position";
+                slowing toward zero may be BRAKE_ACCEL_FACTOR x faster, judged with
+                "velocity" on cmd - ff (the motion relative to the wall)
+        cmd   = with odometry "velocity": backs away harder (slewing on at
+                BRAKE_ACCEL_FACTOR x max_accel_m_s2, down to
                 -(max_speed_m_s + ff_limit_m_s)) while the acoustic rate says the
                 distance shrinks faster than CLOSING_M_S for CLOSING_S, closer than
                 d_ref, while the command already backs away
