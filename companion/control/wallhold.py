@@ -891,8 +891,8 @@ class WallHoldController:
             # Slowing down (toward zero, not through it) may go faster: a late stop
             # near a wall costs more than a brisk one, and the autopilot limits its own
             # deceleration anyway. So may backing away harder: it stops a vehicle that
-            # closes in (at max_accel_m_s2, PX4 SIH closed from 0.29 to 0.12 m on an
-            # EKF velocity bias that jumped by 0.3 m/s). Slowing is judged on the
+            # still closes in (in the controller tests' loop a bias jump of 0.4 m/s toward
+            # the wall came to 0.090 m at max_accel_m_s2, 0.156 m now). Slowing is judged on the
             # vehicle's motion relative to the wall: with odometry "velocity" the
             # command less the bias compensation (the feed-forward). There the command
             # to stop a vehicle that closes in at 0.3 m/s on a 0.28 m/s bias goes from
