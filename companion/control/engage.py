@@ -345,6 +345,8 @@ class WallHoldSupervisor:
         if span_s < HINT_POSITION_WINDOW_S / 2:
             return toward           # too little of it yet: the velocity as it is
         # The velocity's mean over the span (trapezoids; samples come per audio block).
+        # Written out: numpy 1.26, which pyproject allows, has no np.trapezoid, and 2.x
+        # deprecates np.trapz.
         mean_v = float(np.sum((v[1:] + v[:-1]) * np.diff(t)) / (2.0 * span_s))
         return toward - (mean_v - (p[-1] - p[0]) / span_s)
 
