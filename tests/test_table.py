@@ -3,6 +3,7 @@ atomic saves, sample-rate mismatch and a single-row table end to end."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import zipfile
@@ -13,7 +14,7 @@ import pytest
 
 from companion.estimation import table as table_module
 from companion.errors import TableError, TableMismatchError
-from companion.estimation.estimator import make_estimator
+from companion.estimation.estimator import EstimatorConfig, make_estimator
 from companion.estimation.table import FORMAT_VERSION, FreeFieldTable
 from conftest import FS_HZ, FS_LOW_HZ, SINGLE_ROW_DUTY
 
@@ -96,6 +97,25 @@ def test_check_audio_refuses_another_sample_rate(table_44k):
     for fs in (48000, 22050, 44099):
         with pytest.raises(TableMismatchError, match=r"44100 Hz.*audio is at"):
             table_44k.check_audio(fs)
+
+
+def test_a_table_fits_only_the_band_taper_it_learned_its_thresholds_with(table_44k):
+    assert table_44k.cfar["taper_alpha"] == 1.0
+    make_estimator("default", table_44k, EstimatorConfig())
+    # Tables from before the setting have no key: they were all learned with Hann's.
+    old = dataclasses.replace(table_44k, cfar={k: v for k, v in table_44k.cfar.items()
+                                               if k != "taper_alpha"})
+    make_estimator("default", old, EstimatorConfig())
+    with pytest.raises(TableMismatchError, match=r"taper_alpha = 1, "):
+        make_estimator("default", old, EstimatorConfig(taper_alpha=0.5))
+    with pytest.raises(TableMismatchError, match=r"taper_alpha = 1, the settings ask for "
+                                                 r"0\.5: calibrate again"):
+        make_estimator("default", table_44k, EstimatorConfig(taper_alpha=0.5))
+    # A table that says its taper is the one the settings ask for.
+    tukey = dataclasses.replace(table_44k, cfar={**table_44k.cfar, "taper_alpha": 0.5})
+    make_estimator("default", tukey, EstimatorConfig(taper_alpha=0.5))
+    with pytest.raises(TableMismatchError, match=r"taper_alpha = 0\.5, the settings ask for 1"):
+        make_estimator("default", tukey, EstimatorConfig())
 
 
 # --------------------------------------------------------------------------- load errors

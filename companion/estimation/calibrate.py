@@ -177,6 +177,7 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
             "min_distance_m": config.min_distance_m, "max_distance_m": config.max_distance_m,
             "min_frequency_hz": config.min_frequency_hz, "max_frequency_hz": config.max_frequency_hz,
             "detrend_degree": config.detrend_degree, "zero_pad": config.zero_pad,
+            "taper_alpha": config.taper_alpha,
             "tonal_prominence_db": config.tonal_prominence_db, "windows": cfar_info,
             "clutter": clutter,
             "line_comb_s": line_comb_delays_s(spectra, broadband, scale, analyser)}

@@ -18,8 +18,9 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    of tonal lines are left out; off by default, because a mask that repeats with the
    blade-pass spacing itself puts a comb into the cepstrum.
 4. The slow trend of ``L`` (level and tilt differences) is removed by a weighted
-   Legendre fit of degree ``detrend_degree``; a Hann taper over the band,
-   zero-padding by ``zero_pad``; FFT over frequency (the cepstrum of the ratio).
+   Legendre fit of degree ``detrend_degree``; a taper over the band (Hann, or Tukey's
+   with ``taper_alpha``), zero-padding by ``zero_pad``; FFT over frequency (the
+   cepstrum of the ratio).
    ``z(q) = |C(q)|^2 / (sigma^2 sum w^2)`` is the ripple power at quefrency ``q``
    normalised by the noise of ``L`` itself (``z ~ Exp(1)`` for pure noise).
 5. Only quefrencies of walls in ``[min_distance_m, max_distance_m]`` are searched
@@ -72,7 +73,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from companion.errors import ConfigError, TableError
+from companion.errors import ConfigError, TableError, TableMismatchError
 from companion.estimation.comb import (COMB_MEMORY_S, MAX_RATIO_AVERAGE, MIN_RATIO_AVERAGE,
                                        MIN_RATIO_SINGLE, PARTNER_HALF_CELLS,
                                        PARTNER_SPREAD, CombMemory, comb_cells,
@@ -220,6 +221,12 @@ class EstimatorConfig:
     tonal_prominence_db: float = 6.0
     mask_tonal_lines: bool = False
     detrend_degree: int = 4
+    #: The taper over the band before the FFT over frequency: Tukey's cosine fraction,
+    #: 1.0 the Hann taper (Tukey's at 1), smaller flat over more of the band. A flatter
+    #: taper keeps more of the band's rms bandwidth and energy (a finer, stronger peak),
+    #: at the cost of higher sidelobes. Thresholds are learned with it: a table fits only
+    #: the taper it was calibrated with.
+    taper_alpha: float = 1.0
     zero_pad: int = 4
     duty_tolerance: float = 0.025
     max_duty_change: float = 0.08
@@ -259,6 +266,7 @@ class EstimatorConfig:
             "source_axial_m": self.source_axial_m > 0.0,
             "source_lateral_m": self.source_lateral_m >= 0.0,
             "detrend_degree": 0 <= self.detrend_degree <= 12,
+            "taper_alpha": 0.0 <= self.taper_alpha <= 1.0,
             "zero_pad": 1 <= self.zero_pad <= 64,
             "duty_tolerance": 0.0 <= self.duty_tolerance <= 1.0,
             "max_duty_change": 0.0 < self.max_duty_change <= 1.0,
@@ -380,6 +388,20 @@ def nearest_ripple_periods(detrend_degree: int) -> float:
     return 0.5 * detrend_degree + NEAREST_PERIODS_BEYOND_TREND
 
 
+def band_taper(n_bins: int, alpha: float) -> np.ndarray:
+    """The taper over the band's ``n_bins`` bins, shape (n_bins,), peak 1.
+
+    Tukey's taper with cosine fraction ``alpha`` over ``n_bins + 2`` points, its two
+    zero ends dropped (every bin of the band keeps a weight); ``alpha`` 1 is the Hann
+    taper (``np.hanning``, bit for bit), 0 a flat one.
+    """
+    if alpha >= 1.0:
+        return np.hanning(n_bins + 2)[1:-1]
+    from scipy.signal.windows import tukey
+
+    return tukey(n_bins + 2, alpha)[1:-1]
+
+
 class RippleAnalyser:
     """Cepstral ripple analysis of a dB difference on a fixed frequency grid.
 
@@ -412,7 +434,7 @@ class RippleAnalyser:
         m = self.band.size
         self.df_hz = df
         self.freqs_hz = freqs_hz[self.band]
-        self.taper = np.hanning(m + 2)[1:-1]
+        self.taper = band_taper(m, config.taper_alpha)
         x = np.linspace(-1.0, 1.0, m)
         self.vander = np.polynomial.legendre.legvander(x, config.detrend_degree)
         self.n_fft_q = 1 << int(math.ceil(math.log2(m * config.zero_pad)))
@@ -1293,6 +1315,12 @@ class DefaultEstimator(StreamingEstimator):
         thr = thr_table
         # The table's threshold was learned over its own search range; a different
         # range has a different number of cells (max of n Exp(1) variables).
+        taper_cal = float(table.cfar.get("taper_alpha", 1.0))
+        if taper_cal != config.taper_alpha:
+            raise TableMismatchError(
+                f"table was calibrated with estimator.taper_alpha = {taper_cal:g}, the "
+                f"settings ask for {config.taper_alpha:g}: calibrate again with these "
+                "settings (its thresholds are learned with the taper)")
         cells_cal = table.cfar.get("n_cells")
         if cells_cal:
             thr += math.log(self.analyser.n_cells / float(cells_cal))
