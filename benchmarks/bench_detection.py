@@ -236,11 +236,12 @@ def theoretical_detectability(table, config: EstimatorConfig, window_s: float, t
     ``sigma^2 = sigma_meas^2 + sigma_ref^2`` per bin.
 
     Matched filter: the estimator's ``z(q) = |sum_m u_m L_m e^{-2 pi i f_m q}|^2 /
-    (sigma^2 sum u^2)`` over the ``M`` band bins with the Hann taper ``u``. For one
+    (sigma^2 sum u^2)`` over the ``M`` band bins with the band taper ``u`` (the
+    analyser's: Tukey's, ``taper_alpha``). For one
     ripple and independent bins its signal part is ``lambda = (A r_w)^2 / 4 *
     (sum u)^2 / (sum u^2) / sigma^2`` (``(sum u)^2 / sum u^2 = 2 M / 3`` for the Hann
-    taper; without a taper this is ``d'^2 / 2`` with ``d' = A sqrt(M / 2) / sigma``, the
-    known-phase matched filter). Adjacent bins of a Hann periodogram are correlated
+    taper, ``0.74 M`` for Tukey's 0.75; without a taper this is ``d'^2 / 2`` with
+    ``d' = A sqrt(M / 2) / sigma``, the known-phase matched filter). Adjacent bins of a Hann periodogram are correlated
     too; at quefrency ``q`` this raises the noise part of ``z`` from 1 to
     ``g(q) = nfft * sum_n w[n]^2 w[n + q fs]^2 / (sum w^2)^2`` (1.94 at ``q = 0``), i.e.
     the band holds ``M / g`` independent bins. The signal-to-noise ratio of the peak is

@@ -748,6 +748,8 @@ START_ERRORS = {
     "cli out of range": (["--orientation", "200"], None, ["sensor.orientation"]),
     "missing table": (["--calibration", "{dir}/none.npz"], None, ["none.npz"]),
     "table of another rate": (["--calibration", "{t22}"], None, ["22050 Hz", "44100 Hz"]),
+    "table of another taper": (["--config", "{dir}/c.toml"], "[estimation]\ntaper_alpha = 1.0\n",
+                               ["taper_alpha = 0.75", "ask for 1", "calibrate again"]),
     "bad link url": (["--link", "udpin:127.0.0.1"], None, ["bad link URL"]),
     "unknown link scheme": (["--link", "carrier-pigeon:1"], None, ["bad link URL"]),
     "no such microphone": (["--audio", "mic:NoSuchDevice"], None, ["NoSuchDevice"]),

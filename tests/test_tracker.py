@@ -1,5 +1,6 @@
 """The wall tracker on its own: confirmation, gating, lag removal, loss."""
 
+import numpy as np
 import pytest
 
 from companion.errors import ConfigError
@@ -158,3 +159,24 @@ def test_only_a_strong_nearer_reflector_replaces_a_track(z_over_threshold, repla
         got = [o for o in outs if o is not None]
         assert len(got) >= (20 if every_update else 15)
         assert all(o[0] == pytest.approx(0.74, abs=0.002) for o in got)
+
+
+@pytest.mark.parametrize("still", [False, True])
+def test_a_still_track_keeps_a_still_wall_s_speed_at_zero_over_a_long_lag(still):
+    """A long window's distances (1.5 s averages, 0.74 s late) with a few mm of noise:
+    the moving model's speed wandered, and its distance spread grew until the gate
+    outgrew ``gate_max_m``; the still model (the adaptive window's long one) stays put."""
+    rng = np.random.default_rng(5)
+    lag_s, dt = 0.743, 512 / 22050
+    tr = WallTracker(still=still)
+    speeds, spreads = [], []
+    for i in range(300):
+        g = Detection(0.5 + 0.003 * rng.standard_normal(), 0.00075, 40.0, 17.0)
+        out = tr.update(i * dt, g if tr.confirmed else None, None if tr.confirmed else g, lag_s)
+        if out is not None:
+            speeds.append(abs(tr.velocity_m_s))
+            spreads.append(out[1])
+    if still:
+        assert len(speeds) == 297 and max(speeds) == 0.0 and max(spreads) < 0.005
+    else:
+        assert max(spreads) > 0.05          # what the still model is for

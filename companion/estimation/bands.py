@@ -50,9 +50,14 @@ def band_config(config: EstimatorConfig, max_frequency_hz: float) -> EstimatorCo
     :func:`~companion.estimation.estimator.nearest_ripple_periods` periods over the
     band is searched (``RippleAnalyser``), farther out than the whole band's (on the
     real recording, nearer than 2 periods the 0.3-5 kHz band put phantoms at
-    0.02-0.05 m, up to 5 times its threshold)."""
+    0.02-0.05 m, up to 5 times its threshold).
+
+    A low band keeps the Hann taper whatever the whole band's ``taper_alpha``: with
+    Tukey's 0.5 (0.75) in the low bands too, the held-out free field of the benchmark's
+    four rotors B read as a wall in 6.2 % (3.7 %) of the updates, against 0.0 % with
+    Hann's (``benchmarks/bench_detection.py``, 2026-12-24)."""
     return replace(config, max_frequency_hz=max_frequency_hz, adaptive_window_s=0.0,
-                   sub_bands=False)
+                   sub_bands=False, taper_alpha=1.0)
 
 
 class BandEstimator:

@@ -195,6 +195,7 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
         comb_b = line_comb_delays_s(spectra, broadband, scale, an_b)
         clutter_b = _with_line_comb(clutter_b, comb_b, thr_b)
         bands.append({"max_frequency_hz": top_hz, "n_cells": an_b.n_cells, "line_comb_s": comb_b,
+                      "taper_alpha": cfg_b.taper_alpha,
                       "z_threshold": [round(float(t), 4) for t in thr_b],
                       "level_change_db": _learn_level_change(frames, an_b.band, nfft,
                                                              sample_rate_hz),

@@ -223,10 +223,14 @@ class EstimatorConfig:
     detrend_degree: int = 4
     #: The taper over the band before the FFT over frequency: Tukey's cosine fraction,
     #: 1.0 the Hann taper (Tukey's at 1), smaller flat over more of the band. A flatter
-    #: taper keeps more of the band's rms bandwidth and energy (a finer, stronger peak),
+    #: taper keeps more of the band's energy and rms bandwidth (a stronger, finer peak)
     #: at the cost of higher sidelobes. Thresholds are learned with it: a table fits only
-    #: the taper it was calibrated with.
-    taper_alpha: float = 1.0
+    #: the taper it was calibrated with. 0.75 against Hann's in the benchmarks
+    #: (docs/method.md): within 5 mm at -24 dB in 96.2 % of updates (92.8), under a hover
+    #: throttle 88.5 % (84.9), the no-wall rate at most 0.9 % in a world (1.4); 0.5 found
+    #: more still (98.5 %, 93.5 %) but lost a four-rotor vehicle's wall in the gate's
+    #: motion search and read the free field as a wall in 1.3 % of one world's updates.
+    taper_alpha: float = 0.75
     zero_pad: int = 4
     duty_tolerance: float = 0.025
     max_duty_change: float = 0.08
@@ -1351,7 +1355,7 @@ class DefaultEstimator(StreamingEstimator):
         learned = table.level_change_db(config.window_s)
         self.level_change_db = max(config.max_level_change_db,
                                    learned if learned is not None else 0.0)
-        self.tracker = WallTracker(config.tracker, self.n_segments)
+        self.tracker = WallTracker(config.tracker, self.n_segments, still=still_only)
         #: The floor's own track, over its apparent wall distance (see set_height).
         # A floor stays where the height says: its track lives through longer gaps than a
         # wall's, so that a weak floor is searched in its narrow gate (a low threshold)
@@ -1645,10 +1649,15 @@ class DefaultEstimator(StreamingEstimator):
                 valid is self.analyser.all_valid or valid.any()):
             return self._nothing(t_s, "silent audio")
         v = self.tracker.velocity_m_s
-        # A still wall tracked without a miss: its gate in the plain spectrum now and
-        # then (PLAIN_SEARCH_EVERY), which costs a tenth of the motion search.
+        # A still wall: its gate in the plain spectrum now and then (PLAIN_SEARCH_EVERY),
+        # which costs a tenth of the motion search, after a miss too (the wide motion
+        # search in between looks for a wall that changed speed). The plain spectrum's
+        # peak stands higher than the motion search's (the average of the segments' dB
+        # is noisier than the dB of their average): skipping it after one miss left the
+        # wall to the motion search alone, whose peak missed the gate's threshold again
+        # and again (a four-rotor vehicle's wall at -18 dB lost for 0.2 s at a time).
         plain = self.still_only or (
-            v is not None and abs(v) < SLOW_WALL_M_S and not self._missed
+            v is not None and abs(v) < SLOW_WALL_M_S
             and self._n_gated % PLAIN_SEARCH_EVERY == PLAIN_SEARCH_EVERY - 1)
         full = (not self.tracker.confirmed or plain
                 or self._n_gated % FULL_SEARCH_EVERY == FULL_SEARCH_EVERY - 1)

@@ -284,7 +284,9 @@ class FreeFieldTable:
         over that band detects against. The spectra are the same arrays."""
         for b in self.cfar.get("bands") or ():
             if float(b["max_frequency_hz"]) == float(max_frequency_hz):
+                # A band's own taper (bands from before the key: Hann's, as then).
                 cfar = {**self.cfar, "bands": [], "max_frequency_hz": float(max_frequency_hz),
+                        "taper_alpha": float(b.get("taper_alpha", 1.0)),
                         **{k: b.get(k) for k in ("n_cells", "level_change_db", "windows",
                                                  "clutter", "line_comb_s")}}
                 return dataclasses.replace(self, cfar_z_threshold=np.asarray(

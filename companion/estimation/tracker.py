@@ -86,6 +86,14 @@ class WallTracker:
     config : TrackerConfig
     window_updates : int
         Updates per estimator window (its segments): how long a noise peak lives.
+    still : bool
+        Track a still wall: the speed is zero and stays zero (a constant-position
+        filter). For a window that searches still walls only (the adaptive window's
+        long one): from its distances alone, 1.5 s averages 0.74 s late, a speed is
+        barely observable, and the moving model's steady state let it wander (to
+        -0.08 m/s over 3 s of a wall at 0.50 m that did not move, the distance's
+        spread growing to 0.11 m until the gate outgrew ``gate_max_m`` and the track
+        was dropped).
 
     The state is two numbers and its covariance four: the filter is written out in
     Python floats (2x2 products and an analytic inverse). Through numpy each of these
@@ -93,8 +101,10 @@ class WallTracker:
     a tenth of an estimator update.
     """
 
-    def __init__(self, config: TrackerConfig = TrackerConfig(), window_updates: int = 21):
+    def __init__(self, config: TrackerConfig = TrackerConfig(), window_updates: int = 21, *,
+                 still: bool = False):
         self.config = config
+        self.still = still
         self.confirm_window_weak = max(config.confirm_window,
                                        int(round(config.confirm_weak_of_window * window_updates)))
         self.confirm_hits_weak = max(config.confirm_hits,
@@ -152,6 +162,10 @@ class WallTracker:
         d, v = self._x
         p00, p01, p10, p11 = self._p
         a2 = self.config.accel_std_m_s2 ** 2
+        if self.still:
+            out = ((d, 0.0), (p00 + a2 * (dt ** 4 / 4), 0.0, 0.0, 0.0))
+            self._prediction = (t_s, self._x, self._p, self._t, out)
+            return out
         q00, q01, q11 = a2 * (dt ** 4 / 4), a2 * (dt ** 3 / 2), a2 * dt ** 2
         # F P F' + Q with F = [[1, dt], [0, 1]].
         f00, f01 = p00 + dt * p10, p01 + dt * p11
@@ -276,9 +290,11 @@ class WallTracker:
             ds = np.array([r[1] for r in consistent])
             v = float(np.polyfit(ts, ds, 1)[0]) if np.ptp(ts) > 0 else 0.0
             v = float(np.clip(v, -self.config.max_speed_m_s, self.config.max_speed_m_s))
+            if self.still:
+                v = 0.0
             self._x = (float(newest[1]) + lag_s * v, v)
             var_d = max(newest[2], 1e-3) ** 2 * 4
-            self._p = (float(var_d), 0.0, 0.0, 0.3 ** 2)
+            self._p = (float(var_d), 0.0, 0.0, 0.0 if self.still else 0.3 ** 2)
             self._t = t_s
             self._last_hit_t = t_s
             self._recent.clear()
