@@ -100,19 +100,22 @@ def test_check_audio_refuses_another_sample_rate(table_44k):
 
 
 def test_a_table_fits_only_the_band_taper_it_learned_its_thresholds_with(table_44k):
-    assert table_44k.cfar["taper_alpha"] == EstimatorConfig().taper_alpha == 0.75
+    assert table_44k.cfar["taper_alpha"] == EstimatorConfig().taper_alpha == 1.0
     make_estimator("default", table_44k, EstimatorConfig())
-    with pytest.raises(TableMismatchError, match=r"taper_alpha = 0\.75, the settings ask for "
-                                                 r"1: calibrate again"):
-        make_estimator("default", table_44k, EstimatorConfig(taper_alpha=1.0))
-    # Tables from before the setting have no key: they were all learned with Hann's, and
-    # the default settings ask the user to calibrate again.
+    with pytest.raises(TableMismatchError, match=r"taper_alpha = 1, the settings ask for "
+                                                 r"0\.75: calibrate again"):
+        make_estimator("default", table_44k, EstimatorConfig(taper_alpha=0.75))
+    # Tables from before the setting have no key: they were all learned with Hann's.
     old = dataclasses.replace(table_44k, cfar={k: v for k, v in table_44k.cfar.items()
                                                if k != "taper_alpha"})
-    make_estimator("default", old, EstimatorConfig(taper_alpha=1.0))
+    make_estimator("default", old, EstimatorConfig())
     with pytest.raises(TableMismatchError, match=r"taper_alpha = 1, the settings ask for 0\.75"):
-        make_estimator("default", old, EstimatorConfig())
-    # The low bands keep Hann's, whatever the whole band's (bands.band_config).
+        make_estimator("default", old, EstimatorConfig(taper_alpha=0.75))
+    # A table learned with Tukey's: its own taper only; its low bands keep Hann's.
+    tukey = dataclasses.replace(table_44k, cfar={**table_44k.cfar, "taper_alpha": 0.75})
+    make_estimator("default", tukey, EstimatorConfig(taper_alpha=0.75))
+    with pytest.raises(TableMismatchError, match=r"taper_alpha = 0\.75, the settings ask for 1"):
+        make_estimator("default", tukey, EstimatorConfig())
     assert table_44k.sub_bands_hz
     for top_hz in table_44k.sub_bands_hz:
         assert table_44k.for_band(top_hz).cfar["taper_alpha"] == 1.0

@@ -225,12 +225,10 @@ class EstimatorConfig:
     #: 1.0 the Hann taper (Tukey's at 1), smaller flat over more of the band. A flatter
     #: taper keeps more of the band's energy and rms bandwidth (a stronger, finer peak)
     #: at the cost of higher sidelobes. Thresholds are learned with it: a table fits only
-    #: the taper it was calibrated with. 0.75 against Hann's in the benchmarks
-    #: (docs/method.md): within 5 mm at -24 dB in 96.2 % of updates (92.8), under a hover
-    #: throttle 88.5 % (84.9), the no-wall rate at most 0.9 % in a world (1.4); 0.5 found
-    #: more still (98.5 %, 93.5 %) but lost a four-rotor vehicle's wall in the gate's
-    #: motion search and read the free field as a wall in 1.3 % of one world's updates.
-    taper_alpha: float = 0.75
+    #: the taper it was calibrated with. Hann's stays the default: 0.75 found more walls
+    #: (docs/method.md, "The band taper") but made a floor 0.3 m below with a wall at
+    #: 0.25 m read as a wall in 83 % of a flight's updates (bench_floor.py).
+    taper_alpha: float = 1.0
     zero_pad: int = 4
     duty_tolerance: float = 0.025
     max_duty_change: float = 0.08
