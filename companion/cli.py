@@ -92,6 +92,9 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
                         "the table has thresholds for (soft walls, curtains)")
     g.add_argument("--temperature-c", type=float, default=20.0,
                    help="air temperature for the speed of sound, °C (default 20)")
+    g.add_argument("--taper-alpha", type=float, default=1.0, metavar="A",
+                   help="band taper, Tukey's cosine fraction (default 1: Hann's); the "
+                        "table must have been calibrated with the same")
     g.add_argument("--min-distance-m", type=float, default=0.03)
     g.add_argument("--max-distance-m", type=float, default=2.0)
     g.add_argument("--source-axial-m", type=float, default=0.15,
@@ -100,13 +103,19 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
                    help="lateral offset of the source from the microphone's wall normal, m")
 
 
+def _calibration_config(args):
+    from companion.estimation.estimator import EstimatorConfig
+    return EstimatorConfig(taper_alpha=args.taper_alpha)
+
+
 def _config_from_args(args):
     from companion.estimation.estimator import EstimatorConfig
     return EstimatorConfig(window_s=args.window_s, adaptive_window_s=args.adaptive_window_s,
                            sub_bands=args.sub_bands, temperature_c=args.temperature_c,
                            min_distance_m=args.min_distance_m, max_distance_m=args.max_distance_m,
                            source_axial_m=args.source_axial_m,
-                           source_lateral_m=args.source_lateral_m)
+                           source_lateral_m=args.source_lateral_m,
+                           taper_alpha=args.taper_alpha)
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -134,6 +143,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--nfft", type=int, default=None, help="FFT size (default ~46 ms)")
     p.add_argument("--false-alarm", type=float, default=0.01,
                    help="per-update false-alarm rate the threshold is set for (default 0.01)")
+    p.add_argument("--taper-alpha", type=float, default=1.0, metavar="A",
+                   help="band taper the thresholds are learned with, Tukey's cosine fraction "
+                        "(default 1: Hann's; estimation.taper_alpha must then be the same)")
     p.add_argument("--height-m", type=float, default=None, metavar="H",
                    help="the microphone's height above the floor while recording, m: its "
                         "reflection is in the table, and the estimator keeps out of its delay")
@@ -343,6 +355,7 @@ def cmd_calibrate(args) -> int:
             _warn_calibration_audio(path, x, fs)
             log.info("read %s: %.1f s at %d Hz for throttle %g", path, x.size / fs, fs, duty)
         table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
+                            config=_calibration_config(args),
                             sources=[p for _, p in args.recording],
                             calibration_height_m=_height_arg(args))
     table = _learn_wall_geometry(args, table)
@@ -407,6 +420,7 @@ def _calibrate_live(args, out) -> int:
             recordings = record_free_field(link, audio, duties, args.seconds)
             rate = audio.sample_rate_hz
         table = build_table(recordings, rate, nfft=args.nfft, false_alarm=args.false_alarm,
+                            config=_calibration_config(args),
                             sources=[f"live {args.link}"],
                             calibration_height_m=_height_arg(args))
         table = _learn_wall_geometry(args, table)
