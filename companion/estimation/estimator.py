@@ -1315,14 +1315,16 @@ class DefaultEstimator(StreamingEstimator):
         self.lag_s = (self.nfft + (self.n_segments - 1) * self.hop) / (2.0 * self.sample_rate_hz)
         thr_table = table.z_threshold(config.window_s)
         thr = thr_table
-        # The table's threshold was learned over its own search range; a different
-        # range has a different number of cells (max of n Exp(1) variables).
+        # The table's thresholds were learned with its own band taper (tables without
+        # the key: Hann's); another taper has another null.
         taper_cal = float(table.cfar.get("taper_alpha", 1.0))
         if taper_cal != config.taper_alpha:
             raise TableMismatchError(
                 f"table was calibrated with estimator.taper_alpha = {taper_cal:g}, the "
                 f"settings ask for {config.taper_alpha:g}: calibrate again with these "
                 "settings (its thresholds are learned with the taper)")
+        # The table's threshold was learned over its own search range; a different
+        # range has a different number of cells (max of n Exp(1) variables).
         cells_cal = table.cfar.get("n_cells")
         if cells_cal:
             thr += math.log(self.analyser.n_cells / float(cells_cal))
