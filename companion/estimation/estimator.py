@@ -1384,6 +1384,10 @@ class DefaultEstimator(StreamingEstimator):
         #: The floor track's distance when a wall was last seen go into its cells (a
         #: wall may hide in the floor's peak), m; None: no wall known to hide there.
         self._hidden_at_m: float | None = None
+        #: Where the floor track was confirmed, m, and whether it has moved away from
+        #: there since (then a wall hiding in its peak would have shown apart from it).
+        self._floor_from_m: float | None = None
+        self._floor_moved = False
         self._rates: deque = deque()          # (t_s, floor rate from the height) in the window
         #: The floor's apparent distances the height gave over the window, (t_s, m), and
         #: the cells they span when the floor moved beyond its own cells (None: it did
@@ -1922,13 +1926,14 @@ class DefaultEstimator(StreamingEstimator):
         echoes += [self._double_image_m(w, now) for w in walls]
         return [c for c in (self._cells(e, IMAGE_TOLERANCE_M) for e in echoes) if c is not None]
 
-    def _peaks_m(self, z: np.ndarray, outside=None) -> list:
+    def _peaks_m(self, z: np.ndarray, outside=None, merge: bool = True) -> list:
         """Distances (m) of the peaks of ``z`` (n_cells,) down to the gates' lowest
         threshold (a wall too weak in this update to be found may still leave an image
-        that crosses), but those in the cells ``outside`` ((lo, hi) or None)."""
+        that crosses), but those in the cells ``outside`` ((lo, hi) or None); ``merge``
+        as for :meth:`_tops`."""
         an = self.analyser
         return [float(an.distance_of_delay((an.j_min + k) * an.dq_s))
-                for k in self._tops(z, GATE_THRESHOLD_FLOOR * self.threshold_z)
+                for k in self._tops(z, GATE_THRESHOLD_FLOOR * self.threshold_z, merge)
                 if outside is None or not outside[0] <= k < outside[1]]
 
     def _decide(self, t_s: float, z: np.ndarray, trend: np.ndarray, valid: np.ndarray,
@@ -2220,10 +2225,13 @@ class DefaultEstimator(StreamingEstimator):
             # Nor at the double image (wall, then floor) of a nearer reflector that is not
             # the floor: a track that formed there while the nearer wall was kept from
             # the search (as the floor's image with itself, before the floor was sure)
-            # was held on after.
-            nearer = self._peaks_m(z_plain, excl)
+            # was held on after. Every peak nearer by more than the tolerance (not the
+            # gated one itself): on the ground, the floor 5 cm off, a wall 0.10 m ahead
+            # has its image 2.5 cm beyond it, and stronger (it sits on the floor's
+            # harmonics): one reflector to the merged peaks.
+            nearer = self._peaks_m(z_plain, excl, merge=False)
             if any(abs(gated.distance_m - self._double_image_m(w, floor_m)) <= IMAGE_TOLERANCE_M
-                   for w in nearer if w < gated.distance_m - 2 * IMAGE_TOLERANCE_M):
+                   for w in nearer if w < gated.distance_m - IMAGE_TOLERANCE_M):
                 gated = None
         image_cells = [self._cells(d, IMAGE_TOLERANCE_M) for d in images]
         return gated, same, [c for c in (excl, cal, *image_cells) if c is not None]
@@ -2594,6 +2602,7 @@ class DefaultEstimator(StreamingEstimator):
         """
         if excl is None:
             self._images = ((), None)
+            self._floor_from_m, self._floor_moved = None, False
             return []
         if z_plain is None:
             images, t = self._images
@@ -2619,7 +2628,18 @@ class DefaultEstimator(StreamingEstimator):
         if self._hidden_at_m is not None and floor_m is not None \
                 and abs(floor_m - self._hidden_at_m) > 2 * IMAGE_TOLERANCE_M:
             self._hidden_at_m = None
-        first = 0 if self._hidden_at_m is not None or not self._floor_sure else 1
+        # A floor found in the hover and never moved since may hide a wall that was
+        # never seen apart from it (the companion started in flight): its image with
+        # itself stays a hidden wall's. Tukey's narrower peaks showed one as a wall 0.37 m
+        # ahead (floor 0.3 m below, wall 0.25 m) in 83 % of a flight's updates.
+        if floor_m is None:
+            self._floor_from_m, self._floor_moved = None, False
+        elif self._floor_from_m is None:
+            self._floor_from_m = floor_m
+        elif abs(floor_m - self._floor_from_m) > 2 * IMAGE_TOLERANCE_M:
+            self._floor_moved = True
+        first = 0 if self._hidden_at_m is not None or not self._floor_sure \
+            or not self._floor_moved else 1
         images = [self._double_image_m(found[i], found[j])
                   for i in range(len(found)) for j in range(i + first, len(found))]
         self._images = (tuple(images), t_s)
@@ -2700,15 +2720,18 @@ class DefaultEstimator(StreamingEstimator):
         return max(thr - math.log(self.analyser.n_cells / n) + math.log(n_speeds),
                    GATE_THRESHOLD_FLOOR * thr)
 
-    def _tops(self, row: np.ndarray, thr: float) -> list:
+    def _tops(self, row: np.ndarray, thr: float, merge: bool = True) -> list:
         """Local maxima of ``row`` at or above ``thr``, one per reflector (maxima closer
-        than twice the tracker's smallest gate are one)."""
+        than twice the tracker's smallest gate are one; with ``merge`` False, every
+        one, strongest first)."""
         above = np.flatnonzero(row >= thr)
         if not above.size:
             return []
         left = np.concatenate(([-np.inf], row[:-1]))[above]
         right = np.concatenate((row[1:], [-np.inf]))[above]
         tops = above[(row[above] >= left) & (row[above] >= right)].tolist()
+        if not merge:
+            return sorted(tops, key=lambda k: -row[k])
         cell_m = self.analyser.c_m_s * self.analyser.dq_s / 2.0
         apart = max(1, int(2 * self.config.tracker.gate_min_m / cell_m))
         out = []
