@@ -62,7 +62,7 @@ import resultfile  # noqa: E402
 
 from companion.estimation.calibrate import build_table  # noqa: E402
 from companion.estimation.estimator import (DefaultEstimator, EstimatorConfig, RippleAnalyser,  # noqa: E402
-                                            make_estimator, segments_in_window)
+                                            make_estimator, segments_in_window, taper_alpha_of)
 from companion.estimation.physics import speed_of_sound_m_s  # noqa: E402
 from companion.estimation.spectra import hann_periodic  # noqa: E402
 from sim.acoustics import Geometry, SourceParams, image_path_gain_delay  # noqa: E402
@@ -282,7 +282,7 @@ def theoretical_detectability(table, config: EstimatorConfig, window_s: float, t
         Probability that one update's peak crosses the threshold.
     """
     fs, nfft = table.sample_rate_hz, table.nfft
-    an = RippleAnalyser(table.freqs_hz, config)
+    an = RippleAnalyser(table.freqs_hz, replace(config, taper_alpha=taper_alpha_of(config, table)))
     f = an.freqs_hz
     u = an.taper
     k = segments_in_window(window_s, fs, nfft)

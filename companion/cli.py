@@ -92,8 +92,8 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
                         "the table has thresholds for (soft walls, curtains)")
     g.add_argument("--temperature-c", type=float, default=20.0,
                    help="air temperature for the speed of sound, °C (default 20)")
-    g.add_argument("--taper-alpha", type=float, default=1.0, metavar="A",
-                   help="band taper, Tukey's cosine fraction (default 1: Hann's); the "
+    g.add_argument("--taper-alpha", type=float, default=None, metavar="A",
+                   help="band taper, Tukey's cosine fraction (default: the table's); the "
                         "table must have been calibrated with the same")
     g.add_argument("--min-distance-m", type=float, default=0.03)
     g.add_argument("--max-distance-m", type=float, default=2.0)
@@ -143,9 +143,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--nfft", type=int, default=None, help="FFT size (default ~46 ms)")
     p.add_argument("--false-alarm", type=float, default=0.01,
                    help="per-update false-alarm rate the threshold is set for (default 0.01)")
-    p.add_argument("--taper-alpha", type=float, default=1.0, metavar="A",
+    p.add_argument("--taper-alpha", type=float, default=None, metavar="A",
                    help="band taper the thresholds are learned with, Tukey's cosine fraction "
-                        "(default 1: Hann's; estimation.taper_alpha must then be the same)")
+                        "(default 0.75; 1: Hann's, as tables made before 2026-12-25); the "
+                        "table records it and is estimated with it")
     p.add_argument("--height-m", type=float, default=None, metavar="H",
                    help="the microphone's height above the floor while recording, m: its "
                         "reflection is in the table, and the estimator keeps out of its delay")

@@ -541,21 +541,23 @@ def test_run_an_unusable_signing_key_is_one_line(capsys, tmp_path, table_44k_pat
     assert code == 2 and len(err) == 1 and "security" in err[0] and "zeros" in err[0], err
 
 
-def test_a_table_calibrated_with_tukey_s_taper_is_estimated_with_it_only(free_field_44k_wavs,
-                                                                        wall_44k, tmp_path):
-    out = tmp_path / "tukey.npz"
+def test_a_table_records_its_taper_and_is_estimated_with_it_only(free_field_44k_wavs,
+                                                                 wall_44k, tmp_path):
+    out = tmp_path / "hann.npz"
     recordings = [x for d, p in free_field_44k_wavs.items() for x in ("--recording", f"{d}={p}")]
-    proc = run("calibrate", "--out", out, "--taper-alpha", "0.75", *recordings)
+    proc = run("calibrate", "--out", out, "--taper-alpha", "1", *recordings)
     assert proc.returncode == 0, proc.stderr
     from companion.estimation.table import FreeFieldTable
-    assert FreeFieldTable.load(out).cfar["taper_alpha"] == 0.75
-    line = error_line(estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY))
-    assert "taper_alpha = 0.75, the settings ask for 1: calibrate again" in line
-    proc = estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY, "--taper-alpha", "0.75")
+    assert FreeFieldTable.load(out).cfar["taper_alpha"] == 1.0
+    # Unset, the estimator takes the table's taper (Hann's here, not the default 0.75).
+    proc = estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY)
     assert proc.returncode == 0, proc.stderr
     rows = [json.loads(line) for line in proc.stdout.splitlines()]
     d = [r["distance_m"] for r in rows if r["distance_m"] is not None]
     assert len(d) >= 0.5 * len(rows) and abs(np.median(d) - wall_44k.distance_m) < 0.005
+    line = error_line(estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY,
+                               "--taper-alpha", "0.75"))
+    assert "taper_alpha = 1, the settings ask for 0.75: calibrate again" in line
     line = error_line(run("calibrate", "--out", tmp_path / "x.npz", "--taper-alpha", "1.5",
                           *recordings))
     assert "taper_alpha" in line

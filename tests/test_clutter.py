@@ -86,8 +86,11 @@ def test_each_clutter_range_has_its_own_threshold(table):
     assert max(z for _, z in ranges) == pytest.approx(common)
     rel = table.relative_rpm(DUTY)
     an = DefaultEstimator(table, CONFIG).analyser
-    quiet = [(lo, hi) for (lo, hi), z in ranges if z <= 1.05 * thr]
-    assert quiet, ranges
+    # The farthest range (the weakest wall) whose own residue is near the quiet cells'
+    # level, under half the common threshold (with the Hann taper such ranges were at
+    # the quiet cells' level itself; Tukey's sharper peaks lift them a little).
+    quiet = [(lo, hi) for (lo, hi), z in ranges if z <= min(0.5 * common, 1.5 * thr)]
+    assert quiet, (ranges, thr)
     lo, hi = quiet[-1]
     d = float(an.distance_of_delay(0.5 * (lo + hi) / rel))       # at the flight's rpm
     x = _mic(DUTY, 8.0, 12, 77, distance_m=d)

@@ -14,7 +14,7 @@ import pytest
 
 from companion.estimation import table as table_module
 from companion.errors import TableError, TableMismatchError
-from companion.estimation.estimator import EstimatorConfig, make_estimator
+from companion.estimation.estimator import TAPER_ALPHA_DEFAULT, EstimatorConfig, make_estimator
 from companion.estimation.table import FORMAT_VERSION, FreeFieldTable
 from conftest import FS_HZ, FS_LOW_HZ, SINGLE_ROW_DUTY
 
@@ -100,22 +100,25 @@ def test_check_audio_refuses_another_sample_rate(table_44k):
 
 
 def test_a_table_fits_only_the_band_taper_it_learned_its_thresholds_with(table_44k):
-    assert table_44k.cfar["taper_alpha"] == EstimatorConfig().taper_alpha == 1.0
-    make_estimator("default", table_44k, EstimatorConfig())
-    with pytest.raises(TableMismatchError, match=r"taper_alpha = 1, the settings ask for "
-                                                 r"0\.75: calibrate again"):
-        make_estimator("default", table_44k, EstimatorConfig(taper_alpha=0.75))
-    # Tables from before the setting have no key: they were all learned with Hann's.
+    # Calibrated with the default taper, and estimated with the table's when unset.
+    assert table_44k.cfar["taper_alpha"] == TAPER_ALPHA_DEFAULT == 0.75
+    assert EstimatorConfig().taper_alpha is None
+    est = make_estimator("default", table_44k, EstimatorConfig())
+    assert est.config.taper_alpha == 0.75
+    make_estimator("default", table_44k, EstimatorConfig(taper_alpha=0.75))
+    with pytest.raises(TableMismatchError, match=r"taper_alpha = 0\.75, the settings ask for "
+                                                 r"1: calibrate again"):
+        make_estimator("default", table_44k, EstimatorConfig(taper_alpha=1.0))
+    # Tables from before the setting have no key: they were all learned with Hann's,
+    # and keep working with it.
     old = dataclasses.replace(table_44k, cfar={k: v for k, v in table_44k.cfar.items()
                                                if k != "taper_alpha"})
-    make_estimator("default", old, EstimatorConfig())
+    est = make_estimator("default", old, EstimatorConfig())
+    assert est.config.taper_alpha == 1.0
+    assert np.array_equal(est.analyser.taper, np.hanning(est.analyser.band.size + 2)[1:-1])
     with pytest.raises(TableMismatchError, match=r"taper_alpha = 1, the settings ask for 0\.75"):
         make_estimator("default", old, EstimatorConfig(taper_alpha=0.75))
-    # A table learned with Tukey's: its own taper only; its low bands keep Hann's.
-    tukey = dataclasses.replace(table_44k, cfar={**table_44k.cfar, "taper_alpha": 0.75})
-    make_estimator("default", tukey, EstimatorConfig(taper_alpha=0.75))
-    with pytest.raises(TableMismatchError, match=r"taper_alpha = 0\.75, the settings ask for 1"):
-        make_estimator("default", tukey, EstimatorConfig())
+    # The low bands keep Hann's, whatever the whole band's (bands.band_config).
     assert table_44k.sub_bands_hz
     for top_hz in table_44k.sub_bands_hz:
         assert table_44k.for_band(top_hz).cfar["taper_alpha"] == 1.0

@@ -38,7 +38,7 @@ from companion import __version__
 from companion.errors import CalibrationError
 from companion.estimation.bands import band_config
 from companion.estimation.estimator import (DefaultEstimator, EstimatorConfig, RippleAnalyser,
-                                           segments_in_window)
+                                           segments_in_window, taper_alpha_of)
 from companion.estimation.physics import distance_from_path_difference_m, path_difference_m
 from companion.estimation.spectra import (TONAL_MEDIAN_BINS, SegmentPSD, default_nfft, power_db,
                                           running_median, tonal_mask, tonal_scale)
@@ -135,6 +135,8 @@ def build_table(recordings: dict[float, np.ndarray], sample_rate_hz: float, *,
     nfft = nfft or default_nfft(sample_rate_hz)
     if nfft < 64 or nfft & (nfft - 1):
         raise CalibrationError(f"nfft {nfft} must be a power of two >= 64")
+    # The band taper the thresholds are learned with, recorded in the table.
+    config = replace(config, taper_alpha=taper_alpha_of(config))
     duties = np.array(sorted(recordings), dtype=float)
     if np.any((duties < 0) | (duties > 1)):
         raise CalibrationError(f"throttle values must be in [0, 1], got {duties.tolist()}")

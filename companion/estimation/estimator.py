@@ -225,10 +225,10 @@ class EstimatorConfig:
     #: 1.0 the Hann taper (Tukey's at 1), smaller flat over more of the band. A flatter
     #: taper keeps more of the band's energy and rms bandwidth (a stronger, finer peak)
     #: at the cost of higher sidelobes. Thresholds are learned with it: a table fits only
-    #: the taper it was calibrated with. Hann's stays the default: 0.75 found more walls
-    #: (docs/method.md, "The band taper") but made a floor 0.3 m below with a wall at
-    #: 0.25 m read as a wall in 83 % of a flight's updates (bench_floor.py).
-    taper_alpha: float = 1.0
+    #: the taper it was calibrated with. None (the default): the table's own taper when
+    #: estimating (tables without the key: Hann's), :data:`TAPER_ALPHA_DEFAULT` when
+    #: calibrating or analysing without a table.
+    taper_alpha: float | None = None
     zero_pad: int = 4
     duty_tolerance: float = 0.025
     max_duty_change: float = 0.08
@@ -268,7 +268,7 @@ class EstimatorConfig:
             "source_axial_m": self.source_axial_m > 0.0,
             "source_lateral_m": self.source_lateral_m >= 0.0,
             "detrend_degree": 0 <= self.detrend_degree <= 12,
-            "taper_alpha": 0.0 <= self.taper_alpha <= 1.0,
+            "taper_alpha": self.taper_alpha is None or 0.0 <= self.taper_alpha <= 1.0,
             "zero_pad": 1 <= self.zero_pad <= 64,
             "duty_tolerance": 0.0 <= self.duty_tolerance <= 1.0,
             "max_duty_change": 0.0 < self.max_duty_change <= 1.0,
@@ -300,7 +300,9 @@ def config_from_mapping(values: dict, base: EstimatorConfig = EstimatorConfig())
     kw, tkw = {}, {}
     for key, value in values.items():
         if key in known:
-            kw[key] = type(getattr(base, key))(value)
+            # A setting that may be unset (None) is a number when set.
+            kind = getattr(base, key)
+            kw[key] = float(value) if kind is None else type(kind)(value)
         elif key in tracker_known:
             tkw[key] = type(getattr(base.tracker, key))(value)
         else:
@@ -390,6 +392,25 @@ def nearest_ripple_periods(detrend_degree: int) -> float:
     return 0.5 * detrend_degree + NEAREST_PERIODS_BEYOND_TREND
 
 
+#: The band taper new tables are calibrated with (Tukey's cosine fraction). Against
+#: Hann's (1) in the benchmarks (docs/method.md, "The band taper"): within 5 mm at -24 dB
+#: in 97 % of updates (95), under a hover throttle 90 % (86), the no-wall rate at most
+#: 0.9 % in a world (1.4). 0.5 found more still but lost a four-rotor vehicle's wall in
+#: the gate's motion search and read the free field as a wall in 1.3 % of one world's
+#: updates.
+TAPER_ALPHA_DEFAULT = 0.75
+
+
+def taper_alpha_of(config: "EstimatorConfig", table=None) -> float:
+    """The band taper ``config`` asks for: its own ``taper_alpha``, else (None) the
+    table's (tables without the key: Hann's, 1), else :data:`TAPER_ALPHA_DEFAULT`."""
+    if config.taper_alpha is not None:
+        return float(config.taper_alpha)
+    if table is not None:
+        return float(table.cfar.get("taper_alpha", 1.0))
+    return TAPER_ALPHA_DEFAULT
+
+
 def band_taper(n_bins: int, alpha: float) -> np.ndarray:
     """The taper over the band's ``n_bins`` bins, shape (n_bins,), peak 1.
 
@@ -436,7 +457,7 @@ class RippleAnalyser:
         m = self.band.size
         self.df_hz = df
         self.freqs_hz = freqs_hz[self.band]
-        self.taper = band_taper(m, config.taper_alpha)
+        self.taper = band_taper(m, taper_alpha_of(config))
         x = np.linspace(-1.0, 1.0, m)
         self.vander = np.polynomial.legendre.legvander(x, config.detrend_degree)
         self.n_fft_q = 1 << int(math.ceil(math.log2(m * config.zero_pad)))
@@ -1272,6 +1293,17 @@ class DefaultEstimator(StreamingEstimator):
         if table.wall_geometry is not None:
             s_m, h_m = table.wall_geometry
             config = replace(config, source_axial_m=s_m, source_lateral_m=h_m)
+        # The table's thresholds were learned with its own band taper (tables without
+        # the key: Hann's); another taper has another null.
+        taper_cal = float(table.cfar.get("taper_alpha", 1.0))
+        if config.taper_alpha is None:
+            config = replace(config, taper_alpha=taper_cal)
+        elif taper_cal != config.taper_alpha:
+            raise TableMismatchError(
+                f"table was calibrated with estimator.taper_alpha = {taper_cal:g}, the "
+                f"settings ask for {config.taper_alpha:g}: calibrate again with these "
+                "settings (its thresholds are learned with the taper), or leave "
+                "taper_alpha unset to use the table's")
         self.config = config
         self.analyser = RippleAnalyser(table.freqs_hz, config)
         band = self.analyser.band
@@ -1315,14 +1347,6 @@ class DefaultEstimator(StreamingEstimator):
         self.lag_s = (self.nfft + (self.n_segments - 1) * self.hop) / (2.0 * self.sample_rate_hz)
         thr_table = table.z_threshold(config.window_s)
         thr = thr_table
-        # The table's thresholds were learned with its own band taper (tables without
-        # the key: Hann's); another taper has another null.
-        taper_cal = float(table.cfar.get("taper_alpha", 1.0))
-        if taper_cal != config.taper_alpha:
-            raise TableMismatchError(
-                f"table was calibrated with estimator.taper_alpha = {taper_cal:g}, the "
-                f"settings ask for {config.taper_alpha:g}: calibrate again with these "
-                "settings (its thresholds are learned with the taper)")
         # The table's threshold was learned over its own search range; a different
         # range has a different number of cells (max of n Exp(1) variables).
         cells_cal = table.cfar.get("n_cells")
