@@ -559,6 +559,40 @@ def test_a_wall_at_the_floors_image_with_itself_is_found_when_no_wall_hides_in_t
     assert not np.any(np.abs(hover[~np.isnan(hover)] - 0.636) > 0.02)   # never a phantom
 
 
+@pytest.mark.parametrize("seed", [1, 5])
+def test_started_in_the_hover_a_wall_hidden_in_the_floor_gives_no_image_as_a_wall(floor_table, seed):
+    """The companion starts in the hover 0.3 m above a floor (apparent distance 0.234 m),
+    a wall 0.25 m ahead hides in the floor's peak and was never seen apart from it. Its
+    double image with the floor (0.37 m) sits where the floor's image with itself would:
+    with Tukey's taper it was reported as the wall in 46 % (seed 1) and 82 % (seed 5)
+    of the updates once the floor was sure. A floor that has not moved since it was
+    found keeps that place masked; the wall and the floor are one peak: no distance."""
+    x = render_recording(FS_HZ, 4.0, DUTY, 0.25, seed=SEED + 100 + seed,
+                         geometry=Geometry(floor_height_m=0.3)).astype(np.float32)
+    est = DefaultEstimator(floor_table)
+    est.set_height(0.22, LOCAL_HEIGHT_STD_M, 0.0)          # told 8 cm low
+    ups = []
+    for i in range(0, x.size, 4096):
+        ups += est.process(x[i:i + 4096], DUTY)
+    ups = [e for e in ups if e.reason != "filling window"]
+    d = distances(ups)
+    assert not np.any(np.abs(d[~np.isnan(d)] - 0.25) > 0.02), d[~np.isnan(d)]
+    assert any(e.reason == "wall and floor at the same apparent distance" for e in ups)
+
+
+@pytest.mark.parametrize("seed", [80, 81])
+def test_on_the_ground_a_wall_s_image_in_the_floor_beside_it_is_no_wall(floor_table, seed):
+    """Armed 0.10 m above the floor (apparent distance 0.05 m), a wall 0.10 m ahead: its
+    double image with the floor is 2.5 cm beyond it and the stronger of the two (it sits
+    on the floor's harmonics), so the merged peaks held the image only, and the image
+    was reported as the wall in 20 % of the updates before the hover (seed 81, Tukey's
+    taper). Every nearer local maximum now counts."""
+    ups, start_s = _take_off(floor_table, 0.3, 0.1, floor_r=0.9, seed=seed)
+    d = distances([e for e in ups if e.t_s < start_s])
+    assert d.size > 30
+    assert not np.any(np.abs(d[~np.isnan(d)] - 0.1) > 0.02), d[~np.isnan(d)]
+
+
 @pytest.mark.parametrize("seed", [81, 82])
 def test_a_weak_floor_followed_from_take_off_does_not_move_onto_a_wall_beside_it(floor_table, seed):
     """A climb to 1.0 m above a floor of R 0.6, a wall 1.0 m ahead: their apparent

@@ -18,8 +18,9 @@ Default method, per update (every ``nfft / 2`` samples, at most 1024)
    of tonal lines are left out; off by default, because a mask that repeats with the
    blade-pass spacing itself puts a comb into the cepstrum.
 4. The slow trend of ``L`` (level and tilt differences) is removed by a weighted
-   Legendre fit of degree ``detrend_degree``; a taper over the band (Hann, or Tukey's
-   with ``taper_alpha``), zero-padding by ``zero_pad``; FFT over frequency (the
+   Legendre fit of degree ``detrend_degree``; a taper over the band (Tukey's with
+   ``taper_alpha``, the table's: 0.75 by default, Hann's in older tables), zero-padding
+   by ``zero_pad``; FFT over frequency (the
    cepstrum of the ratio).
    ``z(q) = |C(q)|^2 / (sigma^2 sum w^2)`` is the ripple power at quefrency ``q``
    normalised by the noise of ``L`` itself (``z ~ Exp(1)`` for pure noise).
