@@ -8,7 +8,7 @@ import pytest
 from companion.errors import ConfigError
 from companion.estimation.calibrate import build_table
 from companion.estimation.estimator import (EstimatorConfig, PaperEstimator, RippleAnalyser,
-                                            make_estimator, nearest_ripple_periods, quality_from_margin)
+                                            band_taper, make_estimator, nearest_ripple_periods, quality_from_margin)
 from companion.estimation.physics import speed_of_sound_m_s
 from companion.estimation.spectra import SegmentPSD
 from sim.acoustics import Geometry, SourceParams, render_recording
@@ -77,6 +77,19 @@ def test_paper_method_steps_are_7_8_mm_at_44_1_khz(table):
     assert ds.size > 0
     np.testing.assert_allclose(ds / est.step_m, np.round(ds / est.step_m), atol=1e-9)
     assert ds.max() <= 128 * est.step_m + 1e-12    # the ~1 m range
+
+
+@pytest.mark.parametrize("n_bins", [16, 17, 1001, 4095])
+def test_the_band_taper_is_scipy_s_tukey_window_without_its_ends(n_bins):
+    """Written out in the estimator (importing scipy.signal costs a second of CPU at
+    every start): the same values as scipy's, and np.hanning's at 1."""
+    from scipy.signal.windows import tukey
+
+    for alpha in (0.0, 0.25, 0.5, 0.75, 0.999):
+        np.testing.assert_allclose(band_taper(n_bins, alpha), tukey(n_bins + 2, alpha)[1:-1],
+                                   rtol=0, atol=1e-12)
+    assert np.array_equal(band_taper(n_bins, 1.0), np.hanning(n_bins + 2)[1:-1])
+    assert np.all(band_taper(n_bins, 0.75) > 0.0)     # every bin of the band keeps a weight
 
 
 def test_quality_is_monotone_in_margin():

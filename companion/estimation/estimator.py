@@ -421,9 +421,18 @@ def band_taper(n_bins: int, alpha: float) -> np.ndarray:
     """
     if alpha >= 1.0:
         return np.hanning(n_bins + 2)[1:-1]
-    from scipy.signal.windows import tukey
-
-    return tukey(n_bins + 2, alpha)[1:-1]
+    # scipy.signal.windows.tukey's formula (the test compares the two), written out:
+    # importing scipy.signal costs 0.8-1.2 s of CPU, 12 % of a 10 s WAV's whole
+    # `companion estimate` here and several seconds at every start on a Pi.
+    n = n_bins + 2
+    if alpha <= 0.0:
+        return np.ones(n_bins)
+    x = np.arange(n) / (n - 1.0)
+    w = np.ones(n)
+    edge = x < alpha / 2.0
+    w[edge] = 0.5 * (1.0 + np.cos(np.pi * (2.0 * x[edge] / alpha - 1.0)))
+    w[::-1][edge] = w[edge]
+    return w[1:-1]
 
 
 class RippleAnalyser:
