@@ -593,6 +593,20 @@ def test_on_the_ground_a_wall_s_image_in_the_floor_beside_it_is_no_wall(floor_ta
     assert not np.any(np.abs(d[~np.isnan(d)] - 0.1) > 0.02), d[~np.isnan(d)]
 
 
+@pytest.mark.parametrize("top_m, seed", [(0.75, 82), (0.3, 85)])
+def test_in_a_climb_past_a_near_wall_the_floor_is_never_the_wall(floor_table, top_m, seed):
+    """A climb past a wall 0.10 m ahead: the floor's apparent distance sweeps up through
+    the wall's. The track stayed with the floor's ripple after the crossing and read it
+    as the wall from 0.27 m up to 0.62 m in 41 of the 93 updates before the hover (seed
+    82), and once at 0.122 m (seed 85). While the floor's apparent distance crossed the
+    wall's cells within the window, the peak there is both: no distance."""
+    ups, start_s = _take_off(floor_table, top_m, 0.1, floor_r=0.9, seed=seed)
+    d = distances(ups)
+    assert not np.any(np.abs(d[~np.isnan(d)] - 0.1) > 0.02), d[~np.isnan(d)]
+    hover = distances([e for e in ups if e.t_s > start_s + 0.6])
+    assert np.mean(np.abs(hover - 0.1) <= 0.01) >= 0.9
+
+
 @pytest.mark.parametrize("seed", [81, 82])
 def test_a_weak_floor_followed_from_take_off_does_not_move_onto_a_wall_beside_it(floor_table, seed):
     """A climb to 1.0 m above a floor of R 0.6, a wall 1.0 m ahead: their apparent

@@ -1428,6 +1428,7 @@ class DefaultEstimator(StreamingEstimator):
         #: not): the window still holds the floor where it was.
         self._apparent_seen: deque = deque()
         self._smear_cells: tuple | None = None
+        self._smear_span_m: tuple | None = None
         self._reseed_offset_m: float | None = None
         #: The floor under the calibration recordings (``calibrate --height-m``) is in
         #: every row of the table: flown at another height, it leaves its own ripple,
@@ -2043,6 +2044,18 @@ class DefaultEstimator(StreamingEstimator):
                                            floor_quality=floor[2])
         busy = floor_cells + ([(lo, hi)] if lo is not None else [])
         fl["others_m"] = self._others(t_s, z_plain, thr, busy)
+        span = self._smear_span_m
+        near_m = 2 * IMAGE_TOLERANCE_M
+        if tracked is not None and span is not None \
+                and span[0] - near_m <= gated.distance_m <= span[1] + near_m:
+            # The floor's apparent distance swept the wall's cells within the window (a
+            # climb or a descent): for part of the window they held the floor's ripple,
+            # and the peak there is the wall and the floor together. No distance, but
+            # the track goes on as measured (dropping the measurement instead let the
+            # floor take the track over). In a take-off past a wall 0.10 m ahead the
+            # track stayed with the floor's ripple and read it as the wall from 0.27 m
+            # up to 0.62 m (test_floor.py's climb past a near wall).
+            tracked, same = None, True
         if tracked is None:
             reason = "wall and floor at the same apparent distance" if same \
                 else "no wall detected"
@@ -2352,7 +2365,7 @@ class DefaultEstimator(StreamingEstimator):
         self._note_height(t_s, prior)
         if prior is None:
             self._apparent_seen.clear()
-            self._smear_cells = None
+            self._smear_cells = self._smear_span_m = None
         if prior is not None:
             h = max(prior[0] + self._height_offset_m, 0.01)
             dh = 0.005
@@ -2544,6 +2557,7 @@ class DefaultEstimator(StreamingEstimator):
         hi = max(c for _, c in seen)
         self._smear_cells = self._cells(0.5 * (lo + hi), 0.5 * (hi - lo) + half_m) \
             if hi - lo > half_m else None
+        self._smear_span_m = (lo, hi) if hi - lo > half_m else None
 
     def _note_height(self, t_s: float, prior) -> None:
         """Keep the heights told over the floor's long window (none without one)."""
