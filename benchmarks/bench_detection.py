@@ -68,7 +68,7 @@ from companion.estimation.spectra import hann_periodic  # noqa: E402
 from sim.acoustics import Geometry, SourceParams, image_path_gain_delay  # noqa: E402
 from sim.real import add_reflection, load_real_recording  # noqa: E402
 from sim.worlds import (RotorLayout, Wall, compose_microphone, distance_for_ratio,  # noqa: E402
-                        lowpass_reflection, reflection_ratio, render_rotor_sources, rotor_paths)
+                        render_rotor_sources, rotor_paths)
 
 FS_HZ = 44100
 MIC_NOISE_DBFS = -72.0

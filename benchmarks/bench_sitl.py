@@ -425,7 +425,6 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict,
         t_mode = time.monotonic()
         gcs.command(mm.MAV_CMD_DO_SET_MODE, (1, COPTER_LOITER))
         time.sleep(2.0)
-        t_end = time.monotonic()
     finally:
         for close in reversed(closers):
             close()

@@ -11,8 +11,6 @@ autopilot, no microphone, it must answer all the same).
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import threading
 import time
 
@@ -20,7 +18,7 @@ import pytest
 
 from gcs import GroundStation, mavlink
 from test_companion_run import START_TIMEOUT_S, free_udp_port, wait_for
-from test_peers import (SEED, SPEED, WALL_M, Run, assert_reading_at_the_wall, console,
+from test_peers import (SEED, WALL_M, Run, assert_reading_at_the_wall, console,
                         mavproxy_output, needs_mavproxy, stop_sim, wait_output)
 
 from companion.process.params import PARAMETERS

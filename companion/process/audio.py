@@ -60,6 +60,7 @@ The sources here
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -486,8 +487,7 @@ class StdinSource(BaseAudioSource):
             # in BufferedReader.read holds the buffer's lock, and the interpreter aborts
             # at exit when a daemon thread still holds it ("could not acquire lock for
             # <stdin> at interpreter shutdown"); os.read holds no Python lock.
-            def read(n):
-                return os.read(fd, n)
+            read = functools.partial(os.read, fd)
         carry = b""
         try:
             while not self._stop.is_set():
