@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import select
 import shutil
 import socket
@@ -466,7 +467,20 @@ def fly(binary: str, defaults: str, workdir: Path, seed: int, settings: dict,
     estimates = router.sent(mm.NamedValueFloat, t_engage)
     out["estimates_per_s_engaged"] = len([1 for s, m in estimates if m.name == "ACW_DIST"
                                           and s < t_mode]) / (t_mode - t_engage)
+    out["firmware"] = firmware_of(workdir)
     return out
+
+
+def firmware_of(workdir: Path) -> str:
+    """The firmware's version string from SITL's own dataflash log in ``workdir``
+    (its first ``MSG``, e.g. ``ArduCopter V4.5.7 (2a3dc4b7)``): wind and position
+    control differ between releases, and the figures with them."""
+    for log_path in sorted((workdir / "logs").glob("*.BIN")):
+        found = re.search(rb"ArduCopter V[0-9][0-9A-Za-z.\-]* \([0-9a-f]+\)",
+                          log_path.read_bytes())
+        if found:
+            return found.group().decode("ascii")
+    return "version not in its log"
 
 
 # ------------------------------------------------------------------ the wind response
@@ -738,7 +752,8 @@ def main() -> int:
         lines.append(f"| {label} ({text}) | "
                      + " / ".join(f"{v * scale:.{digits}f}" for v in values)
                      + f" {unit} | {worst * scale:.{digits}f} {unit} | {met} |")
-    body = (f"{args.runs} flights of ArduCopter SITL (`{Path(binary).name}`, defaults "
+    firmware = ", ".join(sorted({r["firmware"] for r in results}))
+    body = (f"{args.runs} flights of ArduCopter SITL (`{Path(binary).name}`, {firmware}, defaults "
             f"`{defaults}`), the companion on SERIAL1 through a UDP router, a virtual wall "
             f"{START_M} m ahead, hold {HOLD_M} m; settings {args.set or 'the defaults'}; "
             f"{time.perf_counter() - t0:.0f} s in all. "
