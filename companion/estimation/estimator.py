@@ -408,8 +408,14 @@ def taper_alpha_of(config: "EstimatorConfig", table=None) -> float:
     if config.taper_alpha is not None:
         return float(config.taper_alpha)
     if table is not None:
-        return float(table.cfar.get("taper_alpha", 1.0))
+        return table_taper_alpha(table)
     return TAPER_ALPHA_DEFAULT
+
+
+def table_taper_alpha(table) -> float:
+    """The band taper ``table``'s thresholds were learned with (tables made before it
+    was recorded: Hann's, 1)."""
+    return float(table.cfar.get("taper_alpha", 1.0))
 
 
 def band_taper(n_bins: int, alpha: float) -> np.ndarray:
@@ -1305,7 +1311,7 @@ class DefaultEstimator(StreamingEstimator):
             config = replace(config, source_axial_m=s_m, source_lateral_m=h_m)
         # The table's thresholds were learned with its own band taper (tables without
         # the key: Hann's); another taper has another null.
-        taper_cal = float(table.cfar.get("taper_alpha", 1.0))
+        taper_cal = table_taper_alpha(table)
         if config.taper_alpha is None:
             config = replace(config, taper_alpha=taper_cal)
         elif taper_cal != config.taper_alpha:
@@ -2555,9 +2561,11 @@ class DefaultEstimator(StreamingEstimator):
             seen.popleft()
         lo = min(c for _, c in seen)
         hi = max(c for _, c in seen)
-        self._smear_cells = self._cells(0.5 * (lo + hi), 0.5 * (hi - lo) + half_m) \
-            if hi - lo > half_m else None
-        self._smear_span_m = (lo, hi) if hi - lo > half_m else None
+        if hi - lo > half_m:
+            self._smear_span_m = (lo, hi)
+            self._smear_cells = self._cells(0.5 * (lo + hi), 0.5 * (hi - lo) + half_m)
+        else:
+            self._smear_span_m = self._smear_cells = None
 
     def _note_height(self, t_s: float, prior) -> None:
         """Keep the heights told over the floor's long window (none without one)."""
