@@ -335,6 +335,24 @@ def test_a_push_the_setpoints_do_not_explain_is_answered_away_from_the_wall():
     assert all(c.velocity_m_s == 0.0 and c.dist_m_s == 0.0 for c in cmds)
 
 
+def test_a_push_at_the_wall_is_answered_beyond_the_speed_limit_and_a_push_away_is_not():
+    # A vehicle blown at the wall at 0.4 m/s that does not answer: the command backs
+    # away beyond max_speed_m_s (by at most the feed-forward's limit, which is
+    # max_speed_m_s with odometry "position"), and gets there faster than the normal
+    # slew rate would allow. Blown away from the wall it never asks for more than
+    # max_speed_m_s toward it.
+    config = replace(TUNED, kp_1_s=0.0, ki_1_s2=0.0, kd=0.0, ff=0.0, kdist=2.0,
+                     max_speed_m_s=0.3, max_accel_m_s2=1.0, odometry="position")
+    cmds = _push(config, 1.0, lambda t, c: 0.4, position=False)
+    v = np.array([c.velocity_m_s for c in cmds])
+    assert v.min() < -config.max_speed_m_s - 0.1
+    assert v.min() >= -2 * config.max_speed_m_s - 1e-9
+    normal_step = config.max_accel_m_s2 * PERIOD_S
+    assert np.min(np.diff(v)) < -1.5 * normal_step
+    cmds = _push(config, 1.0, lambda t, c: -0.4, position=False)
+    assert max(c.velocity_m_s for c in cmds) <= config.max_speed_m_s + 1e-9
+
+
 def test_a_vehicle_that_follows_its_setpoints_is_no_disturbance():
     # The vehicle answers the setpoints as the model does (its delay and lag) while P
     # steps it toward the wall: what it does is explained, the term stays 0.

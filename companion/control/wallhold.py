@@ -105,8 +105,9 @@ class WallHoldConfig:
     kd: float = 0.3
     ff: float = 1.0
     # Against a gust: 3 m/s toward the wall pushed ArduCopter SITL 14 cm closer with
-    # kdist 0, 8-9 cm with 1.2 (benchmarks/results/sitl-arducopter.md).
-    kdist: float = 1.2
+    # kdist 0, 8-9 cm with 1.2 (benchmarks/results/sitl-arducopter.md); on V4.5.7,
+    # with the push answered beyond max_speed_m_s, 10 cm with 1.2 and 8-9 cm with 1.6.
+    kdist: float = 1.6
     max_speed_m_s: float = 0.3
     # PX4 SIH's EKF velocity wanders 0.1-0.6 m/s off the truth for seconds
     # (benchmarks/results/sitl-px4.md); 0.3 (max_speed_m_s) could not compensate it.
@@ -237,8 +238,13 @@ RESPONSE_TAU_S = 0.35
 DISTURBANCE_DEADBAND_M_S = 0.03
 
 #: Slowing the commanded velocity toward zero may be this many times faster than
-#: ``max_accel_m_s2`` (speeding up is never).
+#: ``max_accel_m_s2``; so may backing away from a push toward the wall (a disturbance
+#: term beyond FAST_PUSH_M_S, m/s, away): on ArduCopter V4.5.7 SITL a 3 m/s gust came
+#: 10 cm closer within 0.6 s, while the slew limit let the answer grow by 0.1 m/s per
+#: 0.1 s. Below it (a calm hold's small pushes) the normal rate: faster there added
+#: ~0.1 cm to the hold's RMS.
 BRAKE_ACCEL_FACTOR = 3.0
+FAST_PUSH_M_S = 0.05
 
 
 class HoldState(str, enum.Enum):
@@ -880,6 +886,11 @@ class WallHoldController:
         # bias compensated and may back away; it never closes in on the wall.
         blind = state is HoldState.COASTING and cfg.odometry == "velocity"
 
+        # A push toward the wall is answered beyond the speed limit (away only, within
+        # ff_limit_m_s more): on ArduCopter V4.5.7 SITL a 3 m/s gust held the command at
+        # -max_speed_m_s for most of its 3 s and came to 0.22 m of the wall.
+        away = min(g, 0.0)
+
         def limited(closing: float) -> tuple[float, float]:
             """(command, the sum of the terms) for the closing terms."""
             # The closing speed asked for is limited (what the estimator follows), the
@@ -887,6 +898,7 @@ class WallHoldController:
             asked = min(closing, 0.0) if blind else closing
             out = _clip(asked, cfg.max_speed_m_s) + ff if cfg.odometry == "velocity" \
                 else _clip(asked + ff, cfg.max_speed_m_s)
+            out += away
             step = cfg.max_accel_m_s2 * dt_s
             # Slowing down (toward zero, not through it) may go faster: a late stop
             # near a wall costs more than a brisk one, and the autopilot limits its own
@@ -902,7 +914,7 @@ class WallHoldController:
             prev, want = self._command_m_s - base, out - base
             slowing = prev != 0.0 and want * prev >= 0.0 and abs(want) < abs(prev)
             through = base != 0.0 and want * prev < 0.0
-            if slowing or harder or through:
+            if slowing or harder or through or away < -FAST_PUSH_M_S:
                 step *= BRAKE_ACCEL_FACTOR
             if harder:
                 want = min(want, max(prev - step, -(cfg.max_speed_m_s + self._ff_limit_m_s())
@@ -912,10 +924,10 @@ class WallHoldController:
                 # Past zero (the vehicle stops relative to the wall) the normal rate.
                 moved = math.copysign(min(abs(moved), step / BRAKE_ACCEL_FACTOR), moved)
             out = moved + base
-            return (min(out, 0.0) if too_close else out), closing + ff
+            return (min(out, 0.0) if too_close else out), closing + ff + away
 
         integral = min(self._integral_m_s, 0.0) if too_close else self._integral_m_s
-        out, total = limited(p + integral + d + g)
+        out, total = limited(p + integral + d + g - away)
         # Conditional integration: not while the output is held back in the direction
         # the error pushes, nor while the vehicle ignores the setpoints, nor while the
         # error is so large that P alone exceeds what I may add (a step of the set
@@ -925,7 +937,7 @@ class WallHoldController:
             integral = _clip(integral + cfg.ki_1_s2 * e_m * dt_s, cfg.integral_limit_m_s)
             if too_close:
                 integral = min(integral, 0.0)
-            out, total = limited(p + integral + d + g)
+            out, total = limited(p + integral + d + g - away)
         self._integral_m_s = integral
         self._command_m_s = out
         self._commands.append((now_s, out))
@@ -959,7 +971,9 @@ class WallHoldController:
         self._model_t_s = now_s
         unexplained = velocity - self._model_m_s
         push = math.copysign(max(abs(unexplained) - DISTURBANCE_DEADBAND_M_S, 0.0), unexplained)
-        return _clip(-cfg.kdist * push, cfg.max_speed_m_s)
+        # Toward the wall within the speed limit; away within the feed-forward's too.
+        return float(np.clip(-cfg.kdist * push, -(cfg.max_speed_m_s + self._ff_limit_m_s()),
+                             cfg.max_speed_m_s))
 
 
 class PaperServoController(WallHoldController):
