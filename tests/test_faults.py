@@ -380,7 +380,11 @@ def test_the_fault_clears_when_the_audio_is_usable_again(audio_run):
         assert beats and set(beats) == {mm.MAV_STATE_ACTIVE}, (name, beats)
     # No wall (with an offset) is not a fault: the sensor is fine, there is nothing to see.
     beats = [hb.system_status for hb in _segment(run, "no wall + DC", mm.Heartbeat)]
-    assert beats and set(beats) == {mm.MAV_STATE_ACTIVE}, beats
+    # (Failed 1 in 7 full runs with a CRITICAL last beat: what the companion said then
+    # tells which fault it saw.)
+    said = [(round(t - run.bounds["no wall + DC"][0], 2), m.text)
+            for t, m, *_ in run.ap.received(mm.StatusText, *run.bounds["no wall + DC"])]
+    assert beats and set(beats) == {mm.MAV_STATE_ACTIVE}, (beats, said)
 
 
 def drive_companion(table, source) -> list:
