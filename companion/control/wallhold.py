@@ -101,7 +101,12 @@ class WallHoldConfig:
     # there at +-15 cm (its velocity loop lags ~0.3 s); kp 1.5 / kd 0.3 settles in
     # 1.5 s.
     kp_1_s: float = 1.5
-    ki_1_s2: float = 0.5
+    # 0: both autopilots integrate on their own. ArduCopter's GUIDED flies a position
+    # target that integrates the setpoints; with 0.5 the integral wound to -0.6 cm/s
+    # after the approach's overshoot on V4.5.7 SITL and the vehicle drifted 1 cm away
+    # for seconds (hold RMS 0.43 / 0.56 / 0.44 cm, 0.23 / 0.34 / 0.33 with 0). PX4
+    # SIH's hold (3.4-4.0 cm with 0.5, 3.2-3.9 with 0) is its EKF velocity's wander.
+    ki_1_s2: float = 0.0
     kd: float = 0.3
     ff: float = 1.0
     # Against a gust: 3 m/s toward the wall pushed ArduCopter SITL 14 cm closer with
