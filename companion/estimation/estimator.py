@@ -963,14 +963,15 @@ def _cis32(phase: np.ndarray) -> np.ndarray:
 def _fft_rows(x: np.ndarray, n: int) -> np.ndarray:
     """The ``n``-point FFT of each row of ``x``, shape ``(rows, n)``, complex64 in and out.
 
-    ``scipy.fft``, not ``numpy.fft``: on these stacked single-precision rows it is 2
-    (7 x 2048) to 6 (9 x 4096) times faster. Imported here, on first use, because
-    importing it costs about 0.2 s of CPU (its array-API layer), more than ``companion
-    estimate`` spends estimating a 10 s WAV, and only the searches with no wall tracked
-    need it.
+    ``numpy.fft``, not ``scipy.fft``: on these stacked single-precision rows scipy's is
+    1.6 (7 x 915 -> 2048: 51 against 81 us) to 4 (9 x 1830 -> 4096) times faster, but
+    importing ``scipy.fft`` costs 0.15-0.17 s of CPU (its array-API layer walks numpy,
+    importing ``numpy.f2py`` and ``charset_normalizer``): 1.5 % of a 10 s WAV's
+    ``companion estimate``, against the 30 us a search with no wall tracked loses per
+    update (0.06 % of the audio at 20 updates a second).
     """
-    import scipy.fft
-    return scipy.fft.fft(x, n=n, axis=1)
+    # numpy < 2 transforms in double precision; the callers' arithmetic is single.
+    return np.fft.fft(x, n=n, axis=1).astype(np.complex64, copy=False)
 
 
 try:
