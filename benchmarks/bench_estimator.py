@@ -300,7 +300,7 @@ def main(argv=None):
         subprocess.run([sys.executable, "-m", "compileall", "-q", str(tree / "companion"),
                         str(tree / "mavlink_bridge")], check=True, stdout=subprocess.DEVNULL)
         # The wall at 0.3 m, and no wall for the default: with nothing tracked it runs
-        # the moving walls' acquisition, whose first use imports scipy.fft (~0.2 s).
+        # the moving walls' acquisition (the whole range searched in every update).
         for seconds_long, x_long, methods, what in (
                 (60, x, ("default", "paper"), ""), (10, x, ("default", "paper"), ""),
                 (10, recs[(BETWEEN, None)], ("default",), ", no wall")):
