@@ -379,9 +379,12 @@ def test_the_fault_clears_when_the_audio_is_usable_again(audio_run):
         beats = [hb.system_status for hb in _segment(run, name, mm.Heartbeat, after_start_s=1.5)]
         assert beats and set(beats) == {mm.MAV_STATE_ACTIVE}, (name, beats)
     # No wall (with an offset) is not a fault: the sensor is fine, there is nothing to see.
-    beats = [hb.system_status for hb in _segment(run, "no wall + DC", mm.Heartbeat)]
-    # (Failed 1 in 7 full runs with a CRITICAL last beat: what the companion said then
-    # tells which fault it saw.)
+    # Up to the segment's last 0.1 s: the feeder writes each block at the time of its
+    # first sample, so the next segment's digital silence may be heard (and beaten as
+    # CRITICAL) up to a block before this one ends. Without the margin this failed 1 in
+    # 7 runs, the companion saying "digital silence" 1.98 s into this 2 s segment.
+    beats = [hb.system_status
+             for hb in _segment(run, "no wall + DC", mm.Heartbeat, before_end_s=0.1)]
     said = [(round(t - run.bounds["no wall + DC"][0], 2), m.text)
             for t, m, *_ in run.ap.received(mm.StatusText, *run.bounds["no wall + DC"])]
     assert beats and set(beats) == {mm.MAV_STATE_ACTIVE}, (beats, said)
