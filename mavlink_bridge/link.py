@@ -478,27 +478,11 @@ def _resolve_ipv4(host: str, port: int) -> tuple[str, int]:
     return info[0][4][0], port
 
 
-class _UdpIn(_Transport):
-    datagram = True
+class _OneSocket(_Transport):
+    """A transport over one non-blocking socket, ``None`` while closed."""
 
-    def __init__(self, host: str, port: int):
-        self._bind = (host, port)
+    def __init__(self):
         self._sock: socket.socket | None = None
-        self._peers: dict[tuple, float] = {}
-        self._latest_peer = None
-        self.description = f"udpin {host}:{port}"
-
-    def open(self) -> None:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            # No SO_REUSEADDR (pymavlink sets it): on Linux it lets a second process bind
-            # the same UDP port and silently steal datagrams; "address in use" is better.
-            sock.bind(_resolve_ipv4(*self._bind))
-            sock.setblocking(False)
-        except BaseException:
-            sock.close()
-            raise
-        self._sock = sock
 
     def close(self) -> None:
         if self._sock is not None:
@@ -512,19 +496,64 @@ class _UdpIn(_Transport):
     def filenos(self) -> list[int]:
         return [self._sock.fileno()]
 
-    def read(self, ready):
-        chunks = []
+    def local_address(self):
+        return self._sock.getsockname()[:2] if self._sock is not None else None
+
+
+class _UdpSocket(_OneSocket):
+    """What ``udpin`` and ``udpout`` share: one datagram socket."""
+
+    datagram = True
+
+    def _bind(self, address: tuple[str, int]) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            # No SO_REUSEADDR (pymavlink sets it): on Linux it lets a second process bind
+            # the same UDP port and silently steal datagrams; "address in use" is better.
+            sock.bind(address)
+            sock.setblocking(False)
+        except BaseException:
+            sock.close()
+            raise
+        self._sock = sock
+
+    def _datagrams(self):
+        """Every datagram waiting now, as ``(data, sender address)``."""
         while True:
             try:
-                data, addr = self._sock.recvfrom(_UDP_MAX_DATAGRAM)
+                yield self._sock.recvfrom(_UDP_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
-                return chunks
+                return
             except ConnectionRefusedError:
-                continue
-            now = time.monotonic()
-            self._peers[addr] = now
+                continue   # ICMP port unreachable from an earlier send: nobody listening yet
+
+    def _send_to(self, frame: bytes, address) -> None:
+        try:
+            self._sock.sendto(frame, address)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            pass
+        except OSError as exc:
+            log.debug("%s: sendto %s failed: %s", self.description, address, exc)
+
+
+class _UdpIn(_UdpSocket):
+    def __init__(self, host: str, port: int):
+        super().__init__()
+        self._bind_to = (host, port)
+        self._peers: dict[tuple, float] = {}
+        self._latest_peer = None
+        self.description = f"udpin {host}:{port}"
+
+    def open(self) -> None:
+        self._bind(_resolve_ipv4(*self._bind_to))
+
+    def read(self, ready):
+        chunks = []
+        for data, addr in self._datagrams():
+            self._peers[addr] = time.monotonic()
             self._latest_peer = addr
             chunks.append((data, True))
+        return chunks
 
     def write(self, frame: bytes) -> bool:
         if self._latest_peer is None:
@@ -532,72 +561,27 @@ class _UdpIn(_Transport):
         now = time.monotonic()
         peers = [a for a, t in self._peers.items() if now - t < UDP_PEER_TIMEOUT_S] or [self._latest_peer]
         for addr in peers:
-            try:
-                self._sock.sendto(frame, addr)
-            except (BlockingIOError, InterruptedError, ConnectionRefusedError):
-                pass
-            except OSError as exc:
-                log.debug("udpin sendto %s failed: %s", addr, exc)
+            self._send_to(frame, addr)
         return True
 
-    def local_address(self):
-        return self._sock.getsockname()[:2] if self._sock is not None else None
 
-
-class _UdpOut(_Transport):
-    datagram = True
-
+class _UdpOut(_UdpSocket):
     def __init__(self, host: str, port: int):
+        super().__init__()
         self._dest_spec = (host, port)
         self._dest = None
-        self._sock: socket.socket | None = None
         self.description = f"udpout {host}:{port}"
 
     def open(self) -> None:
         self._dest = _resolve_ipv4(*self._dest_spec)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind(("127.0.0.1" if self._dest[0].startswith("127.") else "0.0.0.0", 0))
-            sock.setblocking(False)
-        except BaseException:
-            sock.close()
-            raise
-        self._sock = sock
-
-    def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-
-    @property
-    def up(self) -> bool:
-        return self._sock is not None
-
-    def filenos(self) -> list[int]:
-        return [self._sock.fileno()]
+        self._bind(("127.0.0.1" if self._dest[0].startswith("127.") else "0.0.0.0", 0))
 
     def read(self, ready):
-        chunks = []
-        while True:
-            try:
-                data, _ = self._sock.recvfrom(_UDP_MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                return chunks
-            except ConnectionRefusedError:
-                continue   # ICMP port unreachable from an earlier send: nobody listening yet
-            chunks.append((data, True))
+        return [(data, True) for data, _ in self._datagrams()]
 
     def write(self, frame: bytes) -> bool:
-        try:
-            self._sock.sendto(frame, self._dest)
-        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
-            pass
-        except OSError as exc:
-            log.debug("udpout sendto %s failed: %s", self._dest, exc)
+        self._send_to(frame, self._dest)
         return True
-
-    def local_address(self):
-        return self._sock.getsockname()[:2] if self._sock is not None else None
 
 
 def _send_all(sock: socket.socket, frame: bytes) -> None:
@@ -629,12 +613,12 @@ def _recv_stream(sock: socket.socket) -> bytes:
     return data
 
 
-class _TcpClient(_Transport):
+class _TcpClient(_OneSocket):
     reconnectable = True
 
     def __init__(self, host: str, port: int):
+        super().__init__()
         self._addr = (host, port)
-        self._sock: socket.socket | None = None
         self.description = f"tcp {host}:{port}"
 
     def open(self) -> None:
@@ -643,18 +627,6 @@ class _TcpClient(_Transport):
         sock.setblocking(False)
         self._sock = sock
 
-    def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-
-    @property
-    def up(self) -> bool:
-        return self._sock is not None
-
-    def filenos(self) -> list[int]:
-        return [self._sock.fileno()]
-
     def read(self, ready):
         data = _recv_stream(self._sock)
         return [(data, False)] if data else []
@@ -662,9 +634,6 @@ class _TcpClient(_Transport):
     def write(self, frame: bytes) -> bool:
         _send_all(self._sock, frame)
         return True
-
-    def local_address(self):
-        return self._sock.getsockname()[:2] if self._sock is not None else None
 
 
 class _TcpServer(_Transport):
