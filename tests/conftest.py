@@ -27,6 +27,7 @@ Fixtures
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 import socket
 from dataclasses import dataclass
@@ -54,6 +55,16 @@ WALL_SECONDS = 3.0
 SEED = 71000
 #: The real recording, found relative to the repository (``../shared`` beside it).
 REAL_WAV = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "allMotors_70_mic1.wav"
+
+
+@pytest.fixture
+def portaudio_installed():
+    """Skip without PortAudio, except in CI, whose .ci/run installs it (a test of the
+    real sounddevice -> PortAudio path must not pass by skipping there)."""
+    if ctypes.util.find_library("portaudio") is None:
+        if os.environ.get("CI"):
+            pytest.fail("PortAudio is missing although .ci/run installs libportaudio2")
+        pytest.skip("PortAudio is not installed (apt-get install libportaudio2)")
 
 
 @pytest.fixture(scope="session")

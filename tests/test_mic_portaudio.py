@@ -28,7 +28,6 @@ Facts of this device the tests rely on (checked with alsa-lib 1.2.8, PortAudio
 
 from __future__ import annotations
 
-import ctypes.util
 import json
 import os
 import subprocess
@@ -44,13 +43,8 @@ BLOCK = 1024
 
 
 
-@pytest.fixture(autouse=True)
-def _portaudio_installed():
-    """Skip without PortAudio, except in CI, whose .ci/run installs it."""
-    if ctypes.util.find_library("portaudio") is None:
-        if os.environ.get("CI"):
-            pytest.fail("PortAudio is missing although .ci/run installs libportaudio2")
-        pytest.skip("PortAudio is not installed (apt-get install libportaudio2)")
+#: Skip without PortAudio, except in CI, whose .ci/run installs it (conftest).
+pytestmark = pytest.mark.usefixtures("portaudio_installed")
 
 
 # --- set-up of the simulated microphones ----------------------------------------------

@@ -27,7 +27,6 @@ Every subprocess has a timeout and is killed in teardown; ports are ephemeral, o
 
 from __future__ import annotations
 
-import ctypes.util
 import os
 import select
 import signal
@@ -55,13 +54,8 @@ DUTY = 0.50
 CHUNK = 2048
 
 
-@pytest.fixture(autouse=True)
-def _portaudio_installed():
-    """Skip without PortAudio, except in CI, whose .ci/run installs it."""
-    if ctypes.util.find_library("portaudio") is None:
-        if os.environ.get("CI"):
-            pytest.fail("PortAudio is missing although .ci/run installs libportaudio2")
-        pytest.skip("PortAudio is not installed (apt-get install libportaudio2)")
+#: Skip without PortAudio, except in CI, whose .ci/run installs it (conftest).
+pytestmark = pytest.mark.usefixtures("portaudio_installed")
 
 
 # --- the simulated microphone ------------------------------------------------------------
