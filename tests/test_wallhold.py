@@ -261,6 +261,25 @@ def test_no_integration_while_saturated_toward_the_error():
     assert cmds[-1].i_m_s == pytest.approx(TUNED.ki_1_s2 * 0.006 * 5.0, rel=0.05)
 
 
+@pytest.mark.parametrize("odometry, ki_1_s2, expected_1_s2", [
+    ("position", wh.KI_AUTO, 0.0),        # ArduCopter: its position target integrates
+    ("auto", wh.KI_AUTO, 0.0),            # unresolved "auto" is "position" here too
+    ("velocity", wh.KI_AUTO, wh.KI_VELOCITY_ODOMETRY_1_S2),   # PX4: its EKF velocity's bias
+    ("position", 0.8, 0.8),               # a gain that is set is the gain
+    ("velocity", 0.0, 0.0),
+])
+def test_the_default_integral_is_on_only_where_the_autopilot_flies_the_setpoints_on_its_velocity(
+        odometry, ki_1_s2, expected_1_s2):
+    assert WallHoldConfig().ki_1_s2 == wh.KI_AUTO
+    config = replace(TUNED, ki_1_s2=ki_1_s2, odometry=odometry)
+    assert wh.integral_gain_1_s2(config) == expected_1_s2
+    # The controller integrates with it: 6 mm outside the deadband for 5 s.
+    d = config.distance_m + config.deadband_m + 0.006
+    cmds = drive(holding(config, distance_m=d), 0.0, 5.0, d)
+    assert not any(c.saturated for c in cmds[5:])
+    assert cmds[-1].i_m_s == pytest.approx(expected_1_s2 * 0.006 * 5.0, rel=0.05, abs=1e-12)
+
+
 def test_integrator_frozen_while_the_vehicle_does_not_follow():
     config = replace(TUNED, ki_1_s2=2.0)
     d = config.distance_m + 0.012
@@ -763,7 +782,7 @@ def test_set_config_keeps_state_and_applies_new_limits():
 
 @pytest.mark.parametrize("key, value", [
     ("distance_m", 0.1), ("distance_m", float("nan")), ("min_safe_m", -0.1),
-    ("kp_1_s", -1.0), ("ki_1_s2", 21.0), ("kd", -0.5), ("ff", 3.0),
+    ("kp_1_s", -1.0), ("ki_1_s2", 21.0), ("ki_1_s2", -0.5), ("kd", -0.5), ("ff", 3.0),
     ("max_speed_m_s", 0.0), ("max_accel_m_s2", 0.0), ("deadband_m", 0.6),
     ("integral_limit_m_s", -0.1), ("lost_timeout_s", 0.0), ("brake_s", 11.0),
     ("rate_hz", 5.0), ("ff_limit_m_s", -0.1), ("ff_limit_m_s", 6.0),

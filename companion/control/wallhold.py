@@ -32,7 +32,9 @@ class WallHoldConfig:
     kp_1_s : float
         Proportional gain, (m/s) per m of distance error.
     ki_1_s2 : float
-        Integral gain, (m/s) per m·s.
+        Integral gain, (m/s) per m·s; :data:`KI_AUTO` (-1, the default): by the
+        odometry, 0 for ``"position"`` and 0.5 for ``"velocity"``
+        (:func:`integral_gain_1_s2`).
     kd : float
         Derivative gain on the measured rate of the distance, (m/s) per (m/s).
     ff : float
@@ -101,12 +103,14 @@ class WallHoldConfig:
     # there at +-15 cm (its velocity loop lags ~0.3 s); kp 1.5 / kd 0.3 settles in
     # 1.5 s.
     kp_1_s: float = 1.5
-    # 0: both autopilots integrate on their own. ArduCopter's GUIDED flies a position
-    # target that integrates the setpoints; with 0.5 the integral wound to -0.6 cm/s
-    # after the approach's overshoot on V4.5.7 SITL and the vehicle drifted 1 cm away
-    # for seconds (hold RMS 0.43 / 0.56 / 0.44 cm, 0.23 / 0.34 / 0.33 with 0). PX4
-    # SIH's hold (3.4-4.0 cm with 0.5, 3.2-3.9 with 0) is its EKF velocity's wander.
-    ki_1_s2: float = 0.0
+    # KI_AUTO: by the odometry (integral_gain_1_s2). ArduCopter's GUIDED flies a
+    # position target that integrates the setpoints: with 0.5 the integral wound to
+    # -0.6 cm/s after the approach's overshoot on V4.5.7 SITL and the vehicle drifted
+    # 1 cm away for seconds (hold RMS 0.43 / 0.56 / 0.44 cm, 0.23 / 0.34 / 0.33 with
+    # 0). PX4's OFFBOARD flies them on its EKF velocity, whose bias only the integral
+    # takes out of the mean: 6 SIH flights each, mean error -0.3-3.7 cm (median 0.5)
+    # with 0.5, 0.3-4.8 cm (median 2.0) with 0.
+    ki_1_s2: float = -1.0
     kd: float = 0.3
     ff: float = 1.0
     # Against a gust: 3 m/s toward the wall pushed ArduCopter SITL 14 cm closer with
@@ -136,7 +140,7 @@ class WallHoldConfig:
             "distance_m": 0.0 < self.distance_m <= 20.0 and self.distance_m > self.min_safe_m,
             "min_safe_m": 0.0 <= self.min_safe_m < 20.0,
             "kp_1_s": 0.0 <= self.kp_1_s <= 20.0,
-            "ki_1_s2": 0.0 <= self.ki_1_s2 <= 20.0,
+            "ki_1_s2": self.ki_1_s2 == KI_AUTO or 0.0 <= self.ki_1_s2 <= 20.0,
             "kd": 0.0 <= self.kd <= 20.0,
             "ff": 0.0 <= self.ff <= 2.0,
             "kdist": 0.0 <= self.kdist <= 5.0,
@@ -163,6 +167,26 @@ WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
 CONTROLLERS = ("default", "paper")
 #: What ``wallhold.odometry`` may say the autopilot flies its setpoints on.
 ODOMETRIES = ("auto", "position", "velocity")
+#: ``wallhold.ki_1_s2`` meaning "by the odometry" (:func:`integral_gain_1_s2`).
+KI_AUTO = -1.0
+#: The integral gain :data:`KI_AUTO` gives where the autopilot flies the setpoints on
+#: its velocity (``odometry = "velocity"``: PX4), (m/s) per m·s.
+KI_VELOCITY_ODOMETRY_1_S2 = 0.5
+
+
+def integral_gain_1_s2(config: WallHoldConfig) -> float:
+    """The integral gain ``config`` asks for, (m/s) per m·s.
+
+    ``ki_1_s2`` itself, or for :data:`KI_AUTO` none where the autopilot integrates the
+    setpoints itself (``odometry`` ``"position"``, ArduCopter's GUIDED position target;
+    ``"auto"`` unresolved counts as that, as elsewhere in this controller) and
+    :data:`KI_VELOCITY_ODOMETRY_1_S2` where it flies them on its EKF velocity
+    (``"velocity"``, PX4's OFFBOARD), whose bias the proportional term alone leaves as
+    a standing error of bias / ``kp_1_s``.
+    """
+    if config.ki_1_s2 != KI_AUTO:
+        return config.ki_1_s2
+    return KI_VELOCITY_ODOMETRY_1_S2 if config.odometry == "velocity" else 0.0
 
 #: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
 EVENT_MAX_CHARS = 45
@@ -939,7 +963,8 @@ class WallHoldController:
         # distance would wind it up, and it would take kp/ki seconds to unwind).
         if (not self._not_followed and not (total - out) * e_m > 0.0
                 and abs(p) <= cfg.integral_limit_m_s):
-            integral = _clip(integral + cfg.ki_1_s2 * e_m * dt_s, cfg.integral_limit_m_s)
+            integral = _clip(integral + integral_gain_1_s2(cfg) * e_m * dt_s,
+                             cfg.integral_limit_m_s)
             if too_close:
                 integral = min(integral, 0.0)
             out, total = limited(p + integral + d + g - away)
