@@ -188,6 +188,7 @@ def integral_gain_1_s2(config: WallHoldConfig) -> float:
         return config.ki_1_s2
     return KI_VELOCITY_ODOMETRY_1_S2 if config.odometry == "velocity" else 0.0
 
+
 #: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
 EVENT_MAX_CHARS = 45
 #: The vehicle "does not follow" when its velocity differs from the commands by more
