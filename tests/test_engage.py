@@ -8,8 +8,7 @@ from companion.process.config import CompanionConfig, merge
 from companion.control.engage import MAV_CMD_USER_1, PositionSetpoint, Setpoint, WallHoldSupervisor
 from companion.process.app import setpoint_message
 from companion.process.vehicle import VehicleState
-from companion.control.wallhold import (KI_VELOCITY_ODOMETRY_1_S2, HoldState, Measurement,
-                                        integral_gain_1_s2)
+from companion.control.wallhold import AUTO_GAINS, HoldState, Measurement, gain
 from mavlink_bridge import messages as m
 
 GUIDED, LOITER = 4, 5
@@ -416,10 +415,11 @@ def test_odometry_auto_follows_the_autopilot_the_heartbeat_names(autopilot, give
     sup = WallHoldSupervisor(cfg)
     sup.step(0.0, vehicle, None, None)
     assert sup.controller.config.odometry == used
-    # The default integral follows it: none where a position target integrates.
-    ki_1_s2 = KI_VELOCITY_ODOMETRY_1_S2 if used == "velocity" else 0.0
-    assert integral_gain_1_s2(sup.controller.config) == ki_1_s2
+    # The default gains follow it: no integral where a position target integrates.
+    expected = AUTO_GAINS[used]
+    assert expected["ki_1_s2"] == (0.0 if used == "position" else 1.5)
+    assert {name: gain(sup.controller.config, name) for name in expected} == expected
     # A new configuration (a PARAM_SET) keeps the resolution.
     sup.set_config(cfg)
     assert sup.controller.config.odometry == used
-    assert integral_gain_1_s2(sup.controller.config) == ki_1_s2
+    assert {name: gain(sup.controller.config, name) for name in expected} == expected

@@ -432,10 +432,10 @@ def test_param_set_round_trip_persisted_to_the_config_file(direct):
         config.read_text()
     # A value the companion refuses: the echo is the value in use, with the reason.
     t0 = time.monotonic()
-    echo = gcs.param_set("ACW_HOLD_KP", -1.0)
+    echo = gcs.param_set("ACW_HOLD_KP", -2.0)
     assert echo is not None and echo.value == float32(1.2), echo
     assert wait_for(lambda: [h for h in gcs.heard("STATUSTEXT", t0, 191)
-                             if h.message.text == "ACW: ACW_HOLD_KP = -1.0 refused"], 2.0)
+                             if h.message.text == "ACW: ACW_HOLD_KP = -2.0 refused"], 2.0)
     assert read_config(config)["wallhold"]["kp_1_s"] == 1.2
 
 

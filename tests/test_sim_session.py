@@ -235,7 +235,7 @@ def test_companion_sim_tour_holds_through_a_gust_a_dropout_and_leaves_on_a_mode_
 
 def test_companion_sim_bad_options_are_one_line_errors(tmp_path):
     for args, words in ((["--speed", "100"], "--speed"), (["--duration", "1"], "--duration"),
-                        (["--set", "wallhold.kp_1_s=-1"], "wallhold.kp_1_s"),
+                        (["--set", "wallhold.kp_1_s=-2"], "wallhold.kp_1_s"),
                         (["--set", "nope"], "SECTION.KEY=VALUE")):
         proc, out = run_sim(tmp_path, *args, timeout_s=60)
         assert proc.returncode == 2, (args, proc.stderr)

@@ -262,17 +262,17 @@ def test_no_integration_while_saturated_toward_the_error():
 
 
 @pytest.mark.parametrize("odometry, ki_1_s2, expected_1_s2", [
-    ("position", wh.KI_AUTO, 0.0),        # ArduCopter: its position target integrates
-    ("auto", wh.KI_AUTO, 0.0),            # unresolved "auto" is "position" here too
-    ("velocity", wh.KI_AUTO, wh.KI_VELOCITY_ODOMETRY_1_S2),   # PX4: its EKF velocity's bias
+    ("position", wh.AUTO, 0.0),           # ArduCopter: its position target integrates
+    ("auto", wh.AUTO, 0.0),               # unresolved "auto" is "position" here too
+    ("velocity", wh.AUTO, 1.5),           # PX4: its EKF velocity's bias
     ("position", 0.8, 0.8),               # a gain that is set is the gain
     ("velocity", 0.0, 0.0),
 ])
 def test_the_default_integral_is_on_only_where_the_autopilot_flies_the_setpoints_on_its_velocity(
         odometry, ki_1_s2, expected_1_s2):
-    assert WallHoldConfig().ki_1_s2 == wh.KI_AUTO
+    assert WallHoldConfig().ki_1_s2 == wh.AUTO
     config = replace(TUNED, ki_1_s2=ki_1_s2, odometry=odometry)
-    assert wh.integral_gain_1_s2(config) == expected_1_s2
+    assert wh.gain(config, "ki_1_s2") == expected_1_s2
     # The controller integrates with it: 6 mm outside the deadband for 5 s.
     d = config.distance_m + config.deadband_m + 0.006
     cmds = drive(holding(config, distance_m=d), 0.0, 5.0, d)
@@ -570,7 +570,8 @@ def test_an_odometry_velocity_bias_is_compensated(bias_m_s):
     SIH's EKF velocity, benchmarks/results/sitl-px4.md), its position held true: the
     wall's apparent velocity in the odometry's frame is that bias, and the feed-forward
     (within ff_limit_m_s, beyond max_speed_m_s) tells the vehicle to stand still. With
-    the feed-forward limited to max_speed_m_s (as before) the hold cannot. This is
+    the feed-forward limited to max_speed_m_s (as before) and no integral (PX4's takes
+    out up to 0.15 m/s of what it leaves) the hold cannot. This is
     odometry "velocity" (PX4's set-up): the wall tracked in the frame of the velocity
     the autopilot flies on, whose offset from the position's rate is left in."""
     bias = lambda t_s: bias_m_s if t_s >= 4.0 else 0.0       # noqa: E731
@@ -580,7 +581,7 @@ def test_an_odometry_velocity_bias_is_compensated(bias_m_s):
     assert np.sqrt(np.mean((flight.after(7.0) - 0.4) ** 2)) < 0.008
     assert flight.after(4.0).min() > 0.15        # a 0.4 m/s step of the bias
     assert max(abs(c.ff_m_s) for c in flight.commands if c.t_s > 7.0) > 0.38
-    clipped = fly(replace(config, ff_limit_m_s=0.3), **kw)
+    clipped = fly(replace(config, ff_limit_m_s=0.3, ki_1_s2=0.0), **kw)
     assert np.sqrt(np.mean((clipped.after(7.0) - 0.4) ** 2)) > 0.05
 
 
@@ -643,16 +644,28 @@ def test_a_coast_on_a_velocity_odometry_never_closes_in(odometry):
     toward the wall) the coast never asks for more than the bias compensation (the
     feed-forward) once its slew allows: the vehicle stops short of the set distance
     instead of flying on blind. On a position-held odometry (ArduCopter: no such
-    bias) it goes on closing in on the fused distance."""
-    config = WallHoldConfig(distance_m=0.3, odometry=odometry)
-    flight = fly(config, start_m=0.6, seconds=3.0, seed=6, dropout=(1.0, 2.5), odometry=True)
-    coasting = [c for c in flight.commands if c.state is HoldState.COASTING]
-    assert coasting and coasting[0].error_m > 0.1          # lost at 0.43 m
-    during = flight.distance_m[(flight.t_s >= coasting[0].t_s) & (flight.t_s < 2.5)]
+    bias) it goes on closing in on the fused distance. How far short the vehicle stops
+    depends on how fast it came in: with ArduCopter's kp (1.5) 4 cm, with PX4's (2.5,
+    :data:`AUTO_GAINS`) it was at 0.1 m/s more when the estimate went and ran on to the
+    set distance, not past it."""
+    def coast(**gains):
+        config = WallHoldConfig(distance_m=0.3, odometry=odometry, **gains)
+        flight = fly(config, start_m=0.6, seconds=3.0, seed=6, dropout=(1.0, 2.5),
+                     odometry=True)
+        coasting = [c for c in flight.commands if c.state is HoldState.COASTING]
+        assert coasting and coasting[0].error_m > 0.1          # lost at 0.42-0.43 m
+        during = flight.distance_m[(flight.t_s >= coasting[0].t_s) & (flight.t_s < 2.5)]
+        return config, coasting, during
+
+    config, coasting, during = coast(kp_1_s=1.5)
     if odometry == "velocity":
         settled = [c for c in coasting if c.t_s >= coasting[0].t_s + 0.2]
         assert settled and all(c.velocity_m_s <= c.ff_m_s + TOL_M_S for c in settled)
         assert during.min() > config.distance_m + 0.03       # stopped short (0.34 m)
+        config, coasting, during = coast()
+        settled = [c for c in coasting if c.t_s >= coasting[0].t_s + 0.2]
+        assert settled and all(c.velocity_m_s <= c.ff_m_s + TOL_M_S for c in settled)
+        assert during.min() > config.distance_m               # not past it (0.302 m)
     else:
         assert max(c.velocity_m_s - c.ff_m_s for c in coasting) > 0.1
         assert during.min() < config.distance_m + 0.01       # went on to it (0.30 m)
@@ -782,7 +795,7 @@ def test_set_config_keeps_state_and_applies_new_limits():
 
 @pytest.mark.parametrize("key, value", [
     ("distance_m", 0.1), ("distance_m", float("nan")), ("min_safe_m", -0.1),
-    ("kp_1_s", -1.0), ("ki_1_s2", 21.0), ("ki_1_s2", -0.5), ("kd", -0.5), ("ff", 3.0),
+    ("kp_1_s", -0.5), ("kdist", -0.5), ("ki_1_s2", 21.0), ("ki_1_s2", -0.5), ("kd", -0.5), ("ff", 3.0),
     ("max_speed_m_s", 0.0), ("max_accel_m_s2", 0.0), ("deadband_m", 0.6),
     ("integral_limit_m_s", -0.1), ("lost_timeout_s", 0.0), ("brake_s", 11.0),
     ("rate_hz", 5.0), ("ff_limit_m_s", -0.1), ("ff_limit_m_s", 6.0),
@@ -915,7 +928,7 @@ def test_paper_servo_is_proportional_on_the_estimate_and_keeps_the_safety_rules(
     ctl.engage(0.0)
     cmd = ctl.update(0.05, Measurement(0.05, 0.45, 0.1), 0.0)
     # kp * error, at once (no slew from 0, no rate, no integral).
-    assert cmd.velocity_m_s == pytest.approx(config.kp_1_s * 0.05)
+    assert cmd.velocity_m_s == pytest.approx(wh.gain(config, "kp_1_s") * 0.05)
     assert (cmd.i_m_s, cmd.d_m_s, cmd.ff_m_s) == (0.0, 0.0, 0.0)
     far = ctl.update(0.1, Measurement(0.1, 1.0, 0.0), 0.0)
     assert far.velocity_m_s == pytest.approx(config.max_speed_m_s) and far.saturated

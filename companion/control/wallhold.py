@@ -30,11 +30,11 @@ class WallHoldConfig:
     min_safe_m : float
         Below this distance the controller never commands a velocity toward the wall, m.
     kp_1_s : float
-        Proportional gain, (m/s) per m of distance error.
+        Proportional gain, (m/s) per m of distance error; :data:`AUTO` (-1, the
+        default): by the autopilot (:data:`AUTO_GAINS`, :func:`gain`), as are
+        ``ki_1_s2``, ``kdist`` and ``integral_limit_m_s``.
     ki_1_s2 : float
-        Integral gain, (m/s) per m·s; :data:`KI_AUTO` (-1, the default): by the
-        odometry, 0 for ``"position"`` and 0.5 for ``"velocity"``
-        (:func:`integral_gain_1_s2`).
+        Integral gain, (m/s) per m·s; :data:`AUTO` (the default): by the autopilot.
     kd : float
         Derivative gain on the measured rate of the distance, (m/s) per (m/s).
     ff : float
@@ -43,7 +43,7 @@ class WallHoldConfig:
         Disturbance rejection: (m/s) commanded against each m/s of the vehicle's
         velocity toward the wall that its own setpoints do not explain (the measured
         velocity minus the autopilot's modelled answer to the setpoints sent: a gust),
-        (m/s) per (m/s); 0: off.
+        (m/s) per (m/s); 0: off; :data:`AUTO` (the default): by the autopilot.
     max_speed_m_s : float
         Largest closing speed the controller asks for along the axis (the sum of the
         terms other than the feed-forward), m/s: how fast the estimator follows a
@@ -74,7 +74,8 @@ class WallHoldConfig:
     deadband_m : float
         Distance errors smaller than this command nothing, m.
     integral_limit_m_s : float
-        Largest contribution of the integral term, m/s (anti-windup).
+        Largest contribution of the integral term, m/s (anti-windup); :data:`AUTO`
+        (the default): by the autopilot.
     lost_timeout_s : float
         No confident estimate for this long: hold on the vehicle's odometry (below), or
         brake (zero velocity) when that cannot be trusted, s.
@@ -99,24 +100,12 @@ class WallHoldConfig:
     engage: bool = False
     distance_m: float = 0.5
     min_safe_m: float = 0.2
-    # Tuned on ArduCopter 4.7 SITL (benchmarks/bench_sitl.py): kp 4 / kd 1 oscillated
-    # there at +-15 cm (its velocity loop lags ~0.3 s); kp 1.5 / kd 0.3 settles in
-    # 1.5 s.
-    kp_1_s: float = 1.5
-    # KI_AUTO: by the odometry (integral_gain_1_s2). ArduCopter's GUIDED flies a
-    # position target that integrates the setpoints: with 0.5 the integral wound to
-    # -0.6 cm/s after the approach's overshoot on V4.5.7 SITL and the vehicle drifted
-    # 1 cm away for seconds (hold RMS 0.43 / 0.56 / 0.44 cm, 0.23 / 0.34 / 0.33 with
-    # 0). PX4's OFFBOARD flies them on its EKF velocity, whose bias only the integral
-    # takes out of the mean: 6 SIH flights each, mean error -0.3-3.7 cm (median 0.5)
-    # with 0.5, 0.3-4.8 cm (median 2.0) with 0.
+    # The gains by the autopilot (AUTO_GAINS says why each).
+    kp_1_s: float = -1.0
     ki_1_s2: float = -1.0
     kd: float = 0.3
     ff: float = 1.0
-    # Against a gust: 3 m/s toward the wall pushed ArduCopter SITL 14 cm closer with
-    # kdist 0, 8-9 cm with 1.2 (benchmarks/results/sitl-arducopter.md); on V4.5.7,
-    # with the push answered beyond max_speed_m_s, 10 cm with 1.2 and 8-9 cm with 1.6.
-    kdist: float = 1.6
+    kdist: float = -1.0
     max_speed_m_s: float = 0.3
     # PX4 SIH's EKF velocity wanders 0.1-0.6 m/s off the truth for seconds
     # (benchmarks/results/sitl-px4.md); 0.3 (max_speed_m_s) could not compensate it.
@@ -124,10 +113,7 @@ class WallHoldConfig:
     odometry: str = "auto"
     max_accel_m_s2: float = 1.0
     deadband_m: float = 0.002
-    # 0.2 let the integral wind up on the approach (ArduCopter's position target
-    # integrates the setpoints already): an overshoot and a slow return that took
-    # the hold RMS over 0.5 cm there.
-    integral_limit_m_s: float = 0.05
+    integral_limit_m_s: float = -1.0
     lost_timeout_s: float = 0.3
     coast_s: float = 2.0
     coast_std_m: float = 0.02
@@ -139,17 +125,18 @@ class WallHoldConfig:
         checks = {
             "distance_m": 0.0 < self.distance_m <= 20.0 and self.distance_m > self.min_safe_m,
             "min_safe_m": 0.0 <= self.min_safe_m < 20.0,
-            "kp_1_s": 0.0 <= self.kp_1_s <= 20.0,
-            "ki_1_s2": self.ki_1_s2 == KI_AUTO or 0.0 <= self.ki_1_s2 <= 20.0,
+            "kp_1_s": self.kp_1_s == AUTO or 0.0 <= self.kp_1_s <= 20.0,
+            "ki_1_s2": self.ki_1_s2 == AUTO or 0.0 <= self.ki_1_s2 <= 20.0,
             "kd": 0.0 <= self.kd <= 20.0,
             "ff": 0.0 <= self.ff <= 2.0,
-            "kdist": 0.0 <= self.kdist <= 5.0,
+            "kdist": self.kdist == AUTO or 0.0 <= self.kdist <= 5.0,
             "max_speed_m_s": 0.0 < self.max_speed_m_s <= 5.0,
             "ff_limit_m_s": 0.0 <= self.ff_limit_m_s <= 5.0,
             "odometry": self.odometry in ODOMETRIES,
             "max_accel_m_s2": 0.0 < self.max_accel_m_s2 <= 20.0,
             "deadband_m": 0.0 <= self.deadband_m <= 0.5,
-            "integral_limit_m_s": 0.0 <= self.integral_limit_m_s <= 5.0,
+            "integral_limit_m_s": self.integral_limit_m_s == AUTO
+            or 0.0 <= self.integral_limit_m_s <= 5.0,
             "lost_timeout_s": 0.0 < self.lost_timeout_s <= 10.0,
             "coast_s": 0.0 <= self.coast_s <= 10.0,
             "coast_std_m": 0.0 < self.coast_std_m <= 0.5,
@@ -167,26 +154,48 @@ WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
 CONTROLLERS = ("default", "paper")
 #: What ``wallhold.odometry`` may say the autopilot flies its setpoints on.
 ODOMETRIES = ("auto", "position", "velocity")
-#: ``wallhold.ki_1_s2`` meaning "by the odometry" (:func:`integral_gain_1_s2`).
-KI_AUTO = -1.0
-#: The integral gain :data:`KI_AUTO` gives where the autopilot flies the setpoints on
-#: its velocity (``odometry = "velocity"``: PX4), (m/s) per m·s.
-KI_VELOCITY_ODOMETRY_1_S2 = 0.5
+#: A ``kp_1_s``, ``ki_1_s2``, ``kdist`` or ``integral_limit_m_s`` of -1 (their
+#: defaults): what :data:`AUTO_GAINS` gives for the autopilot (:func:`gain`).
+AUTO = -1.0
+#: The gains :data:`AUTO` gives, by what the autopilot flies the setpoints on
+#: (``odometry``, which the supervisor resolves from the heartbeat; "auto" unresolved
+#: counts as "position", as elsewhere in this controller).
+AUTO_GAINS = {
+    # ArduCopter's GUIDED: a position target that integrates the setpoints.
+    # - kp: on 4.7 SITL (benchmarks/bench_sitl.py) kp 4 / kd 1 oscillated at +-15 cm
+    #   (its velocity loop lags ~0.3 s); kp 1.5 / kd 0.3 settles in 1.5 s.
+    # - ki 0: with 0.5 the integral wound to -0.6 cm/s after the approach's overshoot
+    #   on V4.5.7 SITL and the vehicle drifted 1 cm away for seconds (hold RMS 0.43 /
+    #   0.56 / 0.44 cm, 0.23 / 0.34 / 0.33 with 0).
+    # - kdist: a 3 m/s gust toward the wall pushed 4.7 SITL 14 cm closer with kdist
+    #   0, 8-9 cm with 1.2 (benchmarks/results/sitl-arducopter.md); V4.5.7, with the
+    #   push answered beyond max_speed_m_s, 10 cm with 1.2 and 8-9 cm with 1.6.
+    # - integral limit: 0.2 let the integral wind up on the approach, an overshoot
+    #   and a slow return that took the hold RMS over 0.5 cm.
+    "position": {"kp_1_s": 1.5, "ki_1_s2": 0.0, "kdist": 1.6, "integral_limit_m_s": 0.05},
+    # PX4's OFFBOARD: its EKF velocity, which wanders 0.1-0.6 m/s off the truth for
+    # seconds in SIH (the feed-forward follows that bias). PX4 answers a velocity
+    # setpoint after 0.28 s, then with a lag of 0.15 s (fitted to 18 SIH flights):
+    # it takes a higher kp than ArduCopter. What the feed-forward leaves of the
+    # bias's changes a strong integral takes out; its limit of 0.15 m/s keeps a bias
+    # step of 0.4 m/s from overshooting (the controller tests). kdist's model of the
+    # answer is ArduCopter's, and PX4's own velocity loop answers a push: there it
+    # only added to the hold's error. The same 18 flights replayed offline, the
+    # controller in the loop: hold RMS 3.5 cm (median) with ArduCopter's gains and
+    # ki 0.5, 2.2 with kp 2.5 and kdist 0, 1.7 with the integral below (1.6 with
+    # ki 2, which rang after a bias step in the controller tests).
+    "velocity": {"kp_1_s": 2.5, "ki_1_s2": 1.5, "kdist": 0.0, "integral_limit_m_s": 0.15},
+}
 
 
-def integral_gain_1_s2(config: WallHoldConfig) -> float:
-    """The integral gain ``config`` asks for, (m/s) per m·s.
-
-    ``ki_1_s2`` itself, or for :data:`KI_AUTO` none where the autopilot integrates the
-    setpoints itself (``odometry`` ``"position"``, ArduCopter's GUIDED position target;
-    ``"auto"`` unresolved counts as that, as elsewhere in this controller) and
-    :data:`KI_VELOCITY_ODOMETRY_1_S2` where it flies them on its EKF velocity
-    (``"velocity"``, PX4's OFFBOARD), whose bias the proportional term alone leaves as
-    a standing error of bias / ``kp_1_s``.
-    """
-    if config.ki_1_s2 != KI_AUTO:
-        return config.ki_1_s2
-    return KI_VELOCITY_ODOMETRY_1_S2 if config.odometry == "velocity" else 0.0
+def gain(config: WallHoldConfig, name: str) -> float:
+    """The gain ``name`` (a key of :data:`AUTO_GAINS`) that ``config`` asks for: its
+    own value, or for :data:`AUTO` what :data:`AUTO_GAINS` gives for its
+    ``odometry``. Units as the config's field."""
+    value = getattr(config, name)
+    if value != AUTO:
+        return value
+    return AUTO_GAINS["velocity" if config.odometry == "velocity" else "position"][name]
 
 
 #: Events become STATUSTEXTs of 50 characters prefixed "ACW: ".
@@ -416,6 +425,9 @@ class WallHoldController:
     Without a vehicle velocity it falls back to the plain law: d = kd * rate, no
     feed-forward, the estimate carried forward with its own rate.
 
+    kp_1_s, ki_1_s2, kdist and integral_limit_m_s are those :func:`gain` gives (by the
+    autopilot unless set).
+
     A lost estimate (older than ``lost_timeout_s``) or a fault brakes at once: exactly
     0.0 for ``brake_s`` from the update that saw it, then nothing (SUSPENDED) until a
     fresh estimate comes back, when the command slews from the vehicle's velocity.
@@ -483,7 +495,7 @@ class WallHoldController:
             raise TypeError(f"expected a WallHoldConfig, got {type(config).__name__}")
         if config.distance_m != self._config.distance_m:
             self._distance_m = config.distance_m
-        self._integral_m_s = _clip(self._integral_m_s, config.integral_limit_m_s)
+        self._integral_m_s = _clip(self._integral_m_s, gain(config, "integral_limit_m_s"))
         self._config = config
 
     @property
@@ -847,7 +859,7 @@ class WallHoldController:
         error_m = distance_m - self._distance_m
         e_m = math.copysign(max(abs(error_m) - cfg.deadband_m, 0.0), error_m)
 
-        p = cfg.kp_1_s * e_m
+        p = gain(cfg, "kp_1_s") * e_m
         d = cfg.kd * rate_now if rate_now is not None else 0.0
         ff = cfg.ff * wall_rate if wall_rate is not None else 0.0
 
@@ -963,9 +975,9 @@ class WallHoldController:
         # error is so large that P alone exceeds what I may add (a step of the set
         # distance would wind it up, and it would take kp/ki seconds to unwind).
         if (not self._not_followed and not (total - out) * e_m > 0.0
-                and abs(p) <= cfg.integral_limit_m_s):
-            integral = _clip(integral + integral_gain_1_s2(cfg) * e_m * dt_s,
-                             cfg.integral_limit_m_s)
+                and abs(p) <= gain(cfg, "integral_limit_m_s")):
+            integral = _clip(integral + gain(cfg, "ki_1_s2") * e_m * dt_s,
+                             gain(cfg, "integral_limit_m_s"))
             if too_close:
                 integral = min(integral, 0.0)
             out, total = limited(p + integral + d + g - away)
@@ -988,7 +1000,8 @@ class WallHoldController:
         restarts from the measured velocity) without a velocity or while the vehicle
         does not follow the setpoints (avoidance overriding them is no gust to fight)."""
         cfg = self._config
-        if velocity is None or self._not_followed or cfg.kdist == 0.0:
+        kdist = gain(cfg, "kdist")
+        if velocity is None or self._not_followed or kdist == 0.0:
             self._model_m_s, self._model_t_s = velocity, now_s
             return 0.0
         if self._model_m_s is None or self._model_t_s is None or now_s < self._model_t_s:
@@ -1003,7 +1016,7 @@ class WallHoldController:
         unexplained = velocity - self._model_m_s
         push = math.copysign(max(abs(unexplained) - DISTURBANCE_DEADBAND_M_S, 0.0), unexplained)
         # Toward the wall within the speed limit; away within the feed-forward's too.
-        return float(np.clip(-cfg.kdist * push, -(cfg.max_speed_m_s + self._ff_limit_m_s()),
+        return float(np.clip(-kdist * push, -(cfg.max_speed_m_s + self._ff_limit_m_s()),
                              cfg.max_speed_m_s))
 
 
@@ -1026,7 +1039,7 @@ class PaperServoController(WallHoldController):
         cfg = self._config
         self._t_s = now_s
         error_m = float(m.distance_m) - self._distance_m
-        p = cfg.kp_1_s * error_m
+        p = gain(cfg, "kp_1_s") * error_m
         out = _clip(p, cfg.max_speed_m_s)
         too_close = float(m.distance_m) < cfg.min_safe_m
         if too_close and not self._too_close:
