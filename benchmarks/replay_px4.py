@@ -190,7 +190,7 @@ def main() -> int:
     flights = [load(p) for p in paths]
     delay_s, tau_s = fit(flights)
     print(f"PX4's answer to a setpoint: {delay_s:.2f} s dead time, {tau_s:.2f} s lag "
-          f"({len(flights)} flights)")
+          f"({len(flights)} flight{'s' if len(flights) > 1 else ''})")
     print("| flight | hold RMS replayed / flown, cm | closest replayed / flown, m |")
     print("|---|---|---|")
     rows = []
