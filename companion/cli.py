@@ -103,19 +103,48 @@ def _estimator_args(p: argparse.ArgumentParser) -> None:
                    help="lateral offset of the source from the microphone's wall normal, m")
 
 
+def _settings_file(path: str):
+    """The estimator settings of the TOML configuration at ``path`` (its
+    ``[estimation]``, as ``companion run --config`` reads them)."""
+    from companion.process.config import load_config
+
+    if not Path(path).is_file():
+        raise UserError(f"--config {path}: no such file")
+    return load_config(path).estimation.settings
+
+
 def _calibration_config(args):
+    """The estimator settings a table's thresholds are learned with: the ``--config``
+    file's (the defaults without one), with ``--taper-alpha`` over them."""
+    from dataclasses import replace
+
     from companion.estimation.estimator import EstimatorConfig
-    return EstimatorConfig(taper_alpha=args.taper_alpha)
+
+    settings = _settings_file(args.config) if args.config else EstimatorConfig()
+    if args.taper_alpha is not None:
+        settings = replace(settings, taper_alpha=args.taper_alpha)
+    return settings
 
 
 def _config_from_args(args):
+    """``companion estimate``'s settings: the ``--config`` file's (the defaults without
+    one), with the estimator options given over them."""
+    from dataclasses import replace
+
     from companion.estimation.estimator import EstimatorConfig
-    return EstimatorConfig(window_s=args.window_s, adaptive_window_s=args.adaptive_window_s,
-                           sub_bands=args.sub_bands, temperature_c=args.temperature_c,
-                           min_distance_m=args.min_distance_m, max_distance_m=args.max_distance_m,
-                           source_axial_m=args.source_axial_m,
-                           source_lateral_m=args.source_lateral_m,
-                           taper_alpha=args.taper_alpha)
+
+    settings = _settings_file(args.config) if args.config else EstimatorConfig()
+    return replace(settings, **{k: getattr(args, k) for k in args.estimator_options
+                                if getattr(args, k) is not None})
+
+
+def _given_estimator_args(p: argparse.ArgumentParser) -> None:
+    """The estimator options, None unless given (``args.estimator_options`` names them)."""
+    _estimator_args(p)
+    probe = argparse.ArgumentParser(add_help=False)
+    _estimator_args(probe)
+    given = tuple(vars(probe.parse_args([])))
+    p.set_defaults(estimator_options=given, **dict.fromkeys(given))
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -150,6 +179,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--height-m", type=float, default=None, metavar="H",
                    help="the microphone's height above the floor while recording, m: its "
                         "reflection is in the table, and the estimator keeps out of its delay")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML configuration whose [estimation] settings the thresholds are "
+                        "learned for: the one companion run will use (default: the "
+                        "estimator's defaults)")
     g = p.add_argument_group(
         "wall geometry", "learn where the rotors' sound really comes from: record the vehicle "
         "held still at measured distances from a flat wall (best two, one near and one far)")
@@ -184,7 +217,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", default=None,
                    help="also write a plot of the run (needs matplotlib)")
     p.add_argument("--channel", type=int, default=None, help="channel of multichannel WAVs (from 0)")
-    _estimator_args(p)
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML configuration whose [estimation] settings to use (the options "
+                        "below go over them): the one companion run uses")
+    _given_estimator_args(p)
 
     p = sub.add_parser("run", help="the companion process: audio -> DISTANCE_SENSOR over MAVLink")
     p.add_argument("--config", metavar="FILE", default=None,
@@ -241,11 +277,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", default=None,
                    help="plot the replayed and the recorded estimates, quality and throttle "
                         "(needs matplotlib)")
-    _estimator_args(p)
-    probe = argparse.ArgumentParser(add_help=False)
-    _estimator_args(probe)
-    given = tuple(vars(probe.parse_args([])))
-    p.set_defaults(estimator_options=given, **dict.fromkeys(given))   # None: as recorded
+    _given_estimator_args(p)                 # None: as recorded
 
     p = sub.add_parser("demo", help="offline demo: simulate, calibrate, estimate, print")
     p.add_argument("--distance-m", type=float, default=0.37, help="simulated wall distance")

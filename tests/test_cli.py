@@ -560,3 +560,40 @@ def test_a_table_records_its_taper_and_is_estimated_with_it_only(free_field_44k_
     line = error_line(run("calibrate", "--out", tmp_path / "x.npz", "--taper-alpha", "1.5",
                           *recordings))
     assert "taper_alpha" in line
+
+
+def test_calibrate_and_estimate_take_the_estimator_settings_of_a_config_file(
+        free_field_44k_wavs, wall_44k, tmp_path):
+    """The thresholds are learned with the settings of ``--config`` (the file ``companion
+    run`` reads), and a table is refused where the settings' detrend degree differs
+    from the one its thresholds were learned with."""
+    config = tmp_path / "companion.toml"
+    config.write_text("[estimation]\ndetrend_degree = 6\nwindow_s = 1.0\n")
+    out = tmp_path / "deg6.npz"
+    recordings = [x for d, p in free_field_44k_wavs.items() for x in ("--recording", f"{d}={p}")]
+    proc = run("calibrate", "--out", out, "--config", config, *recordings)
+    assert proc.returncode == 0, proc.stderr
+    from companion.estimation.table import FreeFieldTable
+    assert FreeFieldTable.load(out).cfar["detrend_degree"] == 6
+    # With the same file the wall is found, with the file's window (1 s: no distance
+    # before the window has filled, and the first update comes later than with 0.5 s).
+    rows = updates(estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY, "--config", config))
+    d = [r["distance_m"] for r in rows if r["distance_m"] is not None]
+    assert len(d) >= 0.5 * len(rows) and abs(np.median(d) - wall_44k.distance_m) < 0.005
+    first = min(r["t_s"] for r in rows if r["distance_m"] is not None)
+    assert first >= 1.0
+    # An option given goes over the file's setting.
+    rows = updates(estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY, "--config", config,
+                            "--window-s", "0.5"))
+    assert min(r["t_s"] for r in rows if r["distance_m"] is not None) < 1.0
+    # Without it the settings are the defaults (degree 4): the table does not fit them.
+    line = error_line(estimate(out, wall_44k.wav, "--duty", BETWEEN_ROWS_DUTY))
+    assert "detrend_degree = 6, the settings ask for 4: calibrate again" in line
+    for args in (("calibrate", "--out", tmp_path / "x.npz", "--config", tmp_path / "none.toml",
+                  *recordings),
+                 ("estimate", "--calibration", out, "--duty", BETWEEN_ROWS_DUTY,
+                  "--config", tmp_path / "none.toml", wall_44k.wav)):
+        assert "none.toml: no such file" in error_line(run(*args))
+    config.write_text("[estimation]\ndetrend_degree = 99\n")
+    assert "estimation" in error_line(run("calibrate", "--out", tmp_path / "x.npz",
+                                          "--config", config, *recordings))

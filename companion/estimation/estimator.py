@@ -1321,6 +1321,16 @@ class DefaultEstimator(StreamingEstimator):
                 f"settings ask for {config.taper_alpha:g}: calibrate again with these "
                 "settings (its thresholds are learned with the taper), or leave "
                 "taper_alpha unset to use the table's")
+        # So were they with its detrend degree and zero padding: another of either has
+        # another null, and nothing corrects the thresholds for it (the search range
+        # is corrected for, below).
+        for key in ("detrend_degree", "zero_pad"):
+            learned = table.cfar.get(key) if isinstance(table.cfar, dict) else None
+            if learned is not None and int(learned) != getattr(config, key):
+                raise TableMismatchError(
+                    f"table was calibrated with estimator.{key} = {int(learned)}, the "
+                    f"settings ask for {getattr(config, key)}: calibrate again with these "
+                    "settings (companion calibrate --config FILE)")
         self.config = config
         self.analyser = RippleAnalyser(table.freqs_hz, config)
         band = self.analyser.band
