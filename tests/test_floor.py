@@ -534,6 +534,22 @@ def test_a_floor_followed_from_take_off_is_told_from_a_wall_near_it(floor_table)
     assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom
 
 
+def test_the_floor_is_measured_again_before_the_window_has_passed_the_climb_s_end(
+        floor_table):
+    """The climb's end puts two speeds in the window, and the floor was not reported
+    for its whole length (0.5 s: the hover's first 23 updates in the floor benchmark).
+    Once the short window (0.25 s) is all after it, the floor is searched there at the
+    new rate and reported, within 1 cm of the truth; the wall is unaffected."""
+    ups, start_s = _take_off(floor_table, 0.5, 0.25)
+    after = [e for e in ups if start_s + 0.3 <= e.t_s < start_s + 0.5]
+    assert after
+    f = floors(after)
+    assert np.mean(~np.isnan(f)) >= 0.5, f
+    assert np.all(np.abs(f[~np.isnan(f)] - 0.5) <= 0.01), f
+    every = distances(ups)
+    assert not np.any(np.abs(every[~np.isnan(every)] - 0.25) > 0.02)     # never a phantom
+
+
 @pytest.mark.parametrize("seed", [80, 82])
 def test_a_take_off_without_a_wall_gives_no_distance(floor_table, seed):
     """For half a window after lift-off the window still holds the floor where it was,

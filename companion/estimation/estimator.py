@@ -1447,6 +1447,8 @@ class DefaultEstimator(StreamingEstimator):
         self._smear_cells: tuple | None = None
         self._smear_span_m: tuple | None = None
         self._reseed_offset_m: float | None = None
+        #: When the climb's start or stop that the reseed follows was first seen, s.
+        self._reseed_t_s = 0.0
         #: The floor under the calibration recordings (``calibrate --height-m``) is in
         #: every row of the table: flown at another height, it leaves its own ripple,
         #: negated, at its delay. Its apparent distance, m, or None.
@@ -2407,9 +2409,12 @@ class DefaultEstimator(StreamingEstimator):
                 # the track's own distance from it when the change began.
                 if self._reseed_offset_m is None:
                     self._reseed_offset_m = gate[0] + tr.velocity_m_s * self.lag_s - centre_p
+                    self._reseed_t_s = t_s
                 at = centre_p + self._reseed_offset_m
                 tr.reseed(t_s, at, v_prior, FLOOR_RESEED_STD_M)
-                return None, self._floor_cells(prior_cells, self._cells(at, half_p))
+                found = self._floor_since_change(t_s, trend, valid, v_prior, wall_cells,
+                                                 wall_m)
+                return found, self._floor_cells(prior_cells, self._cells(at, half_p))
             self._reseed_offset_m = None
         if gate is not None:
             centre, half = gate
@@ -2559,6 +2564,53 @@ class DefaultEstimator(StreamingEstimator):
         per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
             max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
         return (height, tracked[1] * per_m, quality_from_margin(det.z, det.threshold_z)), excl
+
+    def _floor_since_change(self, t_s: float, trend, valid, rate_m_s: float, wall_cells,
+                            wall_m: float | None) -> tuple | None:
+        """While a climb's start or stop is in the window (:meth:`_floor`): the floor
+        over the short window (``fast_wall_window_s``) alone, at the height's new rate,
+        once all of it came after the change; else None.
+
+        The whole window lines the floor up at no one speed then, and was given up on
+        for its length: from take-off, the climb's end cost the hover's first 0.5 s of
+        floor estimates (23 updates of 259 in ``benchmarks/bench_floor.py``'s flights).
+        Only a sure floor (off probation, no rival) is reported, as in :meth:`_floor`,
+        searched for in the reseeded track's gate only, without the wall and its
+        echoes (none when the wall is one peak with the floor), with the short
+        window's own threshold; the tracking is left as it is."""
+        short_s = self._n_fast * self.hop / self.sample_rate_hz
+        if (not self._floor_sure or self._n_fast >= self.n_segments
+                or t_s - self._reseed_t_s < short_s):
+            return None
+        an = self.analyser
+        tr = self.floor_tracker
+        gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, self.threshold_z))
+        if gate is None:
+            return None
+        now = gate[0] + rate_m_s * self.lag_s
+        cells = self._cells(now, gate[1])
+        if cells is None:
+            return None
+        lo, hi = cells
+        if wall_m is None and wall_cells is not None:
+            wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
+        zv = self._moving_z(trend, valid, [rate_m_s], now, self._n_fast, lo, hi, unmasked=True)
+        if wall_m is not None:
+            for echo_m in self._wall_echoes_m(wall_m, now) + [wall_m]:
+                if abs(echo_m - now) <= 2 * IMAGE_TOLERANCE_M:
+                    return None
+                zv = self._zeroed_around(zv, lo, hi, echo_m)
+        thr_gate = self._gate_threshold(self._thr_fast, hi - lo, 1)
+        peaks = an.peaks_in(zv, lo, self._gain)
+        i = max(range(len(peaks)), key=lambda k: peaks[k][1])
+        if peaks[i][1] < thr_gate:
+            return None
+        det = self._detection(peaks[i], thr_gate)
+        d_now = det.distance_m
+        per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
+            max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
+        return (self._height_of_apparent(d_now), det.std_m * per_m,
+                quality_from_margin(det.z, det.threshold_z))
 
     def _note_apparent(self, t_s: float, centre_m: float, half_m: float) -> None:
         """Keep the floor's apparent distances over the window; the cells they span
