@@ -2381,6 +2381,8 @@ class DefaultEstimator(StreamingEstimator):
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
         self._floor_own_cells = None
+        if wall_m is None and wall_cells is not None:
+            wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
         self._note_height(t_s, prior)
         if prior is None:
             self._apparent_seen.clear()
@@ -2412,8 +2414,7 @@ class DefaultEstimator(StreamingEstimator):
                     self._reseed_t_s = t_s
                 at = centre_p + self._reseed_offset_m
                 tr.reseed(t_s, at, v_prior, FLOOR_RESEED_STD_M)
-                found = self._floor_since_change(t_s, trend, valid, v_prior, wall_cells,
-                                                 wall_m)
+                found = self._floor_since_change(t_s, trend, valid, v_prior, wall_m)
                 return found, self._floor_cells(prior_cells, self._cells(at, half_p))
             self._reseed_offset_m = None
         if gate is not None:
@@ -2435,8 +2436,6 @@ class DefaultEstimator(StreamingEstimator):
             self._floor_forget_if_lost()
             return None, prior_cells
         lo, hi = cells
-        if wall_m is None and wall_cells is not None:
-            wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
         long_z, long_thr = self._floor_long_z(t_s) if gate is not None else (None, None)
         thr_search = thr
         if long_z is not None:
@@ -2561,11 +2560,18 @@ class DefaultEstimator(StreamingEstimator):
                 self._offset_t = t_s
         if not self._floor_sure:
             return None, excl
-        per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
-            max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
-        return (height, tracked[1] * per_m, quality_from_margin(det.z, det.threshold_z)), excl
+        return self._floor_reading(d_now, tracked[1], det), excl
 
-    def _floor_since_change(self, t_s: float, trend, valid, rate_m_s: float, wall_cells,
+    def _floor_reading(self, apparent_m: float, std_m: float, det: Detection) -> tuple:
+        """(floor_m, std_m, quality) of a floor at the apparent distance ``apparent_m``
+        with that distance's standard deviation ``std_m`` (m), found as ``det``."""
+        lo_m = max(apparent_m - 1e-3, 0.0)
+        per_m = (self._height_of_apparent(apparent_m + 1e-3) - self._height_of_apparent(lo_m)) \
+            / (apparent_m + 1e-3 - lo_m)
+        return (self._height_of_apparent(apparent_m), std_m * per_m,
+                quality_from_margin(det.z, det.threshold_z))
+
+    def _floor_since_change(self, t_s: float, trend, valid, rate_m_s: float,
                             wall_m: float | None) -> tuple | None:
         """While a climb's start or stop is in the window (:meth:`_floor`): the floor
         over the short window (``fast_wall_window_s``) alone, at the height's new rate,
@@ -2592,8 +2598,6 @@ class DefaultEstimator(StreamingEstimator):
         if cells is None:
             return None
         lo, hi = cells
-        if wall_m is None and wall_cells is not None:
-            wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
         zv = self._moving_z(trend, valid, [rate_m_s], now, self._n_fast, lo, hi, unmasked=True)
         if wall_m is not None:
             for echo_m in self._wall_echoes_m(wall_m, now) + [wall_m]:
@@ -2606,11 +2610,7 @@ class DefaultEstimator(StreamingEstimator):
         if peaks[i][1] < thr_gate:
             return None
         det = self._detection(peaks[i], thr_gate)
-        d_now = det.distance_m
-        per_m = (self._height_of_apparent(d_now + 1e-3) - self._height_of_apparent(
-            max(d_now - 1e-3, 0.0))) / (d_now + 1e-3 - max(d_now - 1e-3, 0.0))
-        return (self._height_of_apparent(d_now), det.std_m * per_m,
-                quality_from_margin(det.z, det.threshold_z))
+        return self._floor_reading(det.distance_m, det.std_m, det)
 
     def _note_apparent(self, t_s: float, centre_m: float, half_m: float) -> None:
         """Keep the floor's apparent distances over the window; the cells they span
