@@ -41,6 +41,8 @@ from scipy.signal import lfilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from companion.control import wallhold as wh  # noqa: E402
+from companion.errors import ConfigError, UserError  # noqa: E402
+from sim.session import parse_settings  # noqa: E402
 
 DT_S = 0.005
 HOLD_M = 0.30
@@ -122,7 +124,9 @@ def replay(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: float,
         v_m_s = a * v_m_s + (1.0 - a) * queue.pop(0)
         distance_m -= (v_m_s + true_residue[i]) * DT_S
         position_m += (v_m_s + ekf_residue[i]) * DT_S
-        t.append(now), d.append(distance_m), v_ekf.append(v_m_s + ekf_residue[i])
+        t.append(now)
+        d.append(distance_m)
+        v_ekf.append(v_m_s + ekf_residue[i])
         x_ekf.append(position_m)
         if now < next_estimate_s:
             continue
@@ -159,20 +163,19 @@ def runs(paths: list[str]) -> list[Path]:
 
 
 def config_from(items: list[str]) -> wh.WallHoldConfig:
-    values = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        section, _, name = key.strip().partition(".")
-        if not sep or section != "wallhold" or name not in wh.WALLHOLD_KEYS:
-            raise SystemExit(f"replay_px4: --set {item!r}: expected wallhold.KEY=VALUE")
-        try:
-            values[name] = tomllib.loads(f"v = {value.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            values[name] = value.strip()
+    """The wall-hold settings of ``--set wallhold.KEY=VALUE`` items (TOML values, as
+    ``companion sim --set`` takes them), on PX4's resolved odometry."""
+    try:
+        settings = parse_settings(items)
+    except UserError as e:
+        raise SystemExit(f"replay_px4: {e}")
+    if set(settings) - {"wallhold"} or set(settings.get("wallhold", {})) - set(wh.WALLHOLD_KEYS):
+        raise SystemExit(f"replay_px4: --set {' '.join(items)}: expected wallhold.KEY=VALUE")
+    values = {k: tomllib.loads(f"v = {v}")["v"] for k, v in settings.get("wallhold", {}).items()}
     values.setdefault("odometry", "velocity")          # what the companion resolves on PX4
     try:
         return wh.WallHoldConfig(distance_m=HOLD_M, **values)
-    except wh.ConfigError as e:
+    except ConfigError as e:
         raise SystemExit(f"replay_px4: {e}")
     except TypeError:
         raise SystemExit(f"replay_px4: --set {' '.join(items)}: a value of the wrong type")

@@ -974,10 +974,10 @@ class WallHoldController:
         # the error pushes, nor while the vehicle ignores the setpoints, nor while the
         # error is so large that P alone exceeds what I may add (a step of the set
         # distance would wind it up, and it would take kp/ki seconds to unwind).
+        limit_m_s = gain(cfg, "integral_limit_m_s")
         if (not self._not_followed and not (total - out) * e_m > 0.0
-                and abs(p) <= gain(cfg, "integral_limit_m_s")):
-            integral = _clip(integral + gain(cfg, "ki_1_s2") * e_m * dt_s,
-                             gain(cfg, "integral_limit_m_s"))
+                and abs(p) <= limit_m_s):
+            integral = _clip(integral + gain(cfg, "ki_1_s2") * e_m * dt_s, limit_m_s)
             if too_close:
                 integral = min(integral, 0.0)
             out, total = limited(p + integral + d + g - away)
