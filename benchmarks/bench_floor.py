@@ -10,7 +10,9 @@ The table is calibrated as a user would: hovering high in an open space, the flo
 throttle half a row gap off the rows, with the floor ``H`` below the microphone and a
 wall ``d`` ahead (or none). The estimator is told the height as an autopilot would
 know it: off by a bias (+-8 cm, by seed) with a 15 cm spread (``LOCAL_POSITION_NED``'s
-``LOCAL_HEIGHT_STD_M``). Scores per update (the updates while the first window fills
+``LOCAL_HEIGHT_STD_M``). Three ways to start: from take-off (the floor followed up
+from the ground), in flight with the height perfectly still, and in flight with the
+height wandering as a hover's does (``WANDER_M``). Scores per update (the updates while the first window fills
 are not counted):
 
 * **phantom**: a forward distance that is not the wall (no wall there, or more than
@@ -35,12 +37,14 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import math
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import butter, sosfilt
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -72,6 +76,12 @@ CLIMB_M_S = 0.4
 FOUND_M = 0.01
 WRONG_M = 0.02
 FLOOR_RANGE_M = (0.2, 1.5)
+#: A hover's vertical wander (in flight): std, m, and correlation time, s.
+WANDER_M = 0.02
+WANDER_CORNER_HZ = 0.3
+#: The told height's own error, besides its bias: std, m, and correlation time, s.
+TOLD_ERROR_STD_M = 0.005
+TOLD_ERROR_CORNER_HZ = 0.1
 #: The methods flown: "adaptive" is the default method with the adaptive window.
 METHODS = ("default", "adaptive", "paper")
 
@@ -100,13 +110,29 @@ def table():
     return build_table(rec, FS_HZ)
 
 
-def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) -> Run:
+def wander(seed: int, duration_s: float, std_m: float, corner_hz: float,
+           rate_hz: float = 100.0):
+    """A hover's slow vertical wander: white noise through a second-order low-pass at
+    ``corner_hz`` (a vehicle's height moves smoothly), scaled to ``std_m``; sampled at
+    ``rate_hz``. Returns times (s) and values (m), from ``seed``."""
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * rate_hz) + 2
+    settle = int(5 * rate_hz / corner_hz)
+    sos = butter(2, corner_hz, fs=rate_hz, output="sos")
+    w = sosfilt(sos, rng.normal(0.0, 1.0, n + settle))[settle:]
+    return np.arange(n) / rate_hz, w * (std_m / w.std())
+
+
+def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False,
+        wander_m: float = 0.0) -> Run:
     """One flight, scored over its hover at ``floor_m``. ``takeoff``: from the ground
     (the microphone ``GROUND_M`` above the floor, motors running for ``GROUND_S``),
     climbing at ``CLIMB_M_S`` to the hover; the height is told with a scale error of
     ``HEIGHT_SCALE_ERROR`` (barometer: exact at the ground where it armed, off by 8 % of
     the climb) and the spread the companion gives it (``local_height_std_m``). Else the flight starts in the hover (the companion started in flight),
-    the height told ``HEIGHT_BIAS_M`` off."""
+    the height told ``HEIGHT_BIAS_M`` off. ``wander_m``: in flight, the hover's height
+    wanders by that much (std, ``WANDER_CORNER_HZ``), and the height told has its own error
+    on top (``TOLD_ERROR_STD_M``, ``TOLD_ERROR_CORNER_HZ``) besides the bias."""
     geo = Geometry(floor_height_m=floor_m, floor_reflection_coefficient=floor_r,
                    reflection_coefficient=wall_r)
     climb_s = 0.0 if floor_m is None or not takeoff else (floor_m - GROUND_M) / CLIMB_M_S
@@ -117,6 +143,15 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) 
         return np.clip(GROUND_M + CLIMB_M_S * (np.asarray(t) - GROUND_S), GROUND_M, floor_m)
 
     floor_arg = height if start_s > 0 else None
+    if wander_m > 0.0 and floor_m is not None and start_s == 0.0:
+        tw, w = wander(seed + 77, FLIGHT_SECONDS, wander_m, WANDER_CORNER_HZ)
+        _, err_told = wander(seed + 78, FLIGHT_SECONDS, TOLD_ERROR_STD_M, TOLD_ERROR_CORNER_HZ)
+        vw = np.gradient(w + err_told, tw)
+
+        def height(t):
+            return floor_m + np.interp(t, tw, w)
+
+        floor_arg = height
     x = render_recording(FS_HZ, start_s + FLIGHT_SECONDS, TEST_DUTY, wall_m, geometry=geo,
                          seed=1000 * seed + 7, floor_height_m=floor_arg).astype(np.float32)
     # "adaptive": the default method with the adaptive window (adaptive_window_s 1.5 s).
@@ -131,6 +166,11 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) 
                 rate = CLIMB_M_S if GROUND_S < t < start_s else 0.0
                 told = (h - GROUND_M) * scale
                 est.set_height(GROUND_M + told, local_height_std_m(told), rate * scale)
+            elif floor_arg is not None:
+                t = (i + BLOCK / 2) / FS_HZ
+                est.set_height(float(height(t)) + HEIGHT_BIAS_M[seed]
+                               + float(np.interp(t, tw, err_told)), LOCAL_HEIGHT_STD_M,
+                               float(np.interp(t, tw, vw)))
             else:
                 est.set_height(floor_m + HEIGHT_BIAS_M[seed], LOCAL_HEIGHT_STD_M, 0.0)
         out += est.process(x[i:i + BLOCK], TEST_DUTY)
@@ -152,7 +192,10 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False) 
         phantom = (has & (np.abs(d - wall_m) > WRONG_M)).mean()
         found = (has & (np.abs(d - wall_m) <= FOUND_M)).mean()
     has_f = ~np.isnan(fl)
-    err = float(np.median(np.abs(fl[has_f] - floor_m))) if has_f.any() and floor_m else float("nan")
+    truth = np.array([float(height(e.t_s)) for e in out]) if floor_arg is not None \
+        else np.full(len(out), np.nan if floor_m is None else floor_m)
+    err = float(np.median(np.abs(fl[has_f] - truth[has_f]))) if has_f.any() and floor_m \
+        else float("nan")
     return Run(method, floor_m, floor_r, wall_m, seed, len(out), float(phantom), float(found),
                float(has_f.mean()), err, phantom_climb)
 
@@ -248,7 +291,7 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
                      f"{pct(min(in_range_a))}")
     lines.append("")
     lines.append(f"{len(runs)} flights of {FLIGHT_SECONDS:g} s, {'quick' if quick else 'full'} "
-                 f"grid, {elapsed_s:.0f} s.")
+                 f"grid; the whole benchmark {elapsed_s:.0f} s.")
     return "\n".join(lines)
 
 
@@ -305,7 +348,8 @@ def main(argv=None) -> int:
         same_wall[h] = float(np.mean([fly(tab, "default", None, 0.0, apparent, seed, 0.9).found
                                       for seed in grid["seeds"]]))
     modes = {}
-    for takeoff in (True, False):
+    for mode, takeoff, wander_m in (("take-off", True, 0.0), ("in flight", False, 0.0),
+                                    ("wandering", False, WANDER_M)):
         runs = []
         for seed in grid["seeds"]:
             for w in grid["walls"]:
@@ -314,20 +358,29 @@ def main(argv=None) -> int:
                 for h in grid["floors"]:
                     for fr in grid["floor_r"]:
                         for method in METHODS:
-                            runs.append(fly(tab, method, h, fr, w, seed, takeoff=takeoff))
-            print(f"{'take-off' if takeoff else 'in flight'}: seed {seed} done, "
-                  f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
-        modes[takeoff] = runs
+                            runs.append(fly(tab, method, h, fr, w, seed, takeoff=takeoff,
+                                            wander_m=wander_m))
+            print(f"{mode}: seed {seed} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        modes[mode] = runs
     elapsed = time.perf_counter() - t0
     body = ("## From take-off\n\nThe vehicle arms on the ground and climbs at "
             f"{CLIMB_M_S} m/s to the hover; the height is told with a "
             f"{100 * HEIGHT_SCALE_ERROR[1]:.0f} % scale error (as a barometer: exact where it "
             "armed). Scored over the hover; phantoms before it (on the ground and climbing) "
             "are counted apart.\n\n"
-            + report(modes[True], same_wall, elapsed, args.quick)
+            + report(modes["take-off"], same_wall, elapsed, args.quick)
             + "\n\n## Started in flight\n\nThe companion starts in the hover (restarted "
             f"in flight): the height told {100 * HEIGHT_BIAS_M[1]:.0f} cm off, no floor "
-            "history.\n\n" + report(modes[False], same_wall, elapsed, args.quick)
+            "history, and the height perfectly still: nothing tells a wall within the "
+            "height's error from the floor.\n\n"
+            + report(modes["in flight"], same_wall, elapsed, args.quick)
+            + "\n\n## Started in flight, the hover wandering\n\nAs above, but the height "
+            f"wanders as a hover's does: {100 * WANDER_M:.0f} cm RMS, smoothly (white noise "
+            f"through a second-order low-pass at {WANDER_CORNER_HZ} Hz); the height and its "
+            f"rate are told with their own slow error besides the bias ({1000 * TOLD_ERROR_STD_M:.0f} "
+            f"mm RMS, {TOLD_ERROR_CORNER_HZ} Hz). The floor's reflection moves with the "
+            "height and a wall's does not: that is what tells them apart here.\n\n"
+            + report(modes["wandering"], same_wall, elapsed, args.quick)
             + "\n\n## A wall at the floor's image with itself\n\nA wall hidden in the floor's "
             "peak puts its double image where a floor alone puts nothing; that place must stay "
             "a wall's when no wall hides there (scored as above, both seeds).\n\n"
