@@ -10,9 +10,9 @@ The table is calibrated as a user would: hovering high in an open space, the flo
 throttle half a row gap off the rows, with the floor ``H`` below the microphone and a
 wall ``d`` ahead (or none). The estimator is told the height as an autopilot would
 know it: off by a bias (+-8 cm, by seed) with a 15 cm spread (``LOCAL_POSITION_NED``'s
-``LOCAL_HEIGHT_STD_M``). Three ways to start: from take-off (the floor followed up
-from the ground), in flight with the height perfectly still, and in flight with the
-height wandering as a hover's does (``WANDER_M``). Scores per update (the updates while the first window fills
+``LOCAL_HEIGHT_STD_M``). Ways to start: from take-off (the floor followed up from the
+ground), in flight with the height perfectly still, and in flight with the height
+wandering as measured in ArduCopter and PX4 SITL hovers (``HOVERS``). Scores per update (the updates while the first window fills
 are not counted):
 
 * **phantom**: a forward distance that is not the wall (no wall there, or more than
@@ -76,12 +76,30 @@ CLIMB_M_S = 0.4
 FOUND_M = 0.01
 WRONG_M = 0.02
 FLOOR_RANGE_M = (0.2, 1.5)
-#: A hover's vertical wander (in flight): std, m, and correlation time, s.
-WANDER_M = 0.02
-WANDER_CORNER_HZ = 0.3
-#: The told height's own error, besides its bias: std, m, and correlation time, s.
-TOLD_ERROR_STD_M = 0.005
-TOLD_ERROR_CORNER_HZ = 0.1
+@dataclass(frozen=True)
+class Hover:
+    """A hover's vertical wander (the true height: RMS ``wander_m`` through a
+    second-order low-pass at ``wander_hz``) and the error of the height the autopilot
+    tells (its EKF's ``LOCAL_POSITION_NED`` z, besides the bias: RMS ``told_error_m``
+    at ``told_error_hz``; the rate told is the derivative of the height told), as
+    measured over 60 s of hover in SITL (2026-12-25); flown over floors from
+    ``min_floor_m`` (a wander of 12 cm would touch a lower floor)."""
+
+    name: str
+    wander_m: float
+    wander_hz: float
+    told_error_m: float
+    told_error_hz: float
+    min_floor_m: float = 0.0
+
+
+#: ArduCopter 4.5.7 SITL with its own default barometer noise (SIM_BARO_RND 0.2; the
+#: copter.parm defaults have none, and hover within 1 mm): true height 1.0 cm RMS, its
+#: variance below 0.12 Hz; the EKF's error 1.0 cm, its vz to 1 mm/s. PX4 SIH
+#: (sihsim_quadx, GPS altitude): true height 11-13 cm RMS below 0.16 Hz, vz 9-10 cm/s;
+#: the EKF's error 6-7 cm, its vz 9 cm/s off.
+HOVERS = (Hover("ArduCopter SITL", 0.010, 0.1, 0.010, 0.02),
+          Hover("PX4 SIH", 0.12, 0.15, 0.063, 0.23, min_floor_m=1.0))
 #: The methods flown: "adaptive" is the default method with the adaptive window.
 METHODS = ("default", "adaptive", "paper")
 
@@ -111,7 +129,7 @@ def table():
 
 
 def wander(seed: int, duration_s: float, std_m: float, corner_hz: float,
-           rate_hz: float = 100.0):
+           rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
     """A hover's slow vertical wander: white noise through a second-order low-pass at
     ``corner_hz`` (a vehicle's height moves smoothly), scaled to ``std_m``; sampled at
     ``rate_hz``. Returns times (s) and values (m), from ``seed``."""
@@ -124,15 +142,14 @@ def wander(seed: int, duration_s: float, std_m: float, corner_hz: float,
 
 
 def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False,
-        wander_m: float = 0.0) -> Run:
+        hover: Hover | None = None) -> Run:
     """One flight, scored over its hover at ``floor_m``. ``takeoff``: from the ground
     (the microphone ``GROUND_M`` above the floor, motors running for ``GROUND_S``),
     climbing at ``CLIMB_M_S`` to the hover; the height is told with a scale error of
     ``HEIGHT_SCALE_ERROR`` (barometer: exact at the ground where it armed, off by 8 % of
     the climb) and the spread the companion gives it (``local_height_std_m``). Else the flight starts in the hover (the companion started in flight),
-    the height told ``HEIGHT_BIAS_M`` off. ``wander_m``: in flight, the hover's height
-    wanders by that much (std, ``WANDER_CORNER_HZ``), and the height told has its own error
-    on top (``TOLD_ERROR_STD_M``, ``TOLD_ERROR_CORNER_HZ``) besides the bias."""
+    the height told ``HEIGHT_BIAS_M`` off; with ``hover``, its height wanders and is told
+    with that hover's error besides the bias (:class:`Hover`)."""
     geo = Geometry(floor_height_m=floor_m, floor_reflection_coefficient=floor_r,
                    reflection_coefficient=wall_r)
     climb_s = 0.0 if floor_m is None or not takeoff else (floor_m - GROUND_M) / CLIMB_M_S
@@ -143,9 +160,9 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False,
         return np.clip(GROUND_M + CLIMB_M_S * (np.asarray(t) - GROUND_S), GROUND_M, floor_m)
 
     floor_arg = height if start_s > 0 else None
-    if wander_m > 0.0 and floor_m is not None and start_s == 0.0:
-        tw, w = wander(seed + 77, FLIGHT_SECONDS, wander_m, WANDER_CORNER_HZ)
-        _, err_told = wander(seed + 78, FLIGHT_SECONDS, TOLD_ERROR_STD_M, TOLD_ERROR_CORNER_HZ)
+    if hover is not None and floor_m is not None and start_s == 0.0:
+        tw, w = wander(seed + 77, FLIGHT_SECONDS, hover.wander_m, hover.wander_hz)
+        _, err_told = wander(seed + 78, FLIGHT_SECONDS, hover.told_error_m, hover.told_error_hz)
         vw = np.gradient(w + err_told, tw)
 
         def height(t):
@@ -348,18 +365,21 @@ def main(argv=None) -> int:
         same_wall[h] = float(np.mean([fly(tab, "default", None, 0.0, apparent, seed, 0.9).found
                                       for seed in grid["seeds"]]))
     modes = {}
-    for mode, takeoff, wander_m in (("take-off", True, 0.0), ("in flight", False, 0.0),
-                                    ("wandering", False, WANDER_M)):
+    starts = [("take-off", True, None), ("in flight", False, None)] + [
+        (hover.name, False, hover) for hover in HOVERS]
+    for mode, takeoff, hover in starts:
         runs = []
         for seed in grid["seeds"]:
             for w in grid["walls"]:
                 if w is not None:
                     runs.append(fly(tab, "default", None, 0.0, w, seed))
                 for h in grid["floors"]:
+                    if hover is not None and h < hover.min_floor_m:
+                        continue
                     for fr in grid["floor_r"]:
                         for method in METHODS:
                             runs.append(fly(tab, method, h, fr, w, seed, takeoff=takeoff,
-                                            wander_m=wander_m))
+                                            hover=hover))
             print(f"{mode}: seed {seed} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         modes[mode] = runs
     elapsed = time.perf_counter() - t0
@@ -374,13 +394,16 @@ def main(argv=None) -> int:
             "history, and the height perfectly still: nothing tells a wall within the "
             "height's error from the floor.\n\n"
             + report(modes["in flight"], same_wall, elapsed, args.quick)
-            + "\n\n## Started in flight, the hover wandering\n\nAs above, but the height "
-            f"wanders as a hover's does: {100 * WANDER_M:.0f} cm RMS, smoothly (white noise "
-            f"through a second-order low-pass at {WANDER_CORNER_HZ} Hz); the height and its "
-            f"rate are told with their own slow error besides the bias ({1000 * TOLD_ERROR_STD_M:.0f} "
-            f"mm RMS, {TOLD_ERROR_CORNER_HZ} Hz). The floor's reflection moves with the "
-            "height and a wall's does not: that is what tells them apart here.\n\n"
-            + report(modes["wandering"], same_wall, elapsed, args.quick)
+            + "".join(
+                f"\n\n## Started in flight, hovering as {hover.name} does\n\nAs above, but "
+                f"the height wanders as measured in {hover.name}: {100 * hover.wander_m:g} cm "
+                f"RMS below about {hover.wander_hz} Hz, told with the EKF's own error besides "
+                f"the bias ({100 * hover.told_error_m:g} cm RMS below about "
+                f"{hover.told_error_hz} Hz, the rate told with it)"
+                + (f"; floors from {hover.min_floor_m} m" if hover.min_floor_m else "")
+                + ". Floors are scored against the true height at each update.\n\n"
+                + report(modes[hover.name], same_wall, elapsed, args.quick)
+                for hover in HOVERS)
             + "\n\n## A wall at the floor's image with itself\n\nA wall hidden in the floor's "
             "peak puts its double image where a floor alone puts nothing; that place must stay "
             "a wall's when no wall hides there (scored as above, both seeds).\n\n"
