@@ -19,7 +19,9 @@ are not counted):
   2 cm from it): the floor's apparent distance included;
 * **found**: a distance within 1 cm of the wall; compared with the same flight with
   no floor (same seed);
-* **floor**: a floor estimate; its error against the true height. Beside it, how often
+* **floor**: a floor estimate; its error against the true height, and how often it is
+  more than 2 cm off (a wrong floor: the floor's phantom, which a median hides; sent
+  with ``report_floor`` as the downward ``DISTANCE_SENSOR``). Beside it, how often
   a wall with the same ripple (at the floor's apparent distance, the same reflection
   coefficient, no floor) is found within 1 cm: the floor cannot be heard better than
   that wall.
@@ -119,6 +121,9 @@ class Run:
     #: Phantom walls before the hover (on the ground and climbing), share of those
     #: updates; NaN for a flight that starts in the hover.
     phantom_climb: float = float("nan")
+    #: Wrong floors: updates with a floor estimate more than WRONG_M from the true
+    #: height (the floor's phantoms: a median error hides them).
+    floor_wrong: float = 0.0
 
 
 def table():
@@ -213,8 +218,10 @@ def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False,
         else np.full(len(out), np.nan if floor_m is None else floor_m)
     err = float(np.median(np.abs(fl[has_f] - truth[has_f]))) if has_f.any() and floor_m \
         else float("nan")
+    floor_wrong = float((has_f & (np.abs(fl - truth) > WRONG_M)).mean()) if floor_m else \
+        float(has_f.mean())
     return Run(method, floor_m, floor_r, wall_m, seed, len(out), float(phantom), float(found),
-               float(has_f.mean()), err, phantom_climb)
+               float(has_f.mean()), err, phantom_climb, floor_wrong)
 
 
 def pct(v) -> str:
@@ -272,9 +279,10 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
     lines.append("Floor estimates (default method), all walls and seeds together:")
     lines.append("")
     lines.append("| floor H, m | floor R | updates with a floor | median error | "
+                 f"wrong floors (> {100 * WRONG_M:g} cm off): updates, worst flight | "
                  "a wall with the same ripple, no floor: found | adaptive window: updates with "
                  "a floor | adaptive: median error |")
-    lines.append("|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|")
     in_range, in_range_a = [], []
     for h in sorted({r.floor_m for r in runs if r.floor_m is not None}):
         for fr in sorted({r.floor_r for r in runs if r.floor_m is not None}):
@@ -292,8 +300,10 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
             err_a = float(np.median(errs_a)) if errs_a else float("nan")
             if FLOOR_RANGE_M[0] <= h <= FLOOR_RANGE_M[1] and fr >= 0.9 and ra:
                 in_range_a.append(rate_a)
+            wrong = [r.floor_wrong for r in rs]
             lines.append(f"| {h} | {fr} | {pct(rate)} | "
                          f"{'–' if np.isnan(err) else f'{1000 * err:.1f} mm'} | "
+                         f"{pct(np.mean(wrong))}, {pct(max(wrong))} | "
                          f"{pct(same_wall[h]) if fr >= 0.9 else ''} | "
                          f"{pct(rate_a) if ra else '–'} | "
                          f"{'–' if np.isnan(err_a) else f'{1000 * err_a:.1f} mm'} |")
@@ -306,6 +316,13 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
     if in_range_a:
         lines.append(f"- The same with the adaptive window: worst detection "
                      f"{pct(min(in_range_a))}")
+    with_floor = [r for r in runs if r.method == "default" and r.floor_m is not None]
+    if with_floor:
+        worst = max(with_floor, key=lambda r: r.floor_wrong)
+        lines.append(f"- Wrong floors (more than {100 * WRONG_M:g} cm from the true height), "
+                     f"default method: {pct(np.mean([r.floor_wrong for r in with_floor]))} of "
+                     f"updates over all flights; worst flight {pct(worst.floor_wrong)} (floor "
+                     f"{worst.floor_m} m, R {worst.floor_r}, wall {worst.wall_m}, seed {worst.seed})")
     lines.append("")
     lines.append(f"{len(runs)} flights of {FLIGHT_SECONDS:g} s, {'quick' if quick else 'full'} "
                  f"grid; the whole benchmark {elapsed_s:.0f} s.")
