@@ -100,6 +100,8 @@ class Hover:
 #: variance below 0.12 Hz; the EKF's error 1.0 cm, its vz to 1 mm/s. PX4 SIH
 #: (sihsim_quadx, GPS altitude): true height 11-13 cm RMS below 0.16 Hz, vz 9-10 cm/s;
 #: the EKF's error 6-7 cm, its vz 9 cm/s off.
+#: How long a run sets a wander's RMS, s.
+WANDER_LONG_S = 600.0
 HOVERS = (Hover("ArduCopter SITL", 0.010, 0.1, 0.010, 0.02),
           Hover("PX4 SIH", 0.12, 0.15, 0.063, 0.23, min_floor_m=1.0))
 #: The methods flown: "adaptive" is the default method with the adaptive window.
@@ -136,14 +138,17 @@ def table():
 def wander(seed: int, duration_s: float, std_m: float, corner_hz: float,
            rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
     """A hover's slow vertical wander: white noise through a second-order low-pass at
-    ``corner_hz`` (a vehicle's height moves smoothly), scaled to ``std_m``; sampled at
-    ``rate_hz``. Returns times (s) and values (m), from ``seed``."""
+    ``corner_hz`` (a vehicle's height moves smoothly), ``std_m`` RMS over the long run
+    (a few seconds of a 0.1 Hz process hold a fraction of its variance: scaled to its
+    own RMS they were several times too large); sampled at ``rate_hz``. Returns times
+    (s) and values (m), from ``seed``."""
     rng = np.random.default_rng(seed)
     n = int(duration_s * rate_hz) + 2
     settle = int(5 * rate_hz / corner_hz)
+    n_long = max(n, int(WANDER_LONG_S * rate_hz))
     sos = butter(2, corner_hz, fs=rate_hz, output="sos")
-    w = sosfilt(sos, rng.normal(0.0, 1.0, n + settle))[settle:]
-    return np.arange(n) / rate_hz, w * (std_m / w.std())
+    w = sosfilt(sos, rng.normal(0.0, 1.0, n_long + settle))[settle:]
+    return np.arange(n) / rate_hz, w[:n] * (std_m / w.std())
 
 
 def fly(tab, method, floor_m, floor_r, wall_m, seed, wall_r=0.9, takeoff=False,
