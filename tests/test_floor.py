@@ -279,6 +279,76 @@ def test_a_wall_inside_the_heights_range_is_not_guessed_at(floor_table, floor_m,
     assert not np.any(np.abs(f[~np.isnan(f)] - floor_m) > 0.02)
 
 
+def wandering_flight(table, floor_m, wall_m, *, wander_m, told_bias_m=0.08, seconds=6.0,
+                     seed=1):
+    """A hover whose height wanders smoothly by ``wander_m`` (RMS; white noise through a
+    second-order low-pass at 0.3 Hz), told ``told_bias_m`` high with its rate, the
+    companion started in flight; returns (updates, true height at each)."""
+    from scipy.signal import butter, sosfilt
+    rng = np.random.default_rng(SEED + 500 + seed)
+    rate_hz = 100.0
+    n = int(seconds * rate_hz) + 2
+    # Scaled to the RMS of a long run: a few seconds hold only part of the variance.
+    w = sosfilt(butter(2, 0.3, fs=rate_hz, output="sos"), rng.normal(0.0, 1.0, 62000))[2000:]
+    w = w[:n] * (wander_m / w.std())
+    tw = np.arange(n) / rate_hz
+    vw = np.gradient(w, tw)
+
+    def height(t):
+        return floor_m + np.interp(t, tw, w)
+
+    x = render_recording(FS_HZ, seconds, DUTY, wall_m, seed=SEED + 600 + seed,
+                         geometry=Geometry(floor_height_m=floor_m),
+                         floor_height_m=height).astype(np.float32)
+    est = DefaultEstimator(table)
+    out = []
+    for i in range(0, x.size, 4096):
+        t = (i + 2048) / FS_HZ
+        est.set_height(float(height(t)) + told_bias_m, LOCAL_HEIGHT_STD_M,
+                       float(np.interp(t, tw, vw)))
+        out += est.process(x[i:i + 4096], DUTY)
+    out = [e for e in out if e.reason != "filling window"]
+    return out, np.array([float(height(e.t_s)) for e in out])
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_wandering_hover_s_floor_is_followed_along_the_height_s_moves(floor_table, seed):
+    """The height wandering by 2 cm, its rate turning within a window: the floor is
+    lined up along the path the told rates give. At one speed per window it smeared
+    out of detection (here 0-34 % of the updates had a floor; now 40-50 %, against
+    82-83 % held still); to a few millimetres of the height as it moves, and never a
+    wall."""
+    ups, truth = wandering_flight(floor_table, 1.0, None, wander_m=0.02, seed=seed)
+    f = floors(ups)
+    assert np.mean(~np.isnan(f)) >= 0.35
+    assert np.nanmedian(np.abs(f - truth)) <= 0.005
+    assert np.nanmax(np.abs(f - truth)) <= 0.02
+    assert np.all(np.isnan(distances(ups)))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_in_a_wandering_hover_the_floor_is_told_from_a_wall_in_the_height_s_range_by_its_moves(
+        floor_table, seed):
+    """A wall at the floor's distance, the height told 8 cm high (its 15 cm spread
+    covers both), the companion started in flight. Held still, nothing tells which is
+    the floor (test_a_wall_inside_the_heights_range_is_not_guessed_at): neither is
+    reported. Wandering by 2 cm, the floor's ripple lines up moved with the height
+    and the wall's still: both are found, and neither is ever taken for the other."""
+    floor_m, wall_m = 0.5, 0.5
+    still, _ = wandering_flight(floor_table, floor_m, wall_m, wander_m=0.0, seed=seed)
+    assert np.mean(~np.isnan(distances(still))) <= 0.05
+    assert np.mean(~np.isnan(floors(still))) <= 0.05
+    ups, truth = wandering_flight(floor_table, floor_m, wall_m, wander_m=0.02, seed=seed)
+    d, f = distances(ups), floors(ups)
+    assert np.mean(~np.isnan(d)) >= 0.3
+    assert np.mean(~np.isnan(f)) >= 0.3
+    assert np.nanmax(np.abs(d - wall_m)) <= 0.02
+    # A floor more than 2 cm off (bench_floor's wrong floor) in at most 1 % of the
+    # updates: one, as the floor became sure, in one of the seeds.
+    assert np.mean(np.abs(f - truth) > 0.02) <= 0.01
+    assert np.nanmedian(np.abs(f - truth)) <= 0.005
+
+
 def test_a_wall_at_the_floors_apparent_distance_gives_no_distance(floor_table):
     """A wall flown into the floor's apparent distance is not guessed at: no wall
     reading while they coincide, and the reason says why."""

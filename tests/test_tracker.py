@@ -180,3 +180,22 @@ def test_a_still_track_keeps_a_still_wall_s_speed_at_zero_over_a_long_lag(still)
         assert len(speeds) == 297 and max(speeds) == 0.0 and max(spreads) < 0.005
     else:
         assert max(spreads) > 0.05          # what the still model is for
+
+
+def test_a_steered_track_moves_at_the_speed_it_is_told_from_its_last_update():
+    """The floor's track takes the climb rate from the height (WallTracker.steer): its
+    gate moves at that speed, its position kept; a still-only tracker ignores it."""
+    tr = WallTracker(TrackerConfig())
+    for k in range(8):
+        tr.update(0.1 * k, None, Detection(0.5, 0.002, 30.0, 10.0), 0.0)
+    assert tr.confirmed and abs(tr.velocity_m_s) < 0.01
+    before = tr.position_m
+    tr.steer(0.4, 0.01)
+    assert tr.position_m == before and tr.velocity_m_s == 0.4
+    centre, _ = tr.gate(0.7 + 0.25, 0.0, 0.002)
+    assert centre == pytest.approx(before + 0.4 * 0.25, abs=1e-9)
+    still = WallTracker(TrackerConfig(), still=True)
+    for k in range(8):
+        still.update(0.1 * k, None, Detection(0.5, 0.002, 30.0, 10.0), 0.0)
+    still.steer(0.4, 0.01)
+    assert still.velocity_m_s == 0.0

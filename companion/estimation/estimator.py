@@ -174,6 +174,22 @@ FLOOR_RESEED_STD_M = 0.02
 #: Relative error of a given climb rate, and the most speed steps searched each side.
 FLOOR_RATE_ERROR = 0.15
 FLOOR_MAX_SPEED_STEPS = 4
+#: Whether the floor track moves with the height (DefaultEstimator._follows): over
+#: this long, s, in at least this many updates in which the floor's apparent distance
+#: moved by this much within the window, m, its cells lined up better moved with the
+#: height than still (or the other way round) by this ratio of z on average.
+FLOOR_FOLLOW_S = 2.0
+FLOOR_FOLLOW_UPDATES = 15
+FLOOR_FOLLOW_MOTION_M = 0.008
+FLOOR_FOLLOW_RATIO = 1.5
+#: The height's rate is trusted (the floor's track steered at it, a change of rate
+#: bent through instead of reseeded, a track following it taken for the floor) only
+#: while the floor's own rate, measured by the speed search around it (at least this
+#: far each side, m/s), is within this RMS of it over FLOOR_FOLLOW_S, m/s, from at
+#: least this many updates (fewer: not trusted).
+FLOOR_RATE_CHECK_M_S = 0.03
+FLOOR_RATE_TRUST_M_S = 0.02
+FLOOR_RATE_TRUST_UPDATES = 10
 #: A floor track is not sure while another reflector showed in the height's range in
 #: the last this long, s.
 FLOOR_RIVAL_CLEAR_S = 2.0
@@ -1365,6 +1381,8 @@ class DefaultEstimator(StreamingEstimator):
         self._ratio = _Window(self.n_segments, band.size, dtype=np.float32)
         #: The rate hint when each segment of ``_ratio`` came (same slots; NaN: none).
         self._hint_ring = np.full(self.n_segments, np.nan)
+        #: The height's rate told when each segment came (same slots; NaN: none), m/s.
+        self._climb_ring = np.full(self.n_segments, np.nan)
         self._ratio_row = np.empty(band.size)
         self._band_in = slice(band[0] - self._lo, band[0] - self._lo + band.size)
         hop_s = self.hop / self.sample_rate_hz
@@ -1431,6 +1449,14 @@ class DefaultEstimator(StreamingEstimator):
         #: How many reflectors the height's range held in the last updates without a
         #: floor track.
         self._floor_rivals = deque(maxlen=config.tracker.confirm_window)
+        #: (t_s, log of z moved with the height over z still) of the floor track's cells,
+        #: over FLOOR_FOLLOW_S; whether the track was seen to follow the height.
+        self._follow: deque = deque()
+        self._followed = False
+        #: (t_s, the floor's measured rate minus the height's), m/s, over FLOOR_FOLLOW_S.
+        self._rate_errors: deque = deque()
+        #: Tracks that stayed put while the height moved: (t_s, apparent distance, m).
+        self._not_floor: deque = deque()
         self._images: tuple = ((), None)
         #: The floor track's distance when a wall was last seen go into its cells (a
         #: wall may hide in the floor's peak), m; None: no wall known to hide there.
@@ -1645,6 +1671,8 @@ class DefaultEstimator(StreamingEstimator):
         # no ratio row).
         self._hint_ring[self._ratio.i] = np.nan if reason is not None \
             or self._rate_hint_m_s is None else self._rate_hint_m_s
+        self._climb_ring[self._ratio.i] = np.nan if reason is not None \
+            or self._height is None else self._height[2]
         if reason is None:
             meas = self._meas.rows[self._meas.i - 1]
             ref = self._reference(duty)
@@ -1859,20 +1887,23 @@ class DefaultEstimator(StreamingEstimator):
 
     def _moving_z(self, trend, valid, speeds_m_s, d_m: float, n_segments: int, lo: int,
                   hi: int, unmasked: bool = False, coarse: bool = False,
-                  bend: bool = False) -> np.ndarray:
+                  bend: bool = False, floor_slope: float | None = None) -> np.ndarray:
         """``z`` (V, hi - lo) over cells ``lo:hi`` with the newest ``n_segments`` segments
         lined up for walls moving at ``speeds_m_s``; ``unmasked``: normalised by the
         noise without the strong reflectors' ripples (:meth:`_unmasked`); ``coarse``:
         every other cell of the range (``RippleAnalyser.analyse_moving``), unscaled by
         the clutter gain; ``bend``: each speed bent as the rate hint changed over the
-        window (:meth:`_hint_bend_m`), a still wall's path while the vehicle accelerates."""
-        key = (n_segments, self._ratio.i)
-        order = self._orders.get(key)
-        if order is None:
-            n = self.n_segments
-            order = self._orders[key] = [(j + self._ratio.i) % n for j in range(n - n_segments, n)]
+        window (:meth:`_hint_bend_m`), a still wall's path while the vehicle accelerates;
+        ``floor_slope``: bent instead as the height's rate changed (:meth:`_climb_bend_m`),
+        the floor's apparent distance moving ``floor_slope`` m per m of height."""
+        order = self._order(n_segments)
         per_m = 1.0 / float(distance_per_path_m(d_m, *self.analyser.geometry))
-        bend_m = self._hint_bend_m(order) if bend and not coarse else None
+        bend_m = None
+        if floor_slope is not None and not coarse:
+            bend_m = self._climb_bend_m(order)
+            bend_m = None if bend_m is None else floor_slope * bend_m
+        elif bend and not coarse:
+            bend_m = self._hint_bend_m(order)
         z = self.analyser.analyse_moving(self._ratio.rows, self._ages_s[-n_segments:],
                                          trend, valid, np.asarray(speeds_m_s) * per_m, lo,
                                          hi, order=order, coarse=coarse,
@@ -1881,6 +1912,16 @@ class DefaultEstimator(StreamingEstimator):
         if unmasked:
             z = self._unmasked(z)
         return z if self._gain is None or coarse else z * self._gain[lo:hi]
+
+    def _order(self, n_segments: int) -> list:
+        """The slots of the newest ``n_segments`` segments in the ratio ring, oldest
+        first."""
+        key = (n_segments, self._ratio.i)
+        order = self._orders.get(key)
+        if order is None:
+            n = self.n_segments
+            order = self._orders[key] = [(j + self._ratio.i) % n for j in range(n - n_segments, n)]
+        return order
 
     def _hint_bend_m(self, order) -> np.ndarray | None:
         """How far a still wall's distance, at each segment of ``order`` (oldest
@@ -1895,12 +1936,30 @@ class DefaultEstimator(StreamingEstimator):
         the short window a vehicle swinging at 1.5 m/s^2 moves its wall's path by
         ~1 cm from a straight line, a third of a wavelength at 10 kHz: its ripple,
         lined up at a constant speed, smeared out of detection."""
-        h = self._hint_ring[np.asarray(order)]
-        now = self._rate_hint_m_s
+        return self._bend_m(self._hint_ring, self._rate_hint_m_s, order)
+
+    def _climb_bend_m(self, order) -> np.ndarray | None:
+        """As :meth:`_hint_bend_m`, for the floor: how far the height, at each segment
+        of ``order``, was from where its rate now puts it, told by the heights' rates
+        those segments came with, m of height, shape (K,); None without them or under
+        :data:`MIN_BEND_M`.
+
+        A hover's height wanders: 2 cm at 0.3 Hz turns its rate around within a
+        window, and a floor lined up at one speed smeared out of detection. The
+        height's rate (``LOCAL_POSITION_NED.vz``) is the EKF's: ArduCopter's is good to
+        1 mm/s in a hover, PX4 SIH's (GPS altitude) 9 cm/s off
+        (:meth:`_rate_trusted`)."""
+        return self._bend_m(self._climb_ring, None if self._height is None
+                            else self._height[2], order)
+
+    def _bend_m(self, ring: np.ndarray, now: float | None, order) -> np.ndarray | None:
+        """The bend of a path whose rate ``ring`` held at each segment of ``order`` and
+        ``now`` holds at the update, from a constant rate (:meth:`_hint_bend_m`)."""
+        h = ring[np.asarray(order)]
         if now is None or not np.isfinite(h).all():
             return None
         # The rate's excess over its value now, integrated from each segment to now
-        # (trapezoids between the segment centres; the rate is the hint now at the end).
+        # (trapezoids between the segment centres; the rate is the one now at the end).
         # Written out, not scipy.integrate.cumulative_trapezoid: importing that costs
         # 0.5 s of CPU here, which would fall on the first update that bends, mid-flight.
         ages = self._ages_s[-len(h):]
@@ -2360,8 +2419,12 @@ class DefaultEstimator(StreamingEstimator):
 
         A new floor track is on probation for ``FLOOR_PROBATION_UPDATES``, and it is not
         sure while another reflector showed within the height's range in the last
-        ``FLOOR_RIVAL_CLEAR_S``: nothing tells which of the two is the floor. The floor
-        is then not reported, and the whole range stays out of the wall's search. Once a
+        ``FLOOR_RIVAL_CLEAR_S``: nothing tells which of the two is the floor, unless the
+        height moves (:meth:`_follows`: the floor's ripple lines up moved with it, a
+        wall's still; a track that lines up still is dropped). The floor is then not
+        reported, and the whole range stays out of the wall's search. With the height's
+        rate told over the whole window the floor is looked for along the path those
+        rates give (:meth:`_climb_bend_m`), its track steered at that rate. Once a
         track has passed, its offset from the given height is learned and the range narrows to
         ``FLOOR_SURE_STD_M``: a floor followed from take-off is known to the centimetre
         where a barometer is not.
@@ -2380,6 +2443,7 @@ class DefaultEstimator(StreamingEstimator):
         was_confirmed = tr.confirmed
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
+        bends = told_all = False
         self._floor_own_cells = None
         if wall_m is None and wall_cells is not None:
             wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
@@ -2404,7 +2468,29 @@ class DefaultEstimator(StreamingEstimator):
             while self._rates[0][0] < t_s - self.config.window_s - 0.05:
                 self._rates.popleft()
             rates = [r for _, r in self._rates]
-            if gate is not None and max(rates) - min(rates) > FLOOR_RATE_CHANGE_M_S:
+            order = self._order(self.n_segments)
+            bends = self._climb_bend_m(order) is not None
+            # The floor is looked for along the path the height's rates give over the
+            # window (bent) whenever they bend it. With the rate told for every segment
+            # and borne out by the floor's own (_rate_trusted), the track is steered at
+            # it and a change of rate within the window is bent through, not followed
+            # by reseeding: a hover wandering by 2 cm (0.3 Hz) then had a floor in 79 %
+            # of the updates against 43 %. A rate not borne out (PX4 SIH's EKF, 9 cm/s
+            # off; a barometer's 8 % in a 0.4 m/s climb) leaves the track to its own
+            # speed and reseeds as before: steered at it, the floor read 2-9 cm off.
+            trusted = self._rate_trusted(t_s)
+            told_all = bool(np.isfinite(self._climb_ring[np.asarray(order)]).all()) and trusted
+            if not trusted:
+                # A track seen to follow a height whose rate is not the floor's may
+                # follow the height's error: sure no longer by that.
+                self._followed = False
+            if told_all and gate is not None:
+                # The floor moves at the height's rate: its track too, from its last
+                # update on (its own speed lags a climb's start or stop).
+                tr.steer(v_prior, FLOOR_RATE_ERROR * abs(v_prior) + self.velocity_step_m_s / 4.0)
+                gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
+            if gate is not None and max(rates) - min(rates) > FLOOR_RATE_CHANGE_M_S \
+                    and not told_all:
                 # The climb starts or stops within the window: a spectrum moved at one
                 # speed no longer lines the floor up (it would put it where the old
                 # speed carries it). Follow the height until the window has passed, at
@@ -2446,20 +2532,26 @@ class DefaultEstimator(StreamingEstimator):
             speeds = [0.0]
             zv = long_z[None, lo:hi]
             thr_search = long_thr
-        elif gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S):
+        elif (gate is None or (z_plain is not None and abs(v) < SLOW_WALL_M_S)) and not bends:
             # Still (a hover): the plain spectrum, which is computed anyway.
             speeds = [0.0]
             zv = self._unmasked(z_plain[None, lo:hi])
+        elif gate is None:
+            # Looked for while the height wanders: the spectrum moved at its rate and
+            # bent as it changed over the window.
+            speeds = [v]
+            zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi,
+                                unmasked=True, floor_slope=slope)
         else:
             # Climbing or descending: spectra moved at a few speeds around the height's
             # own rate (or the track's, without a height), as many as its error needs
             # (a barometer's climb rate is a few per cent off).
             step = SPEED_STEP_OF_RESOLUTION * self.velocity_step_m_s
             k = 1 if prior is None else min(FLOOR_MAX_SPEED_STEPS, max(1, math.ceil(
-                (FLOOR_RATE_ERROR * abs(v) + 0.5 * step) / step)))
+                (FLOOR_RATE_ERROR * abs(v) + FLOOR_RATE_CHECK_M_S + 0.5 * step) / step)))
             speeds = [v + step * j for j in range(-k, k + 1)]
             zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi,
-                                unmasked=True)
+                                unmasked=True, floor_slope=slope if bends else None)
         if wall_cells is not None and gate is None:
             a, b = max(wall_cells[0], lo) - lo, min(wall_cells[1], hi) - lo
             if b > a:
@@ -2471,7 +2563,13 @@ class DefaultEstimator(StreamingEstimator):
             # floor is the peak nearest to where the height puts it, not the highest.
             tops = self._tops(zv[0], thr_gate)
             if tops:
-                tops = self._without_echoes(tops, lo, wall_m)
+                # A wall beyond the range and the floor leave their double image in it,
+                # farther than either and moving with the height as the floor does (a
+                # wall 0.25 m ahead, the floor 0.5 m below: at 0.64 m, nearer to a
+                # barometer's height 8 cm high than the floor, and taken for it).
+                tops = self._without_echoes(tops, lo, wall_m, elsewhere_m=tuple(
+                    self._peaks_m(z_plain, outside=(lo, hi))) if z_plain is not None else ())
+            tops = self._not_rejected(t_s, tops, lo)
             self._floor_rivals.append(len(tops))
             peaks = [(0.0, 0.0)]
             if tops:
@@ -2479,6 +2577,12 @@ class DefaultEstimator(StreamingEstimator):
                 delta, zk = _refine(zv[0], k, self._gain, lo)
                 peaks = [((an.j_min + lo + k + delta) * an.dq_s, zk)]
         else:
+            # Whether this track lines up better moved as the height moves than still
+            # (DefaultEstimator._follows): the plain spectrum over the same cells.
+            moved_m = self._floor_motion_m(v_prior, slope) if prior is not None \
+                and z_plain is not None and (len(speeds) > 1 or bends) else 0.0
+            zs = self._unmasked(z_plain[None, lo:hi]) \
+                if moved_m >= FLOOR_FOLLOW_MOTION_M and long_z is None else None
             if wall_m is not None:
                 # The wall's echoes lie in the floor's gate when the wall is near: the
                 # track must not jump onto them. (Nearer to the floor than two
@@ -2491,7 +2595,16 @@ class DefaultEstimator(StreamingEstimator):
                 for echo_m in self._wall_echoes_m(wall_m, now) + [wall_m]:
                     if abs(echo_m - now) > 2 * IMAGE_TOLERANCE_M:
                         zv = self._zeroed_around(zv, lo, hi, echo_m)
+                        if zs is not None:
+                            zs = self._zeroed_around(zs, lo, hi, echo_m)
             peaks = an.peaks_in(zv, lo, self._gain)
+            if prior is not None and len(speeds) > 1:
+                best = max(range(len(peaks)), key=lambda k: peaks[k][1])
+                if peaks[best][1] >= self._gate_threshold(thr_search, hi - lo, len(speeds)):
+                    self._note_rate_error(t_s, speeds[best] - v_prior)
+            if zs is not None:
+                self._note_follow(t_s, max(p[1] for p in peaks),
+                                  an.peaks_in(zs, lo, self._gain)[0][1])
         i = max(range(len(peaks)), key=lambda k: peaks[k][1])
         det = None
         if peaks[i][1] >= thr_gate:
@@ -2539,8 +2652,9 @@ class DefaultEstimator(StreamingEstimator):
         self._floor_probation = max(self._floor_probation - 1, 0)
         # Sure once off probation and no rival for FLOOR_RIVAL_CLEAR_S; a rival makes it
         # unsure again (which of the two is the floor?).
+        # A track seen to follow the height's own moves is the floor, rival or not.
         self._floor_sure = self._floor_probation == 0 and (
-            self._rival_t is None or t_s - self._rival_t > FLOOR_RIVAL_CLEAR_S)
+            self._followed or self._rival_t is None or t_s - self._rival_t > FLOOR_RIVAL_CLEAR_S)
         self._floor_own_cells = cells
         excl = self._floor_cells(prior_cells, cells)
         if tracked is None:
@@ -2554,11 +2668,29 @@ class DefaultEstimator(StreamingEstimator):
                 tr.reset()
                 self._floor_forget_if_lost()
                 return None, prior_cells
+            follows = self._follows(t_s)
+            if follows is False:
+                # It stayed put while the height moved: a wall (or its echo), not the
+                # floor. Dropped, and not taken again for a while.
+                self._not_floor.append((t_s, d_now))
+                tr.reset()
+                self._floor_forget_if_lost()
+                return None, prior_cells
+            # That it lines up better still drops it whatever the height's rate; that it
+            # follows the height counts only with a rate the floor bears out.
+            self._followed = self._followed or (bool(follows) and self._rate_trusted(t_s))
             if self._floor_sure:
                 self._height_offset_m += 0.1 * (offset - self._height_offset_m)
                 self._offset_hits += 1
                 self._offset_t = t_s
         if not self._floor_sure:
+            return None, excl
+        if wall_m is not None and any(abs(echo_m - d_now) <= 2 * IMAGE_TOLERANCE_M
+                                      for echo_m in self._harmonics_m(wall_m, (2, 3))):
+            # A harmonic of the wall is where the floor is: one peak, which may be
+            # either, and is read as neither (from take-off above a floor 0.3 m below
+            # (R 0.6), a wall 0.1 m ahead: the track went onto the wall's 2nd harmonic
+            # and read the floor 3.6 cm low in 91 % of the hover's updates).
             return None, excl
         return self._floor_reading(d_now, tracked[1], det), excl
 
@@ -2780,17 +2912,18 @@ class DefaultEstimator(StreamingEstimator):
         return [float(distance_from_path_difference_m(k * q, *geo)) for k in orders]
 
     def _without_echoes(self, tops: list, lo: int, wall_m: float | None,
-                        floor_m: tuple = ()) -> list:
+                        floor_m: tuple = (), elsewhere_m: tuple = ()) -> list:
         """The peaks (cells ``lo + t``) that are none of the others' echoes, nor the
         wall's (:meth:`_wall_echoes_m`, with each other peak, or ``floor_m``, as the
         floor; the double reflection of two peaks, or of one with itself): in the
-        floor's range they are neither the floor nor its rival."""
+        floor's range they are neither the floor nor its rival. ``elsewhere_m``: the
+        distances of peaks outside the range, whose echoes may fall in it."""
         an = self.analyser
         at_m = [float(an.distance_of_delay((an.j_min + lo + t) * an.dq_s)) for t in tops]
         keep = []
         for i, t in enumerate(tops):
             others = [d for j, d in enumerate(at_m) if j != i] + [
-                f for f in floor_m if abs(f - at_m[i]) > IMAGE_TOLERANCE_M]
+                f for f in floor_m + tuple(elsewhere_m) if abs(f - at_m[i]) > IMAGE_TOLERANCE_M]
             echoes = [self._double_image_m(a, b) for k, a in enumerate(others) for b in others[k:]]
             echoes += [h for d in others for h in self._harmonics_m(d, (2,))]
             if wall_m is not None:
@@ -2872,6 +3005,92 @@ class DefaultEstimator(StreamingEstimator):
         if not self.floor_tracker.confirmed:
             self._floor_sure = False
             self._floor_probation = 0
+            self._follow.clear()
+            self._followed = False
+            self._rate_errors.clear()
+
+    def _floor_motion_m(self, rate_m_s: float, slope: float) -> float:
+        """How far the floor's apparent distance moved over the window, m: the most any
+        segment's distance was from the newest's, by the height's rate now
+        (``rate_m_s``, apparent m/s) and its bend (:meth:`_climb_bend_m`, times
+        ``slope``)."""
+        order = self._order(self.n_segments)
+        bend = self._climb_bend_m(order)
+        ages = self._ages_s[-len(order):]
+        path = -rate_m_s * ages
+        if bend is not None:
+            path = path + slope * bend
+        return float(np.max(np.abs(path)))
+
+    def _note_rate_error(self, t_s: float, error_m_s: float) -> None:
+        """Keep the floor's measured rate minus the height's (m/s) over FLOOR_FOLLOW_S."""
+        errors = self._rate_errors
+        errors.append((t_s, error_m_s))
+        while errors[0][0] < t_s - FLOOR_FOLLOW_S:
+            errors.popleft()
+
+    def _rate_trusted(self, t_s: float) -> bool:
+        """Whether the height's rate is the floor's: at least FLOOR_RATE_TRUST_UPDATES
+        rates found by the speed search for the floor's track over FLOOR_FOLLOW_S, within
+        FLOOR_RATE_TRUST_M_S RMS of it. PX4 SIH's EKF tells a hover's vertical speed
+        9 cm/s off (its GPS altitude): with its track steered at that rate, in a hover
+        modelled on it (benchmarks/bench_floor.py's), the floor read more than 2 cm
+        off in 6 % of the updates and walls were reported where the floor was in 4 %.
+        ArduCopter's is good to 1 mm/s."""
+        errors = self._rate_errors
+        while errors and errors[0][0] < t_s - FLOOR_FOLLOW_S:
+            errors.popleft()
+        if len(errors) < FLOOR_RATE_TRUST_UPDATES:
+            return False
+        return math.sqrt(sum(e * e for _, e in errors) / len(errors)) <= FLOOR_RATE_TRUST_M_S
+
+    def _note_follow(self, t_s: float, z_moved: float, z_still: float) -> None:
+        """Keep how much better the floor track's cells line up moved as the height
+        moved (``z_moved``) than still (``z_still``), over ``FLOOR_FOLLOW_S``."""
+        follow = self._follow
+        follow.append((t_s, math.log(max(z_moved, 1.0) / max(z_still, 1.0))))
+        while follow[0][0] < t_s - FLOOR_FOLLOW_S:
+            follow.popleft()
+
+    def _follows(self, t_s: float) -> bool | None:
+        """Whether the floor track is the floor by its motion: True when, over the
+        last ``FLOOR_FOLLOW_S``, its cells lined up better in the spectra moved as the
+        height moved than in the still one (by ``FLOOR_FOLLOW_RATIO`` on average, over
+        at least ``FLOOR_FOLLOW_UPDATES`` updates in which the floor moved by
+        ``FLOOR_FOLLOW_MOTION_M`` within the window); False when they lined up better
+        still (a wall, or its echo); None otherwise (a still hover tells nothing).
+
+        The given height (an EKF's) is off by centimetres, but its moves over a window
+        are good to millimetres, and a hover wanders by centimetres: the floor's ripple
+        moves with it, a wall's does not. This tells the two apart when both lie within
+        the height's error (the companion started in flight, no climb seen). Compared
+        by their lining up, not by the track's positions: those are measured in the
+        spectra moved with the height, where a still wall seems to move with it too."""
+        follow = self._follow
+        while follow and follow[0][0] < t_s - FLOOR_FOLLOW_S:
+            follow.popleft()
+        if len(follow) < FLOOR_FOLLOW_UPDATES:
+            return None
+        mean = sum(e for _, e in follow) / len(follow)
+        if mean >= math.log(FLOOR_FOLLOW_RATIO):
+            return True
+        if mean <= -math.log(FLOOR_FOLLOW_RATIO):
+            return False
+        return None
+
+    def _not_rejected(self, t_s: float, tops: list, lo: int) -> list:
+        """``tops`` (cells from ``lo``) without those near a track that stayed put
+        while the height moved (:meth:`_follows`) in the last ``FLOOR_RIVAL_CLEAR_S``."""
+        rejected = self._not_floor
+        while rejected and rejected[0][0] < t_s - FLOOR_RIVAL_CLEAR_S:
+            rejected.popleft()
+        if not rejected or not tops:
+            return tops
+        an = self.analyser
+        near = 2 * IMAGE_TOLERANCE_M
+        return [k for k in tops
+                if all(abs(float(an.distance_of_delay((an.j_min + lo + k) * an.dq_s)) - d) > near
+                       for _, d in rejected)]
 
     def _offset_known(self, t_s: float) -> bool:
         """The floor was followed long enough, lately, to trust the learned offset."""

@@ -152,6 +152,18 @@ class WallTracker:
         self._t = self._last_hit_t = t_s
         self._prediction = None
 
+    def steer(self, velocity_m_s: float, std_m_s: float) -> None:
+        """Give a confirmed track the speed ``velocity_m_s`` (spread ``std_m_s``) from
+        its last update on, its position kept: for a reflector whose speed is told from
+        elsewhere (the floor, moving at the vehicle's climb rate). A climb's end left
+        the floor's track at the climb's speed, its gate running on 0.1 m past the
+        floor within 0.3 s."""
+        if self._x is None or self.still:
+            return
+        self._x = (self._x[0], float(velocity_m_s))
+        self._p = (self._p[0], 0.0, 0.0, float(std_m_s) ** 2)
+        self._prediction = None
+
     # -------------------------------------------------------------- Kalman steps
     def _predicted(self, t_s: float):
         cached = self._prediction
