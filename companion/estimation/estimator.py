@@ -198,6 +198,9 @@ FLOOR_RIVAL_CLEAR_S = 2.0
 FLOOR_SURE_STD_M = 0.04
 FLOOR_OFFSET_HITS = 20
 FLOOR_OFFSET_KEEP_S = 10.0
+#: ... and only once the given height moved by this much while it was learned, m: a
+#: floor followed through a climb is the floor; one found in a hover may be a wall.
+FLOOR_OFFSET_SPAN_M = 0.1
 #: The floor's long window (``EstimatorConfig.floor_window_s``) reaches back as far as
 #: the given height has stayed within this of itself, m: a floor that moves 1 cm
 #: changes the extra path by 2 cm, which already smears the ripple above ~8 kHz.
@@ -1440,6 +1443,8 @@ class DefaultEstimator(StreamingEstimator):
         self._height_offset_m = 0.0
         self._offset_hits = 0
         self._offset_t: float | None = None
+        #: The lowest and highest given height while the offset was learned, m.
+        self._offset_span: tuple[float, float] | None = None
         self._floor_sure = False
         self._floor_probation = 0
         #: When another reflector than the floor's track was last seen in the height's
@@ -2683,6 +2688,9 @@ class DefaultEstimator(StreamingEstimator):
                 self._height_offset_m += 0.1 * (offset - self._height_offset_m)
                 self._offset_hits += 1
                 self._offset_t = t_s
+                g = prior[0]
+                span = self._offset_span
+                self._offset_span = (g, g) if span is None else (min(span[0], g), max(span[1], g))
         if not self._floor_sure:
             return None, excl
         if wall_m is not None and any(abs(echo_m - d_now) <= 2 * IMAGE_TOLERANCE_M
@@ -3093,9 +3101,17 @@ class DefaultEstimator(StreamingEstimator):
                        for _, d in rejected)]
 
     def _offset_known(self, t_s: float) -> bool:
-        """The floor was followed long enough, lately, to trust the learned offset."""
+        """The floor was followed long enough, lately, and through a change of height
+        (FLOOR_OFFSET_SPAN_M), to trust the learned offset: the height's range then
+        narrows to FLOOR_SURE_STD_M. Found in a hover, the track may be a wall: hovering
+        as ArduCopter SITL does above a weak floor 1.0 m below (R 0.6), a wall 0.75 m
+        ahead, the wall was taken for the floor (read 18 cm low) and, the range
+        narrowed onto it, the floor found later was reported as a wall in half the
+        updates."""
+        span = self._offset_span
         return (self._offset_hits >= FLOOR_OFFSET_HITS and self._offset_t is not None
-                and t_s - self._offset_t <= FLOOR_OFFSET_KEEP_S)
+                and t_s - self._offset_t <= FLOOR_OFFSET_KEEP_S and span is not None
+                and span[1] - span[0] >= FLOOR_OFFSET_SPAN_M)
 
 
 class PaperEstimator(StreamingEstimator):
