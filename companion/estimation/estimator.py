@@ -3044,7 +3044,9 @@ class DefaultEstimator(StreamingEstimator):
         9 cm/s off (its GPS altitude): with its track steered at that rate, in a hover
         modelled on it (benchmarks/bench_floor.py's), the floor read more than 2 cm
         off in 6 % of the updates and walls were reported where the floor was in 4 %.
-        ArduCopter's is good to 1 mm/s."""
+        ArduCopter's is good to 1 mm/s. The check is weak: in that hover it also passed
+        at times while the told rate was 10-17 cm/s off, the search around a path bent
+        by the told rate finding the told speed best (docs/method.md)."""
         errors = self._rate_errors
         while errors and errors[0][0] < t_s - FLOOR_FOLLOW_S:
             errors.popleft()
@@ -3069,7 +3071,8 @@ class DefaultEstimator(StreamingEstimator):
         still (a wall, or its echo); None otherwise (a still hover tells nothing).
 
         The given height (an EKF's) is off by centimetres, but its moves over a window
-        are good to millimetres, and a hover wanders by centimetres: the floor's ripple
+        are good to millimetres (ArduCopter's; PX4 SIH's are not, whence
+        :meth:`_rate_trusted`), and a hover wanders by centimetres: the floor's ripple
         moves with it, a wall's does not. This tells the two apart when both lie within
         the height's error (the companion started in flight, no climb seen). Compared
         by their lining up, not by the track's positions: those are measured in the
