@@ -2449,6 +2449,7 @@ class DefaultEstimator(StreamingEstimator):
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
         bends = told_all = False
+        rate_check = None
         self._floor_own_cells = None
         if wall_m is None and wall_cells is not None:
             wall_m = float(an.distance_of_delay((an.j_min + 0.5 * sum(wall_cells)) * an.dq_s))
@@ -2557,6 +2558,16 @@ class DefaultEstimator(StreamingEstimator):
             speeds = [v + step * j for j in range(-k, k + 1)]
             zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi,
                                 unmasked=True, floor_slope=slope if bends else None)
+            if prior is not None and bends:
+                # The floor's own rate for _rate_trusted, measured without the told
+                # path: at one speed per window the best is the window's mean rate
+                # (the search along the bent path finds the told speed best, however
+                # wrong it is: PX4 SIH's, 10-17 cm/s off, passed).
+                mean_v = slope * float(np.mean(self._climb_ring[np.asarray(
+                    self._order(self.n_segments))]))
+                plain_speeds = [mean_v + step * j for j in range(-k, k + 1)]
+                rate_check = (plain_speeds, mean_v, self._moving_z(
+                    trend, valid, plain_speeds, now, self.n_segments, lo, hi, unmasked=True))
         if wall_cells is not None and gate is None:
             a, b = max(wall_cells[0], lo) - lo, min(wall_cells[1], hi) - lo
             if b > a:
@@ -2603,7 +2614,13 @@ class DefaultEstimator(StreamingEstimator):
                         if zs is not None:
                             zs = self._zeroed_around(zs, lo, hi, echo_m)
             peaks = an.peaks_in(zv, lo, self._gain)
-            if prior is not None and len(speeds) > 1:
+            if rate_check is not None:
+                plain_speeds, mean_v, zc = rate_check
+                cp = an.peaks_in(zc, lo, self._gain)
+                best = max(range(len(cp)), key=lambda k: cp[k][1])
+                if cp[best][1] >= self._gate_threshold(thr_search, hi - lo, len(plain_speeds)):
+                    self._note_rate_error(t_s, plain_speeds[best] - mean_v)
+            elif prior is not None and len(speeds) > 1:
                 best = max(range(len(peaks)), key=lambda k: peaks[k][1])
                 if peaks[best][1] >= self._gate_threshold(thr_search, hi - lo, len(speeds)):
                     self._note_rate_error(t_s, speeds[best] - v_prior)
@@ -3044,9 +3061,10 @@ class DefaultEstimator(StreamingEstimator):
         9 cm/s off (its GPS altitude): with its track steered at that rate, in a hover
         modelled on it (benchmarks/bench_floor.py's), the floor read more than 2 cm
         off in 6 % of the updates and walls were reported where the floor was in 4 %.
-        ArduCopter's is good to 1 mm/s. The check is weak: in that hover it also passed
-        at times while the told rate was 10-17 cm/s off, the search around a path bent
-        by the told rate finding the told speed best (docs/method.md)."""
+        ArduCopter's is good to 1 mm/s. While the rates bend the floor's path, its own
+        rate is measured at one speed per window (the window's mean rate) against the
+        told rates' mean: measured along the bent path, the told speed was found best
+        however wrong it was, and the check passed with PX4's 10-17 cm/s off."""
         errors = self._rate_errors
         while errors and errors[0][0] < t_s - FLOOR_FOLLOW_S:
             errors.popleft()
