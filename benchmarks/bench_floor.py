@@ -233,6 +233,13 @@ def pct(v) -> str:
     return "–" if v is None or np.isnan(v) else f"{100 * v:.1f} %"
 
 
+def mean_and_worst(runs: list[Run], score: str) -> tuple[float, Run]:
+    """The mean of a score (a share, ``Run`` field ``score``) over ``runs``, and the run
+    with the highest."""
+    return (float(np.mean([getattr(r, score) for r in runs])),
+            max(runs, key=lambda r: getattr(r, score)))
+
+
 def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> str:
     lines = []
     for method in METHODS:
@@ -245,10 +252,10 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
                      f"(floor {worst.floor_m} m, R {worst.floor_r}, wall {worst.wall_m})")
         climbs = [r for r in rs if not np.isnan(r.phantom_climb)]
         if climbs:
-            worst_c = max(climbs, key=lambda r: r.phantom_climb)
+            mean_c, worst_c = mean_and_worst(climbs, "phantom_climb")
             lines.append(f"  - before the hover (on the ground and climbing): phantom walls "
-                         f"{pct(np.mean([r.phantom_climb for r in climbs]))} of those updates; "
-                         f"worst flight {pct(worst_c.phantom_climb)} (floor {worst_c.floor_m} m, "
+                         f"{pct(mean_c)} of those updates; worst flight "
+                         f"{pct(worst_c.phantom_climb)} (floor {worst_c.floor_m} m, "
                          f"R {worst_c.floor_r}, wall {worst_c.wall_m})")
     lines.append("")
     lines.append("Walls found (within 1 cm) with the floor, against the same flight without "
@@ -323,9 +330,9 @@ def report(runs: list[Run], same_wall: dict, elapsed_s: float, quick: bool) -> s
                      f"{pct(min(in_range_a))}")
     with_floor = [r for r in runs if r.method == "default" and r.floor_m is not None]
     if with_floor:
-        worst = max(with_floor, key=lambda r: r.floor_wrong)
+        mean_w, worst = mean_and_worst(with_floor, "floor_wrong")
         lines.append(f"- Wrong floors (more than {100 * WRONG_M:g} cm from the true height), "
-                     f"default method: {pct(np.mean([r.floor_wrong for r in with_floor]))} of "
+                     f"default method: {pct(mean_w)} of "
                      f"updates over all flights; worst flight {pct(worst.floor_wrong)} (floor "
                      f"{worst.floor_m} m, R {worst.floor_r}, wall {worst.wall_m}, seed {worst.seed})")
     lines.append("")

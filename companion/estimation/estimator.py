@@ -2448,7 +2448,8 @@ class DefaultEstimator(StreamingEstimator):
         was_confirmed = tr.confirmed
         gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
         prior_cells = None
-        bends = told_all = False
+        bend = None
+        bends = use_rate = False
         rate_check = None
         self._floor_own_cells = None
         if wall_m is None and wall_cells is not None:
@@ -2475,7 +2476,8 @@ class DefaultEstimator(StreamingEstimator):
                 self._rates.popleft()
             rates = [r for _, r in self._rates]
             order = self._order(self.n_segments)
-            bends = self._climb_bend_m(order) is not None
+            bend = self._climb_bend_m(order)
+            bends = bend is not None
             # The floor is looked for along the path the height's rates give over the
             # window (bent) whenever they bend it. With the rate told for every segment
             # and borne out by the floor's own (_rate_trusted), the track is steered at
@@ -2485,18 +2487,19 @@ class DefaultEstimator(StreamingEstimator):
             # off; a barometer's 8 % in a 0.4 m/s climb) leaves the track to its own
             # speed and reseeds as before: steered at it, the floor read 2-9 cm off.
             trusted = self._rate_trusted(t_s)
-            told_all = bool(np.isfinite(self._climb_ring[np.asarray(order)]).all()) and trusted
+            # The rate told for every segment of the window, and borne out.
+            use_rate = bool(np.isfinite(self._climb_ring[np.asarray(order)]).all()) and trusted
             if not trusted:
                 # A track seen to follow a height whose rate is not the floor's may
                 # follow the height's error: sure no longer by that.
                 self._followed = False
-            if told_all and gate is not None:
+            if use_rate and gate is not None:
                 # The floor moves at the height's rate: its track too, from its last
                 # update on (its own speed lags a climb's start or stop).
                 tr.steer(v_prior, FLOOR_RATE_ERROR * abs(v_prior) + self.velocity_step_m_s / 4.0)
                 gate = tr.gate(t_s, self.lag_s, an.std_of(1.0, thr))
             if gate is not None and max(rates) - min(rates) > FLOOR_RATE_CHANGE_M_S \
-                    and not told_all:
+                    and not use_rate:
                 # The climb starts or stops within the window: a spectrum moved at one
                 # speed no longer lines the floor up (it would put it where the old
                 # speed carries it). Follow the height until the window has passed, at
@@ -2558,7 +2561,7 @@ class DefaultEstimator(StreamingEstimator):
             speeds = [v + step * j for j in range(-k, k + 1)]
             zv = self._moving_z(trend, valid, speeds, now, self.n_segments, lo, hi,
                                 unmasked=True, floor_slope=slope if bends else None)
-            if prior is not None and bends:
+            if bends:
                 # The floor's own rate for _rate_trusted, measured without the told
                 # path: at one speed per window the best is the window's mean rate
                 # (the search along the bent path finds the told speed best, however
@@ -2595,7 +2598,7 @@ class DefaultEstimator(StreamingEstimator):
         else:
             # Whether this track lines up better moved as the height moves than still
             # (DefaultEstimator._follows): the plain spectrum over the same cells.
-            moved_m = self._floor_motion_m(v_prior, slope) if prior is not None \
+            moved_m = self._floor_motion_m(v_prior, slope, bend) if prior is not None \
                 and z_plain is not None and (len(speeds) > 1 or bends) else 0.0
             zs = self._unmasked(z_plain[None, lo:hi]) \
                 if moved_m >= FLOOR_FOLLOW_MOTION_M and long_z is None else None
@@ -3034,15 +3037,12 @@ class DefaultEstimator(StreamingEstimator):
             self._followed = False
             self._rate_errors.clear()
 
-    def _floor_motion_m(self, rate_m_s: float, slope: float) -> float:
+    def _floor_motion_m(self, rate_m_s: float, slope: float, bend: np.ndarray | None) -> float:
         """How far the floor's apparent distance moved over the window, m: the most any
         segment's distance was from the newest's, by the height's rate now
-        (``rate_m_s``, apparent m/s) and its bend (:meth:`_climb_bend_m`, times
-        ``slope``)."""
-        order = self._order(self.n_segments)
-        bend = self._climb_bend_m(order)
-        ages = self._ages_s[-len(order):]
-        path = -rate_m_s * ages
+        (``rate_m_s``, apparent m/s) and its ``bend`` over the window
+        (:meth:`_climb_bend_m`, m of height, or None; times ``slope``)."""
+        path = -rate_m_s * self._ages_s
         if bend is not None:
             path = path + slope * bend
         return float(np.max(np.abs(path)))
