@@ -604,12 +604,18 @@ def score(truth: Truth, gcs: GroundStation, router: Router, wall_north: float, m
     k = np.searchsorted(ekf[:, 0], marks["wall"])
     ekf_d = wall_north - (ekf[:, 1] - ekf[k, 1] + np.interp(ekf[k, 0], t, rows[:, 1]))
     est = [(s, m.value) for s, m in router.sent(mm.NamedValueFloat) if m.name == "ACW_DIST"]
-    sp = [(s, m.vx_m_s) for s, m in router.sent(mm.SetPositionTargetLocalNed)]
+    # Velocity setpoints (body x), and acceleration ones (north: the wall is north of
+    # the vehicle, which faces it; wallhold.controller = "acceleration").
+    sent = router.sent(mm.SetPositionTargetLocalNed)
+    sp = [(s, m.vx_m_s) for s, m in sent if m.type_mask & mm.POSITION_TARGET_TYPEMASK_AX_IGNORE]
+    sp_accel = [(s, m.afx) for s, m in sent
+                if not m.type_mask & mm.POSITION_TARGET_TYPEMASK_AX_IGNORE]
     t0 = marks["wall"]
     with open(workdir / "run.csv", "w") as f:
         f.write("t_s,kind,value\n")
         for kind, series in (("true_m", zip(t, d)), ("ekf_m", zip(ekf[:, 0], ekf_d)),
                              ("estimate_m", est), ("setpoint_m_s", sp),
+                             ("setpoint_m_s2", sp_accel),
                              ("true_vn_m_s", zip(t, rows[:, 2])),
                              ("ekf_vn_m_s", zip(ekf[:, 0], ekf[:, 2]))):
             f.writelines(f"{a - t0:.3f},{kind},{b:.4f}\n" for a, b in series)

@@ -173,6 +173,9 @@ def config_from(items: list[str]) -> wh.WallHoldConfig:
         raise SystemExit(f"replay_px4: --set {' '.join(items)}: expected wallhold.KEY=VALUE")
     values = {k: tomllib.loads(f"v = {v}")["v"] for k, v in settings.get("wallhold", {}).items()}
     values.setdefault("odometry", "velocity")          # what the companion resolves on PX4
+    # The replay models PX4's answer to velocity setpoints: the velocity controller
+    # (PX4's default is now acceleration setpoints, which it cannot replay).
+    values.setdefault("controller", "velocity")
     try:
         return wh.WallHoldConfig(distance_m=HOLD_M, **values)
     except ConfigError as e:

@@ -5,7 +5,8 @@ import math
 import pytest
 
 from companion.process.config import CompanionConfig, merge
-from companion.control.engage import MAV_CMD_USER_1, PositionSetpoint, Setpoint, WallHoldSupervisor
+from companion.control.engage import (MAV_CMD_USER_1, AccelerationSetpoint, PositionSetpoint,
+                                     Setpoint, WallHoldSupervisor)
 from companion.process.app import setpoint_message
 from companion.process.vehicle import VehicleState
 from companion.control.wallhold import AUTO_GAINS, HoldState, Measurement, gain
@@ -109,7 +110,9 @@ def test_px4_a_request_streams_zero_setpoints_until_offboard_is_selected():
     assert vehicle.mode_name() == "OFFBOARD"
     outs = run(sup, vehicle, 1.5, 2.5)
     assert sup.engaged and sup.controller.distance_m == pytest.approx(0.4)
-    assert max(o.setpoint.vx_m_s for t, o in outs if o.setpoint is not None) > 0.0
+    # Held with acceleration setpoints (PX4's default): toward the wall (north, yaw 0).
+    assert max(o.setpoint.north_m_s2 for t, o in outs
+               if isinstance(o.setpoint, AccelerationSetpoint)) > 0.0
     heartbeat(vehicle, 2.5, mode=PX4_POSCTL, autopilot=m.MAV_AUTOPILOT_PX4)
     outs = run(sup, vehicle, 2.5, 3.5)
     assert not sup.engaged and all(o.setpoint is None for t, o in outs)
@@ -282,10 +285,11 @@ def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(auto
         rate_hz = (len(after) - 1) / (after[-1][0] - after[0][0])
         assert rate_hz == pytest.approx(w.rate_hz, rel=0.1)
         assert 8.0 - after[-1][0] <= 1.0 / w.rate_hz + 0.03     # on to the end
-    # The estimate is back: velocity setpoints again, wherever the vehicle is.
+    # The estimate is back: holding setpoints again (PX4's are accelerations),
+    # wherever the vehicle is.
     outs = run(sup, vehicle, 8.0, 9.0, position=drifting)
     sent = [o.setpoint for _, o in outs if o.setpoint is not None]
-    assert sent and all(isinstance(sp, Setpoint) for sp in sent)
+    assert sent and all(isinstance(sp, AccelerationSetpoint if px4 else Setpoint) for sp in sent)
     assert any(text.startswith("estimate back") for _, o in outs for text, _ in o.texts)
     # And a second loss holds where that brake ends, not at the first one's position.
     outs = run(sup, vehicle, 9.0, 15.0, measured=False, position=drifting)
@@ -423,3 +427,93 @@ def test_odometry_auto_follows_the_autopilot_the_heartbeat_names(autopilot, give
     sup.set_config(cfg)
     assert sup.controller.config.odometry == used
     assert {name: gain(sup.controller.config, name) for name in expected} == expected
+
+
+# ------------------------------------------------------------------ acceleration setpoints
+def _px4_accel(orientation=0, yaw_rad=0.0, v_ned=(0.0, 0.0, 0.0)):
+    cfg = merge(CompanionConfig(), {"wallhold": {"controller": "acceleration"},
+                                    "sensor": {"orientation": orientation}})
+    vehicle = VehicleState(cfg)
+    heartbeat(vehicle, 0.0, mode=PX4_OFFBOARD, autopilot=m.MAV_AUTOPILOT_PX4)
+
+    def moving(t):
+        vehicle.on_message(m.Received(m.LocalPositionNed(int(t * 1000), 0, 0, 0, *v_ned), 1, 1,
+                                      t), t)
+        vehicle.on_message(m.Received(m.Attitude(int(t * 1000), 0, 0, yaw_rad, 0, 0, 0), 1, 1,
+                                      t), t)
+        vehicle._last_heartbeat_s = t
+    return WallHoldSupervisor(cfg), vehicle, moving
+
+
+@pytest.mark.parametrize("orientation, yaw_deg", [(0, 0.0), (0, 90.0), (0, -30.0), (2, 0.0),
+                                                  (4, 45.0)])
+def test_an_acceleration_goes_out_along_the_sensor_axis_in_the_local_frame(orientation, yaw_deg):
+    """Too far from the wall: an acceleration toward it, along the sensor's axis turned
+    by the heading into north/east, and a zero vertical velocity."""
+    yaw = math.radians(yaw_deg)
+    sup, vehicle, moving = _px4_accel(orientation, yaw)
+    moving(0.0)
+    user1(sup, vehicle, 0.0, 1, 0.3)
+    out = None
+    for i in range(10):
+        t = i * 0.05
+        moving(t)
+        out = sup.step(t, vehicle, Measurement(t, 0.5, 0.0), None)
+    sp = out.setpoint
+    assert isinstance(sp, AccelerationSetpoint) and out.command.acceleration_m_s2 > 0.0
+    ax = {0: (1, 0), 2: (0, 1), 4: (-1, 0)}[orientation]
+    want_n = math.cos(yaw) * ax[0] - math.sin(yaw) * ax[1]
+    want_e = math.sin(yaw) * ax[0] + math.cos(yaw) * ax[1]
+    a = out.command.acceleration_m_s2
+    assert (sp.north_m_s2, sp.east_m_s2) == (pytest.approx(a * want_n, abs=1e-9),
+                                             pytest.approx(a * want_e, abs=1e-9))
+    assert sp.vz_m_s == 0.0
+    msg = setpoint_message(sp, 1234, 1, 1)
+    # LOCAL_NED; used: vz, afx, afy, yaw rate (0); ignored: x y z (1|2|4), vx vy (8|16),
+    # afz (256), yaw (1024).
+    assert (msg.coordinate_frame, msg.type_mask) == (m.MAV_FRAME_LOCAL_NED, 0x051F)
+    assert (msg.afx, msg.afy, msg.vz_m_s, msg.yaw_rate_rad_s) == (sp.north_m_s2, sp.east_m_s2,
+                                                                  0.0, 0.0)
+
+
+def test_the_motion_across_the_axis_is_damped_and_without_a_heading_the_brake_goes_out():
+    from companion.control.engage import LATERAL_DAMPING_1_S
+    sup, vehicle, moving = _px4_accel(0, 0.0, v_ned=(0.0, 0.2, 0.0))    # drifting east
+    moving(0.0)
+    user1(sup, vehicle, 0.0, 1, 0.3)
+    for i in range(10):
+        t = i * 0.05
+        moving(t)
+        out = sup.step(t, vehicle, Measurement(t, 0.3, 0.0), None)
+    assert isinstance(out.setpoint, AccelerationSetpoint)
+    assert out.setpoint.east_m_s2 == pytest.approx(-LATERAL_DAMPING_1_S * 0.2)
+    # No ATTITUDE for longer than it stays fresh: the frame is unknown, a zero velocity.
+    t = 0.5
+    vehicle.on_message(m.Received(m.LocalPositionNed(500, 0, 0, 0, 0, 0.2, 0), 1, 1, t), t)
+    vehicle._last_heartbeat_s = 30.0
+    vehicle.on_message(m.Received(m.LocalPositionNed(30000, 0, 0, 0, 0, 0.2, 0), 1, 1, 30.0), 30.0)
+    outs = [sup.step(30.0 + i * 0.05, vehicle, Measurement(30.0 + i * 0.05, 0.3, 0.0), None)
+            for i in range(3)]
+    assert any(isinstance(o.setpoint, Setpoint) and o.setpoint == Setpoint(0.0, 0.0, 0.0)
+               for o in outs)
+
+
+@pytest.mark.parametrize("setting, autopilot, kind", [
+    ("default", m.MAV_AUTOPILOT_PX4, "AccelerationController"),
+    ("default", m.MAV_AUTOPILOT_ARDUPILOTMEGA, "WallHoldController"),
+    ("velocity", m.MAV_AUTOPILOT_PX4, "WallHoldController"),
+    ("acceleration", m.MAV_AUTOPILOT_ARDUPILOTMEGA, "AccelerationController"),
+    ("paper", m.MAV_AUTOPILOT_PX4, "PaperServoController")])
+def test_the_default_controller_follows_the_autopilot_and_a_set_one_is_kept(setting, autopilot,
+                                                                           kind):
+    cfg = config(controller=setting, distance_m=0.45)
+    vehicle = VehicleState(cfg)
+    sup = WallHoldSupervisor(cfg)
+    user_distance = 0.35
+    sup.controller.set_distance(user_distance)      # a distance asked for before the heartbeat
+    heartbeat(vehicle, 0.0, autopilot=autopilot,
+              mode=PX4_OFFBOARD if autopilot == m.MAV_AUTOPILOT_PX4 else GUIDED)
+    motion(vehicle, 0.0)
+    sup.step(0.0, vehicle, None, None)
+    assert type(sup.controller).__name__ == kind
+    assert sup.controller.distance_m == pytest.approx(user_distance)

@@ -44,6 +44,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from companion.errors import ConfigError
 from companion.control.wallhold import (SETPOINTS_STOPPED, Command, HoldState, Measurement,
                                         axis_vector, body_from_ned, make_controller,
                                         velocity_along)
@@ -55,6 +56,10 @@ log = logging.getLogger(__name__)
 #: The rate hint's look-back on the local position, s (:meth:`WallHoldSupervisor.velocity_toward`):
 #: over it the velocity's offset from the position's rate is averaged.
 HINT_POSITION_WINDOW_S = 0.5
+#: Acceleration setpoints (``wallhold.controller = "acceleration"``): the velocity across
+#: the sensor axis is damped by this, (m/s²) per (m/s) (a velocity loop's P gain, as
+#: PX4's MPC_XY_VEL_P_ACC, in its default's range).
+LATERAL_DAMPING_1_S = 1.5
 
 
 @dataclass(frozen=True)
@@ -76,12 +81,22 @@ class PositionSetpoint:
 
 
 @dataclass(frozen=True)
+class AccelerationSetpoint:
+    """One horizontal acceleration setpoint in the local frame (north, east), m/s², with
+    a vertical velocity (down, m/s) that holds the height."""
+
+    north_m_s2: float
+    east_m_s2: float
+    vz_m_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class HoldOutput:
     """What one :meth:`WallHoldSupervisor.step` asks the loop to do.
 
     Attributes
     ----------
-    setpoint : Setpoint, PositionSetpoint or None
+    setpoint : Setpoint, PositionSetpoint, AccelerationSetpoint or None
         Send this setpoint now (None: send nothing now).
     command : Command or None
         The controller's output (for logs and plots), None while off.
@@ -95,7 +110,7 @@ class HoldOutput:
         toward the wall, from an arbitrary origin; None: unknown, or off).
     """
 
-    setpoint: Setpoint | PositionSetpoint | None
+    setpoint: Setpoint | PositionSetpoint | AccelerationSetpoint | None
     command: Command | None
     texts: tuple[tuple[str, bool], ...] = ()
     vehicle_velocity_m_s: float | None = None
@@ -143,14 +158,36 @@ class WallHoldSupervisor:
     def set_config(self, config) -> None:
         """New settings (a PARAM_SET, a new set distance): the controller keeps its state."""
         self.config = config
-        self.controller.set_config(self._resolved(config.wallhold))  # adopts a changed set distance
+        self._use(config.wallhold)              # adopts a changed set distance
 
     def _resolved(self, wallhold):
         """``wallhold`` with ``odometry = "auto"`` made what the autopilot flies its
-        velocity setpoints on (:meth:`_follow_autopilot`)."""
-        if wallhold.odometry != "auto":
-            return wallhold
-        return replace(wallhold, odometry=self._odometry)
+        velocity setpoints on (:meth:`_follow_autopilot`), and ``controller =
+        "default"`` the controller for it: acceleration setpoints where that is the
+        autopilot's EKF velocity (PX4: they bypass its error, docs/wallhold.md),
+        velocity setpoints elsewhere."""
+        if wallhold.odometry == "auto":
+            wallhold = replace(wallhold, odometry=self._odometry)
+        if wallhold.controller == "default":
+            wallhold = replace(wallhold, controller="acceleration"
+                               if wallhold.odometry == "velocity" else "velocity")
+        return wallhold
+
+    def _use(self, wallhold) -> None:
+        """Give the controller the settings ``wallhold`` resolves to; a new controller
+        when they name another one, unless engaged (the one flying goes on)."""
+        resolved = self._resolved(wallhold)
+        made = make_controller(resolved)
+        if type(made) is type(self.controller) or self.engaged:
+            self.controller.set_config(resolved)
+            return
+        if resolved.distance_m == self.controller.config.distance_m:
+            try:
+                made.set_distance(self.controller.distance_m)   # the one in use stays
+            except ConfigError:
+                pass                        # refused by the new settings: theirs
+        self.controller = made
+        log.info("wall-hold: controller \"%s\"", resolved.controller)
 
     def _follow_autopilot(self, vehicle) -> None:
         """``odometry = "auto"``: PX4's OFFBOARD flies velocity setpoints on its EKF
@@ -159,7 +196,7 @@ class WallHoldSupervisor:
         want = "velocity" if vehicle.is_px4 else "position"
         if want != self._odometry:
             self._odometry = want
-            self.controller.set_config(self._resolved(self.config.wallhold))
+            self._use(self.config.wallhold)
             if self.config.wallhold.odometry == "auto":
                 log.info("wall-hold: PX4 flies velocity setpoints on its EKF velocity: "
                          "odometry \"velocity\"" if want == "velocity" else
@@ -252,7 +289,10 @@ class WallHoldSupervisor:
             texts.append((text, cmd.state is not HoldState.HOLDING))
         setpoint = None
         # A new state (braking above all) goes out at once, else at rate_hz.
-        if cmd.velocity_m_s is not None:
+        if cmd.acceleration_m_s2 is not None:
+            if self._due(now_s, cmd.state is not self._last_state):
+                setpoint = self._acceleration_setpoint(now_s, vehicle, cmd.acceleration_m_s2)
+        elif cmd.velocity_m_s is not None:
             if self._due(now_s, cmd.state is not self._last_state):
                 ax = axis_vector(self.config.sensor.orientation)
                 v = cmd.velocity_m_s
@@ -261,6 +301,22 @@ class WallHoldSupervisor:
             setpoint = PositionSetpoint(*hold_here)
         self._last_state = cmd.state
         return HoldOutput(setpoint, cmd, tuple(texts), toward, position)
+
+    def _acceleration_setpoint(self, now_s: float, vehicle, accel_m_s2: float):
+        """The controller's acceleration along the axis as a local-frame setpoint, with
+        the motion across the axis damped (:data:`LATERAL_DAMPING_1_S` on the measured
+        velocity there: a flat wall does not care, but the vehicle should not drift
+        off along it); a zero velocity (the brake) while the heading or the velocity is
+        unknown, since the frame is then unknown."""
+        yaw, ned = vehicle.yaw_rad(now_s), vehicle.velocity_ned_m_s(now_s)
+        if yaw is None or ned is None:
+            return Setpoint(0.0, 0.0, 0.0)
+        ax = np.array(axis_vector(self.config.sensor.orientation)[:2])
+        v_body = np.array(body_from_ned(*ned, yaw)[:2])
+        across = v_body - ax * float(ax @ v_body)
+        forward, right = ax * accel_m_s2 - LATERAL_DAMPING_1_S * across
+        c, s = math.cos(yaw), math.sin(yaw)
+        return AccelerationSetpoint(float(c * forward - s * right), float(s * forward + c * right))
 
     def _position_hold(self, now_s: float, vehicle, state: HoldState):
         """PX4 after the brake (SUSPENDED): the local position to hold, as ``(north,

@@ -93,8 +93,20 @@ class WallHoldConfig:
     rate_hz : float
         Setpoint rate, Hz (ArduPilot and PX4 want >= 2 Hz; >= 10 Hz here).
     controller : str
-        ``"default"`` (:class:`WallHoldController`) or ``"paper"`` (the paper's
-        Algorithm 2, :class:`PaperServoController`, kept to compare against).
+        ``"velocity"`` (:class:`WallHoldController`: velocity setpoints),
+        ``"acceleration"`` (:class:`AccelerationController`: acceleration setpoints
+        along the axis, for an autopilot that flies them, PX4), ``"paper"`` (the
+        paper's Algorithm 2, :class:`PaperServoController`, kept to compare against),
+        or ``"default"``: by the autopilot, as the wall-hold supervisor resolves it
+        (:class:`companion.control.engage.WallHoldSupervisor`: ``"acceleration"``
+        where ``odometry`` resolves to ``"velocity"``, PX4; else ``"velocity"``);
+        this module alone makes it ``"velocity"``.
+    accel_kp_1_s2 : float
+        With ``controller = "acceleration"``: (m/s²) commanded per m of distance error.
+    accel_kd_1_s : float
+        ... (m/s²) per m/s of closing speed.
+    accel_limit_m_s2 : float
+        ... the largest acceleration commanded along the axis, m/s².
     """
 
     engage: bool = False
@@ -120,6 +132,12 @@ class WallHoldConfig:
     brake_s: float = 1.0
     rate_hz: float = 20.0
     controller: str = "default"
+    # PX4 SIH, 25 s OFFBOARD holds of the true distance (10 ms old, 4 mm noise) with
+    # this filter: kp 16 / kd 8 held 0.95 cm RMS; 25 / 10 (faster) rang, as did the
+    # plain 3-state filter without PX4's lag at 16 / 8 (4.6 cm); 9 / 6 held 1.0.
+    accel_kp_1_s2: float = 16.0
+    accel_kd_1_s: float = 8.0
+    accel_limit_m_s2: float = 2.0
 
     def __post_init__(self):
         checks = {
@@ -143,6 +161,9 @@ class WallHoldConfig:
             "brake_s": 0.0 <= self.brake_s <= 10.0,
             "rate_hz": 10.0 <= self.rate_hz <= 50.0,
             "controller": self.controller in CONTROLLERS,
+            "accel_kp_1_s2": 0.0 < self.accel_kp_1_s2 <= 100.0,
+            "accel_kd_1_s": 0.0 <= self.accel_kd_1_s <= 50.0,
+            "accel_limit_m_s2": 0.0 < self.accel_limit_m_s2 <= 10.0,
         }
         for key, ok in checks.items():
             if not ok:
@@ -151,7 +172,7 @@ class WallHoldConfig:
 
 WALLHOLD_KEYS = tuple(f.name for f in fields(WallHoldConfig))
 #: The controllers ``wallhold.controller`` names (see :func:`make_controller`).
-CONTROLLERS = ("default", "paper")
+CONTROLLERS = ("default", "velocity", "acceleration", "paper")
 #: What ``wallhold.odometry`` may say the autopilot flies its setpoints on.
 ODOMETRIES = ("auto", "position", "velocity")
 #: A ``kp_1_s``, ``ki_1_s2``, ``kdist`` or ``integral_limit_m_s`` of -1 (their
@@ -334,9 +355,15 @@ class Command:
     error_m : float or None
         Distance minus set distance (before the deadband), m; None when not holding.
     p_m_s, i_m_s, d_m_s, ff_m_s : float
-        Proportional, integral, derivative and feed-forward terms, m/s.
+        Proportional, integral, derivative and feed-forward terms, m/s
+        (:class:`AccelerationController`: its proportional, derivative and push terms,
+        m/s²).
     dist_m_s : float
         Disturbance rejection term (``kdist``), m/s.
+    acceleration_m_s2 : float or None
+        :class:`AccelerationController` only: the acceleration setpoint along the
+        sensor axis, m/s², positive toward the wall (``velocity_m_s`` is then None); a
+        brake is still a zero velocity.
     saturated : bool
         The speed limit, the acceleration (slew) limit or the safety clamp changed the
         sum of the terms.
@@ -355,6 +382,7 @@ class Command:
     saturated: bool = False
     dist_m_s: float = 0.0
     events: tuple[str, ...] = ()
+    acceleration_m_s2: float | None = None
 
 
 #: How the event that ends the brake (into :attr:`HoldState.SUSPENDED`) ends; the
@@ -1052,10 +1080,185 @@ class PaperServoController(WallHoldController):
                        saturated=not math.isclose(out, p, abs_tol=1e-12), events=tuple(events))
 
 
+#: The autopilot's acceleration answer to an acceleration setpoint, as
+#: :class:`AccelerationController` models it: a dead time (s) and a first-order lag (s),
+#: fitted to PX4 SIH's true acceleration along the axis in five 25 s OFFBOARD holds
+#: (0.03-0.10 s and 0.13-0.21 s; the thrust tilt follows its attitude loop).
+ACCEL_RESPONSE_DELAY_S = 0.05
+ACCEL_RESPONSE_TAU_S = 0.15
+#: The filter's assumptions: the noise of one distance estimate (m); how much the
+#: vehicle's closing speed moves by itself (a random acceleration, m²/s³), its modelled
+#: answer to the setpoints (m²/s⁵), and how fast the push changes (m²/s⁵). The push is
+#: what makes the vehicle accelerate that the setpoints do not: in PX4 SIH its EKF's
+#: tilt error, 0.25-0.68 m/s² toward the wall and changing by 0.2 m/s² over seconds
+#: (g times a 1.5-4° error); a gust elsewhere. The push's noise is set for following
+#: it, and what the model leaves out (the answer's own gain and lag vary from flight
+#: to flight). Two flights each of the companion on PX4 SIH, hold RMS: 0.98 / 0.89 cm
+#: with 0.043, 0.82 / 0.92 with 0.15, 0.94 / 1.13 with 0.43 (flights differ more than
+#: these do). More follows the estimates' noise more (the controller tests' steady
+#: push: 4.1, 4.7 and 5.6 mm) and shortens a coast (0.15: none at all).
+ACCEL_DISTANCE_STD_M = 0.004
+ACCEL_SPEED_Q_M2_S3 = 0.00086
+ACCEL_ANSWER_Q_M2_S5 = 0.0043
+ACCEL_PUSH_Q_M2_S5 = 0.043
+#: ... and how fast the push really changes when nothing measures it (m²/s⁵: 0.08
+#: m/s² per s, PX4 SIH's fastest change over seconds), which is what the uncertainty of
+#: a coast grows with.
+ACCEL_COAST_PUSH_Q_M2_S5 = 0.0064
+#: The push filter's first uncertainty (m/s²; it is learned within ~1 s) and its limit.
+ACCEL_PUSH_START_STD_M_S2 = 0.5
+ACCEL_PUSH_MAX_M_S2 = 3.0
+
+
+class AccelerationController(WallHoldController):
+    """Wall-hold by acceleration setpoints along the sensor axis (pure).
+
+    For an autopilot that flies acceleration setpoints without its own velocity loop
+    (PX4 OFFBOARD with the velocity left out): the vehicle's motion along the axis then
+    follows the acoustic distance alone, and no odometry error enters it. PX4 SIH's EKF
+    velocity is 0.1-0.3 m/s RMS off the truth, and a velocity setpoint makes PX4 fly
+    that error (:class:`WallHoldController` compensates it from the estimates, up to
+    1.6-1.9 cm RMS of hold there).
+
+    A Kalman filter on the estimates alone (state: distance, closing speed, the
+    vehicle's answer to the setpoints sent, the push; the answer modelled as
+    :data:`ACCEL_RESPONSE_DELAY_S` then a lag of :data:`ACCEL_RESPONSE_TAU_S`)::
+
+        x     = the filter at the newest estimate, carried to now + the dead time + the
+                lag with the setpoints sent (what the vehicle will do when the next
+                setpoint acts)
+        a     = accel_kp_1_s2 * (d - d_ref) - accel_kd_1_s * closing - push
+        a     = within accel_limit_m_s2; no faster toward the wall than max_speed_m_s
+                (nor away), as an acceleration that brings the closing speed back to it
+        a     = no position term toward the wall while coasting (no estimate: the
+                filter alone, for coast_s while its distance is within coast_std_m),
+                nor closer than min_safe_m
+
+    The brake (a lost estimate, a fault) is a zero velocity, as for the other
+    controllers; the filter starts again when holding resumes. The vehicle's odometry
+    is not used (``odometry`` is ignored), nor is ``deadband_m``, the velocity gains,
+    ``max_accel_m_s2`` or ``kdist``.
+    """
+
+    def __init__(self, config: WallHoldConfig):
+        super().__init__(config)
+        self._kf_x: np.ndarray | None = None     # [distance m, closing m/s, answer m/s², push m/s²]
+        self._kf_p: np.ndarray | None = None
+        self._kf_t_s: float | None = None        # the estimate time the filter describes
+        self._accels: deque[tuple[float, float]] = deque(maxlen=128)   # (t_s, m/s² sent)
+
+    def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
+        super()._reset_loop(now_s, start_m_s)
+        self._kf_x = self._kf_p = self._kf_t_s = None
+        self._accels.clear()
+
+    def _sent_at(self, t_s: float) -> float:
+        """The acceleration setpoint in effect at ``t_s`` (0 before the first)."""
+        sent = 0.0
+        for ts, a in self._accels:
+            if ts > t_s:
+                break
+            sent = a
+        return sent
+
+    def _predict(self, x: np.ndarray, p: np.ndarray | None, t0_s: float, t1_s: float,
+                 push_q: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The filter carried from ``t0_s`` to ``t1_s`` with the setpoints sent (those
+        to come: the last one), in steps of at most 25 ms, the push's noise ``push_q``
+        (None: :data:`ACCEL_PUSH_Q_M2_S5`)."""
+        span_s = t1_s - t0_s
+        n = max(int(math.ceil(span_s / 0.025)), 1)
+        dt = span_s / n
+        if dt <= 0.0:
+            return x, p
+        lag = 1.0 - math.exp(-dt / ACCEL_RESPONSE_TAU_S)
+        f = np.array([[1.0, -dt, -0.5 * dt * dt, -0.5 * dt * dt],
+                      [0.0, 1.0, dt, dt],
+                      [0.0, 0.0, 1.0 - lag, 0.0],
+                      [0.0, 0.0, 0.0, 1.0]])
+        q = np.diag([0.0, ACCEL_SPEED_Q_M2_S3, ACCEL_ANSWER_Q_M2_S5,
+                      ACCEL_PUSH_Q_M2_S5 if push_q is None else push_q]) * dt
+        t = t0_s
+        for _ in range(n):
+            x = f @ x + np.array([0.0, 0.0, lag * self._sent_at(t - ACCEL_RESPONSE_DELAY_S), 0.0])
+            if p is not None:
+                p = f @ p @ f.T + q
+            t += dt
+        x[3] = _clip(x[3], ACCEL_PUSH_MAX_M_S2)
+        return x, p
+
+    def _filter(self, m: Measurement, velocity: float | None) -> None:
+        """One Kalman step with the estimate ``m`` (at its own time)."""
+        if self._kf_x is None or self._kf_t_s is None or m.t_s < self._kf_t_s \
+                or m.t_s - self._kf_t_s > self._config.lost_timeout_s + self._config.coast_s:
+            rate = _finite(m.rate_m_s)
+            closing = -rate if rate is not None else (velocity or 0.0)
+            self._kf_x = np.array([float(m.distance_m), closing, 0.0, 0.0])
+            self._kf_p = np.diag([ACCEL_DISTANCE_STD_M ** 2, 0.1 ** 2, 0.1 ** 2,
+                                  ACCEL_PUSH_START_STD_M_S2 ** 2])
+            self._kf_t_s = m.t_s
+            return
+        x, p = self._predict(self._kf_x, self._kf_p, self._kf_t_s, m.t_s)
+        s = p[0, 0] + ACCEL_DISTANCE_STD_M ** 2
+        k = p[:, 0] / s
+        self._kf_x = x + k * (float(m.distance_m) - x[0])
+        self._kf_p = p - np.outer(k, p[0, :])
+        self._kf_t_s = m.t_s
+
+    def _coast(self, now_s: float) -> Measurement | None:
+        """The filter's distance now, while it is within ``coast_std_m`` (its push
+        changing as fast as :data:`ACCEL_COAST_PUSH_Q_M2_S5` says) and the last estimate
+        is no older than ``coast_s``; else None (brake)."""
+        cfg = self._config
+        if self._kf_x is None or self._kf_t_s is None or not 0.0 <= now_s - self._kf_t_s <= cfg.coast_s:
+            return None
+        x, p = self._predict(self._kf_x.copy(), self._kf_p.copy(), self._kf_t_s, now_s,
+                             ACCEL_COAST_PUSH_Q_M2_S5)
+        if math.sqrt(max(p[0, 0], 0.0)) > cfg.coast_std_m:
+            return None
+        return Measurement(self._kf_t_s, float(x[0]), None)
+
+    def _control(self, now_s: float, m: Measurement, velocity: float | None,
+                 events: list[str], state: HoldState = HoldState.HOLDING) -> Command:
+        cfg = self._config
+        self._t_s = now_s
+        if state is HoldState.HOLDING and m.t_s != self._kf_t_s:
+            self._filter(m, velocity)
+        if self._kf_x is None:
+            self._filter(m, velocity)
+        # What the vehicle will do when the next setpoint acts.
+        horizon_s = ACCEL_RESPONSE_DELAY_S + ACCEL_RESPONSE_TAU_S
+        x, _ = self._predict(self._kf_x.copy(), None, self._kf_t_s,
+                             max(now_s, self._kf_t_s) + horizon_s)
+        distance_m, closing, push = float(x[0]), float(x[1]), float(self._kf_x[3])
+        error_m = distance_m - self._distance_m
+        p_term = cfg.accel_kp_1_s2 * error_m
+        too_close = min(distance_m, float(m.distance_m)) < cfg.min_safe_m
+        if too_close and not self._too_close:
+            events.append(_event(f"too close ({min(distance_m, float(m.distance_m)):.2f} m): "
+                                 "moving away only"))
+        self._too_close = too_close
+        if (state is HoldState.COASTING or too_close) and p_term > 0.0:
+            p_term = 0.0            # blind or too close: never pulled toward the wall
+        total = p_term - cfg.accel_kd_1_s * closing - push
+        # No faster than max_speed_m_s either way: beyond it, the acceleration that
+        # brings the closing speed back (at the derivative gain's rate).
+        kd = max(cfg.accel_kd_1_s, 1.0)
+        out = min(total, kd * (cfg.max_speed_m_s - closing) - push)
+        out = max(out, -kd * (cfg.max_speed_m_s + closing) - push)
+        out = _clip(out, cfg.accel_limit_m_s2)
+        self._accels.append((now_s, out))
+        self._command_m_s = 0.0
+        return Command(now_s, state, None, error_m=error_m, p_m_s=p_term,
+                       d_m_s=-cfg.accel_kd_1_s * closing, ff_m_s=-push,
+                       saturated=not math.isclose(out, total, abs_tol=1e-12),
+                       events=tuple(events), acceleration_m_s2=out)
+
+
 def make_controller(config: WallHoldConfig) -> WallHoldController:
     """The controller ``config.controller`` names."""
-    return PaperServoController(config) if config.controller == "paper" else \
-        WallHoldController(config)
+    kind = {"paper": PaperServoController, "acceleration": AccelerationController}
+    return kind.get(config.controller, WallHoldController)(config)
 
 
 # ---------------------------------------------------------------------- geometry

@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from companion.control.engage import PositionSetpoint, WallHoldSupervisor
+from companion.control.engage import AccelerationSetpoint, PositionSetpoint, WallHoldSupervisor
 from companion.errors import CompanionError, EndOfAudio
 from companion.estimation.estimator import make_estimator
 from companion.estimation.table import FreeFieldTable
@@ -59,17 +59,28 @@ VELOCITY_TYPE_MASK = 0x05C7
 #: The same for a position to hold (PX4 after the brake, engage.py): use x, y, z (the
 #: local NED frame) and yaw rate 0; ignore velocity, acceleration and yaw.
 POSITION_TYPE_MASK = 0x05F8
+#: The same for an acceleration (``wallhold.controller = "acceleration"``): use afx, afy
+#: (north, east) and vz, yaw rate 0; ignore position, vx, vy, afz and yaw. PX4 then
+#: flies the horizontal acceleration as it is (its velocity loop adds nothing on an
+#: axis without a velocity setpoint) and holds the height on vz.
+ACCELERATION_TYPE_MASK = 0x051F
 
 
 def setpoint_message(setpoint, time_boot_ms: int, target_system: int, target_component: int):
     """The ``SET_POSITION_TARGET_LOCAL_NED`` of a wall-hold setpoint: a
     :class:`~companion.control.engage.Setpoint` as a body-frame velocity
     (:data:`VELOCITY_TYPE_MASK`), a :class:`~companion.control.engage.PositionSetpoint`
-    as a local NED position (:data:`POSITION_TYPE_MASK`); both hold the heading."""
+    as a local NED position (:data:`POSITION_TYPE_MASK`), an
+    :class:`~companion.control.engage.AccelerationSetpoint` as a local NED acceleration
+    (:data:`ACCELERATION_TYPE_MASK`); all hold the heading."""
     from mavlink_bridge import messages as m
 
     head = dict(time_boot_ms=time_boot_ms, target_system=target_system,
                 target_component=target_component, yaw_rate_rad_s=0.0)
+    if isinstance(setpoint, AccelerationSetpoint):
+        return m.SetPositionTargetLocalNed(
+            **head, coordinate_frame=m.MAV_FRAME_LOCAL_NED, type_mask=ACCELERATION_TYPE_MASK,
+            vz_m_s=setpoint.vz_m_s, afx=setpoint.north_m_s2, afy=setpoint.east_m_s2)
     if isinstance(setpoint, PositionSetpoint):
         return m.SetPositionTargetLocalNed(
             **head, coordinate_frame=m.MAV_FRAME_LOCAL_NED, type_mask=POSITION_TYPE_MASK,
