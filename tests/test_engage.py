@@ -517,3 +517,18 @@ def test_the_default_controller_follows_the_autopilot_and_a_set_one_is_kept(sett
     sup.step(0.0, vehicle, None, None)
     assert type(sup.controller).__name__ == kind
     assert sup.controller.distance_m == pytest.approx(user_distance)
+
+
+def test_acceleration_setpoints_are_for_a_sideways_sensor_only():
+    from companion.errors import ConfigError
+    with pytest.raises(ConfigError, match="wallhold.controller = \"acceleration\" needs a sideways"):
+        merge(CompanionConfig(), {"wallhold": {"controller": "acceleration"},
+                                  "sensor": {"orientation": 25}})
+    # The default on PX4 with a downward sensor: velocity setpoints (vz), as before.
+    cfg = merge(CompanionConfig(), {"sensor": {"orientation": 25}})
+    vehicle = VehicleState(cfg)
+    sup = WallHoldSupervisor(cfg)
+    heartbeat(vehicle, 0.0, autopilot=m.MAV_AUTOPILOT_PX4, mode=PX4_OFFBOARD)
+    motion(vehicle, 0.0)
+    sup.step(0.0, vehicle, None, None)
+    assert type(sup.controller).__name__ == "WallHoldController"

@@ -164,13 +164,15 @@ class WallHoldSupervisor:
         """``wallhold`` with ``odometry = "auto"`` made what the autopilot flies its
         velocity setpoints on (:meth:`_follow_autopilot`), and ``controller =
         "default"`` the controller for it: acceleration setpoints where that is the
-        autopilot's EKF velocity (PX4: they bypass its error, docs/wallhold.md),
-        velocity setpoints elsewhere."""
+        autopilot's EKF velocity (PX4: they bypass its error, docs/wallhold.md) and the
+        sensor looks sideways, velocity setpoints elsewhere."""
         if wallhold.odometry == "auto":
             wallhold = replace(wallhold, odometry=self._odometry)
         if wallhold.controller == "default":
+            # (Along a vertical axis the height is PX4's, held on vz: velocity setpoints.)
+            level = self.config.sensor.orientation in (0, 2, 4, 6)
             wallhold = replace(wallhold, controller="acceleration"
-                               if wallhold.odometry == "velocity" else "velocity")
+                               if wallhold.odometry == "velocity" and level else "velocity")
         return wallhold
 
     def _use(self, wallhold) -> None:

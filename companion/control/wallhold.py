@@ -1154,12 +1154,11 @@ class AccelerationController(WallHoldController):
 
     def _sent_at(self, t_s: float) -> float:
         """The acceleration setpoint in effect at ``t_s`` (0 before the first)."""
-        sent = 0.0
-        for ts, a in self._accels:
-            if ts > t_s:
-                break
-            sent = a
-        return sent
+        # From the newest: the times asked for are within a fraction of a second of now.
+        for ts, a in reversed(self._accels):
+            if ts <= t_s:
+                return a
+        return 0.0
 
     def _predict(self, x: np.ndarray, p: np.ndarray | None, t0_s: float, t1_s: float,
                  push_q: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:

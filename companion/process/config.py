@@ -282,6 +282,10 @@ def validate(c: CompanionConfig) -> None:
         raise ConfigError("throttle.rpm_max is not set: with throttle.source = \"esc_rpm\" "
                           "give the motors' rpm at full throttle (ESC telemetry during a "
                           "motor test at 100 %)")
+    if c.wallhold.controller == "acceleration" and c.sensor.orientation in (24, 25):
+        raise ConfigError(f"wallhold.controller = \"acceleration\" needs a sideways "
+                          f"sensor.orientation (0, 2, 4 or 6), not {c.sensor.orientation}: "
+                          "its setpoints are horizontal, the height stays the autopilot's")
     checks = [
         ("identity.system_id", 0 <= c.identity.system_id <= 255),
         ("identity.component_id", 1 <= c.identity.component_id <= 255),
