@@ -132,10 +132,15 @@ class WallHoldConfig:
     brake_s: float = 1.0
     rate_hz: float = 20.0
     controller: str = "default"
-    # PX4 SIH, 25 s OFFBOARD holds of the true distance (10 ms old, 4 mm noise) with
-    # this filter: kp 16 / kd 8 held 0.95 cm RMS; 25 / 10 (faster) rang, as did the
-    # plain 3-state filter without PX4's lag at 16 / 8 (4.6 cm); 9 / 6 held 1.0.
-    accel_kp_1_s2: float = 16.0
+    # PX4 SIH: six companion flights at kp 16 / kd 8 held 0.81-1.23 cm RMS (median
+    # 1.0). Replayed offline (their push and estimate errors, PX4's fitted answer):
+    # 25 / 8 0.97, 36 / 10 0.94 (flown three times: 0.78-0.92 cm), 16 / 8 1.07. The
+    # estimates' own error (3 mm, a third of it below 1 Hz, which any loop fast enough
+    # for the push follows) sets most of the rest: with it alone the replay held
+    # 0.58 cm. Faster follows that noise more: with 4 mm white estimates (the tests)
+    # 16 / 8 held 3.6 mm and asked for 0.38 m/s² RMS, 25 / 8 4.1 mm and 0.45, 36 / 10
+    # 4.7 mm and 0.60 (a tilt that jitters by 3.5°): 25 / 8 is the middle.
+    accel_kp_1_s2: float = 25.0
     accel_kd_1_s: float = 8.0
     accel_limit_m_s2: float = 2.0
 
