@@ -22,6 +22,17 @@ changes the flights then confirm: the same 18 flights gave 3.5 cm (median hold R
 with the gains PX4 flew them with and 1.7 cm with those of ``AUTO_GAINS`` now, where
 six new flights gave 1.9-2.7 cm for the intermediate kp 2.5 / kdist 0 (replayed 2.2).
 
+Flights flown with acceleration setpoints (``wallhold.controller`` resolved to
+"acceleration", PX4's default now; their run.csv has ``setpoint_m_s2`` rows) are
+replayed with that controller instead: PX4's answer to them (a dead time, a lag and a
+gain) fitted to SIH's true acceleration along the axis (the true distance's second
+derivative, and the model, below 3 Hz; the slow part left out of the fit), what it does not explain
+(the push: in SIH the EKF's tilt error) replayed as recorded, and the estimates' own
+errors too (the flight's estimates minus its true distance, at their times: they are
+a third below 1 Hz, which matters here). 15 flights (de04076 at kp 16 / kd 8 and
+36 / 10, fde98d7 at 25 / 8) replayed with the gains they were flown with: 0.71-1.12
+cm against 0.78-1.23 flown, flight by flight within 0.15 cm.
+
 Prints per flight the hold RMS (5-25 s after OFFBOARD, as ``bench_sitl_px4.py`` scores
 it) and the closest distance, replayed and as flown.
 """
@@ -37,7 +48,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import lfilter
+from scipy.signal import butter, filtfilt, lfilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from companion.control import wallhold as wh  # noqa: E402
@@ -65,6 +76,10 @@ class Flight:
     true_m_s: np.ndarray
     start_m: float             # true distance at OFFBOARD
     flown: np.ndarray          # (t, true distance) rows
+    # Acceleration setpoints as flown (north: toward the wall), None for a flight of
+    # velocity setpoints, and the estimates (t, m) rows.
+    accel_m_s2: np.ndarray | None = None
+    estimates: np.ndarray | None = None
 
 
 def load(run: Path) -> Flight:
@@ -77,9 +92,16 @@ def load(run: Path) -> Flight:
         marks = {r["text"]: float(r["t_s"]) for r in csv.DictReader(f) if r["source"] == "mark"}
     t = np.arange(marks["offboard_cmd"] - 1.0, marks["hold_cmd"], DT_S)
     on = lambda kind: np.interp(t, *series[kind].T)          # noqa: E731
+    accel = series.get("setpoint_m_s2")
+    if accel is not None and np.any(accel[:, 0] > marks["offboard_cmd"]):
+        at = np.searchsorted(accel[:, 0], t, side="right") - 1     # the one in effect
+        accel = np.where(at >= 0, accel[np.clip(at, 0, None), 1], 0.0)
+    else:
+        accel = None
     return Flight(str(run), t, marks["offboard_cmd"], marks["hold_cmd"], on("setpoint_m_s"),
                   on("ekf_vn_m_s"), on("true_vn_m_s"),
-                  float(np.interp(marks["offboard_cmd"], *series["true_m"].T)), series["true_m"])
+                  float(np.interp(marks["offboard_cmd"], *series["true_m"].T)), series["true_m"],
+                  accel, series.get("estimate_m"))
 
 
 def answer(setpoint_m_s: np.ndarray, delay_s: float, tau_s: float) -> np.ndarray:
@@ -148,6 +170,94 @@ def replay(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: float,
     return float(np.sqrt(np.mean((d[hold] - HOLD_M) ** 2))), float(d.min())
 
 
+def accel_answer(setpoint_m_s2: np.ndarray, delay_s: float, tau_s: float,
+                 gain: float) -> np.ndarray:
+    """The modelled acceleration answer to acceleration setpoints on the DT_S grid."""
+    return gain * answer(setpoint_m_s2, delay_s, tau_s)
+
+
+def below_3_hz(x: np.ndarray) -> np.ndarray:
+    """``x`` on the DT_S grid without what is above 3 Hz (zero phase)."""
+    b, a = butter(2, 3.0 * 2.0 * DT_S)
+    # A long odd extension at the ends: a distance that still moves there would
+    # otherwise bend the filter's start and end into a large acceleration.
+    return filtfilt(b, a, x, padlen=min(len(x) - 1, int(2.0 / DT_S)))
+
+
+def true_accel(f: Flight) -> np.ndarray:
+    """SIH's true acceleration toward the wall on the grid, m/s²: the true distance's
+    second derivative below 3 Hz (:func:`below_3_hz`; the distance is known to mm)."""
+    distance = below_3_hz(np.interp(f.t_s, *f.flown.T))
+    return -np.gradient(np.gradient(distance, DT_S), DT_S)
+
+
+def fit_accel(flights: list[Flight]) -> tuple[float, float, float]:
+    """(dead time s, lag s, gain) of PX4's acceleration answer: least squares over
+    OFFBOARD above 0.3 Hz (below it the push dominates)."""
+    hb, ha = butter(2, 0.3 * 2.0 * DT_S, "high")
+    pad = int(2.0 / DT_S)
+    ys = [filtfilt(hb, ha, true_accel(f), padlen=min(len(f.t_s) - 1, pad)) for f in flights]
+    # Away from the ends, where the filters start and stop.
+    masks = [(f.t_s >= f.offboard_s + 1.0) & (f.t_s <= f.t_s[-1] - 1.0) for f in flights]
+    best = None
+    for delay_s in np.arange(0.0, 0.3, 0.01):
+        for tau_s in np.arange(0.05, 0.5, 0.02):
+            ms = [filtfilt(hb, ha, below_3_hz(answer(f.accel_m_s2, delay_s, tau_s)),
+                           padlen=min(len(f.t_s) - 1, pad)) for f in flights]
+            gains = [float(np.dot(m[k], y[k]) / max(np.dot(m[k], m[k]), 1e-12))
+                     for m, y, k in zip(ms, ys, masks)]
+            err = sum(np.mean((g * m[k] - y[k]) ** 2) for g, m, y, k in zip(gains, ms, ys, masks))
+            if best is None or err < best[0]:
+                best = (err, float(delay_s), float(tau_s), float(np.median(gains)))
+    return best[1], best[2], best[3]
+
+
+def replay_accel(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: float,
+                 gain: float) -> tuple[float, float]:
+    """(hold RMS m, closest m) of an acceleration flight flown again with ``config``:
+    the vehicle accelerates by the modelled answer to the new setpoints plus the
+    flight's push; the controller gets the flight's estimates' errors on the new
+    distance, at their times, 10 ms old; setpoints at ``rate_hz``."""
+    # (Both below 3 Hz: the push is what the answer leaves of the true acceleration.)
+    push = true_accel(f) - below_3_hz(accel_answer(f.accel_m_s2, delay_s, tau_s, gain))
+    est = f.estimates[(f.estimates[:, 0] >= f.t_s[0]) & (f.estimates[:, 0] <= f.t_s[-1])]
+    errors = est[:, 1] - np.interp(est[:, 0], *f.flown.T)
+    ctl = wh.make_controller(config)
+    k = int(round(delay_s / DT_S))
+    a = math.exp(-DT_S / tau_s)
+    queue = [f.accel_m_s2[0]] * k
+    modelled = gain * f.accel_m_s2[0]
+    distance_m = float(np.interp(f.t_s[0], *f.flown.T))
+    closing_m_s = float(f.true_m_s[0])             # SIH's north velocity: toward the wall
+    command, j, measurement, engaged = f.accel_m_s2[0], 0, None, False
+    next_setpoint_s = f.t_s[0]
+    out = np.empty(len(f.t_s))
+    for i, now in enumerate(f.t_s):
+        queue.append(command)
+        modelled = a * modelled + (1.0 - a) * gain * queue.pop(0)
+        closing_m_s += (modelled + push[i]) * DT_S
+        distance_m -= closing_m_s * DT_S
+        out[i] = distance_m
+        while j < len(est) and est[j, 0] <= now:
+            measurement = wh.Measurement(est[j, 0] - ESTIMATE_AGE_S, distance_m + errors[j])
+            j += 1
+        if measurement is None or now < f.offboard_s:
+            continue
+        if not engaged:
+            ctl.update(now, measurement, None)
+            ctl.engage(now, HOLD_M)
+            engaged = True
+        if now >= next_setpoint_s:
+            next_setpoint_s += 1.0 / config.rate_hz
+            cmd = ctl.update(now, measurement, None)
+            command = cmd.acceleration_m_s2 if cmd.acceleration_m_s2 is not None else 0.0
+    hold = (f.t_s >= f.offboard_s + SETTLE_S) & (f.t_s <= min(f.offboard_s + SETTLE_S + HOLD_S,
+                                                             f.end_s))
+    engaged_part = f.t_s >= f.offboard_s
+    return (float(np.sqrt(np.mean((out[hold] - HOLD_M) ** 2))),
+            float(out[engaged_part].min()))
+
+
 def flown(f: Flight) -> tuple[float, float]:
     t, d = f.flown.T
     hold = (t >= f.offboard_s + SETTLE_S) & (t <= min(f.offboard_s + SETTLE_S + HOLD_S, f.end_s))
@@ -162,9 +272,10 @@ def runs(paths: list[str]) -> list[Path]:
     return out
 
 
-def config_from(items: list[str]) -> wh.WallHoldConfig:
+def config_from(items: list[str], controller: str = "velocity") -> wh.WallHoldConfig:
     """The wall-hold settings of ``--set wallhold.KEY=VALUE`` items (TOML values, as
-    ``companion sim --set`` takes them), on PX4's resolved odometry."""
+    ``companion sim --set`` takes them), on PX4's resolved odometry, with the
+    ``controller`` the flights were flown with unless set."""
     try:
         settings = parse_settings(items)
     except UserError as e:
@@ -173,9 +284,9 @@ def config_from(items: list[str]) -> wh.WallHoldConfig:
         raise SystemExit(f"replay_px4: --set {' '.join(items)}: expected wallhold.KEY=VALUE")
     values = {k: tomllib.loads(f"v = {v}")["v"] for k, v in settings.get("wallhold", {}).items()}
     values.setdefault("odometry", "velocity")          # what the companion resolves on PX4
-    # The replay models PX4's answer to velocity setpoints: the velocity controller
-    # (PX4's default is now acceleration setpoints, which it cannot replay).
-    values.setdefault("controller", "velocity")
+    # The replay models PX4's answer to the kind of setpoints the flights were flown
+    # with; the controller that sends them.
+    values.setdefault("controller", controller)
     try:
         return wh.WallHoldConfig(distance_m=HOLD_M, **values)
     except ConfigError as e:
@@ -192,16 +303,35 @@ def main() -> int:
     paths = runs(args.dirs)
     if not paths:
         raise SystemExit("replay_px4: no runN/run.csv under " + " ".join(args.dirs))
-    config = config_from(args.set)
     flights = [load(p) for p in paths]
-    delay_s, tau_s = fit(flights)
-    print(f"PX4's answer to a setpoint: {delay_s:.2f} s dead time, {tau_s:.2f} s lag "
-          f"({len(flights)} flight{'s' if len(flights) > 1 else ''})")
+    accel = [f.accel_m_s2 is not None for f in flights]
+    if any(accel) and not all(accel):
+        raise SystemExit("replay_px4: some flights were flown with acceleration setpoints, "
+                         "some with velocity setpoints: replay them apart")
+    plural = "s" if len(flights) > 1 else ""
+    if all(accel):
+        config = config_from(args.set, "acceleration")
+        if config.controller != "acceleration":
+            raise SystemExit("replay_px4: these flights were flown with acceleration "
+                             "setpoints: wallhold.controller must be \"acceleration\"")
+        delay_s, tau_s, gain = fit_accel(flights)
+        print(f"PX4's answer to an acceleration setpoint: {delay_s:.2f} s dead time, "
+              f"{tau_s:.2f} s lag, gain {gain:.2f} ({len(flights)} flight{plural})")
+        fly_again = lambda f: replay_accel(f, config, delay_s, tau_s, gain)   # noqa: E731
+    else:
+        config = config_from(args.set)
+        if config.controller == "acceleration":
+            raise SystemExit("replay_px4: these flights were flown with velocity setpoints: "
+                             "the acceleration controller cannot be replayed on them")
+        delay_s, tau_s = fit(flights)
+        print(f"PX4's answer to a setpoint: {delay_s:.2f} s dead time, {tau_s:.2f} s lag "
+              f"({len(flights)} flight{plural})")
+        fly_again = lambda f: replay(f, config, delay_s, tau_s)              # noqa: E731
     print("| flight | hold RMS replayed / flown, cm | closest replayed / flown, m |")
     print("|---|---|---|")
     rows = []
     for f in flights:
-        (rms, closest), (rms0, closest0) = replay(f, config, delay_s, tau_s), flown(f)
+        (rms, closest), (rms0, closest0) = fly_again(f), flown(f)
         rows.append((rms, closest))
         print(f"| {f.name} | {100 * rms:.2f} / {100 * rms0:.2f} | {closest:.3f} / {closest0:.3f} |")
     rms = np.array(rows)

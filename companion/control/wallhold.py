@@ -133,13 +133,14 @@ class WallHoldConfig:
     rate_hz: float = 20.0
     controller: str = "default"
     # PX4 SIH: six companion flights at kp 16 / kd 8 held 0.81-1.23 cm RMS (median
-    # 1.0). Replayed offline (their push and estimate errors, PX4's fitted answer):
-    # 25 / 8 0.97, 36 / 10 0.94 (flown three times: 0.78-0.92 cm), 16 / 8 1.07. The
-    # estimates' own error (3 mm, a third of it below 1 Hz, which any loop fast enough
-    # for the push follows) sets most of the rest: with it alone the replay held
-    # 0.58 cm. Faster follows that noise more: with 4 mm white estimates (the tests)
-    # 16 / 8 held 3.6 mm and asked for 0.38 m/s² RMS, 25 / 8 4.1 mm and 0.45, 36 / 10
-    # 4.7 mm and 0.60 (a tilt that jitters by 3.5°): 25 / 8 is the middle.
+    # 1.0). Replayed offline (benchmarks/replay_px4.py: their push and estimate errors,
+    # PX4's fitted answer): 16 / 8 1.08, 25 / 8 1.00, 36 / 10 0.96 (flown three times:
+    # 0.78-0.92 cm). The estimates' own error (3 mm, a third of it below 1 Hz, which
+    # any loop fast enough for the push follows) sets much of it: with it alone (no
+    # push) the replay held 0.58 cm at 25 / 10. Faster follows that noise more: with
+    # 4 mm white estimates (the tests) 16 / 8 held 3.6 mm and asked for 0.38 m/s² RMS,
+    # 25 / 8 4.1 mm and 0.45, 36 / 10 4.7 mm and 0.60 (a tilt that jitters by 3.5°):
+    # 25 / 8 is the middle. Flown six times: 0.78-1.21 cm (median 1.0).
     accel_kp_1_s2: float = 25.0
     accel_kd_1_s: float = 8.0
     accel_limit_m_s2: float = 2.0
