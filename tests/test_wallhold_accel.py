@@ -16,11 +16,12 @@ UPDATE_S = 0.05          # the controller's rate (20 Hz)
 
 
 def fly(config, *, push, seconds, start_m=0.6, seed=0, dropouts=(), delay_s=0.05,
-        tau_s=0.15, noise_m=0.004):
+        tau_s=0.15, noise_m=0.004, odometry_bias_m_s=None):
     """(t, true distance, commands) of a vehicle whose acceleration toward the wall is
     its answer to the acceleration setpoints (``delay_s`` dead time, ``tau_s`` lag) plus
-    ``push(t)`` (m/s²), and whose velocity follows a zero-velocity setpoint (the brake)
-    with a 0.25 s time constant."""
+    ``push(t)`` (m/s²), and whose velocity follows a velocity setpoint (the brake) with
+    a 0.25 s time constant: its odometry's velocity, which is the true one plus
+    ``odometry_bias_m_s`` (None: no odometry), as PX4 flies on its EKF's."""
     rng = np.random.default_rng(seed)
     ctl = make_controller(config)
     queue = [0.0] * int(round(delay_s / DT_S))
@@ -33,7 +34,8 @@ def fly(config, *, push, seconds, start_m=0.6, seed=0, dropouts=(), delay_s=0.05
         t = i * DT_S
         queue.append(accel)
         answer += (queue.pop(0) - answer) * (1.0 - math.exp(-DT_S / tau_s))
-        a = (brake - closing_m_s) / 0.25 if brake is not None else answer + push(t)
+        bias = odometry_bias_m_s or 0.0
+        a = (brake - bias - closing_m_s) / 0.25 if brake is not None else answer + push(t)
         closing_m_s += a * DT_S
         distance_m -= closing_m_s * DT_S
         history.append(distance_m)
@@ -49,9 +51,10 @@ def fly(config, *, push, seconds, start_m=0.6, seed=0, dropouts=(), delay_s=0.05
                 ctl.update(t, m, None)
                 ctl.engage(t)
                 engaged = True
+        odometry = None if odometry_bias_m_s is None else closing_m_s + odometry_bias_m_s
         if engaged and t >= next_update_s:
             next_update_s += UPDATE_S
-            cmd = ctl.update(t, m, None)
+            cmd = ctl.update(t, m, odometry)
             commands.append(cmd)
             if cmd.acceleration_m_s2 is not None:
                 accel, brake = cmd.acceleration_m_s2, None
@@ -144,3 +147,23 @@ def test_holding_resumes_after_a_brake_and_learns_the_push_again():
     states = [c.state for c in cmds]
     assert HoldState.BRAKING in states and states[-1] is HoldState.HOLDING
     assert hold_rms(t, d, 0.3, 22.0) < 0.005
+
+
+@pytest.mark.parametrize("bias_m_s", [0.2, -0.2])
+def test_the_brake_asks_for_the_odometry_s_error_so_the_vehicle_stops_at_the_wall(bias_m_s):
+    """PX4 flies a velocity setpoint on its EKF velocity, in SIH 0.1-0.3 m/s off the
+    truth: a zero-velocity brake would drift the vehicle 0.2 m/s toward the wall for
+    the whole brake (20 cm in brake_s = 1 s, from a 0.3 m hold). The brake asks for
+    the error the filter measured, and the vehicle stands still."""
+    t, d, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=12.5, dropouts=[(10.0, 12.5)],
+                     odometry_bias_m_s=bias_m_s)
+    braking = [c for c in cmds if c.state is HoldState.BRAKING]
+    assert braking and all(c.velocity_m_s == pytest.approx(bias_m_s, abs=0.03) for c in braking)
+    # Through the coast and the brake (after it PX4 is told to hold its position,
+    # which this vehicle does not model).
+    end_s = braking[-1].t_s
+    assert end_s > 11.0
+    assert np.abs(d[(t > 10.0) & (t <= end_s)] - 0.3).max() < 0.02
+    # Without an odometry: a plain zero.
+    _, _, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=12.5, dropouts=[(10.0, 12.5)])
+    assert all(c.velocity_m_s == 0.0 for c in cmds if c.state is HoldState.BRAKING)
