@@ -1,7 +1,7 @@
 """Wall-hold against a real autopilot: PX4 SITL with its built-in SIH simulator.
 
     PX4_SITL_BUILD=/path/to/PX4-Autopilot/build/px4_sitl_default \\
-        nice -n 10 python benchmarks/bench_sitl_px4.py [--runs 3] [--keep DIR]
+        nice -n 10 python benchmarks/bench_sitl_px4.py [--runs 3] [--keep DIR] [--dropout-s S]
 
 Not a CI test: it needs a PX4 SITL build directory of your own (built from PX4's sources
 as PX4 documents it; its SIH simulator needs no Gazebo), which this repository neither
@@ -37,6 +37,9 @@ What one run does (real time, ~1.5 min):
   PX4 outside OFFBOARD, since PX4 enters OFFBOARD only with a setpoint stream), OFFBOARD
   (``MAV_CMD_DO_SET_MODE`` custom main mode 6), 5 s to fly in to 0.30 m, 20 s of hold,
   HOLD (AUTO.LOITER: main mode 4, sub mode 3), 3 s more to count setpoints.
+* ``--dropout-s S``: 12 s after OFFBOARD the microphone renders no reflection for S s
+  (the estimate is lost: coast, brake, position hold, as docs/wallhold.md says), scored
+  to 3 s after it, into ``benchmarks/results/sitl-px4-dropout.md``.
 
 PX4's estimate of its own motion is poor in SIH flight, and it is PX4's, not this
 machine's: PX4 SIH alone (no companion, no audio, nothing else running), hovering in
@@ -128,6 +131,11 @@ CALM_M_S = 0.05
 PLACE_TIMEOUT_S = 4.0
 PLACE_DRIFT_M = 0.15
 PLACE_ATTEMPTS = 6
+#: ``--dropout-s S``: the wall falls silent (the microphone renders no reflection) this
+#: long after OFFBOARD, for S s; scored from its start to DROPOUT_AFTER_S after its end,
+#: and left out of the hold RMS.
+DROPOUT_AT_S = 12.0
+DROPOUT_AFTER_S = 3.0
 #: The wall-hold set-up for PX4 (docs/wallhold.md), applied before --set / --px4-param:
 #: none beyond the defaults (odometry "auto" finds PX4, which flies velocity setpoints
 #: on its EKF velocity, not on a position target as ArduCopter does) ...
@@ -455,7 +463,7 @@ def set_mode(gcs: GroundStation, main: int, sub: int = 0) -> int | None:
 
 
 def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict,
-        record: bool = False) -> dict:
+        record: bool = False, dropout_s: float = 0.0) -> dict:
     table = workdir / "table.npz"
     calibrate(table, seed)
     config = workdir / "companion.toml"
@@ -484,7 +492,8 @@ def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict,
                                  "--config", str(config)] + record_args(workdir, record),
                                 stdin=subprocess.PIPE, stderr=comp_log, bufsize=0)
         procs.insert(0, comp)
-        mic = Microphone(truth.state, lambda: wall["north"], comp.stdin, seed)
+        mic = Microphone(truth.state, lambda: None if wall.get("silent") else wall["north"],
+                         comp.stdin, seed)
         mic.start()
         closers.append(mic.close)
         if not wait_until(lambda: gcs.system_id is not None, 30.0):
@@ -572,6 +581,14 @@ def fly(build: Path, workdir: Path, seed: int, settings: dict, px4_params: dict,
         t_end_hold = marks["offboard_cmd"] + SETTLE_S + HOLD_S
         while time.monotonic() < t_end_hold:
             time.sleep(0.1)
+            since_s = time.monotonic() - marks["offboard_cmd"]
+            if dropout_s > 0 and "dropout_start" not in marks and since_s >= DROPOUT_AT_S:
+                wall["silent"] = True
+                marks["dropout_start"] = time.monotonic()
+                log(f"the wall falls silent for {dropout_s:g} s")
+            if wall.get("silent") and since_s >= DROPOUT_AT_S + dropout_s:
+                wall["silent"] = False
+                marks["dropout_end"] = time.monotonic()
             if main_mode(gcs.custom_mode) != PX4_MAIN_OFFBOARD \
                     and time.monotonic() - marks["offboard_cmd"] > 1.5:
                 log(f"PX4 left OFFBOARD: {gcs.recent_texts(3)}")
@@ -633,6 +650,15 @@ def score(truth: Truth, gcs: GroundStation, router: Router, wall_north: float, m
     outside = np.flatnonzero(np.abs(d[engaged] - HOLD_M) > 0.02)
     out["settle_s"] = float(t[engaged][outside[-1]] - t_ob) if outside.size else 0.0
     hold = (t >= t_ob + SETTLE_S) & (t <= min(t_ob + SETTLE_S + HOLD_S, t_cmd_hold))
+    if "dropout_start" in marks:
+        after = (t >= marks["dropout_start"]) & (t <= marks.get("dropout_end", t_cmd_hold)
+                                                  + DROPOUT_AFTER_S)
+        hold &= ~after
+        out["dropout_error_m"] = float(np.max(np.abs(d[after] - HOLD_M)))
+        out["dropout_closest_m"] = float(np.min(d[after]))
+        texts = [x for s_, x in router.texts(marks["dropout_start"])
+                 if s_ <= marks.get("dropout_end", t_cmd_hold) + DROPOUT_AFTER_S]
+        out["dropout_braked"] = float(any("braking" in x for x in texts))
     out["hold_rms_m"] = float(np.sqrt(np.mean((d[hold] - HOLD_M) ** 2))) if hold.any() \
         else math.nan
     out["hold_mean_error_m"] = float(np.mean(d[hold] - HOLD_M)) if hold.any() else math.nan
@@ -733,9 +759,21 @@ TARGETS = [
 ]
 
 
+#: Rows of a flight with ``--dropout-s`` (the closest distance stays a target).
+DROPOUT_TARGETS = [
+    ("dropout_closest_m", f"closest true distance from the dropout to {DROPOUT_AFTER_S:g} s "
+     "after it", 1.0, "m", False, 0.20, ">= 0.20 m", 3),
+    ("dropout_error_m", f"largest true distance error from the dropout to "
+     f"{DROPOUT_AFTER_S:g} s after it", 100.0, "cm", True, math.inf, "(for information)", 2),
+    ("dropout_braked", "the companion braked in the dropout (1 = yes)", 1.0, "", True,
+     math.inf, "(for information)", 0),
+]
+
+
 def table(results: list) -> str:
     lines = [f"| target | runs (seeds 1-{len(results)}) | worst | met |", "|---|---|---|---|"]
-    for key, label, scale, unit, worst_is_max, limit, text, digits in TARGETS:
+    rows = TARGETS + (DROPOUT_TARGETS if all("dropout_error_m" in r for r in results) else [])
+    for key, label, scale, unit, worst_is_max, limit, text, digits in rows:
         values = [r[key] for r in results]
         worst = max(values) if worst_is_max else min(values)
         informative = not math.isfinite(limit) or (limit == 0.0 and not worst_is_max)
@@ -773,7 +811,15 @@ def main() -> int:
                          "setpoints) and events.csv in DIR/runN, and the companion's session "
                          "recording (companion run --record: audio, estimates, messages, "
                          "hold.csv with the wall-hold's terms) in DIR/runN/session")
+    ap.add_argument("--dropout-s", type=float, default=0.0, metavar="S",
+                    help=f"the wall falls silent {DROPOUT_AT_S:g} s after OFFBOARD for S s "
+                         "(the estimate is lost); its figures get rows of their own, and "
+                         "the hold RMS leaves it out")
     args = ap.parse_args()
+    if not 0.0 <= args.dropout_s <= HOLD_S + SETTLE_S - DROPOUT_AT_S - DROPOUT_AFTER_S:
+        print(f"bench_sitl_px4: --dropout-s {args.dropout_s:g}: want 0 to "
+              f"{HOLD_S + SETTLE_S - DROPOUT_AT_S - DROPOUT_AFTER_S:g} s", file=sys.stderr)
+        return 2
     px4_params = dict(PX4_PARAMS)
     try:
         px4_params.update(parse_px4_param(item) for item in args.px4_param)
@@ -797,7 +843,7 @@ def main() -> int:
             workdir.mkdir(parents=True, exist_ok=True)
             try:
                 results.append(fly(build, workdir, seed, settings, px4_params,
-                                   record=bool(args.keep)))
+                                   record=bool(args.keep), dropout_s=args.dropout_s))
             except RuntimeError as exc:
                 print(f"bench_sitl_px4: run {seed} failed: {exc}", file=sys.stderr)
                 return 1
@@ -812,8 +858,14 @@ def main() -> int:
             f"{time.perf_counter() - t0:.0f} s in all. Distances are SIH's true ones (the "
             "audio follows them; a negative distance is a flight through the virtual wall). "
             "PX4's EKF heading and velocity drift from SIH's truth in flight, and PX4 flies "
-            "on them (rows for information).\n\n" + table(results))
-    path = resultfile.write("sitl-px4", "Wall-hold on PX4 SITL (SIH)", body,
+            "on them (rows for information)."
+            + (f" The wall falls silent {DROPOUT_AT_S:g} s after OFFBOARD for "
+               f"{args.dropout_s:g} s (no reflection in the audio): the hold RMS leaves out "
+               f"that time and {DROPOUT_AFTER_S:g} s after it, which have rows of their own."
+               if args.dropout_s else "") + "\n\n" + table(results))
+    name, title = (("sitl-px4-dropout", "Wall-hold on PX4 SITL (SIH) through a dropout")
+                   if args.dropout_s else ("sitl-px4", "Wall-hold on PX4 SITL (SIH)"))
+    path = resultfile.write(name, title, body,
                             "python benchmarks/bench_sitl_px4.py " + " ".join(sys.argv[1:]))
     print(path.read_text())
     return 0
