@@ -117,14 +117,32 @@ def test_too_close_is_never_pulled_toward_the_wall():
     assert any("too close" in e for c in [cmd] for e in c.events) or ctl._too_close
 
 
-def test_a_lost_estimate_brakes_with_a_zero_velocity_then_stops():
+def test_a_lost_estimate_brakes_on_the_filter_then_stops():
+    """The brake is an acceleration from the filter alone (its push cancelled, its
+    closing speed damped) for brake_s, then nothing; the distance is kept through it."""
     t, d, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=16.0, dropouts=[(10.0, 16.0)])
     states = [c.state for c in cmds]
     assert HoldState.BRAKING in states and states[-1] is HoldState.SUSPENDED
     braking = [c for c in cmds if c.state is HoldState.BRAKING]
-    assert all(c.velocity_m_s == 0.0 and c.acceleration_m_s2 is None for c in braking)
+    assert all(c.velocity_m_s is None and c.acceleration_m_s2 is not None for c in braking)
+    assert all(c.p_m_s == 0.0 for c in braking)
+    # The push (0.3 m/s² toward the wall) is what the brake cancels, once the closing
+    # speed it damps is gone.
+    assert braking[-1].acceleration_m_s2 == pytest.approx(-0.3, abs=0.1)
+    # What the brake leaves: the push it knew to ~0.1 m/s² (4 mm estimates), over the
+    # 1.4 s of coast and brake: a few cm (a zero velocity on a 0.2 m/s odometry error,
+    # below: 20 cm).
+    assert np.abs(d[(t > 10.0) & (t <= braking[-1].t_s)] - 0.3).max() < 0.06
     assert all(c.velocity_m_s is None and c.acceleration_m_s2 is None
                for c in cmds if c.state is HoldState.SUSPENDED)
+
+
+def test_engaged_before_any_estimate_the_brake_is_a_zero_velocity():
+    ctl = make_controller(ACCEL)
+    ctl.engage(0.0)
+    cmd = ctl.update(0.05, None, 0.1)
+    assert cmd.state is HoldState.BRAKING
+    assert (cmd.velocity_m_s, cmd.acceleration_m_s2) == (0.0, None)
 
 
 def test_a_short_dropout_is_coasted_on_the_filter_and_never_closes_in():
@@ -150,20 +168,17 @@ def test_holding_resumes_after_a_brake_and_learns_the_push_again():
 
 
 @pytest.mark.parametrize("bias_m_s", [0.2, -0.2])
-def test_the_brake_asks_for_the_odometry_s_error_so_the_vehicle_stops_at_the_wall(bias_m_s):
+def test_a_brake_on_the_filter_does_not_fly_the_odometry_s_error(bias_m_s):
     """PX4 flies a velocity setpoint on its EKF velocity, in SIH 0.1-0.3 m/s off the
-    truth: a zero-velocity brake would drift the vehicle 0.2 m/s toward the wall for
-    the whole brake (20 cm in brake_s = 1 s, from a 0.3 m hold). The brake asks for
-    the error the filter measured, and the vehicle stands still."""
+    truth: a zero-velocity brake would drift the vehicle 0.2 m/s toward (or away from)
+    the wall for the whole brake (20 cm in brake_s = 1 s, from a 0.3 m hold). The
+    brake is an acceleration and the vehicle stands still."""
     t, d, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=12.5, dropouts=[(10.0, 12.5)],
                      odometry_bias_m_s=bias_m_s)
     braking = [c for c in cmds if c.state is HoldState.BRAKING]
-    assert braking and all(c.velocity_m_s == pytest.approx(bias_m_s, abs=0.03) for c in braking)
+    assert braking and all(c.acceleration_m_s2 is not None for c in braking)
     # Through the coast and the brake (after it PX4 is told to hold its position,
     # which this vehicle does not model).
     end_s = braking[-1].t_s
     assert end_s > 11.0
-    assert np.abs(d[(t > 10.0) & (t <= end_s)] - 0.3).max() < 0.02
-    # Without an odometry: a plain zero.
-    _, _, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=12.5, dropouts=[(10.0, 12.5)])
-    assert all(c.velocity_m_s == 0.0 for c in cmds if c.state is HoldState.BRAKING)
+    assert np.abs(d[(t > 10.0) & (t <= end_s)] - 0.3).max() < 0.06

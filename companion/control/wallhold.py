@@ -1111,9 +1111,6 @@ ACCEL_PUSH_Q_M2_S5 = 0.043
 #: m/s² per s, PX4 SIH's fastest change over seconds), which is what the uncertainty of
 #: a coast grows with.
 ACCEL_COAST_PUSH_Q_M2_S5 = 0.0064
-#: The odometry velocity's error that the brake compensates is averaged over this, s
-#: (PX4 SIH's changes over ~10 s; the filter's closing speed is ~2 cm/s unsure).
-BRAKE_BIAS_TAU_S = 1.0
 #: The push filter's first uncertainty (m/s²; it is learned within ~1 s) and its limit.
 ACCEL_PUSH_START_STD_M_S2 = 0.5
 ACCEL_PUSH_MAX_M_S2 = 3.0
@@ -1143,22 +1140,18 @@ class AccelerationController(WallHoldController):
                 filter alone, for coast_s while its distance is within coast_std_m),
                 nor closer than min_safe_m
 
-    The brake (a lost estimate, a fault) is a velocity setpoint, as for the other
-    controllers, but not a zero one: the odometry's velocity toward the wall less the
-    filter's closing speed, averaged (:data:`BRAKE_BIAS_TAU_S`), is the velocity error
-    the autopilot would fly a zero velocity on (PX4 SIH: 0.1-0.3 m/s for seconds), and
-    the brake asks for that (within ``ff_limit_m_s``), so the vehicle stops relative to
-    the wall; a plain zero without an odometry. The filter starts again when holding
+    The brake (a lost estimate, a fault), for ``brake_s``: an acceleration that stops
+    the vehicle relative to the wall on the filter alone (its push cancelled, its
+    closing speed damped by ``accel_kd_1_s``, no distance term). Not a zero velocity:
+    the autopilot flies that on its odometry, and PX4 SIH's EKF velocity is 0.1-0.3 m/s
+    off the truth and changed by 0.14 m/s within one brake. Without a filter (engaged
+    before any estimate) a zero velocity. The filter starts again when holding
     resumes. Otherwise the odometry is not used (``odometry`` is ignored), nor are
     ``deadband_m``, the velocity gains, ``max_accel_m_s2`` or ``kdist``.
     """
 
     def __init__(self, config: WallHoldConfig):
         super().__init__(config)
-        # The odometry's velocity toward the wall less the true closing speed (m/s),
-        # averaged; None: not known. It outlives a brake (the odometry's error
-        # changes over tens of seconds) and goes with a new engagement.
-        self._odometry_bias_m_s: float | None = None
         self._kf_x: np.ndarray | None = None     # [distance m, closing m/s, answer m/s², push m/s²]
         self._kf_p: np.ndarray | None = None
         self._kf_t_s: float | None = None        # the estimate time the filter describes
@@ -1172,20 +1165,30 @@ class AccelerationController(WallHoldController):
     def update(self, now_s: float, measurement: Measurement | None,
                vehicle_velocity_m_s: float | None, fault: str | None = None,
                vehicle_position_m: float | None = None) -> Command:
-        """As :meth:`WallHoldController.update`; a brake asks for the odometry's
-        velocity error (see the class)."""
+        """As :meth:`WallHoldController.update`; the brake as the class says."""
+        held = self._state in (HoldState.HOLDING, HoldState.COASTING)
+        kept = (self._kf_x, self._kf_p, self._kf_t_s, tuple(self._accels))
         cmd = super().update(now_s, measurement, vehicle_velocity_m_s, fault,
                              vehicle_position_m)
-        if cmd.state is HoldState.BRAKING and cmd.velocity_m_s == 0.0 \
-                and self._odometry_bias_m_s is not None and self._velocity_m_s is not None:
-            bias = _clip(self._odometry_bias_m_s, self._config.ff_limit_m_s)
-            cmd = replace(cmd, velocity_m_s=bias, ff_m_s=bias)
+        if cmd.state is not HoldState.BRAKING:
+            return cmd
+        if held and kept[0] is not None:
+            # Into the brake: the filter goes on (the base class starts the loop again).
+            self._kf_x, self._kf_p, self._kf_t_s = kept[:3]
+            self._accels.extend(kept[3])
+        cfg = self._config
+        if self._kf_x is not None and now_s - self._kf_t_s <= (cfg.lost_timeout_s + cfg.coast_s
+                                                               + cfg.brake_s):
+            # Stop relative to the wall on the filter alone: its push cancelled, its
+            # closing speed damped (no distance term: it is the distance that is lost).
+            x, _ = self._predict(self._kf_x.copy(), None, self._kf_t_s,
+                                 now_s + ACCEL_RESPONSE_DELAY_S + ACCEL_RESPONSE_TAU_S)
+            push, closing = float(self._kf_x[3]), float(x[1])
+            out = _clip(-cfg.accel_kd_1_s * closing - push, cfg.accel_limit_m_s2)
+            self._accels.append((now_s, out))
+            return replace(cmd, velocity_m_s=None, acceleration_m_s2=out,
+                           d_m_s=-cfg.accel_kd_1_s * closing, ff_m_s=-push)
         return cmd
-
-    def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
-        if self._state is HoldState.OFF:
-            self._odometry_bias_m_s = None
-        return super().engage(now_s, distance_m)
 
     def _sent_at(self, t_s: float) -> float:
         """The acceleration setpoint in effect at ``t_s`` (0 before the first)."""
@@ -1235,18 +1238,9 @@ class AccelerationController(WallHoldController):
         x, p = self._predict(self._kf_x, self._kf_p, self._kf_t_s, m.t_s)
         s = p[0, 0] + ACCEL_DISTANCE_STD_M ** 2
         k = p[:, 0] / s
-        gap_s = m.t_s - self._kf_t_s
         self._kf_x = x + k * (float(m.distance_m) - x[0])
         self._kf_p = p - np.outer(k, p[0, :])
         self._kf_t_s = m.t_s
-        if velocity is not None and self._history:
-            # The odometry's velocity at the estimate's time against the filter's.
-            slip = self._vehicle_at(m.t_s)[0] - float(self._kf_x[1])
-            if self._odometry_bias_m_s is None:
-                self._odometry_bias_m_s = slip
-            else:
-                self._odometry_bias_m_s += (1.0 - math.exp(-gap_s / BRAKE_BIAS_TAU_S)) \
-                    * (slip - self._odometry_bias_m_s)
 
     def _coast(self, now_s: float) -> Measurement | None:
         """The filter's distance now, while it is within ``coast_std_m`` (its push
