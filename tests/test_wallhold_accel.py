@@ -20,7 +20,8 @@ def fly(config, *, push, seconds, start_m=0.6, seed=0, dropouts=(), delay_s=0.05
     """(t, true distance, commands) of a vehicle whose acceleration toward the wall is
     its answer to the acceleration setpoints (``delay_s`` dead time, ``tau_s`` lag) plus
     ``push(t)`` (m/s²), and whose velocity follows a velocity setpoint (the brake) with
-    a 0.25 s time constant: its odometry's velocity, which is the true one plus
+    a 0.25 s time constant, and a zero velocity while nothing is sent (PX4's position
+    hold after the brake): its odometry's velocity, which is the true one plus
     ``odometry_bias_m_s`` (None: no odometry), as PX4 flies on its EKF's."""
     rng = np.random.default_rng(seed)
     ctl = make_controller(config)
@@ -61,7 +62,9 @@ def fly(config, *, push, seconds, start_m=0.6, seed=0, dropouts=(), delay_s=0.05
             elif cmd.velocity_m_s is not None:
                 accel, brake = 0.0, cmd.velocity_m_s
             else:
-                accel, brake = 0.0, 0.0 if brake is not None else None
+                # Nothing sent (suspended): PX4 is told to hold its position, which this
+                # vehicle does as a zero velocity on its odometry.
+                accel, brake = 0.0, 0.0
     return np.array(out_t), np.array(out_d), commands
 
 

@@ -1107,10 +1107,15 @@ ACCEL_DISTANCE_STD_M = 0.004
 ACCEL_SPEED_Q_M2_S3 = 0.00086
 ACCEL_ANSWER_Q_M2_S5 = 0.0043
 ACCEL_PUSH_Q_M2_S5 = 0.043
-#: ... and how fast the push really changes when nothing measures it (m²/s⁵: 0.08
-#: m/s² per s, PX4 SIH's fastest change over seconds), which is what the uncertainty of
-#: a coast grows with.
-ACCEL_COAST_PUSH_Q_M2_S5 = 0.0064
+#: ... and how fast the push really changes when nothing measures it (m/s² per s: PX4
+#: SIH's fastest change over seconds), which is what the uncertainty of a coast grows
+#: with (as a random walk, m²/s⁵), and that of the push a filter restarts from after a
+#: brake.
+ACCEL_PUSH_DRIFT_M_S3 = 0.08
+ACCEL_COAST_PUSH_Q_M2_S5 = ACCEL_PUSH_DRIFT_M_S3 ** 2
+#: A brake cancels the push averaged over this (s): one estimate moves the filter's push
+#: by up to ~0.1 m/s² (4 mm estimates), which over a 1.4 s coast and brake is 10 cm.
+PUSH_SMOOTH_TAU_S = 0.5
 #: The push filter's first uncertainty (m/s²; it is learned within ~1 s) and its limit.
 ACCEL_PUSH_START_STD_M_S2 = 0.5
 ACCEL_PUSH_MAX_M_S2 = 3.0
@@ -1156,11 +1161,23 @@ class AccelerationController(WallHoldController):
         self._kf_p: np.ndarray | None = None
         self._kf_t_s: float | None = None        # the estimate time the filter describes
         self._accels: deque[tuple[float, float]] = deque(maxlen=128)   # (t_s, m/s² sent)
+        # The push when the filter was last given up (m/s², its time s): where a
+        # filter after a brake starts from.
+        self._push_kept: tuple[float, float] | None = None
+        # The push averaged over PUSH_SMOOTH_TAU_S (m/s²): what a brake cancels.
+        self._push_smooth_m_s2 = 0.0
 
     def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
         super()._reset_loop(now_s, start_m_s)
+        if self._kf_x is not None:
+            self._push_kept = (self._push_smooth_m_s2, float(self._kf_t_s))
         self._kf_x = self._kf_p = self._kf_t_s = None
         self._accels.clear()
+
+    def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
+        if self._state is HoldState.OFF:
+            self._push_kept = None           # a new engagement learns the push anew
+        return super().engage(now_s, distance_m)
 
     def update(self, now_s: float, measurement: Measurement | None,
                vehicle_velocity_m_s: float | None, fault: str | None = None,
@@ -1183,7 +1200,7 @@ class AccelerationController(WallHoldController):
             # closing speed damped (no distance term: it is the distance that is lost).
             x, _ = self._predict(self._kf_x.copy(), None, self._kf_t_s,
                                  now_s + ACCEL_RESPONSE_DELAY_S + ACCEL_RESPONSE_TAU_S)
-            push, closing = float(self._kf_x[3]), float(x[1])
+            push, closing = self._push_smooth_m_s2, float(x[1])
             out = _clip(-cfg.accel_kd_1_s * closing - push, cfg.accel_limit_m_s2)
             self._accels.append((now_s, out))
             return replace(cmd, velocity_m_s=None, acceleration_m_s2=out,
@@ -1228,19 +1245,31 @@ class AccelerationController(WallHoldController):
         """One Kalman step with the estimate ``m`` (at its own time)."""
         if self._kf_x is None or self._kf_t_s is None or m.t_s < self._kf_t_s \
                 or m.t_s - self._kf_t_s > self._config.lost_timeout_s + self._config.coast_s:
+            # The closing speed from the estimate's rate (the odometry's velocity may be
+            # tenths of a m/s off: PX4 SIH); the push from before a brake, as unsure as
+            # it may have changed since (ACCEL_PUSH_DRIFT_M_S3).
             rate = _finite(m.rate_m_s)
-            closing = -rate if rate is not None else (velocity or 0.0)
-            self._kf_x = np.array([float(m.distance_m), closing, 0.0, 0.0])
+            closing = -rate if rate is not None else 0.0
+            push, push_std = 0.0, ACCEL_PUSH_START_STD_M_S2
+            if self._push_kept is not None and m.t_s >= self._push_kept[1]:
+                push = self._push_kept[0]
+                push_std = min(max(ACCEL_PUSH_DRIFT_M_S3 * (m.t_s - self._push_kept[1]),
+                                   0.1), ACCEL_PUSH_START_STD_M_S2)
+            self._kf_x = np.array([float(m.distance_m), closing, 0.0, push])
+            self._push_smooth_m_s2 = push
             self._kf_p = np.diag([ACCEL_DISTANCE_STD_M ** 2, 0.1 ** 2, 0.1 ** 2,
-                                  ACCEL_PUSH_START_STD_M_S2 ** 2])
+                                  push_std ** 2])
             self._kf_t_s = m.t_s
             return
         x, p = self._predict(self._kf_x, self._kf_p, self._kf_t_s, m.t_s)
         s = p[0, 0] + ACCEL_DISTANCE_STD_M ** 2
         k = p[:, 0] / s
+        gap_s = m.t_s - self._kf_t_s
         self._kf_x = x + k * (float(m.distance_m) - x[0])
         self._kf_p = p - np.outer(k, p[0, :])
         self._kf_t_s = m.t_s
+        self._push_smooth_m_s2 += (1.0 - math.exp(-gap_s / PUSH_SMOOTH_TAU_S)) \
+            * (float(self._kf_x[3]) - self._push_smooth_m_s2)
 
     def _coast(self, now_s: float) -> Measurement | None:
         """The filter's distance now, while it is within ``coast_std_m`` (its push
