@@ -1150,8 +1150,9 @@ class AccelerationController(WallHoldController):
     closing speed damped by ``accel_kd_1_s``, no distance term). Not a zero velocity:
     the autopilot flies that on its odometry, and PX4 SIH's EKF velocity is 0.1-0.3 m/s
     off the truth and changed by 0.14 m/s within one brake. Without a filter (engaged
-    before any estimate) a zero velocity. The filter starts again when holding
-    resumes. Otherwise the odometry is not used (``odometry`` is ignored), nor are
+    before any estimate) a zero velocity. When holding resumes the filter starts again
+    from the estimate and from the push it had (as unsure as
+    :data:`ACCEL_PUSH_DRIFT_M_S3` allows for the time since). Otherwise the odometry is not used (``odometry`` is ignored), nor are
     ``deadband_m``, the velocity gains, ``max_accel_m_s2`` or ``kdist``.
     """
 
