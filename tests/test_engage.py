@@ -9,7 +9,7 @@ from companion.control.engage import (MAV_CMD_USER_1, AccelerationSetpoint, Posi
                                      Setpoint, WallHoldSupervisor)
 from companion.process.app import setpoint_message
 from companion.process.vehicle import VehicleState
-from companion.control.wallhold import AUTO_GAINS, HoldState, Measurement, gain
+from companion.control.wallhold import AUTO_GAINS, RESUME_RUN, HoldState, Measurement, gain
 from mavlink_bridge import messages as m
 
 GUIDED, LOITER = 4, 5
@@ -288,7 +288,10 @@ def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(auto
     # The estimate is back: holding setpoints again (PX4's are accelerations),
     # wherever the vehicle is.
     outs = run(sup, vehicle, 8.0, 9.0, position=drifting)
-    sent = [o.setpoint for _, o in outs if o.setpoint is not None]
+    # (Once wallhold.RESUME_RUN estimates came in a row: until then PX4 holds on.)
+    back = [i for i, (_, o) in enumerate(outs) if o.command.state is HoldState.HOLDING]
+    assert back and back[0] == RESUME_RUN - 1
+    sent = [o.setpoint for _, o in outs[back[0]:] if o.setpoint is not None]
     assert sent and all(isinstance(sp, AccelerationSetpoint if px4 else Setpoint) for sp in sent)
     assert any(text.startswith("estimate back") for _, o in outs for text, _ in o.texts)
     # And a second loss holds where that brake ends, not at the first one's position.

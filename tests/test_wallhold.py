@@ -693,10 +693,36 @@ def test_estimate_back_resumes_slewing_from_the_vehicle_velocity(vehicle_m_s):
         ctl.update(1.0 + i * PERIOD_S, None, vehicle_m_s)
     assert ctl.state is HoldState.SUSPENDED
     cmds = drive(ctl, 3.0, 1.0, TUNED.distance_m + 0.3, velocity=vehicle_m_s)
+    # Back once RESUME_RUN estimates came in a row (a phantom gives isolated ones).
+    waiting, cmds = cmds[:wh.RESUME_RUN - 1], cmds[wh.RESUME_RUN - 1:]
+    assert all(c.state is HoldState.SUSPENDED and c.velocity_m_s is None for c in waiting)
     assert cmds[0].events == (f"estimate back: holding {TUNED.distance_m:.2f} m",)
     assert cmds[0].velocity_m_s == pytest.approx(vehicle_m_s or 0.0, abs=TOL_M_S)
     v = np.array([c.velocity_m_s for c in cmds])
     assert np.max(np.abs(np.diff(v))) <= TUNED.max_accel_m_s2 * PERIOD_S + TOL_M_S
+
+
+def test_after_a_loss_isolated_estimates_do_not_resume_the_hold():
+    """A phantom while the wall is silent: estimates between updates without one (PX4
+    SIH: three at 0.52 m with the wall at 0.34 m) leave the hold braking / suspended;
+    estimates in a row bring it back."""
+    ctl = holding()
+    drive(ctl, 0.0, 1.0, TUNED.distance_m)
+    t = 1.0
+    for _ in range(8):                           # lost: braking
+        t += PERIOD_S
+        ctl.update(t, None, 0.0)
+    assert ctl.state is HoldState.BRAKING
+    phantom = None
+    for i in range(30):                          # every other estimator update has one
+        t += PERIOD_S
+        if i % 2 == 0:
+            phantom = Measurement(t, TUNED.distance_m + 0.18, 0.0)
+        cmd = ctl.update(t, phantom, 0.0)
+        assert cmd.state in (HoldState.BRAKING, HoldState.SUSPENDED), cmd
+    cmds = drive(ctl, t, 0.5, TUNED.distance_m)
+    assert [c.state for c in cmds[:wh.RESUME_RUN - 1]] == [HoldState.SUSPENDED] * (wh.RESUME_RUN - 1)
+    assert cmds[wh.RESUME_RUN - 1].state is HoldState.HOLDING
 
 
 def test_off_and_disengage_send_nothing():

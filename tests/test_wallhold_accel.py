@@ -132,10 +132,11 @@ def test_a_lost_estimate_brakes_on_the_filter_then_stops():
     # The push (0.3 m/s² toward the wall) is what the brake cancels, once the closing
     # speed it damps is gone.
     assert braking[-1].acceleration_m_s2 == pytest.approx(-0.3, abs=0.1)
-    # What the brake leaves: the push it knew to ~0.1 m/s² (4 mm estimates), over the
-    # 1.4 s of coast and brake: a few cm (a zero velocity on a 0.2 m/s odometry error,
-    # below: 20 cm).
-    assert np.abs(d[(t > 10.0) & (t <= braking[-1].t_s)] - 0.3).max() < 0.06
+    # The brake backs away at BRAKE_AWAY_M_S (0.1 m/s over its 1 s); what else it
+    # leaves is the push it knew to ~0.1 m/s² (4 mm estimates): a few cm over the coast
+    # and the brake (a zero velocity on a 0.2 m/s odometry error, below: 20 cm).
+    blind = d[(t > 10.0) & (t <= braking[-1].t_s)]
+    assert blind.min() > 0.3 - 0.03 and blind.max() < 0.3 + wh.BRAKE_AWAY_M_S + 0.06
     assert all(c.velocity_m_s is None and c.acceleration_m_s2 is None
                for c in cmds if c.state is HoldState.SUSPENDED)
 
@@ -150,9 +151,10 @@ def test_engaged_before_any_estimate_the_brake_is_a_zero_velocity():
 
 def test_a_short_dropout_is_coasted_on_the_filter_and_never_closes_in():
     """The filter's distance is within coast_std_m (2 cm) for ~0.4 s after the last
-    estimate (4 mm estimates leave its speed ~2 cm/s unsure): a 0.4 s dropout is
-    coasted, a 0.8 s one brakes."""
-    t, d, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=20.0, dropouts=[(12.0, 12.4)])
+    estimate (4 mm estimates leave its speed ~2 cm/s unsure): a 0.35 s dropout is
+    coasted (the first estimate back is where the coast has the wall: holding at once),
+    a 0.8 s one brakes."""
+    t, d, cmds = fly(ACCEL, push=lambda t: 0.3, seconds=20.0, dropouts=[(12.0, 12.35)])
     states = [c.state for c in cmds]
     assert HoldState.COASTING in states and HoldState.BRAKING not in states
     assert d[(t > 12.0) & (t < 14.0)].min() > 0.28
@@ -184,4 +186,5 @@ def test_a_brake_on_the_filter_does_not_fly_the_odometry_s_error(bias_m_s):
     # which this vehicle does not model).
     end_s = braking[-1].t_s
     assert end_s > 11.0
-    assert np.abs(d[(t > 10.0) & (t <= end_s)] - 0.3).max() < 0.06
+    blind = d[(t > 10.0) & (t <= end_s)]
+    assert blind.min() > 0.3 - 0.03 and blind.max() < 0.3 + wh.BRAKE_AWAY_M_S + 0.06

@@ -281,6 +281,19 @@ CLOSING_S = 0.2
 VELOCITY_BIAS_TAU_S = 2.0
 VELOCITY_BIAS_MAX_M_S = 0.05
 
+#: Back from a lost estimate or a fault (braking, suspended; coasting too unless the
+#: estimate is where the coast has the wall; not the first estimate after engaging)
+#: only after this many estimates in a row: in a PX4 SIH
+#: dropout the estimator gave three of quality 9-35 at
+#: 0.52 m, each between updates without a wall, while the wall, 0.34 m away, was
+#: silent, and the hold flew 13 cm toward it before the real one came back. In a row
+#: means each within RESUME_GAP_FACTOR times the usual interval of the one before (the
+#: median of the last 16 intervals up to RESUME_INTERVAL_MAX_S while holding, s: the
+#: estimator's hop).
+RESUME_RUN = 4
+RESUME_GAP_FACTOR = 1.5
+RESUME_INTERVAL_MAX_S = 0.5
+
 #: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
 _AXES = {
     0: (1.0, 0.0, 0.0),      # MAV_SENSOR_ROTATION_NONE: forward
@@ -513,6 +526,11 @@ class WallHoldController:
         # last (t_s, position m) it was updated from.
         self._bias_m_s = 0.0
         self._bias_sample: tuple[float, float] | None = None
+        # Estimates in a row (see _count_run): how many, the newest's time, and the
+        # recent intervals between estimates (s), whose median is the estimator's hop.
+        self._run = 0
+        self._run_t_s: float | None = None
+        self._intervals: deque[float] = deque(maxlen=16)
 
     # ------------------------------------------------------------------ settings
     @property
@@ -686,12 +704,22 @@ class WallHoldController:
         position = _finite(vehicle_position_m)
         velocity = self._debiased(now_s, self._velocity_m_s, position)
         self._remember(now_s, velocity, measurement, position)
+        self._count_run(measurement)
         if self._state is HoldState.OFF:
             self._t_s = now_s
             return Command(now_s, self._state, None)
 
         events: list[str] = []
         fresh = self._fresh(now_s, measurement)
+        if (fresh and self._state is not HoldState.HOLDING and self._run < RESUME_RUN
+                and self._reason not in (None, "waiting for an estimate")):
+            # Not back yet: a wall must be heard in RESUME_RUN estimates in a row first
+            # (a phantom, or a wall heard now and then, gives isolated estimates), or,
+            # while coasting, where the coast has it (within twice coast_std_m).
+            predicted = self._coast(now_s) if self._state is HoldState.COASTING else None
+            fresh = predicted is not None and abs(float(measurement.distance_m)
+                                                  - predicted.distance_m) \
+                <= 2.0 * cfg.coast_std_m
         if fault is None and not fresh and self._state in (HoldState.HOLDING,
                                                              HoldState.COASTING):
             coast = self._coast(now_s)
@@ -736,6 +764,21 @@ class WallHoldController:
         return self._control(now_s, measurement, velocity, events)
 
     # ------------------------------------------------------------------ internals
+    def _count_run(self, measurement: Measurement | None) -> None:
+        """Count the estimates that came in a row (no estimator update without a wall
+        between them: an interval within RESUME_GAP_FACTOR times the usual one)."""
+        if measurement is None or measurement.t_s == self._run_t_s:
+            return
+        if self._run_t_s is not None and 0.0 < measurement.t_s - self._run_t_s:
+            interval_s = measurement.t_s - self._run_t_s
+            if interval_s <= RESUME_INTERVAL_MAX_S and self._state is HoldState.HOLDING:
+                self._intervals.append(interval_s)      # (a phantom's teach nothing)
+            usual_s = float(np.median(self._intervals)) if self._intervals else interval_s
+            self._run = self._run + 1 if interval_s <= RESUME_GAP_FACTOR * usual_s else 1
+        else:
+            self._run = 1
+        self._run_t_s = measurement.t_s
+
     def _ff_limit_m_s(self) -> float:
         """The feed-forward's limit in use, m/s (see ``WallHoldConfig.ff_limit_m_s``)."""
         cfg = self._config
@@ -1113,6 +1156,8 @@ ACCEL_PUSH_Q_M2_S5 = 0.043
 #: brake.
 ACCEL_PUSH_DRIFT_M_S3 = 0.08
 ACCEL_COAST_PUSH_Q_M2_S5 = ACCEL_PUSH_DRIFT_M_S3 ** 2
+#: An acceleration controller's brake backs away from the wall at this speed, m/s.
+BRAKE_AWAY_M_S = 0.1
 #: A brake cancels the push averaged over this (s): one estimate moves the filter's push
 #: by up to ~0.1 m/s² (4 mm estimates), which over a 1.4 s coast and brake is 10 cm.
 PUSH_SMOOTH_TAU_S = 0.5
@@ -1145,9 +1190,10 @@ class AccelerationController(WallHoldController):
                 filter alone, for coast_s while its distance is within coast_std_m),
                 nor closer than min_safe_m
 
-    The brake (a lost estimate, a fault), for ``brake_s``: an acceleration that stops
-    the vehicle relative to the wall on the filter alone (its push cancelled, its
-    closing speed damped by ``accel_kd_1_s``, no distance term). Not a zero velocity:
+    The brake (a lost estimate, a fault), for ``brake_s``: an acceleration that backs
+    the vehicle away from the wall at :data:`BRAKE_AWAY_M_S` on the filter alone (its
+    push cancelled, its closing speed held there by ``accel_kd_1_s``, no distance
+    term). Not a zero velocity:
     the autopilot flies that on its odometry, and PX4 SIH's EKF velocity is 0.1-0.3 m/s
     off the truth and changed by 0.14 m/s within one brake. Without a filter (engaged
     before any estimate) a zero velocity. When holding resumes the filter starts again
@@ -1197,12 +1243,16 @@ class AccelerationController(WallHoldController):
         cfg = self._config
         if self._kf_x is not None and now_s - self._kf_t_s <= (cfg.lost_timeout_s + cfg.coast_s
                                                                + cfg.brake_s):
-            # Stop relative to the wall on the filter alone: its push cancelled, its
-            # closing speed damped (no distance term: it is the distance that is lost).
+            # Away from the wall at BRAKE_AWAY_M_S on the filter alone: its push
+            # cancelled, its closing speed held there (no distance term: it is the
+            # distance that is lost). Blind, the push drifts (PX4 SIH: by 0.35 m/s²
+            # within half a second, 15 cm toward the wall over one brake): a slow
+            # retreat leaves that drift room.
             x, _ = self._predict(self._kf_x.copy(), None, self._kf_t_s,
                                  now_s + ACCEL_RESPONSE_DELAY_S + ACCEL_RESPONSE_TAU_S)
             push, closing = self._push_smooth_m_s2, float(x[1])
-            out = _clip(-cfg.accel_kd_1_s * closing - push, cfg.accel_limit_m_s2)
+            out = _clip(-cfg.accel_kd_1_s * (closing + BRAKE_AWAY_M_S) - push,
+                        cfg.accel_limit_m_s2)
             self._accels.append((now_s, out))
             return replace(cmd, velocity_m_s=None, acceleration_m_s2=out,
                            d_m_s=-cfg.accel_kd_1_s * closing, ff_m_s=-push)
