@@ -188,3 +188,32 @@ def test_a_brake_on_the_filter_does_not_fly_the_odometry_s_error(bias_m_s):
     assert end_s > 11.0
     blind = d[(t > 10.0) & (t <= end_s)]
     assert blind.min() > 0.3 - 0.03 and blind.max() < 0.3 + wh.BRAKE_AWAY_M_S + 0.06
+
+
+
+def test_an_estimate_far_from_the_filter_is_left_out_and_a_lasting_jump_is_taken():
+    """While holding, one estimate 5 cm off (a phantom: PX4 SIH gave one while the wall
+    was silent, and the hold accelerated into the wall after it) moves nothing; eight in
+    a row that agree are the wall, and the hold follows them."""
+    ctl = make_controller(ACCEL)
+    ctl.update(0.0, Measurement(0.0, 0.3, 0.0), None)
+    ctl.engage(0.0)
+    t, cmd = 0.0, None
+    for _ in range(100):                         # steady at the set distance
+        t += 0.0232
+        cmd = ctl.update(t, Measurement(t, 0.3, None), None)
+    steady = cmd.acceleration_m_s2
+    t += 0.0232
+    phantom = ctl.update(t, Measurement(t, 0.35, None), None)
+    assert abs(phantom.acceleration_m_s2 - steady) < 0.05
+    for _ in range(3):                           # the same phantom, seen again: no count
+        phantom = ctl.update(t + 0.001, Measurement(t, 0.35, None), None)
+    for _ in range(3):
+        t += 0.0232
+        ctl.update(t, Measurement(t, 0.3, None), None)
+    cmds = []
+    for _ in range(12):                          # the wall is now 10 cm farther
+        t += 0.0232
+        cmds.append(ctl.update(t, Measurement(t, 0.4, None), None))
+    assert all(abs(c.acceleration_m_s2 - steady) < 0.05 for c in cmds[:7])
+    assert cmds[-1].acceleration_m_s2 > steady + 0.5       # toward the wall, at last

@@ -1156,6 +1156,12 @@ ACCEL_PUSH_Q_M2_S5 = 0.043
 #: brake.
 ACCEL_PUSH_DRIFT_M_S3 = 0.08
 ACCEL_COAST_PUSH_Q_M2_S5 = ACCEL_PUSH_DRIFT_M_S3 ** 2
+#: An estimate more than this many standard deviations (the filter's prediction's and
+#: the estimate's) from where the filter has the wall is left out; this many in a row,
+#: within ACCEL_GATE_AGREE_M of each other, start the filter again at them (m).
+ACCEL_GATE_SIGMA = 5.0
+ACCEL_GATE_REJECTS = 8
+ACCEL_GATE_AGREE_M = 0.03
 #: An acceleration controller's brake backs away from the wall at this speed, m/s.
 BRAKE_AWAY_M_S = 0.1
 #: A brake cancels the push averaged over this (s): one estimate moves the filter's push
@@ -1213,6 +1219,9 @@ class AccelerationController(WallHoldController):
         self._push_kept: tuple[float, float] | None = None
         # The push averaged over PUSH_SMOOTH_TAU_S (m/s²): what a brake cancels.
         self._push_smooth_m_s2 = 0.0
+        # The estimates left out in a row, far from the filter (m), and the newest's time.
+        self._rejected: deque[float] = deque(maxlen=ACCEL_GATE_REJECTS)
+        self._gated_t_s: float | None = None
 
     def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
         super()._reset_loop(now_s, start_m_s)
@@ -1220,6 +1229,7 @@ class AccelerationController(WallHoldController):
             self._push_kept = (self._push_smooth_m_s2, float(self._kf_t_s))
         self._kf_x = self._kf_p = self._kf_t_s = None
         self._accels.clear()
+        self._rejected.clear()
 
     def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
         if self._state is HoldState.OFF:
@@ -1314,6 +1324,21 @@ class AccelerationController(WallHoldController):
             return
         x, p = self._predict(self._kf_x, self._kf_p, self._kf_t_s, m.t_s)
         s = p[0, 0] + ACCEL_DISTANCE_STD_M ** 2
+        innovation = float(m.distance_m) - x[0]
+        if innovation ** 2 > ACCEL_GATE_SIGMA ** 2 * s:
+            # Far off where the filter has the wall: a phantom (PX4 SIH: one at 5 cm
+            # while the wall was silent, and the hold flew into the wall after it), or
+            # the wall moved at once. Left out; ACCEL_GATE_REJECTS in a row, all
+            # within a few cm of each other, are the wall: the filter starts there.
+            self._rejected.append(float(m.distance_m))
+            self._gated_t_s = m.t_s
+            if len(self._rejected) >= ACCEL_GATE_REJECTS and \
+                    max(self._rejected) - min(self._rejected) <= ACCEL_GATE_AGREE_M:
+                self._rejected.clear()
+                self._kf_x = None
+                self._filter(m, velocity)
+            return
+        self._rejected.clear()
         k = p[:, 0] / s
         gap_s = m.t_s - self._kf_t_s
         self._kf_x = x + k * (float(m.distance_m) - x[0])
@@ -1339,7 +1364,7 @@ class AccelerationController(WallHoldController):
                  events: list[str], state: HoldState = HoldState.HOLDING) -> Command:
         cfg = self._config
         self._t_s = now_s
-        if state is HoldState.HOLDING and m.t_s != self._kf_t_s:
+        if state is HoldState.HOLDING and m.t_s not in (self._kf_t_s, self._gated_t_s):
             self._filter(m, velocity)
         if self._kf_x is None:
             self._filter(m, velocity)
