@@ -13,6 +13,14 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import replay_px4  # noqa: E402
 
 
+def write_marks(path: Path) -> None:
+    """events.csv: OFFBOARD at 0 s, the HOLD command at 26 s."""
+    with open(path / "events.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "source", "text"])
+        w.writerows([("0.000", "mark", "offboard_cmd"), ("26.000", "mark", "hold_cmd")])
+
+
 def kept_run(path: Path, delay_s: float, tau_s: float, start_m: float = 0.36) -> Path:
     """A run.csv / events.csv pair as bench_sitl_px4.py --keep writes them: setpoints
     that step every 2 s, the EKF and the true velocity PX4's modelled answer to them
@@ -30,10 +38,7 @@ def kept_run(path: Path, delay_s: float, tau_s: float, start_m: float = 0.36) ->
         for kind, values in (("true_m", distance), ("setpoint_m_s", setpoint),
                              ("ekf_vn_m_s", velocity), ("true_vn_m_s", velocity)):
             w.writerows((f"{a:.3f}", kind, f"{b:.5f}") for a, b in zip(t[::4], values[::4]))
-    with open(path / "events.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["t_s", "source", "text"])
-        w.writerows([("0.000", "mark", "offboard_cmd"), ("26.000", "mark", "hold_cmd")])
+    write_marks(path)
     return path
 
 
@@ -99,10 +104,7 @@ def kept_accel_run(path: Path, delay_s: float, tau_s: float, gain: float,
             step = 1 if kind == "estimate_m" else 2
             w.writerows((f"{a:.3f}", kind, f"{b:.6f}") for a, b in zip(times[::step],
                                                                       values[::step]))
-    with open(path / "events.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["t_s", "source", "text"])
-        w.writerows([("0.000", "mark", "offboard_cmd"), ("26.000", "mark", "hold_cmd")])
+    write_marks(path)
     return path
 
 
