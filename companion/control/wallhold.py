@@ -140,7 +140,8 @@ class WallHoldConfig:
     # push) the replay held 0.58 cm at 25 / 10. Faster follows that noise more: with
     # 4 mm white estimates (the tests) 16 / 8 held 3.6 mm and asked for 0.38 m/s² RMS,
     # 25 / 8 4.1 mm and 0.45, 36 / 10 4.7 mm and 0.60 (a tilt that jitters by 3.5°):
-    # 25 / 8 is the middle. Flown six times: 0.78-1.21 cm (median 1.0).
+    # 25 / 8 is the middle. Flown six times: 0.78-1.21 cm (median 1.0) at fde98d7,
+    # 0.74-1.20 (median 0.85) at c3bdb22.
     accel_kp_1_s2: float = 25.0
     accel_kd_1_s: float = 8.0
     accel_limit_m_s2: float = 2.0
@@ -283,13 +284,12 @@ VELOCITY_BIAS_MAX_M_S = 0.05
 
 #: Back from a lost estimate or a fault (braking, suspended; coasting too unless the
 #: estimate is where the coast has the wall; not the first estimate after engaging)
-#: only after this many estimates in a row: in a PX4 SIH
-#: dropout the estimator gave three of quality 9-35 at
-#: 0.52 m, each between updates without a wall, while the wall, 0.34 m away, was
-#: silent, and the hold flew 13 cm toward it before the real one came back. In a row
-#: means each within RESUME_GAP_FACTOR times the usual interval of the one before (the
-#: median of the last 16 intervals up to RESUME_INTERVAL_MAX_S while holding, s: the
-#: estimator's hop).
+#: only after this many estimates in a row: in a PX4 SIH dropout the estimator gave
+#: three of quality 9-35 at 0.52 m, each between updates without a wall, while the
+#: wall, 0.34 m away, was silent, and the hold flew 13 cm toward it before the real one
+#: came back. In a row means each within RESUME_GAP_FACTOR times the usual interval of
+#: the one before (the median of the last 16 intervals up to RESUME_INTERVAL_MAX_S while
+#: holding, s: the estimator's hop).
 RESUME_RUN = 4
 RESUME_GAP_FACTOR = 1.5
 RESUME_INTERVAL_MAX_S = 0.5
@@ -381,8 +381,8 @@ class Command:
         Disturbance rejection term (``kdist``), m/s.
     acceleration_m_s2 : float or None
         :class:`AccelerationController` only: the acceleration setpoint along the
-        sensor axis, m/s², positive toward the wall (``velocity_m_s`` is then None); a
-        brake is still a zero velocity.
+        sensor axis, m/s², positive toward the wall (``velocity_m_s`` is then None),
+        while holding and braking; a brake without its filter is a zero velocity.
     saturated : bool
         The speed limit, the acceleration (slew) limit or the safety clamp changed the
         sum of the terms.
@@ -772,7 +772,7 @@ class WallHoldController:
         if self._run_t_s is not None and 0.0 < measurement.t_s - self._run_t_s:
             interval_s = measurement.t_s - self._run_t_s
             if interval_s <= RESUME_INTERVAL_MAX_S and self._state is HoldState.HOLDING:
-                self._intervals.append(interval_s)      # (a phantom's teach nothing)
+                self._intervals.append(interval_s)      # (phantoms teach it nothing)
             usual_s = float(np.median(self._intervals)) if self._intervals else interval_s
             self._run = self._run + 1 if interval_s <= RESUME_GAP_FACTOR * usual_s else 1
         else:
@@ -1196,16 +1196,20 @@ class AccelerationController(WallHoldController):
                 filter alone, for coast_s while its distance is within coast_std_m),
                 nor closer than min_safe_m
 
+    An estimate more than :data:`ACCEL_GATE_SIGMA` standard deviations from the
+    filter's prediction is left out (a phantom); :data:`ACCEL_GATE_REJECTS` in a row
+    that agree start the filter again at them (the wall moved at once).
+
     The brake (a lost estimate, a fault), for ``brake_s``: an acceleration that backs
     the vehicle away from the wall at :data:`BRAKE_AWAY_M_S` on the filter alone (its
     push cancelled, its closing speed held there by ``accel_kd_1_s``, no distance
-    term). Not a zero velocity:
-    the autopilot flies that on its odometry, and PX4 SIH's EKF velocity is 0.1-0.3 m/s
-    off the truth and changed by 0.14 m/s within one brake. Without a filter (engaged
-    before any estimate) a zero velocity. When holding resumes the filter starts again
-    from the estimate and from the push it had (as unsure as
-    :data:`ACCEL_PUSH_DRIFT_M_S3` allows for the time since). Otherwise the odometry is not used (``odometry`` is ignored), nor are
-    ``deadband_m``, the velocity gains, ``max_accel_m_s2`` or ``kdist``.
+    term). Not a zero velocity: the autopilot flies that on its odometry, and PX4
+    SIH's EKF velocity is 0.1-0.3 m/s off the truth and changed by 0.14 m/s within one
+    brake. Without a filter (engaged before any estimate) a zero velocity. When holding
+    resumes the filter starts again from the estimate and from the push it had (as
+    unsure as :data:`ACCEL_PUSH_DRIFT_M_S3` allows for the time since). Otherwise the
+    odometry is not used (``odometry`` is ignored), nor are ``deadband_m``, the
+    velocity gains, ``max_accel_m_s2`` or ``kdist``.
     """
 
     def __init__(self, config: WallHoldConfig):
@@ -1335,6 +1339,7 @@ class AccelerationController(WallHoldController):
             if len(self._rejected) >= ACCEL_GATE_REJECTS and \
                     max(self._rejected) - min(self._rejected) <= ACCEL_GATE_AGREE_M:
                 self._rejected.clear()
+                self._push_kept = (self._push_smooth_m_s2, float(self._kf_t_s))
                 self._kf_x = None
                 self._filter(m, velocity)
             return
