@@ -1232,7 +1232,8 @@ class AccelerationController(WallHoldController):
         if self._kf_x is not None:
             self._push_kept = (self._push_smooth_m_s2, float(self._kf_t_s))
         self._kf_x = self._kf_p = self._kf_t_s = None
-        self._accels.clear()
+        # A new deque, not cleared: update() keeps the old one through a brake.
+        self._accels = deque(maxlen=self._accels.maxlen)
         self._rejected.clear()
 
     def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
@@ -1245,15 +1246,14 @@ class AccelerationController(WallHoldController):
                vehicle_position_m: float | None = None) -> Command:
         """As :meth:`WallHoldController.update`; the brake as the class says."""
         held = self._state in (HoldState.HOLDING, HoldState.COASTING)
-        kept = (self._kf_x, self._kf_p, self._kf_t_s, tuple(self._accels))
+        kept = (self._kf_x, self._kf_p, self._kf_t_s, self._accels)
         cmd = super().update(now_s, measurement, vehicle_velocity_m_s, fault,
                              vehicle_position_m)
         if cmd.state is not HoldState.BRAKING:
             return cmd
         if held and kept[0] is not None:
             # Into the brake: the filter goes on (the base class starts the loop again).
-            self._kf_x, self._kf_p, self._kf_t_s = kept[:3]
-            self._accels.extend(kept[3])
+            self._kf_x, self._kf_p, self._kf_t_s, self._accels = kept
         cfg = self._config
         if self._kf_x is not None and now_s - self._kf_t_s <= (cfg.lost_timeout_s + cfg.coast_s
                                                                + cfg.brake_s):

@@ -1296,6 +1296,12 @@ def _duty_reason(duty, table, tolerance):
     return None
 
 
+def _drop_before(rows: deque, t_min_s: float) -> None:
+    """Drop the rows of ``rows`` (``(t_s, ...)``, oldest first) older than ``t_min_s``."""
+    while rows and rows[0][0] < t_min_s:
+        rows.popleft()
+
+
 class DefaultEstimator(StreamingEstimator):
     """The default cepstral method (see the module docstring).
 
@@ -2472,8 +2478,7 @@ class DefaultEstimator(StreamingEstimator):
             prior_cells = self._cells(centre_p, half_p)
             self._note_apparent(t_s, centre_p, half_p)
             self._rates.append((t_s, v_prior))
-            while self._rates[0][0] < t_s - self.config.window_s - 0.05:
-                self._rates.popleft()
+            _drop_before(self._rates, t_s - self.config.window_s - 0.05)
             rates = [r for _, r in self._rates]
             order = self._order(self.n_segments)
             bend = self._climb_bend_m(order)
@@ -2488,7 +2493,8 @@ class DefaultEstimator(StreamingEstimator):
             # speed and reseeds as before: steered at it, the floor read 2-9 cm off.
             trusted = self._rate_trusted(t_s)
             # The rate told for every segment of the window, and borne out.
-            use_rate = bool(np.isfinite(self._climb_ring[np.asarray(order)]).all()) and trusted
+            climbs = self._climb_ring[np.asarray(order)]
+            use_rate = bool(np.isfinite(climbs).all()) and trusted
             if not trusted:
                 # A track seen to follow a height whose rate is not the floor's may
                 # follow the height's error: sure no longer by that.
@@ -2566,8 +2572,7 @@ class DefaultEstimator(StreamingEstimator):
                 # path: at one speed per window the best is the window's mean rate
                 # (the search along the bent path finds the told speed best, however
                 # wrong it is: PX4 SIH's, 10-17 cm/s off, passed).
-                mean_v = slope * float(np.mean(self._climb_ring[np.asarray(
-                    self._order(self.n_segments))]))
+                mean_v = slope * float(np.mean(climbs))
                 plain_speeds = [mean_v + step * j for j in range(-k, k + 1)]
                 rate_check = (plain_speeds, mean_v, self._moving_z(
                     trend, valid, plain_speeds, now, self.n_segments, lo, hi, unmasked=True))
@@ -2780,8 +2785,7 @@ class DefaultEstimator(StreamingEstimator):
         cells, which follow the height, had already left."""
         seen = self._apparent_seen
         seen.append((t_s, centre_m))
-        while seen[0][0] < t_s - self.config.window_s - 0.05:
-            seen.popleft()
+        _drop_before(seen, t_s - self.config.window_s - 0.05)
         lo = min(c for _, c in seen)
         hi = max(c for _, c in seen)
         if hi - lo > half_m:
@@ -2797,8 +2801,7 @@ class DefaultEstimator(StreamingEstimator):
             heights.clear()
             return
         heights.append((t_s, prior[0]))
-        while heights[0][0] < t_s - self.config.floor_window_s:
-            heights.popleft()
+        _drop_before(heights, t_s - self.config.floor_window_s)
 
     def _floor_long_z(self, t_s: float):
         """``(z, threshold)`` of the floor's long window, ``z`` (n_cells,) normalised by
@@ -3051,8 +3054,7 @@ class DefaultEstimator(StreamingEstimator):
         """Keep the floor's measured rate minus the height's (m/s) over FLOOR_FOLLOW_S."""
         errors = self._rate_errors
         errors.append((t_s, error_m_s))
-        while errors[0][0] < t_s - FLOOR_FOLLOW_S:
-            errors.popleft()
+        _drop_before(errors, t_s - FLOOR_FOLLOW_S)
 
     def _rate_trusted(self, t_s: float) -> bool:
         """Whether the height's rate is the floor's: at least FLOOR_RATE_TRUST_UPDATES
@@ -3066,8 +3068,7 @@ class DefaultEstimator(StreamingEstimator):
         told rates' mean: measured along the bent path, the told speed was found best
         however wrong it was, and the check passed with PX4's 10-17 cm/s off."""
         errors = self._rate_errors
-        while errors and errors[0][0] < t_s - FLOOR_FOLLOW_S:
-            errors.popleft()
+        _drop_before(errors, t_s - FLOOR_FOLLOW_S)
         if len(errors) < FLOOR_RATE_TRUST_UPDATES:
             return False
         return math.sqrt(sum(e * e for _, e in errors) / len(errors)) <= FLOOR_RATE_TRUST_M_S
@@ -3077,8 +3078,7 @@ class DefaultEstimator(StreamingEstimator):
         moved (``z_moved``) than still (``z_still``), over ``FLOOR_FOLLOW_S``."""
         follow = self._follow
         follow.append((t_s, math.log(max(z_moved, 1.0) / max(z_still, 1.0))))
-        while follow[0][0] < t_s - FLOOR_FOLLOW_S:
-            follow.popleft()
+        _drop_before(follow, t_s - FLOOR_FOLLOW_S)
 
     def _follows(self, t_s: float) -> bool | None:
         """Whether the floor track is the floor by its motion: True when, over the
@@ -3096,8 +3096,7 @@ class DefaultEstimator(StreamingEstimator):
         by their lining up, not by the track's positions: those are measured in the
         spectra moved with the height, where a still wall seems to move with it too."""
         follow = self._follow
-        while follow and follow[0][0] < t_s - FLOOR_FOLLOW_S:
-            follow.popleft()
+        _drop_before(follow, t_s - FLOOR_FOLLOW_S)
         if len(follow) < FLOOR_FOLLOW_UPDATES:
             return None
         mean = sum(e for _, e in follow) / len(follow)
@@ -3111,8 +3110,7 @@ class DefaultEstimator(StreamingEstimator):
         """``tops`` (cells from ``lo``) without those near a track that stayed put
         while the height moved (:meth:`_follows`) in the last ``FLOOR_RIVAL_CLEAR_S``."""
         rejected = self._not_floor
-        while rejected and rejected[0][0] < t_s - FLOOR_RIVAL_CLEAR_S:
-            rejected.popleft()
+        _drop_before(rejected, t_s - FLOOR_RIVAL_CLEAR_S)
         if not rejected or not tops:
             return tops
         an = self.analyser
