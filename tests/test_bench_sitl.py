@@ -35,6 +35,14 @@ def test_a_bad_px4_param_is_one_line_and_exit_2(item):
     assert len(lines) == 1 and item in lines[0] and "EKF2_MAG_TYPE=1i" in lines[0], proc.stderr
 
 
+@pytest.mark.parametrize("value", ["-1", "11"])
+def test_a_dropout_that_does_not_fit_the_hold_is_one_line_and_exit_2(value):
+    proc = _run("--dropout-s", value)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"--dropout-s {value}: want 0 to 10 s" in lines[0], proc.stderr
+
+
 @pytest.mark.parametrize("value", [0, 1, -7, 2 ** 31 - 1, -2 ** 31])
 def test_int32_bytewise_round_trips(value):
     assert mm.int32_from_bytewise(mm.int32_bytewise(value)) == value

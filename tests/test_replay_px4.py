@@ -68,6 +68,8 @@ def test_a_flight_without_disturbance_is_held_close_to_the_set_distance(tmp_path
 def test_bad_settings_and_directories_are_one_line_errors(tmp_path, item, words):
     kept_run(tmp_path / "run1", 0.28, 0.15)
     for args, expected in (([str(tmp_path), "--set", item], words),
+                           ([str(tmp_path), "--set", 'wallhold.controller="acceleration"'],
+                            "cannot be replayed"),
                            ([str(tmp_path / "none")], "no runN/run.csv")):
         proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "replay_px4.py"), *args],
                               capture_output=True, text=True, timeout=60)
@@ -123,6 +125,12 @@ def test_an_acceleration_flight_s_answer_is_fitted_and_its_hold_replayed(tmp_pat
                            str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "PX4's answer to an acceleration setpoint: 0.08 s dead time" in proc.stdout
+    # The velocity controller cannot fly them again, in one line.
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "replay_px4.py"),
+                           str(tmp_path), "--set", 'wallhold.controller="velocity"'],
+                          capture_output=True, text=True, timeout=120)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode != 0 and len(lines) == 1 and "must be" in lines[0], proc.stderr
     # A velocity flight among them is refused in one line.
     kept_run(tmp_path / "run2", 0.28, 0.15)
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "replay_px4.py"),
