@@ -63,6 +63,9 @@ ESTIMATE_AGE_S = 0.01
 ESTIMATE_STD_M = 0.004
 RATE_STD_M_S = 0.05
 ODOMETRY_AGE_S = 0.03
+#: A dropout flight's closest distance is scored over this long from the dropout's start,
+#: s: the coast and the brake; PX4's position hold after it is not modelled.
+DROPOUT_SPAN_S = 2.0
 
 
 @dataclasses.dataclass
@@ -80,6 +83,7 @@ class Flight:
     # velocity setpoints, and the estimates (t, m) rows.
     accel_m_s2: np.ndarray | None = None
     estimates: np.ndarray | None = None
+    marks: dict | None = None
 
 
 def load(run: Path) -> Flight:
@@ -101,7 +105,7 @@ def load(run: Path) -> Flight:
     return Flight(str(run), t, marks["offboard_cmd"], marks["hold_cmd"], on("setpoint_m_s"),
                   on("ekf_vn_m_s"), on("true_vn_m_s"),
                   float(np.interp(marks["offboard_cmd"], *series["true_m"].T)), series["true_m"],
-                  accel, series.get("estimate_m"))
+                  accel, series.get("estimate_m"), marks)
 
 
 def answer(setpoint_m_s: np.ndarray, delay_s: float, tau_s: float) -> np.ndarray:
@@ -125,8 +129,9 @@ def fit(flights: list[Flight]) -> tuple[float, float]:
 
 
 def replay(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: float,
-           seed: int = 0) -> tuple[float, float]:
-    """(hold RMS m, closest m) of the flight flown again with ``config``."""
+           seed: int = 0) -> tuple[float, float, float | None]:
+    """(hold RMS m, closest m, closest in the dropout m or None) of the flight flown
+    again with ``config``."""
     rng = np.random.default_rng(seed)
     model = answer(f.setpoint_m_s, delay_s, tau_s)
     true_residue, ekf_residue = f.true_m_s - model, f.ekf_m_s - model
@@ -167,7 +172,8 @@ def replay(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: float,
             setpoint = cmd.velocity_m_s if cmd.velocity_m_s is not None else 0.0
     t, d = np.array(t), np.array(d)
     hold = (t >= f.offboard_s + SETTLE_S) & (t <= min(f.offboard_s + SETTLE_S + HOLD_S, f.end_s))
-    return float(np.sqrt(np.mean((d[hold] - HOLD_M) ** 2))), float(d.min())
+    return (float(np.sqrt(np.mean((d[hold] - HOLD_M) ** 2))), float(d.min()),
+            dropout_closest(f, t, d))
 
 
 def accel_answer(setpoint_m_s2: np.ndarray, delay_s: float, tau_s: float,
@@ -213,8 +219,9 @@ def fit_accel(flights: list[Flight]) -> tuple[float, float, float]:
 
 
 def replay_accel(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: float,
-                 gain: float) -> tuple[float, float]:
-    """(hold RMS m, closest m) of an acceleration flight flown again with ``config``:
+                 gain: float) -> tuple[float, float, float | None]:
+    """(hold RMS m, closest m, closest in the dropout m or None) of an acceleration
+    flight flown again with ``config``:
     the vehicle accelerates by the modelled answer to the new setpoints plus the
     flight's push; the controller gets the flight's estimates' errors on the new
     distance, at their times, 10 ms old; setpoints at ``rate_hz``."""
@@ -223,6 +230,8 @@ def replay_accel(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: fl
     est = f.estimates[(f.estimates[:, 0] >= f.t_s[0]) & (f.estimates[:, 0] <= f.t_s[-1])]
     errors = est[:, 1] - np.interp(est[:, 0], *f.flown.T)
     ctl = wh.make_controller(config)
+    # The EKF's velocity as flown, its error on the new one (the brake uses it).
+    ekf_error = f.ekf_m_s - f.true_m_s
     k = int(round(delay_s / DT_S))
     a = math.exp(-DT_S / tau_s)
     queue = [f.accel_m_s2[0]] * k
@@ -249,20 +258,31 @@ def replay_accel(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: fl
             engaged = True
         if now >= next_setpoint_s:
             next_setpoint_s += 1.0 / config.rate_hz
-            cmd = ctl.update(now, measurement, None)
+            cmd = ctl.update(now, measurement, closing_m_s + ekf_error[i])
             command = cmd.acceleration_m_s2 if cmd.acceleration_m_s2 is not None else 0.0
     hold = (f.t_s >= f.offboard_s + SETTLE_S) & (f.t_s <= min(f.offboard_s + SETTLE_S + HOLD_S,
                                                              f.end_s))
     engaged_part = f.t_s >= f.offboard_s
     return (float(np.sqrt(np.mean((out[hold] - HOLD_M) ** 2))),
-            float(out[engaged_part].min()))
+            float(out[engaged_part].min()), dropout_closest(f, f.t_s, out))
 
 
-def flown(f: Flight) -> tuple[float, float]:
+def dropout_closest(f: Flight, t_s: np.ndarray, distance_m: np.ndarray) -> float | None:
+    """The closest distance from a ``--dropout-s`` flight's dropout to DROPOUT_SPAN_S after
+    it (m), or None for a flight without one."""
+    start_s = (f.marks or {}).get("dropout_start")
+    if start_s is None:
+        return None
+    span = (t_s >= start_s) & (t_s <= start_s + DROPOUT_SPAN_S)
+    return float(distance_m[span].min()) if span.any() else None
+
+
+def flown(f: Flight) -> tuple[float, float, float | None]:
     t, d = f.flown.T
     hold = (t >= f.offboard_s + SETTLE_S) & (t <= min(f.offboard_s + SETTLE_S + HOLD_S, f.end_s))
     engaged = (t >= f.offboard_s) & (t <= f.end_s)
-    return float(np.sqrt(np.mean((d[hold] - HOLD_M) ** 2))), float(d[engaged].min())
+    return (float(np.sqrt(np.mean((d[hold] - HOLD_M) ** 2))), float(d[engaged].min()),
+            dropout_closest(f, t, d))
 
 
 def runs(paths: list[str]) -> list[Path]:
@@ -327,16 +347,23 @@ def main() -> int:
         print(f"PX4's answer to a setpoint: {delay_s:.2f} s dead time, {tau_s:.2f} s lag "
               f"({len(flights)} flight{plural})")
         fly_again = lambda f: replay(f, config, delay_s, tau_s)              # noqa: E731
-    print("| flight | hold RMS replayed / flown, cm | closest replayed / flown, m |")
-    print("|---|---|---|")
+    dropouts = any(f.marks and "dropout_start" in f.marks for f in flights)
+    extra = f" | closest {DROPOUT_SPAN_S:g} s from the dropout, replayed / flown, m" \
+        if dropouts else ""
+    print(f"| flight | hold RMS replayed / flown, cm | closest replayed / flown, m{extra} |")
+    print("|---|---|---|" + ("---|" if dropouts else ""))
     rows = []
     for f in flights:
-        (rms, closest), (rms0, closest0) = fly_again(f), flown(f)
-        rows.append((rms, closest))
-        print(f"| {f.name} | {100 * rms:.2f} / {100 * rms0:.2f} | {closest:.3f} / {closest0:.3f} |")
+        (rms, closest, drop), (rms0, closest0, drop0) = fly_again(f), flown(f)
+        rows.append((rms, closest, math.nan if drop is None else drop))
+        cell = "" if not dropouts else " | -" if drop is None else \
+            f" | {drop:.3f} / {drop0:.3f}"
+        print(f"| {f.name} | {100 * rms:.2f} / {100 * rms0:.2f} | {closest:.3f} / "
+              f"{closest0:.3f}{cell} |")
     rms = np.array(rows)
+    tail = f", closest in a dropout {np.nanmin(rms[:, 2]):.3f} m" if dropouts else ""
     print(f"replayed: hold RMS median {100 * np.median(rms[:, 0]):.2f} cm, largest "
-          f"{100 * rms[:, 0].max():.2f} cm, closest {rms[:, 1].min():.3f} m")
+          f"{100 * rms[:, 0].max():.2f} cm, closest {rms[:, 1].min():.3f} m{tail}")
     return 0
 
 

@@ -547,3 +547,28 @@ def test_strong_ripple_share_is_the_ripples_part_of_the_variance(amplitude_db, d
 def test_an_acquisition_speed_out_of_range_is_refused(speed_m_s):
     with pytest.raises(ConfigError, match="acquire_moving_m_s"):
         EstimatorConfig(acquire_moving_m_s=speed_m_s)
+
+
+def test_a_wall_missed_in_a_row_needs_the_full_threshold_in_its_gate(table):
+    """The tracked wall's gate has a lower threshold (the same false-alarm rate per
+    update over fewer cells) while the wall is heard; missed GATE_STRICT_MISSES updates
+    in a row (a silent wall: PX4 SIH gave estimates of quality 1-35 then, one pulled
+    the hold into the wall), the gate needs the full threshold again."""
+    from companion.estimation import estimator as est_mod
+
+    est = make_estimator("default", table)
+    thr = est.threshold_z
+    assert est._wall_gate_threshold(thr, 20, 5) < thr
+    est._gate_misses = est_mod.GATE_STRICT_MISSES - 1
+    assert est._wall_gate_threshold(thr, 20, 5) < thr
+    est._gate_misses = est_mod.GATE_STRICT_MISSES
+    assert est._wall_gate_threshold(thr, 20, 5) == thr
+    # A wall heard, then gone: the misses are counted, and a hit counts them from zero.
+    x = np.concatenate([rec(3.0, BETWEEN, 0.3, 31), rec(3.0, BETWEEN, None, 131)])
+    est = make_estimator("default", table)
+    seen = []
+    for i in range(0, x.size, est.hop):
+        est.process(x[i:i + est.hop], BETWEEN)
+        seen.append(est._gate_misses)
+    assert seen[int(2.5 * FS / est.hop)] == 0
+    assert max(seen) >= est_mod.GATE_STRICT_MISSES

@@ -51,7 +51,7 @@ def test_a_flight_without_disturbance_is_held_close_to_the_set_distance(tmp_path
     flight = replay_px4.load(kept_run(tmp_path / "run1", 0.28, 0.15))
     config = replay_px4.config_from([])
     assert config.odometry == "velocity"
-    rms_m, closest_m = replay_px4.replay(flight, config, 0.28, 0.15)
+    rms_m, closest_m, _ = replay_px4.replay(flight, config, 0.28, 0.15)
     assert rms_m < 0.005 and closest_m > 0.25
     # The flown figures are the recorded distance's (its setpoints did not hold 0.30 m).
     assert replay_px4.flown(flight)[0] > 0.02
@@ -119,7 +119,7 @@ def test_an_acceleration_flight_s_answer_is_fitted_and_its_hold_replayed(tmp_pat
     # Replayed with the acceleration controller: the push learned (unknown at OFFBOARD:
     # the approach from 0.36 m overshoots), the hold within 5 mm.
     config = replay_px4.config_from([], "acceleration")
-    rms_m, closest_m = replay_px4.replay_accel(flights[0], config, delay_s, tau_s, gain)
+    rms_m, closest_m, _ = replay_px4.replay_accel(flights[0], config, delay_s, tau_s, gain)
     assert rms_m < 0.005 and closest_m > 0.2
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "replay_px4.py"),
                            str(tmp_path)], capture_output=True, text=True, timeout=120)

@@ -293,6 +293,15 @@ VELOCITY_BIAS_MAX_M_S = 0.05
 RESUME_RUN = 4
 RESUME_GAP_FACTOR = 1.5
 RESUME_INTERVAL_MAX_S = 0.5
+#: While holding too, an estimate after a gap of more than this many usual intervals
+#: is taken only once RESUME_RUN have come in a row (meanwhile the hold coasts), or
+#: where the coast has the wall (within COAST_AGREE_SIGMA of the coast's and the
+#: estimate's spread together): in a PX4 SIH dropout the estimator gave one of quality
+#: 1 at 0.36 m, 7 cm off the truth, 0.23 s after the last (the wall silent), the
+#: acceleration filter took it as a retreat at 0.11 m/s, and the hold asked for 2 m/s²
+#: toward the wall. Kept flights miss 3-4 updates in a row 0-4 times in 25 s of hold.
+HOLD_GAP_FACTOR = 4.0
+COAST_AGREE_SIGMA = 3.0
 
 #: MAV_SENSOR_ORIENTATION -> unit vector in the body frame (x forward, y right, z down).
 _AXES = {
@@ -351,11 +360,15 @@ class Measurement:
     rate_m_s : float or None
         d(distance)/dt from the tracker, m/s (positive: the wall gets farther); None
         when unknown.
+    std_m : float or None
+        One-sigma uncertainty of ``distance_m``, m (a coast's: its own); None: the
+        controller's usual one for an estimate.
     """
 
     t_s: float
     distance_m: float
     rate_m_s: float | None = None
+    std_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -485,6 +498,9 @@ class WallHoldController:
         Gains and limits; :meth:`set_config` replaces them at runtime.
     """
 
+    #: The spread of an estimate, m, where the estimate does not give one.
+    _estimate_std_m = DISTANCE_STD_M
+
     def __init__(self, config: WallHoldConfig):
         self._config = config
         self._distance_m = config.distance_m
@@ -530,6 +546,8 @@ class WallHoldController:
         # recent intervals between estimates (s), whose median is the estimator's hop.
         self._run = 0
         self._run_t_s: float | None = None
+        # The run began after a gap of more than HOLD_GAP_FACTOR usual intervals.
+        self._gap_run = False
         self._intervals: deque[float] = deque(maxlen=16)
 
     # ------------------------------------------------------------------ settings
@@ -711,15 +729,20 @@ class WallHoldController:
 
         events: list[str] = []
         fresh = self._fresh(now_s, measurement)
-        if (fresh and self._state is not HoldState.HOLDING and self._run < RESUME_RUN
-                and self._reason not in (None, "waiting for an estimate")):
+        after_gap = self._state is HoldState.HOLDING and self._gap_run
+        if (fresh and self._run < RESUME_RUN
+                and (after_gap or (self._state is not HoldState.HOLDING
+                                   and self._reason not in (None, "waiting for an estimate")))):
             # Not back yet: a wall must be heard in RESUME_RUN estimates in a row first
             # (a phantom, or a wall heard now and then, gives isolated estimates), or,
-            # while coasting, where the coast has it (within twice coast_std_m).
-            predicted = self._coast(now_s) if self._state is HoldState.COASTING else None
-            fresh = predicted is not None and abs(float(measurement.distance_m)
-                                                  - predicted.distance_m) \
-                <= 2.0 * cfg.coast_std_m
+            # while coasting (or holding after a gap), where the coast has it. Holding
+            # with nothing to coast on, the estimate is taken as before.
+            predicted = self._coast(now_s) if self._state in (HoldState.HOLDING,
+                                                              HoldState.COASTING) else None
+            if predicted is not None:
+                fresh = self._agrees(measurement, predicted)
+            elif not after_gap:
+                fresh = False
         if fault is None and not fresh and self._state in (HoldState.HOLDING,
                                                              HoldState.COASTING):
             coast = self._coast(now_s)
@@ -764,6 +787,13 @@ class WallHoldController:
         return self._control(now_s, measurement, velocity, events)
 
     # ------------------------------------------------------------------ internals
+    def _agrees(self, measurement: Measurement, coast: Measurement) -> bool:
+        """Whether an estimate is where the coast has the wall: within twice
+        ``coast_std_m`` and within COAST_AGREE_SIGMA of both spreads together."""
+        spread_m = math.hypot(coast.std_m or 0.0, self._estimate_std_m)
+        return abs(float(measurement.distance_m) - coast.distance_m) \
+            <= min(2.0 * self._config.coast_std_m, COAST_AGREE_SIGMA * spread_m)
+
     def _count_run(self, measurement: Measurement | None) -> None:
         """Count the estimates that came in a row (no estimator update without a wall
         between them: an interval within RESUME_GAP_FACTOR times the usual one)."""
@@ -775,8 +805,12 @@ class WallHoldController:
                 self._intervals.append(interval_s)      # (phantoms teach it nothing)
             usual_s = float(np.median(self._intervals)) if self._intervals else interval_s
             self._run = self._run + 1 if interval_s <= RESUME_GAP_FACTOR * usual_s else 1
+            if interval_s > HOLD_GAP_FACTOR * usual_s:
+                self._gap_run = True
         else:
             self._run = 1
+        if self._run >= RESUME_RUN:
+            self._gap_run = False
         self._run_t_s = measurement.t_s
 
     def _ff_limit_m_s(self) -> float:
@@ -870,7 +904,7 @@ class WallHoldController:
         std_m = math.sqrt(max(var_m2, 0.0))
         if not 0.0 <= gap_s <= cfg.coast_s or std_m > cfg.coast_std_m:
             return None
-        return Measurement(now_s, wall_m - self._history[-1][2], rate_m_s)
+        return Measurement(now_s, wall_m - self._history[-1][2], rate_m_s, std_m)
 
     def _vehicle_at(self, t_s: float) -> tuple[float, float]:
         """(velocity m/s, displacement m) of the vehicle at ``t_s`` (held at the ends)."""
@@ -1164,6 +1198,11 @@ ACCEL_GATE_REJECTS = 8
 ACCEL_GATE_AGREE_M = 0.03
 #: An acceleration controller's brake backs away from the wall at this speed, m/s.
 BRAKE_AWAY_M_S = 0.1
+#: The odometry's offset from the filter's closing speed is learned over this, s, for
+#: the brake. Replayed on 21 kept PX4 SIH dropout flights, 1 s or 4 s changed the
+#: closest distance by at most 5 cm in any flight; the odometry without its offset
+#: gave 0.20 m in two flights where this gives 0.27 m.
+ODOMETRY_OFFSET_TAU_S = 2.0
 #: A brake cancels the push averaged over this (s): one estimate moves the filter's push
 #: by up to ~0.1 m/s² (4 mm estimates), which over a 1.4 s coast and brake is 10 cm.
 PUSH_SMOOTH_TAU_S = 0.5
@@ -1201,16 +1240,19 @@ class AccelerationController(WallHoldController):
     that agree start the filter again at them (the wall moved at once).
 
     The brake (a lost estimate, a fault), for ``brake_s``: an acceleration that backs
-    the vehicle away from the wall at :data:`BRAKE_AWAY_M_S` on the filter alone (its
-    push cancelled, its closing speed held there by ``accel_kd_1_s``, no distance
-    term). Not a zero velocity: the autopilot flies that on its odometry, and PX4
+    the vehicle away from the wall at :data:`BRAKE_AWAY_M_S` (the filter's push
+    cancelled, its closing speed, or the odometry's less its offset from the filter's
+    while holding where that is faster toward the wall, held there by
+    ``accel_kd_1_s``, no distance term). Not a zero velocity: the autopilot flies that on its odometry, and PX4
     SIH's EKF velocity is 0.1-0.3 m/s off the truth and changed by 0.14 m/s within one
     brake. Without a filter (engaged before any estimate) a zero velocity. When holding
     resumes the filter starts again from the estimate and from the push it had (as
     unsure as :data:`ACCEL_PUSH_DRIFT_M_S3` allows for the time since). Otherwise the
-    odometry is not used (``odometry`` is ignored), nor are ``deadband_m``, the
+    odometry is not used (``odometry`` is ignored; its velocity only in the brake), nor are ``deadband_m``, the
     velocity gains, ``max_accel_m_s2`` or ``kdist``.
     """
+
+    _estimate_std_m = ACCEL_DISTANCE_STD_M
 
     def __init__(self, config: WallHoldConfig):
         super().__init__(config)
@@ -1226,6 +1268,9 @@ class AccelerationController(WallHoldController):
         # The estimates left out in a row, far from the filter (m), and the newest's time.
         self._rejected: deque[float] = deque(maxlen=ACCEL_GATE_REJECTS)
         self._gated_t_s: float | None = None
+        # The odometry's velocity minus the filter's closing speed, low-passed while
+        # holding (m/s): what the brake takes off the odometry's.
+        self._odometry_offset_m_s = 0.0
 
     def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
         super()._reset_loop(now_s, start_m_s)
@@ -1239,6 +1284,7 @@ class AccelerationController(WallHoldController):
     def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
         if self._state is HoldState.OFF:
             self._push_kept = None           # a new engagement learns the push anew
+            self._odometry_offset_m_s = 0.0  # ... and the odometry's offset
         return super().engage(now_s, distance_m)
 
     def update(self, now_s: float, measurement: Measurement | None,
@@ -1265,6 +1311,14 @@ class AccelerationController(WallHoldController):
             x, _ = self._predict(self._kf_x.copy(), None, self._kf_t_s,
                                  now_s + ACCEL_RESPONSE_DELAY_S + ACCEL_RESPONSE_TAU_S)
             push, closing = self._push_smooth_m_s2, float(x[1])
+            if self._velocity_m_s is not None:
+                # Blind, the faster toward the wall of the filter's closing speed and
+                # the odometry's, less its offset from the filter's while holding: in a
+                # PX4 SIH dropout the last estimates, the wall fading out of their
+                # window, read it receding at 2-5 cm/s while the vehicle closed in at
+                # 0.1-0.3 m/s, and the brake pushed toward the wall. The EKF's error
+                # moves too (by up to 0.4 m/s within a brake), so only toward the wall.
+                closing = max(closing, self._velocity_m_s - self._odometry_offset_m_s)
             out = _clip(-cfg.accel_kd_1_s * (closing + BRAKE_AWAY_M_S) - push,
                         cfg.accel_limit_m_s2)
             self._accels.append((now_s, out))
@@ -1349,6 +1403,9 @@ class AccelerationController(WallHoldController):
         self._kf_x = x + k * (float(m.distance_m) - x[0])
         self._kf_p = p - np.outer(k, p[0, :])
         self._kf_t_s = m.t_s
+        if self._velocity_m_s is not None:
+            self._odometry_offset_m_s += (1.0 - math.exp(-gap_s / ODOMETRY_OFFSET_TAU_S)) \
+                * (self._velocity_m_s - float(self._kf_x[1]) - self._odometry_offset_m_s)
         self._push_smooth_m_s2 += (1.0 - math.exp(-gap_s / PUSH_SMOOTH_TAU_S)) \
             * (float(self._kf_x[3]) - self._push_smooth_m_s2)
 
@@ -1361,9 +1418,10 @@ class AccelerationController(WallHoldController):
             return None
         x, p = self._predict(self._kf_x.copy(), self._kf_p.copy(), self._kf_t_s, now_s,
                              ACCEL_COAST_PUSH_Q_M2_S5)
-        if math.sqrt(max(p[0, 0], 0.0)) > cfg.coast_std_m:
+        std_m = math.sqrt(max(p[0, 0], 0.0))
+        if std_m > cfg.coast_std_m:
             return None
-        return Measurement(self._kf_t_s, float(x[0]), None)
+        return Measurement(self._kf_t_s, float(x[0]), None, std_m)
 
     def _control(self, now_s: float, m: Measurement, velocity: float | None,
                  events: list[str], state: HoldState = HoldState.HOLDING) -> Command:

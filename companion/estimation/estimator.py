@@ -133,6 +133,11 @@ MOVING_FFT_CELLS_OF_NFFT = 1 / 16
 #: A threshold lowered for a small gate never goes below this fraction of the full
 #: search's (a gate of a few cells would otherwise accept noise peaks).
 GATE_THRESHOLD_FLOOR = 0.5
+#: ... but only while the wall is heard: after this many updates in a row that missed it
+#: the gate needs the full threshold. In 24 PX4 SIH flights whose wall fell silent for
+#: 2 s, the gate's lower threshold gave one estimate in 5 flights once the wall had left
+#: the window (quality 1-35, 2-26 cm off), and one of them pulled the hold into the wall.
+GATE_STRICT_MISSES = 3
 #: A ripple peak this strong is a reflector, never noise (``z ~ Exp(1)``: e**-30 per
 #: cell): its share of the dB difference's variance is taken out of the noise that
 #: normalises ``z`` (see :meth:`RippleAnalyser.strong_ripple_share`).
@@ -1493,6 +1498,7 @@ class DefaultEstimator(StreamingEstimator):
         self._calibration_floor_m = None if cal_h is None else self._apparent_of_height(float(cal_h))
         self._n_gated = 0
         self._missed = False
+        self._gate_misses = 0           # updates in a row the tracked wall's gate missed
         #: The strong ripples' share of the variance (RippleAnalyser.strong_ripple_share)
         #: in the last plain spectrum, and that spectrum's time, s.
         self._strong_share = 0.0
@@ -2123,6 +2129,7 @@ class DefaultEstimator(StreamingEstimator):
                 # than the hint said 0.4 s sooner, 14 cm farther from it.
                 other, moving = moving, None
         self._missed = gate is not None and gated is None
+        self._gate_misses = self._gate_misses + 1 if self._missed else 0
         # A still wall's gate searched in the plain spectrum (no speed measured, see
         # _pushed) keeps the speed the motion searches measure; a still-only window
         # has no motion search, and its distances alone give the speed.
@@ -2298,7 +2305,7 @@ class DefaultEstimator(StreamingEstimator):
         # crossed ``thr`` a few times, be followed as a wall (1.5 s window, no wall: 2-4 %
         # of updates at 0.33 m in the default simulated vehicle). The floor's search,
         # placed by the given height and not by what was heard, keeps its own.
-        thr_gate = thr if self.still_only else self._gate_threshold(
+        thr_gate = thr if self.still_only else self._wall_gate_threshold(
             self._thr_fast if fast else thr, hi - lo, len(speeds))
         peaks = an.peaks_in(zv, lo, self._gain)
         heights = [p[1] for p in peaks]
@@ -2996,6 +3003,15 @@ class DefaultEstimator(StreamingEstimator):
         if searched_only:
             hi = min(an.n_cells, hi)
         return (lo, hi) if hi > lo else None
+
+    def _wall_gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
+        """The tracked wall's gate threshold (``thr``: the full one): as
+        :meth:`_gate_threshold` while the wall is heard, ``thr`` once the gate missed it
+        GATE_STRICT_MISSES updates in a row (the wall may be gone, and the gate's false-
+        alarm rate per update is met again at every update of a silence)."""
+        if self._gate_misses >= GATE_STRICT_MISSES:
+            return thr
+        return self._gate_threshold(thr, n, n_speeds)
 
     def _gate_threshold(self, thr: float, n: int, n_speeds: int) -> float:
         """The threshold over ``n`` cells and ``n_speeds`` speeds for the false-alarm
