@@ -219,29 +219,6 @@ def test_an_estimate_far_from_the_filter_is_left_out_and_a_lasting_jump_is_taken
     assert cmds[-1].acceleration_m_s2 > steady + 0.5       # toward the wall, at last
 
 
-def test_a_brake_takes_the_odometry_where_it_closes_in_faster_than_the_filter_knows():
-    """Blind, the push can change (PX4 SIH: the last estimates, the wall fading out of
-    their window, read it receding while the vehicle closed in at 0.1-0.3 m/s): the
-    brake damps the odometry's closing speed, less the offset it had from the filter's
-    while holding (here 0.2 m/s), where that is the faster toward the wall."""
-    def push(t):
-        return 0.3 if t < 10.0 else 0.8          # 0.5 m/s² more toward the wall, blind
-
-    closest = {}
-    for bias in (None, 0.2):
-        t, d, cmds = fly(ACCEL, push=push, seconds=11.4, dropouts=[(10.0, 11.4)],
-                         odometry_bias_m_s=bias)
-        braking = [c for c in cmds if c.state is HoldState.BRAKING]
-        assert braking and all(c.acceleration_m_s2 is not None for c in braking)
-        blind = d[(t > 10.0) & (t <= braking[-1].t_s)]
-        closest[bias] = blind.min()
-    # The filter alone cancels the push it knew: 0.5 m/s² unseen for the coast and the
-    # brake, and the vehicle reaches the wall. With the odometry it is stopped within
-    # 10 cm (the coast, 0.4 s, does not use it).
-    assert closest[None] < 0.0
-    assert closest[0.2] > 0.3 - 0.1
-
-
 def test_after_a_gap_an_estimate_off_the_coast_is_not_taken_until_more_come_in_a_row():
     """Holding, the estimator silent for 0.25 s (ten updates), then one estimate 3.5 cm
     from where the filter has the wall (PX4 SIH: one of quality 1, 7 cm off the truth,

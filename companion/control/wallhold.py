@@ -1198,11 +1198,6 @@ ACCEL_GATE_REJECTS = 8
 ACCEL_GATE_AGREE_M = 0.03
 #: An acceleration controller's brake backs away from the wall at this speed, m/s.
 BRAKE_AWAY_M_S = 0.1
-#: The odometry's offset from the filter's closing speed is learned over this, s, for
-#: the brake. Replayed on 21 kept PX4 SIH dropout flights, 1 s or 4 s changed the
-#: closest distance by at most 5 cm in any flight; the odometry without its offset
-#: gave 0.20 m in two flights where this gives 0.27 m.
-ODOMETRY_OFFSET_TAU_S = 2.0
 #: A brake cancels the push averaged over this (s): one estimate moves the filter's push
 #: by up to ~0.1 m/s² (4 mm estimates), which over a 1.4 s coast and brake is 10 cm.
 PUSH_SMOOTH_TAU_S = 0.5
@@ -1240,16 +1235,18 @@ class AccelerationController(WallHoldController):
     that agree start the filter again at them (the wall moved at once).
 
     The brake (a lost estimate, a fault), for ``brake_s``: an acceleration that backs
-    the vehicle away from the wall at :data:`BRAKE_AWAY_M_S` (the filter's push
-    cancelled, its closing speed, or the odometry's less its offset from the filter's
-    while holding where that is faster toward the wall, held there by
-    ``accel_kd_1_s``, no distance term). Not a zero velocity: the autopilot flies that on its odometry, and PX4
+    the vehicle away from the wall at :data:`BRAKE_AWAY_M_S` on the filter alone (its
+    push cancelled, its closing speed held there by ``accel_kd_1_s``, no distance
+    term). Not a zero velocity: the autopilot flies that on its odometry, and PX4
     SIH's EKF velocity is 0.1-0.3 m/s off the truth and changed by 0.14 m/s within one
-    brake. Without a filter (engaged before any estimate) a zero velocity. When holding
-    resumes the filter starts again from the estimate and from the push it had (as
-    unsure as :data:`ACCEL_PUSH_DRIFT_M_S3` allows for the time since). Otherwise the
-    odometry is not used (``odometry`` is ignored; its velocity only in the brake), nor are ``deadband_m``, the
-    velocity gains, ``max_accel_m_s2`` or ``kdist``.
+    brake; nor the odometry's closing speed where it is the faster (less its offset
+    from the filter's while holding): that backed two of four SIH dropout flights away
+    at up to 0.5 m/s, into a range where the wall was heard in 5-14 % of updates, and
+    the hold was lost. Without a filter (engaged before any estimate) a zero velocity.
+    When holding resumes the filter starts again from the estimate and from the push
+    it had (as unsure as :data:`ACCEL_PUSH_DRIFT_M_S3` allows for the time since).
+    Otherwise the odometry is not used (``odometry`` is ignored), nor are
+    ``deadband_m``, the velocity gains, ``max_accel_m_s2`` or ``kdist``.
     """
 
     _estimate_std_m = ACCEL_DISTANCE_STD_M
@@ -1268,9 +1265,6 @@ class AccelerationController(WallHoldController):
         # The estimates left out in a row, far from the filter (m), and the newest's time.
         self._rejected: deque[float] = deque(maxlen=ACCEL_GATE_REJECTS)
         self._gated_t_s: float | None = None
-        # The odometry's velocity minus the filter's closing speed, low-passed while
-        # holding (m/s): what the brake takes off the odometry's.
-        self._odometry_offset_m_s = 0.0
 
     def _reset_loop(self, now_s: float, start_m_s: float | None) -> None:
         super()._reset_loop(now_s, start_m_s)
@@ -1284,7 +1278,6 @@ class AccelerationController(WallHoldController):
     def engage(self, now_s: float, distance_m: float | None = None) -> tuple[str, ...]:
         if self._state is HoldState.OFF:
             self._push_kept = None           # a new engagement learns the push anew
-            self._odometry_offset_m_s = 0.0  # ... and the odometry's offset
         return super().engage(now_s, distance_m)
 
     def update(self, now_s: float, measurement: Measurement | None,
@@ -1311,14 +1304,6 @@ class AccelerationController(WallHoldController):
             x, _ = self._predict(self._kf_x.copy(), None, self._kf_t_s,
                                  now_s + ACCEL_RESPONSE_DELAY_S + ACCEL_RESPONSE_TAU_S)
             push, closing = self._push_smooth_m_s2, float(x[1])
-            if self._velocity_m_s is not None:
-                # Blind, the faster toward the wall of the filter's closing speed and
-                # the odometry's, less its offset from the filter's while holding: in a
-                # PX4 SIH dropout the last estimates, the wall fading out of their
-                # window, read it receding at 2-5 cm/s while the vehicle closed in at
-                # 0.1-0.3 m/s, and the brake pushed toward the wall. The EKF's error
-                # moves too (by up to 0.4 m/s within a brake), so only toward the wall.
-                closing = max(closing, self._velocity_m_s - self._odometry_offset_m_s)
             out = _clip(-cfg.accel_kd_1_s * (closing + BRAKE_AWAY_M_S) - push,
                         cfg.accel_limit_m_s2)
             self._accels.append((now_s, out))
@@ -1403,9 +1388,6 @@ class AccelerationController(WallHoldController):
         self._kf_x = x + k * (float(m.distance_m) - x[0])
         self._kf_p = p - np.outer(k, p[0, :])
         self._kf_t_s = m.t_s
-        if self._velocity_m_s is not None:
-            self._odometry_offset_m_s += (1.0 - math.exp(-gap_s / ODOMETRY_OFFSET_TAU_S)) \
-                * (self._velocity_m_s - float(self._kf_x[1]) - self._odometry_offset_m_s)
         self._push_smooth_m_s2 += (1.0 - math.exp(-gap_s / PUSH_SMOOTH_TAU_S)) \
             * (float(self._kf_x[3]) - self._push_smooth_m_s2)
 

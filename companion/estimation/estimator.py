@@ -135,8 +135,8 @@ MOVING_FFT_CELLS_OF_NFFT = 1 / 16
 GATE_THRESHOLD_FLOOR = 0.5
 #: ... but only while the wall is heard: after this many updates in a row that missed it
 #: the gate needs the full threshold. In 24 PX4 SIH flights whose wall fell silent for
-#: 2 s, the gate's lower threshold gave one estimate in 5 flights once the wall had left
-#: the window (quality 1-35, 2-26 cm off), and one of them pulled the hold into the wall.
+#: 2 s, 3 of the 11 estimates made in the silence came from the lower threshold after
+#: such misses (quality 1-2), and one of them pulled the hold into the wall.
 GATE_STRICT_MISSES = 3
 #: A ripple peak this strong is a reflector, never noise (``z ~ Exp(1)``: e**-30 per
 #: cell): its share of the dB difference's variance is taken out of the noise that
