@@ -293,13 +293,14 @@ VELOCITY_BIAS_MAX_M_S = 0.05
 RESUME_RUN = 4
 RESUME_GAP_FACTOR = 1.5
 RESUME_INTERVAL_MAX_S = 0.5
-#: While holding too, an estimate after a gap of more than this many usual intervals
-#: is taken only once RESUME_RUN have come in a row (meanwhile the hold coasts), or
-#: where the coast has the wall (within COAST_AGREE_SIGMA of the coast's and the
-#: estimate's spread together): in a PX4 SIH dropout the estimator gave one of quality
-#: 1 at 0.36 m, 7 cm off the truth, 0.23 s after the last (the wall silent), the
-#: acceleration filter took it as a retreat at 0.11 m/s, and the hold asked for 2 m/s²
-#: toward the wall. Kept flights miss 3-4 updates in a row 0-4 times in 25 s of hold.
+#: While holding too (:class:`AccelerationController`), an estimate after a gap of more
+#: than this many usual intervals is taken only once RESUME_RUN have come in a row
+#: (meanwhile the hold coasts), or where the coast has the wall (within
+#: COAST_AGREE_SIGMA of the coast's and the estimate's spread together): in a PX4 SIH
+#: dropout the estimator gave one of quality 1 at 0.36 m, 7 cm off the truth, 0.23 s
+#: after the last (the wall silent), the acceleration filter took it as a retreat at
+#: 0.11 m/s, and the hold asked for 2 m/s² toward the wall. Kept flights miss 3-4
+#: updates in a row 0-4 times in 25 s of hold.
 HOLD_GAP_FACTOR = 4.0
 COAST_AGREE_SIGMA = 3.0
 
@@ -500,6 +501,10 @@ class WallHoldController:
 
     #: The spread of an estimate, m, where the estimate does not give one.
     _estimate_std_m = DISTANCE_STD_M
+    #: Whether, while holding, an estimate after a gap (HOLD_GAP_FACTOR) must agree with
+    #: the coast or come in a run. Not here: the velocity controller on ArduCopter SITL
+    #: (position odometry) came 2 cm closer in the gust with it (0.25 m, the target).
+    _gap_needs_run = False
 
     def __init__(self, config: WallHoldConfig):
         self._config = config
@@ -729,7 +734,7 @@ class WallHoldController:
 
         events: list[str] = []
         fresh = self._fresh(now_s, measurement)
-        after_gap = self._state is HoldState.HOLDING and self._gap_run
+        after_gap = self._gap_needs_run and self._state is HoldState.HOLDING and self._gap_run
         if (fresh and self._run < RESUME_RUN
                 and (after_gap or (self._state is not HoldState.HOLDING
                                    and self._reason not in (None, "waiting for an estimate")))):
@@ -1250,6 +1255,7 @@ class AccelerationController(WallHoldController):
     """
 
     _estimate_std_m = ACCEL_DISTANCE_STD_M
+    _gap_needs_run = True        # one estimate moves the filter's closing speed
 
     def __init__(self, config: WallHoldConfig):
         super().__init__(config)
