@@ -230,7 +230,7 @@ def replay_accel(f: Flight, config: wh.WallHoldConfig, delay_s: float, tau_s: fl
     est = f.estimates[(f.estimates[:, 0] >= f.t_s[0]) & (f.estimates[:, 0] <= f.t_s[-1])]
     errors = est[:, 1] - np.interp(est[:, 0], *f.flown.T)
     ctl = wh.make_controller(config)
-    # The EKF's velocity as flown, its error on the new one (the brake uses it).
+    # The EKF's velocity as the companion gets it: the flight's error on the new one.
     ekf_error = f.ekf_m_s - f.true_m_s
     k = int(round(delay_s / DT_S))
     a = math.exp(-DT_S / tau_s)

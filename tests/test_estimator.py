@@ -552,7 +552,7 @@ def test_an_acquisition_speed_out_of_range_is_refused(speed_m_s):
 def test_a_wall_missed_in_a_row_needs_the_full_threshold_in_its_gate(table):
     """The tracked wall's gate has a lower threshold (the same false-alarm rate per
     update over fewer cells) while the wall is heard; missed GATE_STRICT_MISSES updates
-    in a row (a silent wall: PX4 SIH gave estimates of quality 1-35 then, one pulled
+    in a row (a silent wall: PX4 SIH gave estimates of quality 1-2 then, and one pulled
     the hold into the wall), the gate needs the full threshold again."""
     from companion.estimation import estimator as est_mod
 
