@@ -741,7 +741,10 @@ class WallHoldController:
             # Not back yet: a wall must be heard in RESUME_RUN estimates in a row first
             # (a phantom, or a wall heard now and then, gives isolated estimates), or,
             # while coasting (or holding after a gap), where the coast has it. Holding
-            # with nothing to coast on, the estimate is taken as before.
+            # with nothing to coast on (a young filter, still above coast_std_m), the
+            # estimate is taken as before: refused, one kept PX4 flight replayed a gap
+            # in the approach as a loss, braked, and never resumed (its estimates came
+            # every other update, never RESUME_RUN in a row).
             predicted = self._coast(now_s) if self._state in (HoldState.HOLDING,
                                                               HoldState.COASTING) else None
             if predicted is not None:
