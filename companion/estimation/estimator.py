@@ -134,10 +134,13 @@ MOVING_FFT_CELLS_OF_NFFT = 1 / 16
 #: search's (a gate of a few cells would otherwise accept noise peaks).
 GATE_THRESHOLD_FLOOR = 0.5
 #: ... but only while the wall is heard: after this many updates in a row that missed it
-#: the gate needs the full threshold. In 24 PX4 SIH flights whose wall fell silent for
-#: 2 s, 3 of the 11 estimates made in the silence came from the lower threshold after
-#: such misses (quality 1-2), and one of them pulled the hold into the wall.
-GATE_STRICT_MISSES = 3
+#: (~0.19 s at 43 updates/s) the gate needs the full threshold. In 24 PX4 SIH flights
+#: whose wall fell silent for 2 s, 3 of the 11 estimates made in the silence came from
+#: the lower threshold after such misses (quality 1-2), and one of them pulled the hold
+#: into the wall; 3 to 10 misses remove the same three. It costs weak walls: after 3,
+#: bench_detection's median share within 5 mm fell by up to 9 points at -24 to -27 dB
+#: (66.2 -> 57.7 % at -26 dB, 1 s window); after 8 its quick run lost none of it.
+GATE_STRICT_MISSES = 8
 #: A ripple peak this strong is a reflector, never noise (``z ~ Exp(1)``: e**-30 per
 #: cell): its share of the dB difference's variance is taken out of the noise that
 #: normalises ``z`` (see :meth:`RippleAnalyser.strong_ripple_share`).
