@@ -137,9 +137,10 @@ GATE_THRESHOLD_FLOOR = 0.5
 #: (~0.19 s at 43 updates/s) the gate needs the full threshold. In 24 PX4 SIH flights
 #: whose wall fell silent for 2 s, 3 of the 11 estimates made in the silence came from
 #: the lower threshold after such misses (quality 1-2), and one of them pulled the hold
-#: into the wall; 3 to 10 misses remove the same three. It costs weak walls: after 3,
-#: bench_detection's median share within 5 mm fell by up to 9 points at -24 to -27 dB
-#: (66.2 -> 57.7 % at -26 dB, 1 s window); after 8 its quick run lost none of it.
+#: into the wall; 3 to 10 misses remove the same three. It costs weak walls (the median
+#: share within 5 mm in bench_detection): after 3 misses up to 9 points at -24 to -27
+#: dB (-26 dB, 0.5 s window: 66.2 -> 57.7 %), after 8 up to 3 (64.9 %; -24 dB, 0.25 s:
+#: 38.6 -> 35.4 %; -30 dB, 1 s: 16.8 -> 13.9 %; the adaptive window's unchanged).
 GATE_STRICT_MISSES = 8
 #: A ripple peak this strong is a reflector, never noise (``z ~ Exp(1)``: e**-30 per
 #: cell): its share of the dB difference's variance is taken out of the noise that
