@@ -237,9 +237,15 @@ def test_after_a_gap_an_estimate_off_the_coast_is_not_taken_until_more_come_in_a
         cmd = ctl.update(t, last, None)
         assert cmd.state is HoldState.HOLDING
     t += 0.01
-    off = ctl.update(t, Measurement(t, 0.335, None), None)
+    phantom = Measurement(t, 0.335, None)
+    off = ctl.update(t, phantom, None)
     assert off.state is HoldState.COASTING
     assert off.acceleration_m_s2 <= steady + 0.05
+    for _ in range(5):                           # the same estimate again, the coast unsurer
+        t += 0.05
+        off = ctl.update(t, phantom, None)
+        assert off.state is not HoldState.HOLDING
+        assert off.acceleration_m_s2 is None or off.acceleration_m_s2 <= steady + 0.05
     cmds = []
     for _ in range(wh.RESUME_RUN):
         t += step

@@ -553,6 +553,8 @@ class WallHoldController:
         self._run_t_s: float | None = None
         # The run began after a gap of more than HOLD_GAP_FACTOR usual intervals.
         self._gap_run = False
+        # The time of the last estimate the coast refused (s).
+        self._refused_t_s: float | None = None
         self._intervals: deque[float] = deque(maxlen=16)
 
     # ------------------------------------------------------------------ settings
@@ -748,7 +750,13 @@ class WallHoldController:
             predicted = self._coast(now_s) if self._state in (HoldState.HOLDING,
                                                               HoldState.COASTING) else None
             if predicted is not None:
-                fresh = self._agrees(measurement, predicted)
+                # Judged once: the same estimate comes again at every update until a
+                # new one, and the coast's spread grows (replayed with a 2-sigma test,
+                # a PX4 SIH phantom refused 0.44 s into a dropout was taken 0.1 s later).
+                fresh = measurement.t_s != self._refused_t_s \
+                    and self._agrees(measurement, predicted)
+                if not fresh:
+                    self._refused_t_s = measurement.t_s
             elif not after_gap:
                 fresh = False
         if fault is None and not fresh and self._state in (HoldState.HOLDING,
