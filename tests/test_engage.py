@@ -5,8 +5,8 @@ import math
 import pytest
 
 from companion.process.config import CompanionConfig, merge
-from companion.control.engage import (MAV_CMD_USER_1, AccelerationSetpoint, PositionSetpoint,
-                                     Setpoint, WallHoldSupervisor)
+from companion.control.engage import (HOLD_BACK_OFF_M, MAV_CMD_USER_1, AccelerationSetpoint,
+                                     PositionSetpoint, Setpoint, WallHoldSupervisor)
 from companion.process.app import setpoint_message
 from companion.process.vehicle import VehicleState
 from companion.control.wallhold import AUTO_GAINS, RESUME_RUN, HoldState, Measurement, gain
@@ -253,7 +253,7 @@ def test_lost_estimate_holds_on_odometry_then_brakes_then_stops(setup):
 def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(autopilot):
     """PX4 leaves OFFBOARD a second after the last setpoint and flies its offboard-loss
     failsafe (Return): after the brake it is sent the local position where the brake
-    ended, at rate_hz, until the estimate is back. ArduPilot is sent nothing (its guided
+    ended, HOLD_BACK_OFF_M back from the wall, at rate_hz, until the estimate is back. ArduPilot is sent nothing (its guided
     timeout holds the vehicle, in GUIDED)."""
     px4 = autopilot == "px4"
     cfg = config()
@@ -265,6 +265,10 @@ def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(auto
 
     def drifting(t):          # the vehicle creeps north: the hold keeps the brake's end
         return (1.5 + 0.02 * t, -2.0, -2.5)
+
+    def held_at(t):           # ... HOLD_BACK_OFF_M back from it (heading 0, facing north)
+        north, east, down = drifting(t)
+        return PositionSetpoint(north - HOLD_BACK_OFF_M, east, down)
 
     run(sup, vehicle, 0.0, 0.1, position=drifting)
     assert user1(sup, vehicle, 0.1, 1, 0.4).result == m.MAV_RESULT_ACCEPTED
@@ -281,7 +285,7 @@ def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(auto
         assert "estimate lost: holding position" in texts
         assert "estimate lost: setpoints stopped" not in texts
         assert after[0][0] == suspended[0]                       # at once, not a period late
-        assert all(sp == PositionSetpoint(*drifting(suspended[0])) for _, sp in after)
+        assert all(sp == held_at(suspended[0]) for _, sp in after)
         rate_hz = (len(after) - 1) / (after[-1][0] - after[0][0])
         assert rate_hz == pytest.approx(w.rate_hz, rel=0.1)
         assert 8.0 - after[-1][0] <= 1.0 / w.rate_hz + 0.03     # on to the end
@@ -297,8 +301,8 @@ def test_after_the_brake_px4_is_told_to_hold_its_position_ardupilot_nothing(auto
     # And a second loss holds where that brake ends, not at the first one's position.
     outs = run(sup, vehicle, 9.0, 15.0, measured=False, position=drifting)
     held = {o.setpoint for _, o in outs if isinstance(o.setpoint, PositionSetpoint)}
-    assert held == ({PositionSetpoint(*drifting(min(t for t, o in outs if o.command.state
-                                                    is HoldState.SUSPENDED)))} if px4 else set())
+    assert held == ({held_at(min(t for t, o in outs if o.command.state
+                                 is HoldState.SUSPENDED))} if px4 else set())
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])

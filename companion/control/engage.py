@@ -60,6 +60,12 @@ HINT_POSITION_WINDOW_S = 0.5
 #: the sensor axis is damped by this, (m/s²) per (m/s) (a velocity loop's P gain, as
 #: PX4's MPC_XY_VEL_P_ACC, in its default's range).
 LATERAL_DAMPING_1_S = 1.5
+#: PX4 after the brake holds a local position this far back from where the brake ended,
+#: along the sensor axis away from the wall, m: it holds it on its position estimate,
+#: which in SIH drifted the vehicle toward the wall at 0.08-0.14 m/s in 3 of 4 dropout
+#: flights (closest 0.139-0.165 m, the wall silent 2 s, from 0.21-0.24 m at the brake's
+#: end); backing off is the one direction that is known to be safe.
+HOLD_BACK_OFF_M = 0.2
 
 
 @dataclass(frozen=True)
@@ -322,12 +328,20 @@ class WallHoldSupervisor:
 
     def _position_hold(self, now_s: float, vehicle, state: HoldState):
         """PX4 after the brake (SUSPENDED): the local position to hold, as ``(north,
-        east, down)`` m, taken when the brake ended (or when the local position is next
-        known); None elsewhere, and on ArduPilot, whose guided timeout holds by itself."""
+        east, down)`` m, :data:`HOLD_BACK_OFF_M` back along the sensor axis from where
+        the brake ended (or from where the local position is next known; where the
+        heading is unknown, that position itself); None elsewhere, and on ArduPilot,
+        whose guided timeout holds by itself."""
         if state is not HoldState.SUSPENDED or not vehicle.is_px4:
             self._hold_ned = None
         elif self._hold_ned is None:
-            self._hold_ned = vehicle.position_ned_m(now_s)
+            here, yaw = vehicle.position_ned_m(now_s), vehicle.yaw_rad(now_s)
+            if here is not None and yaw is not None:
+                x, y, z = axis_vector(self.config.sensor.orientation)
+                c, s = math.cos(yaw), math.sin(yaw)
+                back = (c * x - s * y, s * x + c * y, z)
+                here = tuple(float(p - HOLD_BACK_OFF_M * b) for p, b in zip(here, back))
+            self._hold_ned = here
         return self._hold_ned
 
     def next_setpoint_s(self, now_s: float, vehicle) -> float | None:
