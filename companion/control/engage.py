@@ -339,8 +339,8 @@ class WallHoldSupervisor:
             if here is not None and yaw is not None:
                 x, y, z = axis_vector(self.config.sensor.orientation)
                 c, s = math.cos(yaw), math.sin(yaw)
-                back = (c * x - s * y, s * x + c * y, z)
-                here = tuple(float(p - HOLD_BACK_OFF_M * b) for p, b in zip(here, back))
+                toward = (c * x - s * y, s * x + c * y, z)       # the sensor axis, NED
+                here = tuple(float(p - HOLD_BACK_OFF_M * a) for p, a in zip(here, toward))
             self._hold_ned = here
         return self._hold_ned
 
