@@ -737,6 +737,7 @@ class WallHoldController:
         events: list[str] = []
         fresh = self._fresh(now_s, measurement)
         after_gap = self._gap_needs_run and self._state is HoldState.HOLDING and self._gap_run
+        coast, coast_known = None, False          # the coast now, once asked for
         if (fresh and self._run < RESUME_RUN
                 and (after_gap or (self._state is not HoldState.HOLDING
                                    and self._reason not in (None, "waiting for an estimate")))):
@@ -747,21 +748,22 @@ class WallHoldController:
             # estimate is taken as before: refused, one kept PX4 flight replayed a gap
             # in the approach as a loss, braked, and never resumed (its estimates came
             # every other update, never RESUME_RUN in a row).
-            predicted = self._coast(now_s) if self._state in (HoldState.HOLDING,
-                                                              HoldState.COASTING) else None
-            if predicted is not None:
+            if self._state in (HoldState.HOLDING, HoldState.COASTING):
+                coast, coast_known = self._coast(now_s), True
+            if coast is not None:
                 # Judged once: the same estimate comes again at every update until a
                 # new one, and the coast's spread grows (replayed with a 2-sigma test,
                 # a PX4 SIH phantom refused 0.44 s into a dropout was taken 0.1 s later).
                 fresh = measurement.t_s != self._refused_t_s \
-                    and self._agrees(measurement, predicted)
+                    and self._agrees(measurement, coast)
                 if not fresh:
                     self._refused_t_s = measurement.t_s
             elif not after_gap:
                 fresh = False
         if fault is None and not fresh and self._state in (HoldState.HOLDING,
                                                              HoldState.COASTING):
-            coast = self._coast(now_s)
+            if not coast_known:
+                coast = self._coast(now_s)
             if coast is not None:
                 if self._state is HoldState.HOLDING:
                     self._reason = "estimate lost"

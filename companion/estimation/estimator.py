@@ -1501,7 +1501,6 @@ class DefaultEstimator(StreamingEstimator):
         cal_h = table.meta.get("calibration_height_m") if isinstance(table.meta, dict) else None
         self._calibration_floor_m = None if cal_h is None else self._apparent_of_height(float(cal_h))
         self._n_gated = 0
-        self._missed = False
         self._gate_misses = 0           # updates in a row the tracked wall's gate missed
         #: The strong ripples' share of the variance (RippleAnalyser.strong_ripple_share)
         #: in the last plain spectrum, and that spectrum's time, s.
@@ -2132,8 +2131,7 @@ class DefaultEstimator(StreamingEstimator):
                 # ones only): on PX4 SIH that found a wall approached 0.1 m/s faster
                 # than the hint said 0.4 s sooner, 14 cm farther from it.
                 other, moving = moving, None
-        self._missed = gate is not None and gated is None
-        self._gate_misses = self._gate_misses + 1 if self._missed else 0
+        self._gate_misses = self._gate_misses + 1 if gate is not None and gated is None else 0
         # A still wall's gate searched in the plain spectrum (no speed measured, see
         # _pushed) keeps the speed the motion searches measure; a still-only window
         # has no motion search, and its distances alone give the speed.
@@ -2281,7 +2279,7 @@ class DefaultEstimator(StreamingEstimator):
         n_seg = self._n_fast if fast else self.n_segments
         step = SPEED_STEP_OF_RESOLUTION * (self._vstep_fast if fast else self.velocity_step_m_s)
         # After a miss the wall may have changed speed: search wider.
-        n_speeds = N_SPEEDS_WIDE if self._missed else N_SPEEDS_FAST if fast else N_SPEEDS
+        n_speeds = N_SPEEDS_WIDE if self._gate_misses else N_SPEEDS_FAST if fast else N_SPEEDS
         speeds = v + step * np.arange(-(n_speeds // 2), n_speeds // 2 + 1, dtype=float)
         if hint is not None and not plain and abs(hint - v) > step * (n_speeds // 2):
             speeds = np.concatenate([speeds, hint + step * np.arange(-1, 2, dtype=float)])
